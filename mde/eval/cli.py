@@ -1,0 +1,399 @@
+"""argparse glue for ``mde evaluate``, ``mde predict`` and ``mde plot``.
+
+The lead's ``mde/cli.py`` wires these in::
+
+    p = sub.add_parser("evaluate", help=..., description=EVALUATE_DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_evaluate_arguments(p)
+    p.set_defaults(func=run_evaluate)
+
+Exit codes of every ``run_*``: 0 ok · 1 internal error (propagated traceback) · 2 bad input
+(the message names the file) · 3 a needed optional dependency is missing (torch, matplotlib,
+``mde.model``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from mde.eval.crops import PROTOCOL_DESCRIPTIONS, PROTOCOLS
+from mde.eval.errors import EvalDependencyError, EvalInputError
+
+__all__ = [
+    "EXIT_OK", "EXIT_BAD_INPUT", "EXIT_MISSING_DEPENDENCY",
+    "EVALUATE_DESCRIPTION", "PREDICT_DESCRIPTION", "PLOT_DESCRIPTION",
+    "add_evaluate_arguments", "run_evaluate",
+    "add_predict_arguments", "run_predict",
+    "add_plot_arguments", "run_plot",
+]
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_MISSING_DEPENDENCY = 3
+
+EVALUATE_DESCRIPTION = """\
+Score checkpoints or precomputed predictions on a prepared test split (SPEC §3).
+
+Per image, over GT pixels with 1e-3 < d* < cap inside the protocol's crop, after resizing the
+prediction bilinearly to the GT's native size and clamping it to [1e-3, cap]; the table figure is
+the mean over images. Frames whose GT is NULL (e.g. the 45 Eigen frames without annotated GT) are
+listed in the JSON and excluded, never scored as empty. Several --checkpoint/--predictions give
+one row each, side by side in the layout of the thesis's Table 4.12.
+
+protocols:
+""" + "\n".join(f"  {k:<8} {v}" for k, v in PROTOCOL_DESCRIPTIONS.items()) + """
+  all      every protocol above
+
+exit codes: 0 ok, 2 bad input (the message names the file), 3 missing optional dependency.
+"""
+
+PREDICT_DESCRIPTION = """\
+Predict depth for a few RGB images and write viewable PNGs: <stem>.png (input | colour-coded
+depth [| GT | error map]) and depth16/<stem>.png (16-bit depth*256 at native size, readable by
+`mde evaluate --predictions`). Several --checkpoint give one sub-folder each plus grid.png (rows =
+checkpoints, columns = images; thesis Figures 4.2-4.4).
+"""
+
+PLOT_DESCRIPTION = """\
+Plots: training loss per epoch per generation (thesis Fig. 4.5) from a run directory or history
+file, and the table metrics across generations from an `mde evaluate --json` file.
+"""
+
+
+class _AppendSource(argparse.Action):
+    """Record --checkpoint/--predictions in command-line order in ``args.sources``."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        items = list(getattr(namespace, self.dest) or [])
+        items.append(values)
+        setattr(namespace, self.dest, items)
+        sources = list(getattr(namespace, "sources", None) or [])
+        sources.append((self.dest, values))
+        namespace.sources = sources
+
+
+def _add_stereo_calib(p: argparse.ArgumentParser | Any) -> None:
+    p.add_argument("--focal", type=float, metavar="F",
+                   help="focal length in pixels for depth = F*B/disparity (KITTI 2015 has no "
+                        "calibration in the image folders; 721.5377 for 1242-wide frames)")
+    p.add_argument("--baseline", type=float, metavar="B",
+                   help="stereo baseline in metres for depth = F*B/disparity (about 0.54 for KITTI)")
+    p.add_argument("--stereo-calib", type=Path, metavar="PATH",
+                   help="calib_cam_to_cam-style file, or a folder of <id>.txt files, to read F and "
+                        "B from P_rect_02/P_rect_03 instead of --focal/--baseline")
+
+
+def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``mde evaluate`` flags to ``parser`` (and return it)."""
+    src = parser.add_argument_group("what to score (repeat for a side-by-side table)")
+    src.add_argument("--checkpoint", action=_AppendSource, metavar="CKPT", default=[],
+                     help="a training checkpoint (.pt); repeatable, one table row each, in order")
+    src.add_argument("--predictions", action=_AppendSource, metavar="PATH", default=[],
+                     help="precomputed depth in metres instead of a checkpoint: an .npz keyed by "
+                          "test key, or a folder of 16-bit PNGs (depth*256) named by key with "
+                          "'/' -> '__' and ' ' -> '_' plus '.png'; repeatable")
+    src.add_argument("--name", action="append", default=[], metavar="LABEL",
+                     help="row label for the N-th --checkpoint/--predictions (default: the "
+                          "checkpoint's name, else Teacher/Student-g, else the file stem)")
+    src.add_argument("--train-data", action="append", default=[], metavar="TEXT",
+                     help="'train data' column for the N-th source (default from the checkpoint: "
+                          "'GT' for generation 0, 'unl. + GT' for students)")
+    data = parser.add_argument_group("test data and protocol")
+    data.add_argument("--data", type=Path, metavar="DIR",
+                      help="prepared dataset directory holding <split>/manifest.json and its "
+                           "Arrow shards (from `mde prepare-kitti`); the GT variant is read from "
+                           "the shard metadata (depth_source)")
+    data.add_argument("--split", default="test", help="split sub-directory of --data (default: test)")
+    data.add_argument("--protocol", action="append", choices=PROTOCOLS + ("all",), metavar="NAME",
+                      help="crop protocol: garg (default; Garg box on the full frame), kb-garg "
+                           "(KB crop, then Garg fractions), eigen, none, or all; repeatable")
+    data.add_argument("--median-scaling", action="store_true",
+                      help="scale each prediction by median(GT)/median(pred) before scoring; only "
+                           "for relative-depth models (off by default, wrong for metric models)")
+    data.add_argument("--flip", action="store_true",
+                      help="flip post-processing: average with the mirrored image's prediction "
+                           "(not part of the reference protocol; stated in every table caption)")
+    data.add_argument("--max-depth", type=float, default=80.0, metavar="M",
+                      help="depth cap in metres: GT must be < M, predictions clamped to M "
+                           "(default: 80)")
+    data.add_argument("--min-depth", type=float, default=1e-3, metavar="M",
+                      help="GT must be > M and predictions are clamped to at least M (default: 1e-3)")
+    data.add_argument("--micro", action="store_true",
+                      help="also print tables averaged over all pixels (micro, as iDisc) besides "
+                           "the mean over images (macro)")
+    data.add_argument("--limit", type=int, metavar="N",
+                      help="score only the first N frames with GT (smoke tests; not a valid figure)")
+    stereo = parser.add_argument_group("KITTI stereo 2015 (thesis Table 4.5)")
+    stereo.add_argument("--stereo2015", type=Path, metavar="DIR",
+                        help="KITTI 2015 'training' folder (image_2/, disp_occ_0/): also score "
+                             "against depth = F*B/disparity of disp_occ_0; needs --focal and "
+                             "--baseline or --stereo-calib; --predictions are keyed by file stem "
+                             "(e.g. 000046_10)")
+    _add_stereo_calib(stereo)
+    stereo.add_argument("--stereo-protocol", action="append", choices=PROTOCOLS + ("all",),
+                        metavar="NAME", help="crop for the stereo frames (default: none = full frame)")
+    out = parser.add_argument_group("output")
+    out.add_argument("--json", type=Path, metavar="PATH",
+                     help="write every table's figures plus per-model details (excluded keys, "
+                          "micro averages, median ratios) as JSON")
+    out.add_argument("--csv", type=Path, metavar="PATH",
+                     help="write the tables as CSV (all metrics, full precision); '-' = stdout")
+    out.add_argument("--markdown", type=Path, metavar="PATH",
+                     help="write the markdown tables to PATH (they are printed to stdout anyway)")
+    out.add_argument("--per-image", action="store_true",
+                     help="include per-image metrics in the JSON")
+    out.add_argument("--plot-metrics", type=Path, metavar="PNG",
+                     help="plot the first table's metrics across its rows (generations)")
+    out.add_argument("--quiet", action="store_true", help="print nothing to stdout")
+    out.add_argument("--progress", action="store_true", help="show a progress bar")
+    run = parser.add_argument_group("execution")
+    run.add_argument("--device", default="cpu", help="torch device for checkpoints (default: cpu)")
+    run.add_argument("--batch-size", type=int, default=4, metavar="N",
+                     help="frames per forward pass (default: 4)")
+    return parser
+
+
+def _fail(cmd: str, msg: str, code: int) -> int:
+    print(f"mde {cmd}: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _sources(args: argparse.Namespace) -> list[tuple[str, str]]:
+    srcs = getattr(args, "sources", None)
+    if srcs:
+        return list(srcs)
+    return [("checkpoint", c) for c in args.checkpoint or []] + [
+        ("predictions", p) for p in args.predictions or []]
+
+
+def _open_source(kind: str, value: str, args: argparse.Namespace) -> Any:
+    if kind == "checkpoint":
+        from mde.eval.predictor import load_predictor
+
+        return load_predictor(value, flip=args.flip, device=args.device)
+    from mde.eval.predictions import open_predictions
+
+    if args.flip:
+        raise EvalInputError(f"{value}: --flip applies to checkpoints, not to --predictions")
+    return open_predictions(value)
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """Run ``mde evaluate``; returns the exit code."""
+    try:
+        return _run_evaluate(args)
+    except EvalInputError as exc:
+        return _fail("evaluate", str(exc), EXIT_BAD_INPUT)
+    except EvalDependencyError as exc:
+        return _fail("evaluate", str(exc), EXIT_MISSING_DEPENDENCY)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from mde.eval.evaluate import evaluate, expand_protocols
+    from mde.eval.tables import build_tables, format_csv, format_markdown, write_outputs
+
+    sources = _sources(args)
+    if not sources:
+        raise EvalInputError("give at least one --checkpoint or --predictions")
+    if args.data is None and args.stereo2015 is None:
+        raise EvalInputError("give --data DIR (prepared test split) and/or --stereo2015 DIR")
+    if len(args.name) > len(sources) or len(args.train_data) > len(sources):
+        raise EvalInputError("more --name/--train-data than --checkpoint/--predictions")
+    if not args.max_depth > args.min_depth > 0:
+        raise EvalInputError(f"need 0 < --min-depth < --max-depth, got {args.min_depth}, {args.max_depth}")
+    protocols = expand_protocols(args.protocol or ["garg"])
+    averaging = ("macro", "micro") if args.micro else ("macro",)
+    results = []
+    stereo_results = []
+    for i, (kind, value) in enumerate(sources):
+        source = _open_source(kind, value, args)
+        name = args.name[i] if i < len(args.name) else None
+        tdata = args.train_data[i] if i < len(args.train_data) else None
+        if args.data is not None:
+            results.append(evaluate(
+                source, args.data, protocols=protocols, median_scaling=args.median_scaling,
+                min_depth=args.min_depth, max_depth=args.max_depth, split=args.split,
+                batch_size=args.batch_size, keep_per_image=args.per_image, name=name,
+                train_data=tdata, progress=args.progress, limit=args.limit,
+            ))
+        if args.stereo2015 is not None:
+            from mde.eval.stereo2015 import evaluate_stereo2015
+
+            r = evaluate_stereo2015(
+                source, args.stereo2015, focal=args.focal, baseline=args.baseline,
+                calib=args.stereo_calib, protocols=expand_protocols(args.stereo_protocol or ["none"]),
+                median_scaling=args.median_scaling, min_depth=args.min_depth,
+                max_depth=args.max_depth, keep_per_image=args.per_image, name=name,
+            )
+            if tdata is not None:
+                r.train_data = tdata
+            stereo_results.append(r)
+    tables = build_tables(results, averaging) + build_tables(stereo_results, averaging)
+    all_results = results + stereo_results
+    extra = {"command": "evaluate", "argv": sys.argv[1:]}
+    csv_path = None if args.csv is None or str(args.csv) == "-" else args.csv
+    write_outputs(tables, all_results, markdown=args.markdown, csv_path=csv_path,
+                  json_path=args.json, extra=extra)
+    if args.plot_metrics is not None and tables:
+        from mde.eval.plots import plot_metrics_per_generation
+
+        plot_metrics_per_generation(tables[0], args.plot_metrics)
+    if not args.quiet:
+        print(format_markdown(tables), end="")
+        notes = []
+        for r in all_results:
+            if r.excluded_null:
+                notes.append(f"{r.model}: {len(r.excluded_null)} frame(s) without GT excluded "
+                             f"(listed in --json)")
+            for p in r.protocols.values():
+                if p.excluded_empty:
+                    notes.append(f"{r.model} [{p.protocol}]: {len(p.excluded_empty)} frame(s) "
+                                 f"with no valid GT pixel in the crop excluded")
+        if notes:
+            print("\n" + "\n".join(f"- {n}" for n in notes))
+    if args.csv is not None and str(args.csv) == "-":
+        print(format_csv(tables), end="")
+    return EXIT_OK
+
+
+def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``mde predict`` flags to ``parser`` (and return it)."""
+    parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE",
+                        help="RGB image files (KITTI raw layout <date>/<drive>/image_0X/data/*.png "
+                             "gives key-named outputs)")
+    parser.add_argument("--checkpoint", action="append", required=True, metavar="CKPT",
+                        help="training checkpoint; repeat for several generations (one sub-folder "
+                             "each and a grid.png with one row per checkpoint)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    gt = parser.add_argument_group("ground truth (for the GT panel and --error-map)")
+    gt.add_argument("--gt", action="append", type=Path, metavar="PNG",
+                    help="GT depth PNG (uint16 depth*256) for the N-th image; repeat in image order")
+    gt.add_argument("--gt-root", type=Path, metavar="DIR",
+                    help="find annotated GT for raw-layout images under DIR "
+                         "(data_depth_annotated, its parent, or train/ or val/)")
+    gt.add_argument("--gt-disparity", action="store_true",
+                    help="the --gt PNGs are KITTI 2015 disparity*256 (disp_occ_0); converted with "
+                         "--focal/--baseline or --stereo-calib")
+    _add_stereo_calib(gt)
+    gt.add_argument("--error-map", action="store_true",
+                    help="add a colour-coded error panel per image with GT (thesis Fig. 4.6)")
+    gt.add_argument("--error-kind", choices=("abs_rel", "abs"), default="abs_rel",
+                    help="abs_rel = |d-d*|/d* (default, scale 0-0.3); abs = |d-d*| in metres "
+                         "(the thesis's Fig. 4.6, scale 0-10 m)")
+    gt.add_argument("--error-max", type=float, metavar="V",
+                    help="error value shown in the top colour (default per --error-kind)")
+    parser.add_argument("--flip", action="store_true", help="flip post-processing")
+    parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    parser.add_argument("--cmap", default="magma",
+                        help="matplotlib colormap for inverse depth (default: magma)")
+    parser.add_argument("--grid", action=argparse.BooleanOptionalAction, default=None,
+                        help="write grid.png (default: only with several checkpoints)")
+    return parser
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    """Run ``mde predict``; returns the exit code."""
+    try:
+        return _run_predict(args)
+    except EvalInputError as exc:
+        return _fail("predict", str(exc), EXIT_BAD_INPUT)
+    except EvalDependencyError as exc:
+        return _fail("predict", str(exc), EXIT_MISSING_DEPENDENCY)
+
+
+def _run_predict(args: argparse.Namespace) -> int:
+    from mde.eval.predict import predict
+
+    for im in args.images:
+        if not im.is_file():
+            raise EvalInputError(f"{im}: image not found")
+    if args.gt and args.gt_root:
+        raise EvalInputError("give --gt files or --gt-root, not both")
+    gt: Any = args.gt_root
+    if args.gt:
+        if len(args.gt) != len(args.images):
+            raise EvalInputError(f"{len(args.gt)} --gt for {len(args.images)} images")
+        for g in args.gt:
+            if not g.is_file():
+                raise EvalInputError(f"{g}: GT file not found")
+        gt = args.gt
+    gt_disp = None
+    if args.gt_disparity:
+        if args.stereo_calib is not None:
+            from mde.eval.stereo2015 import read_stereo_calibration
+
+            gt_disp = read_stereo_calibration(args.stereo_calib)
+        elif args.focal is not None and args.baseline is not None:
+            gt_disp = (args.focal, args.baseline)
+        else:
+            raise EvalInputError("--gt-disparity needs --focal and --baseline or --stereo-calib")
+    outs = predict(args.checkpoint, args.images, args.out, error_map=args.error_map, gt=gt,
+                   gt_disparity=gt_disp, error_kind=args.error_kind, error_vmax=args.error_max,
+                   flip=args.flip, device=args.device, cmap=args.cmap, grid=args.grid)
+    for o in outs:
+        print(f"{o.model}: {o.image} -> {o.composite} ({o.depth16.name} in {o.depth16.parent})")
+    if args.grid or (args.grid is None and len(args.checkpoint) > 1):
+        print(f"grid: {args.out / 'grid.png'}")
+    return EXIT_OK
+
+
+def add_plot_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``mde plot`` flags to ``parser`` (and return it)."""
+    parser.add_argument("--training-curves", type=Path, metavar="RUN",
+                        help="run directory or history .json/.jsonl: plot loss per epoch per generation")
+    parser.add_argument("--metrics", type=Path, metavar="JSON",
+                        help="an `mde evaluate --json` file: plot each metric across the rows of a table")
+    parser.add_argument("--table", type=int, default=0, metavar="I",
+                        help="which table of --metrics (default: 0, the first)")
+    parser.add_argument("--out", type=Path, required=True, metavar="PNG", help="output PNG")
+    return parser
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    """Run ``mde plot``; returns the exit code."""
+    try:
+        from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
+
+        if (args.training_curves is None) == (args.metrics is None):
+            raise EvalInputError("give exactly one of --training-curves or --metrics")
+        if args.training_curves is not None:
+            plot_training_curves(args.training_curves, args.out)
+        else:
+            try:
+                doc = json.loads(args.metrics.read_text())
+                table = doc["tables"][args.table]
+            except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
+                raise EvalInputError(f"{args.metrics}: no table {args.table} ({exc})") from exc
+            plot_metrics_per_generation(table, args.out)
+    except EvalInputError as exc:
+        return _fail("plot", str(exc), EXIT_BAD_INPUT)
+    except ImportError as exc:
+        return _fail("plot", f"plotting needs matplotlib ({exc})", EXIT_MISSING_DEPENDENCY)
+    print(args.out)
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m mde.eval.cli evaluate|predict|plot ...``) until the lead
+    wires the commands into ``mde``."""
+    parser = argparse.ArgumentParser(prog="python -m mde.eval.cli")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, desc, add, run in (
+        ("evaluate", EVALUATE_DESCRIPTION, add_evaluate_arguments, run_evaluate),
+        ("predict", PREDICT_DESCRIPTION, add_predict_arguments, run_predict),
+        ("plot", PLOT_DESCRIPTION, add_plot_arguments, run_plot),
+    ):
+        p = sub.add_parser(name, description=desc, formatter_class=argparse.RawDescriptionHelpFormatter)
+        add(p)
+        p.set_defaults(func=run)
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

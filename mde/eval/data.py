@@ -1,0 +1,237 @@
+"""Reader for prepared test shards (written by the Rust core, ``mde prepare-kitti``).
+
+Layout: ``DATA/<split>/manifest.json`` plus Arrow IPC **file**-format shards listed in it, read in
+manifest order. One row per test image:
+
+============== ========= ==========================================================
+column         type      meaning
+============== ========= ==========================================================
+key            utf8      ``<date>/<drive> <frame:010d> <l|r>``
+drive          utf8      ``<date>_drive_<dddd>_sync``
+frame          int32     frame index
+side           utf8      ``l`` (image_02) or ``r`` (image_03)
+height/width   int32     stored size (test split: the native size, e.g. 375×1242)
+native_*       int32     native KITTI size
+fx fy cx cy    float32   intrinsics at the stored size
+image          binary    H·W·3 uint8 RGB, row-major
+depth          binary?   H·W uint16 little-endian, metres·256, 0 = invalid;
+                         NULL = the frame has no GT of this kind (e.g. the 45 Eigen frames
+                         without annotated GT): reported and excluded, never zero-filled
+============== ========= ==========================================================
+
+Schema metadata ``b"mde"`` is JSON with at least ``format_version`` (1), ``split`` and
+``depth_source`` (``velodyne_velo_x`` | ``velodyne_camera_z`` | ``annotated``).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mde.eval.errors import EvalInputError
+
+__all__ = [
+    "SUPPORTED_FORMAT_VERSIONS",
+    "DEPTH_SOURCES",
+    "TestSetInfo",
+    "resolve_split_dir",
+    "read_test_info",
+    "iter_test_rows",
+    "decode_image",
+    "decode_depth",
+]
+
+SUPPORTED_FORMAT_VERSIONS = (1,)
+DEPTH_SOURCES = {
+    "annotated": "improved/annotated GT (KITTI depth completion)",
+    "velodyne_velo_x": "raw LiDAR, depth = x_velo (monodepth2 eigen export)",
+    "velodyne_camera_z": "raw LiDAR, depth = camera z",
+    # Not a shard source: the GT of mde.eval.stereo2015, listed so captions can describe it.
+    "kitti2015_disp_occ_0": "KITTI 2015 disp_occ_0, depth = f·B/disparity",
+}
+_REQUIRED = ("key", "height", "width", "image", "depth")
+_SCALAR_COLUMNS = (
+    "key", "drive", "frame", "side", "height", "width", "native_height", "native_width",
+    "fx", "fy", "cx", "cy",
+)
+
+
+@dataclass(frozen=True)
+class TestSetInfo:
+    """What a prepared split says about itself (manifest + first shard's schema metadata)."""
+
+    split_dir: Path
+    split: str
+    depth_source: str
+    format_version: int
+    shards: tuple[Path, ...]
+    shard_rows: tuple[int | None, ...]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rows(self) -> int | None:
+        """Total rows according to the manifest (None if a shard entry lacks ``rows``)."""
+        if any(r is None for r in self.shard_rows):
+            return None
+        return sum(r for r in self.shard_rows if r is not None)
+
+    @property
+    def gt_description(self) -> str:
+        return DEPTH_SOURCES.get(self.depth_source, self.depth_source)
+
+
+def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
+    """``DATA/<split>`` if it has a manifest, else ``DATA`` itself if *it* has one."""
+    data_dir = Path(data_dir)
+    for cand in (data_dir / split, data_dir):
+        if (cand / "manifest.json").is_file():
+            return cand
+    raise EvalInputError(
+        f"{data_dir / split / 'manifest.json'}: not found (expected a prepared dataset directory "
+        f"with {split}/manifest.json, as written by `mde prepare-kitti`)"
+    )
+
+
+def _read_manifest(split_dir: Path) -> tuple[list[Path], list[int | None]]:
+    path = split_dir / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+        entries = manifest["shards"]
+        shards = [split_dir / e["file"] for e in entries]
+        rows = [e.get("rows") for e in entries]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise EvalInputError(f"{path}: unreadable manifest ({exc})") from exc
+    if not shards:
+        raise EvalInputError(f"{path}: lists no shards")
+    for s in shards:
+        if not s.is_file():
+            raise EvalInputError(f"{s}: listed in {path} but missing")
+    return shards, [None if r is None else int(r) for r in rows]
+
+
+def _open(path: Path) -> Any:
+    import pyarrow as pa
+
+    try:
+        # No context manager: numpy views returned to the caller keep the mapping alive.
+        return pa.ipc.open_file(pa.memory_map(str(path), "r"))
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise EvalInputError(f"{path}: not an Arrow IPC file ({exc})") from exc
+
+
+def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
+    raw = (reader.schema.metadata or {}).get(b"mde")
+    if raw is None:
+        raise EvalInputError(f"{path}: schema metadata has no b'mde' entry")
+    try:
+        meta = json.loads(raw)
+    except ValueError as exc:
+        raise EvalInputError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise EvalInputError(f"{path}: b'mde' schema metadata is not a JSON object")
+    return meta
+
+
+def _check_schema(path: Path, reader: Any) -> None:
+    names = set(reader.schema.names)
+    missing = [c for c in _REQUIRED if c not in names]
+    if missing:
+        raise EvalInputError(f"{path}: missing column(s) {missing}")
+
+
+def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
+    """Describe a prepared split without reading any rows."""
+    split_dir = resolve_split_dir(data_dir, split)
+    shards, rows = _read_manifest(split_dir)
+    reader = _open(shards[0])
+    _check_schema(shards[0], reader)
+    meta = _schema_meta(shards[0], reader)
+    version = meta.get("format_version")
+    if version not in SUPPORTED_FORMAT_VERSIONS:
+        raise EvalInputError(
+            f"{shards[0]}: format_version {version!r} is not supported (supported: "
+            f"{SUPPORTED_FORMAT_VERSIONS})"
+        )
+    depth_source = meta.get("depth_source")
+    if not isinstance(depth_source, str):
+        raise EvalInputError(f"{shards[0]}: schema metadata lacks depth_source")
+    return TestSetInfo(
+        split_dir=split_dir,
+        split=str(meta.get("split", split)),
+        depth_source=depth_source,
+        format_version=int(version),
+        shards=tuple(shards),
+        shard_rows=tuple(rows),
+        metadata=meta,
+    )
+
+
+def decode_image(buf: Any, height: int, width: int, *, where: str = "image") -> np.ndarray:
+    """``H × W × 3`` uint8 view of an RGB buffer (read-only)."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    if a.size != height * width * 3:
+        raise EvalInputError(f"{where}: image has {a.size} bytes, expected {height}*{width}*3")
+    return a.reshape(height, width, 3)
+
+
+def decode_depth(buf: Any, height: int, width: int, *, where: str = "depth") -> np.ndarray:
+    """``H × W`` float32 metres from little-endian uint16 depth·256 (0 stays 0 = invalid)."""
+    a = np.frombuffer(buf, dtype="<u2")
+    if a.size != height * width:
+        raise EvalInputError(f"{where}: depth has {a.size} values, expected {height}*{width}")
+    return a.reshape(height, width).astype(np.float32) / np.float32(256.0)
+
+
+def iter_test_rows(
+    data_dir: str | Path, split: str = "test", *, with_images: bool = True
+) -> Iterator[dict[str, Any]]:
+    """Yield one dict per row, shards in manifest order.
+
+    Keys: the scalar columns present (``key``, ``drive``, ``frame``, ``side``, ``height``,
+    ``width``, ``native_height``, ``native_width``, ``fx``, ``fy``, ``cx``, ``cy``), ``image``
+    (``H×W×3`` uint8, read-only; None if ``with_images=False``) and ``depth`` (``H×W`` float32 m,
+    or **None** where the shard stores NULL), plus ``shard`` (the file it came from).
+    """
+    info = read_test_info(data_dir, split)
+    for path, expected in zip(info.shards, info.shard_rows):
+        seen = 0
+        reader = _open(path)
+        _check_schema(path, reader)
+        meta = _schema_meta(path, reader)
+        if meta.get("depth_source") != info.depth_source:
+            raise EvalInputError(
+                f"{path}: depth_source {meta.get('depth_source')!r} differs from "
+                f"{info.shards[0].name}'s {info.depth_source!r}"
+            )
+        for b in range(reader.num_record_batches):
+            batch = reader.get_batch(b)
+            scalars = {
+                c: batch.column(c).to_pylist() for c in _SCALAR_COLUMNS if c in batch.schema.names
+            }
+            images = batch.column("image")
+            depths = batch.column("depth")
+            for i in range(batch.num_rows):
+                row: dict[str, Any] = {c: v[i] for c, v in scalars.items()}
+                key, h, w = row["key"], int(row["height"]), int(row["width"])
+                where = f"{path} (key {key!r})"
+                row["shard"] = path
+                if with_images:
+                    img = images[i]
+                    if not img.is_valid:
+                        raise EvalInputError(f"{where}: image is NULL")
+                    row["image"] = decode_image(img.as_buffer(), h, w, where=where)
+                else:
+                    row["image"] = None
+                d = depths[i]
+                row["depth"] = decode_depth(d.as_buffer(), h, w, where=where) if d.is_valid else None
+                seen += 1
+                yield row
+        if expected is not None and seen != expected:
+            raise EvalInputError(
+                f"{path}: manifest.json lists {expected} rows but the shard holds {seen}"
+            )

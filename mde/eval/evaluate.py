@@ -1,0 +1,334 @@
+"""Score predictions against a prepared test split under one or more protocols (SPEC §3).
+
+Per test row with GT: get the prediction (from a :class:`~mde.eval.predictor.Predictor` or a
+:class:`~mde.eval.predictions.PredictionStore`), resize it bilinearly to the GT's grid (values
+unchanged), and score every requested protocol's crop box on that one prediction. Rows whose
+``depth`` is NULL are reported (count + keys) and excluded; rows with no valid GT pixel inside a
+protocol's box are reported per protocol and excluded from that protocol. Nothing is zero-filled.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mde.eval import crops
+from mde.eval.data import TestSetInfo, iter_test_rows, read_test_info
+from mde.eval.errors import EvalInputError
+from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH, MetricAccumulator, image_pixel_sums
+from mde.eval.resize import resize_bilinear
+
+__all__ = ["ProtocolResult", "EvalResult", "evaluate", "score_frames", "expand_protocols"]
+
+
+def expand_protocols(names: Iterable[str] | str | None) -> tuple[str, ...]:
+    """Validate protocol names; ``all`` expands to every protocol; duplicates are dropped."""
+    if names is None:
+        return ("garg",)
+    if isinstance(names, str):
+        names = [names]
+    out: list[str] = []
+    for n in names:
+        for p in crops.PROTOCOLS if n == "all" else (n,):
+            if p not in crops.PROTOCOLS:
+                raise ValueError(f"unknown protocol {p!r}; choose from {crops.PROTOCOLS} or 'all'")
+            if p not in out:
+                out.append(p)
+    if not out:
+        raise ValueError("no protocol given")
+    return tuple(out)
+
+
+@dataclass
+class ProtocolResult:
+    """One protocol's figures for one model, plus everything needed to state the protocol."""
+
+    protocol: str
+    crop: str
+    gt_variant: str
+    n_images: int
+    averaging: str
+    min_depth: float
+    cap: float
+    median_scaling: bool
+    flip: bool
+    metrics: dict[str, float]
+    micro: dict[str, float]
+    n_pixels: int
+    excluded_empty: list[str] = field(default_factory=list)
+    median_ratio: dict[str, float] | None = None
+    per_image: list[dict[str, Any]] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["n_excluded_empty"] = len(self.excluded_empty)
+        if d["per_image"] is None:
+            del d["per_image"]
+        return d
+
+
+@dataclass
+class EvalResult:
+    """All protocols for one model (checkpoint or prediction set)."""
+
+    model: str
+    train_data: str
+    generation: int | None
+    source: str  # "checkpoint" | "predictions" | "callable"
+    source_path: str | None
+    checkpoint_sha256: str | None
+    data_dir: str
+    split: str
+    gt_variant: str
+    n_rows: int
+    excluded_null: list[str]
+    protocols: dict[str, ProtocolResult]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model,
+            "train_data": self.train_data,
+            "generation": self.generation,
+            "source": self.source,
+            "source_path": self.source_path,
+            "checkpoint_sha256": self.checkpoint_sha256,
+            "data_dir": self.data_dir,
+            "split": self.split,
+            "gt_variant": self.gt_variant,
+            "n_rows": self.n_rows,
+            "n_excluded_null": len(self.excluded_null),
+            "excluded_null": list(self.excluded_null),
+            "protocols": {k: v.to_dict() for k, v in self.protocols.items()},
+        }
+
+
+class _Scorer:
+    """Accumulates every protocol for a stream of (key, prediction, gt) frames."""
+
+    def __init__(
+        self,
+        protocols: Sequence[str],
+        *,
+        median_scaling: bool,
+        min_depth: float,
+        max_depth: float,
+        keep_per_image: bool,
+    ) -> None:
+        self.protocols = tuple(protocols)
+        self.median_scaling = median_scaling
+        self.min_depth = min_depth
+        self.max_depth = max_depth
+        self.keep_per_image = keep_per_image
+        self.acc = {p: MetricAccumulator() for p in self.protocols}
+        self.empty: dict[str, list[str]] = {p: [] for p in self.protocols}
+        self._masks: dict[tuple[str, int, int], np.ndarray] = {}
+
+    def _mask(self, protocol: str, h: int, w: int) -> np.ndarray:
+        k = (protocol, h, w)
+        if k not in self._masks:
+            self._masks[k] = crops.protocol_mask(protocol, h, w)
+        return self._masks[k]
+
+    def add(self, key: str, pred: np.ndarray, gt: np.ndarray) -> None:
+        pred = np.asarray(pred)
+        if pred.ndim == 3 and pred.shape[0] == 1:
+            pred = pred[0]
+        if pred.ndim != 2:
+            raise EvalInputError(f"prediction for {key!r} has shape {pred.shape}; expected H×W")
+        h, w = gt.shape
+        full = resize_bilinear(pred, (h, w))
+        for p in self.protocols:
+            res = image_pixel_sums(
+                full, gt, self._mask(p, h, w), median_scaling=self.median_scaling,
+                min_depth=self.min_depth, max_depth=self.max_depth,
+            )
+            if res is None:
+                self.empty[p].append(key)
+                continue
+            self.acc[p].add(key, res[0], res[1])
+
+    def results(self, gt_variant: str, flip: bool) -> dict[str, ProtocolResult]:
+        out = {}
+        for p in self.protocols:
+            acc = self.acc[p]
+            if len(acc) == 0:
+                raise EvalInputError(f"protocol {p!r}: no frame has a valid GT pixel to score")
+            ratios = None
+            if self.median_scaling and acc.median_ratios:
+                r = np.asarray(acc.median_ratios)
+                ratios = {"mean": float(r.mean()), "std": float(r.std()),
+                          "median": float(np.median(r))}
+            per_image = None
+            if self.keep_per_image:
+                per_image = [
+                    {"key": k, "n_pixels": n, **m}
+                    for k, n, m in zip(acc.keys, acc.n_pixels, acc.per_image)
+                ]
+            out[p] = ProtocolResult(
+                protocol=p,
+                crop=crops.PROTOCOL_DESCRIPTIONS[p],
+                gt_variant=gt_variant,
+                n_images=len(acc),
+                averaging="macro",
+                min_depth=self.min_depth,
+                cap=self.max_depth,
+                median_scaling=self.median_scaling,
+                flip=flip,
+                metrics=acc.macro(),
+                micro=acc.micro(),
+                n_pixels=int(sum(acc.n_pixels)),
+                excluded_empty=list(self.empty[p]),
+                median_ratio=ratios,
+                per_image=per_image,
+            )
+        return out
+
+
+def score_frames(
+    frames: Iterable[tuple[str, np.ndarray, np.ndarray]],
+    *,
+    protocols: Iterable[str] | str = ("garg",),
+    median_scaling: bool = False,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    gt_variant: str = "unknown",
+    flip: bool = False,
+    keep_per_image: bool = False,
+) -> dict[str, ProtocolResult]:
+    """Score in-memory ``(key, prediction, gt)`` triples (GT in metres on its native grid)."""
+    scorer = _Scorer(expand_protocols(protocols), median_scaling=median_scaling,
+                     min_depth=min_depth, max_depth=max_depth, keep_per_image=keep_per_image)
+    for key, pred, gt in frames:
+        scorer.add(key, pred, np.asarray(gt))
+    return scorer.results(gt_variant, flip)
+
+
+Source = Any  # Predictor | PredictionStore | Callable[[list[dict]], list[np.ndarray]]
+
+
+def _describe(source: Source) -> tuple[str, str, int | None, str, str | None, str | None, bool]:
+    """(name, train_data, generation, kind, path, sha256, flip) of a prediction source."""
+    from mde.eval.predictions import NpzPredictions, PngPredictions
+
+    if isinstance(source, (NpzPredictions, PngPredictions)):
+        return (source.source.stem or str(source.source), "", None, "predictions",
+                str(source.source), None, False)
+    if hasattr(source, "predict_batch"):
+        ck = getattr(source, "checkpoint", None)
+        return (source.name, getattr(source, "train_data", ""), getattr(source, "generation", None),
+                "checkpoint" if ck else "model", str(ck) if ck else None,
+                getattr(source, "checkpoint_sha256", None), bool(getattr(source, "flip", False)))
+    return (getattr(source, "__name__", "callable"), "", None, "callable", None, None, False)
+
+
+def evaluate(
+    source: Source,
+    data_dir: str | Path,
+    *,
+    protocols: Iterable[str] | str = ("garg",),
+    median_scaling: bool = False,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    split: str = "test",
+    batch_size: int = 4,
+    keep_per_image: bool = False,
+    name: str | None = None,
+    train_data: str | None = None,
+    progress: bool = False,
+    limit: int | None = None,
+) -> EvalResult:
+    """Evaluate one prediction source on ``data_dir/<split>``.
+
+    ``source`` is a Predictor (its ``flip`` setting applies), a PredictionStore (``--predictions``),
+    or a callable mapping a list of row dicts to a list of depth maps. ``limit`` scores only the
+    first N rows that have GT (smoke tests).
+    """
+    protocols = expand_protocols(protocols)
+    info: TestSetInfo = read_test_info(data_dir, split)
+    label, tdata, generation, kind, path, sha, flip = _describe(source)
+    scorer = _Scorer(protocols, median_scaling=median_scaling, min_depth=min_depth,
+                     max_depth=max_depth, keep_per_image=keep_per_image)
+    needs_images = kind in ("checkpoint", "model", "callable")
+    if kind == "predictions":
+        def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
+            return [source.get(r["key"]) for r in rows]
+    elif hasattr(source, "predict_batch"):
+        def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
+            return list(source.predict_batch([r["image"] for r in rows]))
+    elif callable(source):
+        predict = source
+    else:
+        raise TypeError(f"cannot evaluate a {type(source).__name__}")
+
+    excluded_null: list[str] = []
+    missing: list[str] = []
+    n_rows = 0
+    n_scored = 0
+    warned = False
+    pending: list[dict[str, Any]] = []
+
+    def flush() -> None:
+        if not pending:
+            return
+        preds = predict(pending)
+        if len(preds) != len(pending):
+            raise RuntimeError(f"source returned {len(preds)} predictions for {len(pending)} rows")
+        for row, pred in zip(pending, preds):
+            scorer.add(row["key"], pred, row["depth"])
+        pending.clear()
+
+    rows: Iterable[dict[str, Any]] = iter_test_rows(data_dir, split, with_images=needs_images)
+    if progress:
+        from tqdm import tqdm
+
+        rows = tqdm(rows, total=info.rows, desc=f"evaluate {label}", unit="img")
+    for row in rows:
+        n_rows += 1
+        key = row["key"]
+        if row["depth"] is None:
+            excluded_null.append(key)
+            continue
+        if limit is not None and n_scored >= limit:
+            continue
+        if kind == "predictions" and key not in source:
+            missing.append(key)
+            continue
+        nh, nw = row.get("native_height"), row.get("native_width")
+        if not warned and nh is not None and (nh, nw) != row["depth"].shape:
+            warnings.warn(
+                f"{row['shard']}: GT is stored at {row['depth'].shape}, not the native "
+                f"{nh}x{nw}; scoring on the stored grid (crop boxes computed for that size)",
+                stacklevel=2,
+            )
+            warned = True
+        n_scored += 1
+        pending.append(row)
+        if len(pending) >= max(1, batch_size):
+            flush()
+    flush()
+    if missing:
+        shown = ", ".join(repr(k) for k in missing[:5])
+        raise EvalInputError(
+            f"{path}: no prediction for {len(missing)} test key(s) with GT, e.g. {shown}"
+        )
+    if n_scored == 0:
+        raise EvalInputError(f"{info.split_dir}: no row has GT depth ({len(excluded_null)} NULL)")
+    return EvalResult(
+        model=name or label,
+        train_data=tdata if train_data is None else train_data,
+        generation=generation,
+        source=kind,
+        source_path=path,
+        checkpoint_sha256=sha,
+        data_dir=str(info.split_dir),
+        split=info.split,
+        gt_variant=info.depth_source,
+        n_rows=n_rows,
+        excluded_null=excluded_null,
+        protocols=scorer.results(info.depth_source, flip),
+    )

@@ -1,0 +1,231 @@
+"""Run a trained checkpoint on native RGB frames.
+
+Checkpoint contract (written by the training code; read with
+``torch.load(path, map_location="cpu", weights_only=False)``)::
+
+    {
+      "model_config": {...},          # for mde.model.create_from_config(cfg)
+      "model": state_dict,
+      "input_size": [H, W],           # e.g. [256, 512]
+      "name": "Student-1",            # optional, used as the table row label
+      "generation": 1,                # optional (0 = teacher)
+      "train_data": "unl. + GT",      # optional, the "train data" column of Table 4.12
+    }
+
+The model maps ``N×3×H×W`` ImageNet-normalised float input to ``N×1×H×W`` depth in metres.
+
+:class:`Predictor` resizes the native uint8 RGB frame to ``input_size`` (bilinear, antialiased,
+on ``[0, 1]`` floats), normalises with ImageNet mean/std, runs the model in eval mode under
+``torch.inference_mode()`` and returns the depth **at input size** (the evaluator resizes it to
+the GT grid). ``flip=True`` averages with the prediction of the mirrored image, mirrored back —
+off by default, as the protocol (SPEC §3) has no flip post-processing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mde.eval.errors import EvalDependencyError, EvalInputError
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "Predictor",
+    "load_checkpoint",
+    "load_predictor",
+    "default_name",
+    "default_train_data",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def _create_model(model_config: Mapping[str, Any]) -> Any:
+    """Build the network of a checkpoint (indirection so tests can substitute a stand-in)."""
+    from mde.model import create_from_config
+
+    return create_from_config(model_config)
+
+
+def default_name(generation: int | None) -> str:
+    """Thesis naming: generation 0 → ``Teacher``, g ≥ 1 → ``Student-g``."""
+    if generation is None:
+        return "model"
+    return "Teacher" if int(generation) == 0 else f"Student-{int(generation)}"
+
+
+def default_train_data(generation: int | None) -> str:
+    """Table 4.12's "train data" column: ``GT`` for the teacher, ``unl. + GT`` for students."""
+    if generation is None:
+        return ""
+    return "GT" if int(generation) == 0 else "unl. + GT"
+
+
+@dataclass
+class Predictor:
+    """A model plus its input size; call :meth:`predict` on ``H × W × 3`` uint8 RGB frames."""
+
+    model: Any  # torch.nn.Module
+    input_size: tuple[int, int]
+    name: str = "model"
+    generation: int | None = None
+    train_data: str = ""
+    flip: bool = False
+    device: str = "cpu"
+    checkpoint: Path | None = None
+    checkpoint_sha256: str | None = None
+
+    def __post_init__(self) -> None:
+        self.input_size = (int(self.input_size[0]), int(self.input_size[1]))
+        self.model.to(self.device)
+        self.model.eval()
+
+    def _prepare(self, images: Sequence[np.ndarray]) -> Any:
+        import torch
+        import torch.nn.functional as F
+
+        h, w = self.input_size
+        batch = []
+        for img in images:
+            a = np.asarray(img)
+            if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+                raise ValueError(f"expected an H×W×3 uint8 RGB image, got {a.dtype} {a.shape}")
+            t = torch.tensor(a, device=self.device).permute(2, 0, 1).float().div_(255.0)
+            if t.shape[1:] != (h, w):
+                t = F.interpolate(t[None], size=(h, w), mode="bilinear", align_corners=False,
+                                  antialias=True)[0]
+            batch.append(t)
+        x = torch.stack(batch)
+        mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
+        return (x - mean) / std
+
+    def _forward(self, x: Any) -> Any:
+        out = self.model(x)
+        if isinstance(out, Mapping):
+            out = out["depth"]
+        elif isinstance(out, (tuple, list)):
+            out = out[0]
+        if out.ndim == 4:
+            if out.shape[1] != 1:
+                raise ValueError(f"model returned {tuple(out.shape)}; expected N×1×H×W depth")
+            out = out[:, 0]
+        return out.float()
+
+    def predict_batch(self, images: Sequence[np.ndarray], flip: bool | None = None) -> np.ndarray:
+        """``N × h × w`` float32 depth (metres) at the model's output size (normally input size)."""
+        import torch
+
+        flip = self.flip if flip is None else flip
+        self.model.eval()
+        with torch.inference_mode():
+            x = self._prepare(images)
+            if flip:
+                n = x.shape[0]
+                y = self._forward(torch.cat([x, torch.flip(x, dims=[3])]))
+                y = 0.5 * (y[:n] + torch.flip(y[n:], dims=[2]))
+            else:
+                y = self._forward(x)
+        return y.cpu().numpy().astype(np.float32, copy=False)
+
+    def predict(self, image: np.ndarray, flip: bool | None = None) -> np.ndarray:
+        """``h × w`` float32 depth in metres for one frame."""
+        return self.predict_batch([image], flip=flip)[0]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """``torch.load`` a checkpoint and check the keys of the contract (EvalInputError if not)."""
+    try:
+        import torch
+    except ImportError as exc:
+        raise EvalDependencyError(f"loading {path} needs torch (pip install 'mde[train]')") from exc
+
+    path = Path(path)
+    if not path.is_file():
+        raise EvalInputError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many kinds (pickle, zip, runtime)
+        raise EvalInputError(f"{path}: cannot load checkpoint ({type(exc).__name__}: {exc})") from exc
+    _validate(ckpt, str(path))
+    return ckpt
+
+
+def _validate(ckpt: Any, where: str) -> None:
+    if not isinstance(ckpt, Mapping):
+        raise EvalInputError(f"{where}: checkpoint is a {type(ckpt).__name__}, expected a dict")
+    missing = [k for k in ("model_config", "model", "input_size") if k not in ckpt]
+    if missing:
+        raise EvalInputError(f"{where}: checkpoint lacks {missing}")
+    size = ckpt["input_size"]
+    if not (isinstance(size, Sequence) and len(size) == 2 and all(int(s) > 0 for s in size)):
+        raise EvalInputError(f"{where}: input_size must be [H, W], got {size!r}")
+
+
+def load_predictor(
+    ckpt: str | Path | Mapping[str, Any],
+    *,
+    flip: bool = False,
+    device: str = "cpu",
+    model_factory: Callable[[Mapping[str, Any]], Any] | None = None,
+    name: str | None = None,
+) -> Predictor:
+    """Build a :class:`Predictor` from a checkpoint path or an already loaded checkpoint dict.
+
+    ``model_factory(model_config) -> nn.Module`` defaults to ``mde.model.create_from_config``.
+    The row label is ``name``, else the checkpoint's ``name``, else Teacher/Student-g from its
+    ``generation``, else the file stem.
+    """
+    path: Path | None = None
+    sha = None
+    if isinstance(ckpt, (str, Path)):
+        path = Path(ckpt)
+        ckpt = load_checkpoint(path)
+        sha = _sha256(path)
+    else:
+        _validate(ckpt, "checkpoint")
+    where = str(path) if path else "checkpoint"
+    factory = model_factory or _create_model
+    try:
+        model = factory(ckpt["model_config"])
+    except ImportError as exc:
+        raise EvalDependencyError(f"{where}: cannot build the model, an import failed: {exc}") from exc
+    except (ValueError, TypeError, KeyError) as exc:
+        raise EvalInputError(f"{where}: bad model_config ({exc})") from exc
+    state = ckpt["model"]
+    if isinstance(state, Mapping) and state and all(str(k).startswith("module.") for k in state):
+        state = {str(k)[len("module."):]: v for k, v in state.items()}  # saved from a DDP wrapper
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, KeyError, ValueError) as exc:
+        raise EvalInputError(f"{where}: state_dict does not fit model_config ({exc})") from exc
+    generation = ckpt.get("generation")
+    label = name or ckpt.get("name") or (
+        default_name(generation) if generation is not None else (path.stem if path else "model")
+    )
+    return Predictor(
+        model=model,
+        input_size=tuple(ckpt["input_size"]),  # type: ignore[arg-type]
+        name=str(label),
+        generation=None if generation is None else int(generation),
+        train_data=str(ckpt.get("train_data") or default_train_data(generation)),
+        flip=flip,
+        device=device,
+        checkpoint=path,
+        checkpoint_sha256=sha,
+    )

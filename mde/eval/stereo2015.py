@@ -1,0 +1,187 @@
+"""KITTI stereo 2015 scoring (thesis Table 4.5 style): depth GT from ``disp_occ_0``.
+
+``disp_occ_0/<id>_10.png`` is uint16 disparity·256 with 0 = invalid; the GT depth is
+``focal · baseline / disparity`` (focal in pixels, baseline in metres). KITTI 2015 ships no
+calibration with the images, so focal and baseline must be given, either directly or through a
+calibration file in the ``calib_cam_to_cam`` format (``P_rect_02``/``P_rect_03``; a folder of
+``<id>.txt`` files as in ``data_scene_flow_calib/training/calib_cam_to_cam/`` also works). There is
+deliberately no default: the "f = 721.5377, B = 0.54" shortcut is only right for 2011_09_26-sized
+frames.
+
+Scoring is then identical to the Eigen protocols (clamp, cap, macro mean); the default crop is
+``none`` (full frame, Monodepth's KITTI-split evaluation). Keys are the file stems
+(``000046_10``), which is also how ``--predictions`` files must name these frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mde.eval.errors import EvalInputError
+from mde.eval.evaluate import EvalResult, _describe, _Scorer, expand_protocols
+from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH
+
+__all__ = [
+    "GT_VARIANT",
+    "StereoFrame",
+    "read_disparity_png",
+    "disparity_to_depth",
+    "read_stereo_calibration",
+    "find_stereo2015_frames",
+    "evaluate_stereo2015",
+]
+
+GT_VARIANT = "kitti2015_disp_occ_0"
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    key: str  # "000046_10"
+    image: Path  # image_2/<key>.png
+    disparity: Path  # disp_occ_0/<key>.png
+
+
+def read_disparity_png(path: str | Path) -> np.ndarray:
+    """Float32 disparity in pixels (uint16 / 256); 0 = invalid."""
+    from PIL import Image
+
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            a = np.array(im)
+    except (OSError, ValueError) as exc:
+        raise EvalInputError(f"{path}: cannot read disparity PNG ({exc})") from exc
+    if a.ndim != 2 or a.dtype == np.uint8:
+        raise EvalInputError(f"{path}: expected a 16-bit single-channel disparity PNG")
+    return a.astype(np.float32) / np.float32(256.0)
+
+
+def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> np.ndarray:
+    """``focal·baseline / disparity`` (float64) where disparity > 0, else 0 (invalid)."""
+    if not (focal > 0 and baseline > 0):
+        raise ValueError(f"focal and baseline must be positive, got {focal}, {baseline}")
+    d = np.asarray(disparity, dtype=np.float64)
+    out = np.zeros_like(d)
+    ok = d > 0
+    out[ok] = focal * baseline / d[ok]
+    return out
+
+
+def _parse_calib(path: Path) -> dict[str, np.ndarray]:
+    vals: dict[str, np.ndarray] = {}
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise EvalInputError(f"{path}: cannot read calibration ({exc})") from exc
+    for line in text.splitlines():
+        k, sep, v = line.partition(":")
+        if not sep:
+            continue
+        try:
+            vals[k.strip()] = np.array([float(x) for x in v.split()], dtype=np.float64)
+        except ValueError:
+            continue  # non-numeric values such as calib_time
+    return vals
+
+
+def read_stereo_calibration(path: str | Path, left: int = 2, right: int = 3) -> tuple[float, float]:
+    """``(focal, baseline)`` from a ``calib_cam_to_cam`` file: focal = ``P_rect_02[0,0]``,
+    baseline = ``(P_rect_02[0,3] − P_rect_03[0,3]) / focal`` (metres)."""
+    path = Path(path)
+    vals = _parse_calib(path)
+    try:
+        p_l = vals[f"P_rect_0{left}"].reshape(3, 4)
+        p_r = vals[f"P_rect_0{right}"].reshape(3, 4)
+    except (KeyError, ValueError) as exc:
+        raise EvalInputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)") from exc
+    focal = float(p_l[0, 0])
+    baseline = float((p_l[0, 3] - p_r[0, 3]) / focal)
+    if not (focal > 0 and baseline > 0):
+        raise EvalInputError(f"{path}: implausible focal {focal} / baseline {baseline}")
+    return focal, baseline
+
+
+def find_stereo2015_frames(stereo_dir: str | Path) -> list[StereoFrame]:
+    """Frames with both ``image_2/<id>_10.png`` and ``disp_occ_0/<id>_10.png``, sorted.
+
+    ``stereo_dir`` is the ``training`` folder or its parent."""
+    root = Path(stereo_dir)
+    if not (root / "disp_occ_0").is_dir() and (root / "training" / "disp_occ_0").is_dir():
+        root = root / "training"
+    disp_dir = root / "disp_occ_0"
+    if not disp_dir.is_dir():
+        raise EvalInputError(f"{disp_dir}: not found (expected a KITTI 2015 training folder)")
+    frames = []
+    for d in sorted(disp_dir.glob("*_10.png")):
+        img = root / "image_2" / d.name
+        if not img.is_file():
+            raise EvalInputError(f"{img}: missing left image for {d}")
+        frames.append(StereoFrame(d.stem, img, d))
+    if not frames:
+        raise EvalInputError(f"{disp_dir}: holds no *_10.png disparity maps")
+    return frames
+
+
+def _frame_calib(
+    frame: StereoFrame, focal: float | None, baseline: float | None, calib: Path | None
+) -> tuple[float, float]:
+    if calib is not None:
+        path = calib / f"{frame.key.split('_')[0]}.txt" if calib.is_dir() else calib
+        return read_stereo_calibration(path)
+    if focal is None or baseline is None:
+        raise EvalInputError(
+            "KITTI 2015 scoring needs --focal and --baseline (or a calibration file): "
+            f"{frame.disparity.parent} ships without calibration"
+        )
+    return float(focal), float(baseline)
+
+
+def evaluate_stereo2015(
+    source: Any,
+    stereo_dir: str | Path,
+    *,
+    focal: float | None = None,
+    baseline: float | None = None,
+    calib: str | Path | None = None,
+    protocols: Iterable[str] | str = ("none",),
+    median_scaling: bool = False,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    keep_per_image: bool = False,
+    name: str | None = None,
+) -> EvalResult:
+    """Score a Predictor or PredictionStore (keys = file stems) on KITTI 2015 ``disp_occ_0``."""
+    from PIL import Image
+
+    frames = find_stereo2015_frames(stereo_dir)
+    calib_path = Path(calib) if calib is not None else None
+    label, tdata, generation, kind, path, sha, flip = _describe(source)
+    scorer = _Scorer(expand_protocols(protocols), median_scaling=median_scaling,
+                     min_depth=min_depth, max_depth=max_depth, keep_per_image=keep_per_image)
+    missing = []
+    for fr in frames:
+        f, b = _frame_calib(fr, focal, baseline, calib_path)
+        gt = disparity_to_depth(read_disparity_png(fr.disparity), f, b)
+        if kind == "predictions":
+            if fr.key not in source:
+                missing.append(fr.key)
+                continue
+            pred = source.get(fr.key)
+        else:
+            with Image.open(fr.image) as im:
+                rgb = np.asarray(im.convert("RGB"))
+            pred = source.predict(rgb)
+        scorer.add(fr.key, pred, gt)
+    if missing:
+        raise EvalInputError(f"{path}: no prediction for {len(missing)} frame(s), e.g. {missing[:5]}")
+    return EvalResult(
+        model=name or label, train_data=tdata, generation=generation, source=kind,
+        source_path=path, checkpoint_sha256=sha, data_dir=str(frames[0].disparity.parent.parent),
+        split="kitti2015-training", gt_variant=GT_VARIANT, n_rows=len(frames), excluded_null=[],
+        protocols=scorer.results(GT_VARIANT, flip),
+    )

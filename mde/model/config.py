@@ -1,0 +1,137 @@
+"""Model configuration: one frozen dataclass that round-trips through checkpoints.
+
+Everything that changes what a model computes lives here, so a checkpoint that stores
+``config.to_dict()`` can rebuild the exact network with ``create_from_config``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from mde.model.wasp import resolve_rates
+
+__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE"]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """Per-size constants of EfficientNet (Tan & Le, Table 2.1 of the thesis).
+
+    ``dropout`` is the Noisy Student head rate for that size; mde applies it in the decoder
+    (SPEC §1.6) because timm's ``drop_rate`` only acts on the classifier, which
+    ``features_only`` removes.
+    """
+
+    key: str  # "b0" … "b7"
+    width: float
+    depth: float
+    dropout: float
+
+    @property
+    def timm_name(self) -> str:
+        return f"efficientnet_{self.key}"
+
+    @property
+    def model_name(self) -> str:
+        return f"effnet-{self.key}-wasp"
+
+
+VARIANTS: dict[str, Variant] = {
+    v.model_name: v
+    for v in (
+        Variant("b0", 1.0, 1.0, 0.2),
+        Variant("b1", 1.0, 1.1, 0.2),
+        Variant("b2", 1.1, 1.2, 0.3),
+        Variant("b3", 1.2, 1.4, 0.3),
+        Variant("b4", 1.4, 1.8, 0.4),
+        Variant("b5", 1.6, 2.2, 0.4),
+        Variant("b6", 1.8, 2.6, 0.5),
+        Variant("b7", 2.0, 3.1, 0.5),
+    )
+}
+
+# Noisy Student's stochastic-depth rate; timm spreads it linearly over the blocks.
+DEFAULT_DROP_PATH_RATE = 0.2
+
+_ACTIVATIONS = ("elu", "relu")
+
+
+def _check_rate(value: float | None, field: str) -> None:
+    if value is not None and not (0.0 <= value < 1.0):
+        raise ValueError(f"{field} must be in [0, 1), got {value!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """What to build.
+
+    ``noise`` is the single switch for model noise (dropout after WASP + stochastic depth in
+    the encoder). ``dropout`` / ``drop_path_rate`` override the per-size defaults and are only
+    meaningful with ``noise=True``; passing them with ``noise=False`` is an error rather than
+    silently ignored, so a "plain teacher" config cannot carry hidden noise.
+    """
+
+    name: str = "effnet-b7-wasp"
+    noise: bool = False
+    max_depth: float = 80.0
+    dropout: float | None = None
+    drop_path_rate: float | None = None
+    wasp_rates: str | tuple[int, ...] = "auto"
+    activation: str = "elu"
+
+    def __post_init__(self) -> None:
+        if self.name not in VARIANTS:
+            raise ValueError(f"unknown model {self.name!r}; choose one of {sorted(VARIANTS)}")
+        if not isinstance(self.noise, bool):
+            raise TypeError(f"noise must be a bool, got {type(self.noise).__name__}")
+        if not self.max_depth > 0:
+            raise ValueError(f"max_depth must be > 0, got {self.max_depth!r}")
+        _check_rate(self.dropout, "dropout")
+        _check_rate(self.drop_path_rate, "drop_path_rate")
+        if not self.noise and (self.dropout or self.drop_path_rate):
+            raise ValueError(
+                "dropout/drop_path_rate were given but noise=False; set noise=True to use them"
+            )
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
+        if not isinstance(self.wasp_rates, str):
+            # Lists come back from JSON/YAML; store a tuple so the frozen config stays hashable.
+            object.__setattr__(self, "wasp_rates", tuple(self.wasp_rates))
+        resolve_rates(self.wasp_rates)  # validate now, not at the first forward
+
+    @property
+    def variant(self) -> Variant:
+        return VARIANTS[self.name]
+
+    @property
+    def effective_dropout(self) -> float:
+        if not self.noise:
+            return 0.0
+        return self.variant.dropout if self.dropout is None else float(self.dropout)
+
+    @property
+    def effective_drop_path_rate(self) -> float:
+        if not self.noise:
+            return 0.0
+        return DEFAULT_DROP_PATH_RATE if self.drop_path_rate is None else float(self.drop_path_rate)
+
+    @property
+    def rates(self) -> tuple[int, ...]:
+        return resolve_rates(self.wasp_rates)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict. Preset names are stored resolved, so a checkpoint keeps computing the
+        same function even if a preset's meaning changes later."""
+        d = dataclasses.asdict(self)
+        d["wasp_rates"] = list(self.rates)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown ModelConfig keys {unknown}; known keys are {sorted(known)}")
+        return cls(**d)

@@ -1,0 +1,41 @@
+use std::path::{Path, PathBuf};
+
+/// Every failure names the file it concerns, so a user with 40k frames can find the bad one.
+#[derive(Debug, thiserror::Error)]
+pub enum CoreError {
+    #[error("{path}: file not found")]
+    NotFound { path: PathBuf },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Malformed KITTI input: calibration, velodyne scan, PNG, split line.
+    #[error("{path}: {msg}")]
+    Format { path: PathBuf, msg: String },
+    /// A shard that cannot be written or read back.
+    #[error("{path}: {msg}")]
+    Shard { path: PathBuf, msg: String },
+    /// Bad arguments from the caller (sizes, modes).
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub type Result<T> = std::result::Result<T, CoreError>;
+
+impl CoreError {
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        if source.kind() == std::io::ErrorKind::NotFound {
+            CoreError::NotFound { path: path.to_path_buf() }
+        } else {
+            CoreError::Io { path: path.to_path_buf(), source }
+        }
+    }
+    pub fn format(path: &Path, msg: impl Into<String>) -> Self {
+        CoreError::Format { path: path.to_path_buf(), msg: msg.into() }
+    }
+    pub fn shard(path: &Path, msg: impl Into<String>) -> Self {
+        CoreError::Shard { path: path.to_path_buf(), msg: msg.into() }
+    }
+}
