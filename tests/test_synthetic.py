@@ -205,7 +205,7 @@ def test_images_are_textured_with_sky_on_top(world: SyntheticInfo):
         sky = dense == 0
         assert 0.005 < sky.mean() < 0.5
         rows = np.nonzero(sky)[0]
-        assert rows.max() < H // 2  # above the horizon (row ≈ 180: the camera pitches down a bit)
+        assert rows.max() < 0.55 * H  # above the horizon (rows ≈ 176-186: camera pitch and roll)
         assert img[sky][:, 2].mean() > img[sky][:, 0].mean()  # bluish
         # near road pixels at the bottom: depth grows upwards (perspective)
         col = dense[:, W // 2]

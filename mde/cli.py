@@ -1,0 +1,210 @@
+"""The ``mde`` command line. Each subcommand lives with the code it drives; this module only
+wires them together, maps errors to exit codes and keeps ``--help`` fast (imports are lazy)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from pathlib import Path
+from typing import Callable
+
+from mde import __version__
+from mde.errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_VERIFY_FAILED, MdeUserError
+
+# name -> (module, add_arguments function, run function, one-line help)
+_DELEGATED: dict[str, tuple[str, str, str, str]] = {
+    "make-synthetic": ("mde.synthetic.cli", "add_arguments", "run", "write a small synthetic KITTI-format world"),
+    "evaluate": ("mde.eval.cli", "add_evaluate_arguments", "run_evaluate", "score checkpoints or predictions on the test split"),
+    "predict": ("mde.eval.cli", "add_predict_arguments", "run_predict", "colourised depth maps (and error maps) for images"),
+    "plot": ("mde.eval.cli", "add_plot_arguments", "run_plot", "training-curve and per-generation metric plots"),
+    "train": ("mde.train.cli", "add_train_arguments", "run_train", "supervised training on prepared shards"),
+    "pseudo-label": ("mde.train.cli", "add_pseudo_arguments", "run_pseudo", "teacher predictions → a pseudo-label generation"),
+    "iterate": ("mde.train.cli", "add_iterate_arguments", "run_iterate", "teacher → pseudo-labels → noisy students, N generations"),
+    "demo": ("mde.train.cli", "add_demo_arguments", "run_demo", "synthetic world → prepare → iterate 2 generations (minutes on CPU)"),
+}
+
+PREPARE_DESCRIPTION = """\
+Turn KITTI raw drives into Arrow shards that training, pseudo-labelling and evaluation read.
+
+Writes OUT/labeled/, OUT/unlabeled/, OUT/val/ and OUT/test/, each with part-00000.arrow, ... and
+a manifest.json (rows and sha256 per shard, options, split lists), plus OUT/lists/*.txt and
+OUT/prepare.json. The train list is partitioned by frame (both cameras of a frame on the same
+side) with a seeded RNG into labeled : unlabeled at --labeled-ratio, plus a val share the size
+of the labeled one; the defaults reproduce the thesis's 5,790 labeled / 34,736 unlabeled images
+(and 5,790 val) from the BTS Eigen train list. Train images are resized to --image-size; test
+images and GT stay at native resolution, as evaluation needs.
+
+Rerunning the same command resumes: finished shards are verified against the manifest (size
+and sha256) and kept, missing or corrupt ones are rebuilt.
+
+Exit codes: 0 done, 2 bad input or options, 3 missing input files, 130 interrupted.
+"""
+
+
+def _size(s: str) -> tuple[int, int] | None:
+    if s in ("native", "none"):
+        return None
+    try:
+        h, w = (int(x) for x in s.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW like 256x512 or 'native', got {s!r}") from None
+    if h < 1 or w < 1:
+        raise argparse.ArgumentTypeError(f"size must be positive, got {s!r}")
+    return h, w
+
+
+def _lines(path: str) -> list[str]:
+    p = Path(path)
+    if not p.is_file():
+        raise argparse.ArgumentTypeError(f"{path}: no such file")
+    return [line.strip() for line in p.read_text().splitlines() if line.strip() and not line.startswith("#")]
+
+
+def _add_prepare(p: argparse.ArgumentParser) -> None:
+    from mde.kitti.splits import NAMED_SPLITS
+
+    names = ", ".join(NAMED_SPLITS)
+    p.add_argument("--raw", required=True, type=Path, help="KITTI raw root (holds <date>/calib_*.txt and <date>/<drive>/)")
+    p.add_argument("--annotated", type=Path, help="annotated depth root (holds train/ and val/ with <drive>/proj_depth/...)")
+    p.add_argument("--out", required=True, type=Path, help="output dataset directory")
+    p.add_argument("--train-split", default="eigen-bts", help=f"bundled name ({names}) or a file of `<date>/<drive> <frame> <l|r>` lines (default eigen-bts)")
+    p.add_argument("--test-split", default="eigen", help="bundled name or file (default eigen: the 697 Eigen test frames)")
+    p.add_argument("--image-size", type=_size, default=(256, 512), help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
+    p.add_argument("--labeled-ratio", default="1:6", help="labeled : unlabeled frames (default 1:6, the thesis's ratio)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the labeled/unlabeled/val partition (default 0)")
+    p.add_argument("--train-gt", choices=["auto", "raw", "annotated"], default="auto",
+                   help="labels for labeled/val: annotated PNGs or projected raw lidar (camera z); auto = annotated when --annotated is given")
+    p.add_argument("--test-gt", choices=["raw", "annotated"], default="raw",
+                   help="test GT: raw lidar forward distance (the Eigen 697 protocol, default) or annotated (frames without it are stored as null and reported)")
+    p.add_argument("--no-val", dest="val", action="store_false", help="do not write the val split")
+    p.add_argument("--labeled-drives", type=_lines, metavar="FILE", help="partition by drive: these drives (one per line) are labeled, the other train drives unlabeled")
+    p.add_argument("--val-drives", type=_lines, metavar="FILE", help="with --labeled-drives: drives held out as val")
+    p.add_argument("--cameras", choices=["both", "left"], default="both", help="cameras per frame (default both, as the thesis counts)")
+    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd", help="Arrow body compression (default zstd)")
+    p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
+    p.add_argument("--workers", type=int, default=min(len(os.sched_getaffinity(0)), 8), help="worker threads (default: available cores, at most 8)")
+    p.add_argument("--skip-missing", action="store_true", help="leave out images with missing files (listed in OUT/missing.txt) instead of failing")
+    p.add_argument("--allow-overlap", action="store_true", help="allow train and test splits to share drives")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+
+
+def _run_prepare(a: argparse.Namespace) -> int:
+    from mde.kitti.prepare import PrepareConfig, prepare
+
+    cfg = PrepareConfig(
+        raw=a.raw, out=a.out, annotated=a.annotated, train_split=a.train_split, test_split=a.test_split,
+        image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed, train_gt=a.train_gt,
+        test_gt=a.test_gt, val=a.val, labeled_drives=a.labeled_drives, val_drives=a.val_drives,
+        sides=("l", "r") if a.cameras == "both" else ("l",), compression=a.compression,
+        shard_rows=a.shard_rows, workers=a.workers, skip_missing=a.skip_missing,
+        allow_overlap=a.allow_overlap, progress=a.progress,
+    )
+    s = prepare(cfg)
+    counts = ", ".join(f"{k} {v}" for k, v in s["counts"].items())
+    rate = f" at {s['images_per_s']:.1f} images/s" if s["images_per_s"] else ""
+    print(f"prepared {s['out']}: {counts} images; built {s['built_images']}{rate}, reused {s['reused_shards']} shards")
+    for k, v in s["null_depth"].items():
+        print(f"  {k}: {v} images have no GT of this kind (stored as null depth; evaluation reports and excludes them)")
+    for k, v in s["skipped"].items():
+        print(f"  {k}: skipped {v} images with missing files (see {Path(s['out']) / 'missing.txt'})")
+    return EXIT_OK
+
+
+def _add_inspect(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path", type=Path, help="a shard file, a split directory (with manifest.json) or a prepared dataset")
+    p.add_argument("--quick", action="store_true", help="check sizes only, skip sha256")
+
+
+def _run_inspect(a: argparse.Namespace) -> int:
+    from mde.shards import inspect_path
+
+    lines, ok = inspect_path(a.path, deep=not a.quick)
+    print("\n".join(lines))
+    return EXIT_OK if ok else EXIT_VERIFY_FAILED
+
+
+def _add_models(p: argparse.ArgumentParser) -> None:
+    pass
+
+
+def _run_models(a: argparse.Namespace) -> int:
+    from mde.model import models_table
+
+    print(models_table())
+    return EXIT_OK
+
+
+_LOCAL: dict[str, tuple[Callable, Callable, str, str]] = {
+    "prepare-kitti": (_add_prepare, _run_prepare, "KITTI raw → labeled/unlabeled/val/test Arrow shards", PREPARE_DESCRIPTION),
+    "inspect": (_add_inspect, _run_inspect, "summarise and verify shards or a prepared dataset", ""),
+    "models": (_add_models, _run_models, "list the model variants with parameter counts", ""),
+}
+
+
+def _missing_command(name: str, module: str) -> Callable[[argparse.Namespace], int]:
+    def run(_: argparse.Namespace) -> int:
+        print(f"mde {name}: not available in this version of mde ({module} is not built yet)", file=sys.stderr)
+        return EXIT_FAILURE
+
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mde",
+        description="Semi-supervised monocular depth estimation: prepare KITTI, train a teacher, "
+        "pseudo-label, train noisy students, evaluate.",
+    )
+    parser.add_argument("--version", action="version", version=f"mde {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    order = ["demo", "make-synthetic", "prepare-kitti", "inspect", "models", "train", "pseudo-label", "iterate", "evaluate", "predict", "plot"]
+    for name in order:
+        if name in _LOCAL:
+            add, run, help_, desc = _LOCAL[name]
+            p = sub.add_parser(name, help=help_, description=desc or help_, formatter_class=argparse.RawDescriptionHelpFormatter)
+            add(p)
+            p.set_defaults(_run=run)
+            continue
+        module, add_name, run_name, help_ = _DELEGATED[name]
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if not (e.name or "").startswith("mde"):
+                raise
+            p = sub.add_parser(name, help=f"{help_} [not built in this version]")
+            p.set_defaults(_run=_missing_command(name, module))
+            continue
+        p = sub.add_parser(name, help=help_, formatter_class=argparse.RawDescriptionHelpFormatter)
+        getattr(mod, add_name)(p)
+        p.set_defaults(_run=getattr(mod, run_name))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    from mde.errors import native_errors
+
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted; rerun the same command to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except MdeUserError as e:
+        print(f"mde {args.command}: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except FileNotFoundError as e:
+        print(f"mde {args.command}: error: {e}", file=sys.stderr)
+        return 3
+    except (ValueError, *native_errors()) as e:
+        print(f"mde {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

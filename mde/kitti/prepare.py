@@ -1,0 +1,359 @@
+"""``mde prepare-kitti``: KITTI raw drives → labeled / unlabeled / val / test Arrow shards.
+
+Python plans (splits, partition, shard boundaries, manifests, resume); the Rust core does the
+per-frame work (decode, project, resize, encode) in parallel with the GIL released.
+Each shard is finished under a temporary name and renamed; the split's manifest is rewritten
+atomically after every shard, so a killed run resumes at the first shard not in the manifest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mde import __version__
+from mde.errors import MdeUserError, MissingInputError
+from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split
+from mde.shards import MANIFEST, check_shard, read_manifest, sha256_file, write_json_atomic, write_lines_atomic
+
+
+@dataclass
+class PrepareConfig:
+    raw: Path
+    out: Path
+    annotated: Path | None = None
+    train_split: str = "eigen-bts"
+    test_split: str = "eigen"
+    image_size: tuple[int, int] | None = (256, 512)
+    labeled_ratio: str = "1:6"
+    seed: int = 0
+    train_gt: str = "auto"  # annotated when --annotated is given, else raw
+    test_gt: str = "raw"
+    val: bool = True
+    labeled_drives: list[str] | None = None
+    val_drives: list[str] | None = None
+    sides: tuple[str, ...] = ("l", "r")
+    compression: str = "zstd"
+    image_filter: str = "bilinear"
+    depth_resize: str = "nearest"
+    shard_rows: int = 512
+    batch_rows: int = 16
+    workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
+    skip_missing: bool = False
+    allow_overlap: bool = False
+    progress: bool = True
+
+    def fingerprint_options(self) -> dict[str, Any]:
+        """Options that change the output bytes (workers, progress do not)."""
+        d = asdict(self)
+        for k in ("out", "workers", "progress", "skip_missing"):
+            d.pop(k)
+        return json.loads(json.dumps(d, default=str))
+
+
+@dataclass
+class SplitPlan:
+    name: str
+    keys: list[str]
+    depth: str  # native depth source name
+    size: tuple[int, int] | None
+    null_ok: bool = False
+
+
+def _depth_names(cfg: PrepareConfig) -> tuple[str, str]:
+    train_gt = cfg.train_gt
+    if train_gt == "auto":
+        train_gt = "annotated" if cfg.annotated else "raw"
+    if "annotated" in (train_gt, cfg.test_gt) and cfg.annotated is None:
+        raise MdeUserError("annotated GT requested (--train-gt/--test-gt annotated) but no --annotated ROOT given")
+    for name, v in (("--train-gt", train_gt), ("--test-gt", cfg.test_gt)):
+        if v not in ("raw", "annotated"):
+            raise MdeUserError(f"{name} must be raw or annotated, got {v!r}")
+    # Published practice: training GT uses camera z, the raw Eigen test GT lidar forward x.
+    train = "annotated" if train_gt == "annotated" else "camera_z"
+    test = "annotated" if cfg.test_gt == "annotated" else "velo_x"
+    return train, test
+
+
+def plan(cfg: PrepareConfig) -> tuple[list[SplitPlan], dict[str, Any]]:
+    train = resolve_split(cfg.train_split)
+    test = resolve_split(cfg.test_split)
+    ratio = parse_ratio(cfg.labeled_ratio)
+    train_depth, test_depth = _depth_names(cfg)
+    test_drives = {k.split(" ")[0] for k in test.keys}
+    overlap = sorted({k.split(" ")[0] for k in train.keys} & test_drives)
+    if overlap and not cfg.allow_overlap:
+        raise MdeUserError(
+            f"train split {train.name} and test split {test.name} share {len(overlap)} drives "
+            f"(e.g. {overlap[0]}): test frames would leak into training. Use --allow-overlap to proceed anyway."
+        )
+    part = partition_frames(
+        train.keys,
+        ratio=ratio,
+        seed=cfg.seed,
+        sides=cfg.sides,
+        labeled_drives=set(cfg.labeled_drives) if cfg.labeled_drives else None,
+        val_drives=set(cfg.val_drives) if cfg.val_drives else None,
+    )
+    plans = [
+        SplitPlan("labeled", part.labeled, train_depth, cfg.image_size),
+        SplitPlan("unlabeled", part.unlabeled, "none", cfg.image_size),
+    ]
+    if cfg.val and part.val:
+        plans.append(SplitPlan("val", part.val, train_depth, cfg.image_size))
+    # Test GT stays at native resolution: evaluation resizes predictions to it.
+    plans.append(SplitPlan("test", list(dict.fromkeys(test.keys)), test_depth, None, null_ok=test_depth == "annotated"))
+    info = {
+        "train_split": _split_info(train),
+        "test_split": _split_info(test),
+        "counts": {p.name: len(p.keys) for p in plans},
+    }
+    return [p for p in plans if p.keys], info
+
+
+def _split_info(s: SplitList) -> dict[str, Any]:
+    return {"name": s.name, "path": str(s.path), "sha256": s.sha256, "lines": len(s.keys)}
+
+
+def _required_files(p: SplitPlan, cfg: PrepareConfig, key: str) -> list[Path]:
+    drive, frame, side = key.split(" ")
+    cam = "image_02" if side == "l" else "image_03"
+    base = cfg.raw / drive
+    files = [base / cam / "data" / f"{frame}.png"]
+    if p.depth in ("camera_z", "velo_x"):
+        files.append(base / "velodyne_points" / "data" / f"{frame}.bin")
+    if p.depth == "annotated" and not p.null_ok:
+        rel = Path(drive.split("/")[1]) / "proj_depth" / "groundtruth" / cam / f"{frame}.png"
+        root = Path(cfg.annotated)  # type: ignore[arg-type]
+        cands = [root / "train" / rel, root / "val" / rel, root / rel]
+        if not any(c.is_file() for c in cands):
+            files.append(cands[0])
+    return [f for f in files if not f.is_file()]
+
+
+def _check_calibration(cfg: PrepareConfig, plans: list[SplitPlan]) -> None:
+    dates = sorted({k.split("/")[0] for p in plans for k in p.keys})
+    missing = [
+        cfg.raw / d / n
+        for d in dates
+        for n in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt")
+        if not (cfg.raw / d / n).is_file()
+    ]
+    if missing:
+        raise MissingInputError(
+            f"{len(missing)} calibration files missing under {cfg.raw}, e.g. {missing[0]}"
+        )
+
+
+def find_missing(cfg: PrepareConfig, plans: list[SplitPlan]) -> dict[str, list[tuple[str, Path]]]:
+    out: dict[str, list[tuple[str, Path]]] = {}
+    for p in plans:
+        miss = [(k, f) for k in p.keys for f in _required_files(p, cfg, k)]
+        if miss:
+            out[p.name] = miss
+    return out
+
+
+def _progress(total: int, enabled: bool):
+    if enabled:
+        from tqdm import tqdm
+
+        return tqdm(total=total, unit="img", desc="prepare-kitti", dynamic_ncols=True, file=sys.stderr)
+
+    class _Null:
+        def update(self, n: int) -> None: ...
+        def set_postfix_str(self, s: str) -> None: ...
+        def close(self) -> None: ...
+
+    return _Null()
+
+
+def prepare(cfg: PrepareConfig) -> dict[str, Any]:
+    """Run (or resume) the whole preparation; returns a summary dict."""
+    from mde import _native
+
+    cfg.raw = Path(cfg.raw)
+    cfg.out = Path(cfg.out)
+    if not cfg.raw.is_dir():
+        raise MissingInputError(f"--raw {cfg.raw}: not a directory")
+    if cfg.annotated is not None and not Path(cfg.annotated).is_dir():
+        raise MissingInputError(f"--annotated {cfg.annotated}: not a directory")
+    if cfg.shard_rows < 1 or cfg.batch_rows < 1:
+        raise MdeUserError("--shard-rows and batch size must be positive")
+    plans, info = plan(cfg)
+    _check_calibration(cfg, plans)
+
+    opts = cfg.fingerprint_options()
+    state_path = cfg.out / "prepare.json"
+    if state_path.is_file():
+        old = json.loads(state_path.read_text())
+        if old.get("options") != opts:
+            changed = sorted(k for k in set(opts) | set(old.get("options", {})) if opts.get(k) != old.get("options", {}).get(k))
+            raise MdeUserError(
+                f"{cfg.out} was prepared with different options ({', '.join(changed)}); "
+                "rerun with the same options to resume, or use a new --out"
+            )
+
+    missing = find_missing(cfg, plans)
+    skipped: dict[str, list[str]] = {}
+    if missing:
+        n = sum(len(v) for v in missing.values())
+        first = [str(f) for v in missing.values() for _, f in v][:5]
+        if not cfg.skip_missing:
+            raise MissingInputError(
+                f"{n} input files are missing ({', '.join(f'{k}: {len(v)}' for k, v in missing.items())}); first: "
+                + "; ".join(first)
+                + "\nUse --skip-missing to leave those images out and go on."
+            )
+        for p in plans:
+            bad = {k for k, _ in missing.get(p.name, [])}
+            if bad:
+                skipped[p.name] = sorted(bad)
+                p.keys = [k for k in p.keys if k not in bad]
+        print(f"warning: skipping {sum(len(v) for v in skipped.values())} images with missing files "
+              f"(listed in {cfg.out / 'missing.txt'}); first: {'; '.join(first)}", file=sys.stderr)
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(state_path, {"mde_version": __version__, "options": opts, **info, "created": time.time()})
+    write_lines_atomic(cfg.out / "missing.txt", [f"{s}\t{k}" for s, ks in skipped.items() for k in ks])
+    for p in plans:
+        write_lines_atomic(cfg.out / "lists" / f"{p.name}.txt", p.keys)
+
+    # Work out which shards need (re)building before starting the bar, so ETA is honest.
+    todo: list[tuple[SplitPlan, int, list[str]]] = []
+    manifests: dict[str, dict[str, Any]] = {}
+    for p in plans:
+        d = cfg.out / p.name
+        d.mkdir(parents=True, exist_ok=True)
+        chunks = [p.keys[i : i + cfg.shard_rows] for i in range(0, len(p.keys), cfg.shard_rows)]
+        old = read_manifest(d) if (d / MANIFEST).is_file() else None
+        man = _new_manifest(cfg, p, info, len(chunks))
+        old_entries = {e["index"]: e for e in old["shards"]} if old and old.get("plan") == man["plan"] else {}
+        for i, keys in enumerate(chunks):
+            e = old_entries.get(i)
+            if e is not None and e.get("keys_sha256") == _keys_hash(keys) and check_shard(d, e).ok:
+                man["shards"].append(e)
+                man["null_depth_keys"] += e.get("null_depth_keys", [])
+            else:
+                todo.append((p, i, keys))
+        manifests[p.name] = man
+        _clean_stale(d, {f"part-{i:05d}.arrow" for i in range(len(chunks))})
+
+    total = sum(len(k) for _, _, k in todo)
+    reused = sum(len(m["shards"]) for m in manifests.values())
+    bar = _progress(total, cfg.progress)
+    t0 = time.perf_counter()
+    try:
+        for p, i, keys in todo:
+            d = cfg.out / p.name
+            name = f"part-{i:05d}.arrow"
+            meta = {
+                "format_version": _native.shard_format_version,
+                "split": p.name,
+                "depth_source": p.depth,
+                "depth_scale": 256,
+                "compression": cfg.compression,
+                "shard_index": i,
+                "mde_version": __version__,
+            }
+            w = _native.PrepareWriter(
+                str(d / name),
+                str(cfg.raw),
+                p.depth,
+                annotated_root=str(cfg.annotated) if cfg.annotated else None,
+                size=p.size,
+                image_filter=cfg.image_filter,
+                depth_resize=cfg.depth_resize,
+                missing_depth_is_null=p.null_ok,
+                compression=cfg.compression,
+                metadata={"mde": json.dumps(meta, sort_keys=True)},
+                workers=cfg.workers,
+            )
+            nulls: list[str] = []
+            try:
+                step = max(cfg.batch_rows, cfg.workers)
+                for j in range(0, len(keys), step):
+                    nulls += w.add(keys[j : j + step])
+                    bar.update(len(keys[j : j + step]))
+                rows = w.finish()
+            except BaseException:
+                w.abort()
+                raise
+            entry = {
+                "index": i,
+                "file": name,
+                "rows": rows,
+                "bytes": (d / name).stat().st_size,
+                "sha256": sha256_file(d / name),
+                "keys_sha256": _keys_hash(keys),
+                "first_key": keys[0],
+                "null_depth_keys": nulls,
+            }
+            man = manifests[p.name]
+            man["shards"] = sorted([e for e in man["shards"] if e["index"] != i] + [entry], key=lambda e: e["index"])
+            man["null_depth_keys"] += nulls
+            _finalise(man)
+            write_json_atomic(d / MANIFEST, man)
+    finally:
+        bar.close()
+    for p in plans:
+        man = manifests[p.name]
+        _finalise(man)
+        write_json_atomic(cfg.out / p.name / MANIFEST, man)
+    dt = time.perf_counter() - t0
+    return {
+        "out": str(cfg.out),
+        "counts": {p.name: len(p.keys) for p in plans},
+        "built_images": total,
+        "reused_shards": reused,
+        "seconds": dt,
+        "images_per_s": total / dt if dt > 0 and total else None,
+        "skipped": {k: len(v) for k, v in skipped.items()},
+        "null_depth": {n: len(m["null_depth_keys"]) for n, m in manifests.items() if m["null_depth_keys"]},
+    }
+
+
+def _keys_hash(keys: list[str]) -> str:
+    import hashlib
+
+    return hashlib.sha256("\n".join(keys).encode()).hexdigest()
+
+
+def _new_manifest(cfg: PrepareConfig, p: SplitPlan, info: dict[str, Any], n_shards: int) -> dict[str, Any]:
+    from mde import _native
+
+    return {
+        "schema_version": _native.shard_format_version,
+        "mde_version": __version__,
+        "split": p.name,
+        "source_root": str(cfg.raw),
+        "annotated_root": str(cfg.annotated) if cfg.annotated else None,
+        "split_lists": {"train": info["train_split"], "test": info["test_split"]},
+        "options": cfg.fingerprint_options(),
+        "depth_source": p.depth,
+        "stored_size": list(p.size) if p.size else None,
+        "plan": {"rows": len(p.keys), "n_shards": n_shards, "keys_sha256": _keys_hash(p.keys)},
+        "rows": 0,
+        "complete": False,
+        "shards": [],
+        "null_depth_keys": [],
+    }
+
+
+def _finalise(man: dict[str, Any]) -> None:
+    man["rows"] = sum(e["rows"] for e in man["shards"])
+    man["complete"] = len(man["shards"]) == man["plan"]["n_shards"] and man["rows"] == man["plan"]["rows"]
+
+
+def _clean_stale(d: Path, keep: set[str]) -> None:
+    """Remove temp files of killed runs and shards that are not part of the current plan."""
+    for f in d.iterdir():
+        if f.name == MANIFEST:
+            continue
+        if ".tmp" in f.name or (f.suffix == ".arrow" and f.name not in keep):
+            f.unlink(missing_ok=True)
