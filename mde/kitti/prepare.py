@@ -215,6 +215,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
             if bad:
                 skipped[p.name] = sorted(bad)
                 p.keys = [k for k in p.keys if k not in bad]
+        plans = [p for p in plans if p.keys]
         print(f"warning: skipping {sum(len(v) for v in skipped.values())} images with missing files "
               f"(listed in {cfg.out / 'missing.txt'}); first: {'; '.join(first)}", file=sys.stderr)
 

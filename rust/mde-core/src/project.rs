@@ -64,11 +64,11 @@ pub fn project_with_matrix(points: &[[f32; 4]], m: &[f64; 12], width: u32, heigh
     depth
 }
 
-/// Metres → KITTI uint16 (× 256, rounded, saturating; 0 stays "no measurement").
+/// Metres → KITTI uint16 (× 256, rounded half-to-even like numpy, saturating; 0 stays "no measurement").
 pub fn to_u16(depth_m: &[f32]) -> Vec<u16> {
     depth_m
         .iter()
-        .map(|&d| if d > 0.0 && d.is_finite() { (d * 256.0).round().clamp(1.0, 65535.0) as u16 } else { 0 })
+        .map(|&d| if d > 0.0 && d.is_finite() { (d * 256.0).round_ties_even().clamp(1.0, 65535.0) as u16 } else { 0 })
         .collect()
 }
 

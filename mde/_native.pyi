@@ -1,0 +1,91 @@
+"""Type stubs for mde._native, the pyo3 bindings of the Rust core (checked by mypy.stubtest)."""
+
+from os import PathLike
+from typing import Any, final
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "KittiFormatError",
+    "MdeError",
+    "PrepareWriter",
+    "ShardError",
+    "__version__",
+    "build_profile",
+    "crop_box",
+    "load_stereo_calib",
+    "parse_key",
+    "project_points",
+    "project_velodyne",
+    "read_calib",
+    "read_depth_png",
+    "read_rgb_png",
+    "read_shard",
+    "read_split",
+    "read_velodyne",
+    "resize_depth",
+    "resize_image",
+    "shard_format_version",
+    "verify_shard",
+    "write_png",
+]
+
+__version__: str
+build_profile: str
+shard_format_version: int
+
+_Path = str | PathLike[str]
+
+class MdeError(Exception): ...
+class KittiFormatError(MdeError): ...
+class ShardError(MdeError): ...
+
+def read_calib(path: _Path) -> dict[str, list[float] | str]: ...
+def load_stereo_calib(date_dir: _Path, camera: int) -> dict[str, Any]: ...
+def read_velodyne(path: _Path) -> npt.NDArray[np.float32]: ...
+def project_velodyne(
+    points: npt.NDArray[np.float32], date_dir: _Path, camera: int, mode: str = "camera_z"
+) -> npt.NDArray[np.float32]: ...
+def project_points(
+    points: npt.NDArray[np.float32],
+    velo_to_image: npt.NDArray[np.float64],
+    width: int,
+    height: int,
+    mode: str = "camera_z",
+) -> npt.NDArray[np.float32]: ...
+def read_rgb_png(path: _Path) -> npt.NDArray[np.uint8]: ...
+def read_depth_png(path: _Path) -> npt.NDArray[np.uint16]: ...
+def write_png(path: _Path, array: npt.NDArray[np.uint8] | npt.NDArray[np.uint16]) -> None: ...
+def resize_image(
+    image: npt.NDArray[np.uint8], height: int, width: int, filter: str = "bilinear"
+) -> npt.NDArray[np.uint8]: ...
+def resize_depth(depth: npt.NDArray[Any], height: int, width: int, mode: str = "nearest") -> npt.NDArray[Any]: ...
+def crop_box(name: str, height: int, width: int) -> tuple[int, int, int, int]: ...
+def read_split(path: _Path) -> list[str]: ...
+def parse_key(line: str) -> str: ...
+def verify_shard(path: _Path) -> int: ...
+def read_shard(path: _Path) -> list[dict[str, Any]]: ...
+
+@final
+class PrepareWriter:
+    def __new__(
+        cls,
+        path: _Path,
+        raw_root: _Path,
+        depth: str = "none",
+        *,
+        annotated_root: _Path | None = None,
+        size: tuple[int, int] | None = None,
+        image_filter: str = "bilinear",
+        depth_resize: str = "nearest",
+        missing_depth_is_null: bool = False,
+        compression: str = "zstd",
+        metadata: dict[str, str] | None = None,
+        workers: int = 1,
+    ) -> PrepareWriter: ...
+    def add(self, keys: list[str]) -> list[str]: ...
+    def finish(self) -> int: ...
+    def abort(self) -> None: ...
+    @property
+    def rows(self) -> int: ...
