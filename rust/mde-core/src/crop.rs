@@ -43,7 +43,12 @@ pub fn kb(h: usize, w: usize) -> Option<CropBox> {
     }
     let top = h - 352;
     let left = (w - 1216) / 2;
-    Some(CropBox { top, bottom: top + 352, left, right: left + 1216 })
+    Some(CropBox {
+        top,
+        bottom: top + 352,
+        left,
+        right: left + 1216,
+    })
 }
 
 /// Copy a crop of a row-major H×W×C buffer.
@@ -84,7 +89,12 @@ mod tests {
     #[test]
     fn crop_copies_rows() {
         let src: Vec<u8> = (0..24).collect(); // 4x3x2
-        let b = CropBox { top: 1, bottom: 3, left: 1, right: 3 };
+        let b = CropBox {
+            top: 1,
+            bottom: 3,
+            left: 1,
+            right: 3,
+        };
         assert_eq!(crop(&src, 3, 2, b), vec![8, 9, 10, 11, 14, 15, 16, 17]);
     }
 }

@@ -27,15 +27,26 @@ pub type Result<T> = std::result::Result<T, CoreError>;
 impl CoreError {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
         if source.kind() == std::io::ErrorKind::NotFound {
-            CoreError::NotFound { path: path.to_path_buf() }
+            CoreError::NotFound {
+                path: path.to_path_buf(),
+            }
         } else {
-            CoreError::Io { path: path.to_path_buf(), source }
+            CoreError::Io {
+                path: path.to_path_buf(),
+                source,
+            }
         }
     }
     pub fn format(path: &Path, msg: impl Into<String>) -> Self {
-        CoreError::Format { path: path.to_path_buf(), msg: msg.into() }
+        CoreError::Format {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
     }
     pub fn shard(path: &Path, msg: impl Into<String>) -> Self {
-        CoreError::Shard { path: path.to_path_buf(), msg: msg.into() }
+        CoreError::Shard {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
     }
 }

@@ -31,7 +31,9 @@ fn decode(path: &Path, bytes: &[u8]) -> Result<(png::OutputInfo, Vec<u8>)> {
     // Keep 16-bit samples as they are; expand palettes and sub-byte grey to 8 bits.
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(bad)?;
-    let size = reader.output_buffer_size().ok_or_else(|| CoreError::format(path, "PNG too large"))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| CoreError::format(path, "PNG too large"))?;
     let mut buf = vec![0u8; size];
     let info = reader.next_frame(&mut buf).map_err(bad)?;
     buf.truncate(info.buffer_size());
@@ -42,7 +44,10 @@ fn decode(path: &Path, bytes: &[u8]) -> Result<(png::OutputInfo, Vec<u8>)> {
 pub fn decode_rgb8(path: &Path, bytes: &[u8]) -> Result<Rgb8> {
     let (info, buf) = decode(path, bytes)?;
     if info.bit_depth != png::BitDepth::Eight {
-        return Err(CoreError::format(path, format!("expected an 8-bit colour image, found {:?}-bit", info.bit_depth)));
+        return Err(CoreError::format(
+            path,
+            format!("expected an 8-bit colour image, found {:?}-bit", info.bit_depth),
+        ));
     }
     let n = (info.width * info.height) as usize;
     let data = match info.color_type {
@@ -50,10 +55,16 @@ pub fn decode_rgb8(path: &Path, bytes: &[u8]) -> Result<Rgb8> {
         png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
         png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
         png::ColorType::GrayscaleAlpha => buf.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
-        png::ColorType::Indexed => return Err(CoreError::format(path, "palette PNG was not expanded")),
+        png::ColorType::Indexed => {
+            return Err(CoreError::format(path, "palette PNG was not expanded"));
+        }
     };
     debug_assert_eq!(data.len(), 3 * n);
-    Ok(Rgb8 { width: info.width, height: info.height, data })
+    Ok(Rgb8 {
+        width: info.width,
+        height: info.height,
+        data,
+    })
 }
 
 pub fn read_rgb8(path: &Path) -> Result<Rgb8> {
@@ -66,19 +77,37 @@ pub fn decode_gray16(path: &Path, bytes: &[u8]) -> Result<Gray16> {
     if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
         return Err(CoreError::format(
             path,
-            format!("expected a 16-bit greyscale PNG, found {:?} {:?}-bit", info.color_type, info.bit_depth),
+            format!(
+                "expected a 16-bit greyscale PNG, found {:?} {:?}-bit",
+                info.color_type, info.bit_depth
+            ),
         ));
     }
     // PNG stores 16-bit samples big-endian.
-    let data = buf.chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])).collect();
-    Ok(Gray16 { width: info.width, height: info.height, data })
+    let data = buf
+        .chunks_exact(2)
+        .map(|b| u16::from_be_bytes([b[0], b[1]]))
+        .collect();
+    Ok(Gray16 {
+        width: info.width,
+        height: info.height,
+        data,
+    })
 }
 
 pub fn read_gray16(path: &Path) -> Result<Gray16> {
     decode_gray16(path, &read_bytes(path)?)
 }
 
-fn encode(w: impl Write, width: u32, height: u32, color: png::ColorType, depth: png::BitDepth, data: &[u8], fast: bool) -> std::result::Result<(), png::EncodingError> {
+fn encode(
+    w: impl Write,
+    width: u32,
+    height: u32,
+    color: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+    fast: bool,
+) -> std::result::Result<(), png::EncodingError> {
     let mut enc = png::Encoder::new(w, width, height);
     enc.set_color(color);
     enc.set_depth(depth);
@@ -92,16 +121,32 @@ fn encode(w: impl Write, width: u32, height: u32, color: png::ColorType, depth: 
 
 pub fn encode_rgb8(img: &Rgb8) -> Result<Vec<u8>> {
     let mut out = Vec::new();
-    encode(&mut out, img.width, img.height, png::ColorType::Rgb, png::BitDepth::Eight, &img.data, true)
-        .map_err(|e| CoreError::Invalid(format!("PNG encode failed: {e}")))?;
+    encode(
+        &mut out,
+        img.width,
+        img.height,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &img.data,
+        true,
+    )
+    .map_err(|e| CoreError::Invalid(format!("PNG encode failed: {e}")))?;
     Ok(out)
 }
 
 pub fn encode_gray16(img: &Gray16) -> Result<Vec<u8>> {
     let be: Vec<u8> = img.data.iter().flat_map(|v| v.to_be_bytes()).collect();
     let mut out = Vec::new();
-    encode(&mut out, img.width, img.height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &be, true)
-        .map_err(|e| CoreError::Invalid(format!("PNG encode failed: {e}")))?;
+    encode(
+        &mut out,
+        img.width,
+        img.height,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &be,
+        true,
+    )
+    .map_err(|e| CoreError::Invalid(format!("PNG encode failed: {e}")))?;
     Ok(out)
 }
 
@@ -136,15 +181,30 @@ mod tests {
 
     #[test]
     fn roundtrip_and_corruption() {
-        let img = Rgb8 { width: 3, height: 2, data: (0..18).collect() };
+        let img = Rgb8 {
+            width: 3,
+            height: 2,
+            data: (0..18).collect(),
+        };
         let b = encode_rgb8(&img).unwrap();
         assert_eq!(decode_rgb8(Path::new("a.png"), &b).unwrap(), img);
-        let d = Gray16 { width: 2, height: 2, data: vec![0, 256, 65535, 4321] };
+        let d = Gray16 {
+            width: 2,
+            height: 2,
+            data: vec![0, 256, 65535, 4321],
+        };
         let b16 = encode_gray16(&d).unwrap();
         assert_eq!(decode_gray16(Path::new("d.png"), &b16).unwrap(), d);
         // Wrong flavour and truncated data are both named errors.
-        assert!(decode_gray16(Path::new("a.png"), &b).unwrap_err().to_string().contains("16-bit"));
-        let e = decode_rgb8(Path::new("bad.png"), &b[..b.len() / 2]).unwrap_err().to_string();
+        assert!(
+            decode_gray16(Path::new("a.png"), &b)
+                .unwrap_err()
+                .to_string()
+                .contains("16-bit")
+        );
+        let e = decode_rgb8(Path::new("bad.png"), &b[..b.len() / 2])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("bad.png") && e.contains("corrupt PNG"), "{e}");
     }
 }

@@ -91,10 +91,9 @@ pub fn prepare_frame(f: &FrameRef, calib: &StereoCalib, o: &PrepareOptions) -> R
             Some(to_u16(&project(&pts, calib, mode)))
         }
         DepthSource::Annotated => {
-            let root = o
-                .annotated_root
-                .as_ref()
-                .ok_or_else(|| CoreError::Invalid("annotated depth requested but no annotated root given".into()))?;
+            let root = o.annotated_root.as_ref().ok_or_else(|| {
+                CoreError::Invalid("annotated depth requested but no annotated root given".into())
+            })?;
             match f.annotated_path(root) {
                 Some(p) => {
                     let g = read_gray16(&p)?;

@@ -28,7 +28,13 @@ pub fn project(points: &[[f32; 4]], calib: &StereoCalib, mode: DepthMode) -> Vec
 }
 
 /// As [`project`], with the composed 3×4 velodyne→image matrix given directly.
-pub fn project_with_matrix(points: &[[f32; 4]], m: &[f64; 12], width: u32, height: u32, mode: DepthMode) -> Vec<f32> {
+pub fn project_with_matrix(
+    points: &[[f32; 4]],
+    m: &[f64; 12],
+    width: u32,
+    height: u32,
+    mode: DepthMode,
+) -> Vec<f32> {
     let (w, h) = (width as usize, height as usize);
     let mut depth = vec![f32::INFINITY; w * h];
     let mut hit = vec![false; w * h];
@@ -68,7 +74,13 @@ pub fn project_with_matrix(points: &[[f32; 4]], m: &[f64; 12], width: u32, heigh
 pub fn to_u16(depth_m: &[f32]) -> Vec<u16> {
     depth_m
         .iter()
-        .map(|&d| if d > 0.0 && d.is_finite() { (d * 256.0).round_ties_even().clamp(1.0, 65535.0) as u16 } else { 0 })
+        .map(|&d| {
+            if d > 0.0 && d.is_finite() {
+                (d * 256.0).round_ties_even().clamp(1.0, 65535.0) as u16
+            } else {
+                0
+            }
+        })
         .collect()
 }
 
@@ -103,7 +115,11 @@ mod tests {
     fn rounding_is_half_even_minus_one() {
         let c = calib();
         // u = 128 * (-y)/x + 50 = 50.5 → rounds to 50 (even) → 49; 51.5 → 52 → 51.
-        let d = project(&[[16.0, -0.0625, 0.0, 0.0], [16.0, -0.1875, 0.0, 0.0]], &c, DepthMode::VeloX);
+        let d = project(
+            &[[16.0, -0.0625, 0.0, 0.0], [16.0, -0.1875, 0.0, 0.0]],
+            &c,
+            DepthMode::VeloX,
+        );
         assert_eq!(d[24 * 100 + 49], 16.0);
         assert_eq!(d[24 * 100 + 51], 16.0);
         assert_eq!(d.iter().filter(|&&x| x > 0.0).count(), 2);
@@ -111,6 +127,9 @@ mod tests {
 
     #[test]
     fn u16_quantisation() {
-        assert_eq!(to_u16(&[0.0, 1.0, 300.0, -1.0, f32::NAN]), vec![0, 256, 65535, 0, 0]);
+        assert_eq!(
+            to_u16(&[0.0, 1.0, 300.0, -1.0, f32::NAN]),
+            vec![0, 256, 65535, 0, 0]
+        );
     }
 }

@@ -45,7 +45,9 @@ impl SparseResize {
 
 pub fn resize_rgb8(img: &Rgb8, width: u32, height: u32, filter: ImageFilter) -> Result<Rgb8> {
     if width == 0 || height == 0 {
-        return Err(CoreError::Invalid(format!("target size {width}x{height} must be positive")));
+        return Err(CoreError::Invalid(format!(
+            "target size {width}x{height} must be positive"
+        )));
     }
     if (img.width, img.height) == (width, height) {
         return Ok(img.clone());
@@ -60,7 +62,11 @@ pub fn resize_rgb8(img: &Rgb8, width: u32, height: u32, filter: ImageFilter) -> 
     Resizer::new()
         .resize(&src, &mut dst, &ResizeOptions::new().resize_alg(alg))
         .map_err(|e| CoreError::Invalid(format!("resize: {e}")))?;
-    Ok(Rgb8 { width, height, data: dst.into_vec() })
+    Ok(Rgb8 {
+        width,
+        height,
+        data: dst.into_vec(),
+    })
 }
 
 /// Footprint of target index `i` along an axis of `src` source pixels mapped to `dst`:
@@ -84,7 +90,10 @@ pub fn resize_sparse<T: Copy + PartialOrd + Default>(
     mode: SparseResize,
 ) -> Result<Vec<T>> {
     if src.len() != src_w * src_h {
-        return Err(CoreError::Invalid(format!("depth buffer has {} values, expected {src_w}x{src_h}", src.len())));
+        return Err(CoreError::Invalid(format!(
+            "depth buffer has {} values, expected {src_w}x{src_h}",
+            src.len()
+        )));
     }
     if dst_w == 0 || dst_h == 0 || src_w == 0 || src_h == 0 {
         return Err(CoreError::Invalid("sizes must be positive".into()));
@@ -104,7 +113,7 @@ pub fn resize_sparse<T: Copy + PartialOrd + Default>(
                 let row = &src[r * src_w..(r + 1) * src_w];
                 let dy = r as f64 + 0.5 - cy;
                 for (c, &v) in row[c0..c1].iter().enumerate() {
-                    if !(v > zero) {
+                    if v.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater) {
                         continue;
                     }
                     match mode {
@@ -157,7 +166,10 @@ mod tests {
         let mut src2 = src.clone();
         src2[w + 1] = 700; // (1,1): centre (1.5,1.5), distance² 0.5 ties again → still 500
         src2[0] = 0; // now (0,1) at d² 0.5 and (1,1) at d² 0.5 → first is (0,1)
-        assert_eq!(resize_sparse(&src2, w, h, 4, 2, SparseResize::Nearest).unwrap()[0], 300);
+        assert_eq!(
+            resize_sparse(&src2, w, h, 4, 2, SparseResize::Nearest).unwrap()[0],
+            300
+        );
     }
 
     #[test]
@@ -170,7 +182,11 @@ mod tests {
 
     #[test]
     fn rgb_resize_shape_and_constant() {
-        let img = Rgb8 { width: 10, height: 6, data: vec![77; 180] };
+        let img = Rgb8 {
+            width: 10,
+            height: 6,
+            data: vec![77; 180],
+        };
         for f in [ImageFilter::Bilinear, ImageFilter::Area] {
             let r = resize_rgb8(&img, 5, 3, f).unwrap();
             assert_eq!(r.data.len(), 45);

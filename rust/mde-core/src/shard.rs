@@ -113,11 +113,15 @@ pub fn samples_to_batch(rows: &[Sample], schema: &SchemaRef) -> Result<RecordBat
         fl(|r| r.fy),
         fl(|r| r.cx),
         fl(|r| r.cy),
-        Arc::new(BinaryArray::from_iter_values(rows.iter().map(|r| r.image.as_slice()))),
+        Arc::new(BinaryArray::from_iter_values(
+            rows.iter().map(|r| r.image.as_slice()),
+        )),
     ];
     if with_depth {
         let bytes: Vec<Option<Vec<u8>>> = rows.iter().map(|r| r.depth.as_deref().map(u16_bytes)).collect();
-        cols.push(Arc::new(BinaryArray::from_iter(bytes.iter().map(|b| b.as_deref()))));
+        cols.push(Arc::new(BinaryArray::from_iter(
+            bytes.iter().map(|b| b.as_deref()),
+        )));
     }
     RecordBatch::try_new(schema.clone(), cols).map_err(|e| CoreError::Invalid(format!("building batch: {e}")))
 }
@@ -137,9 +141,19 @@ impl ShardWriter {
         let tmp = crate::image::tmp_name(path);
         let f = File::create(&tmp).map_err(|e| CoreError::io(&tmp, e))?;
         let schema = Arc::new(schema);
-        let w = FileWriter::try_new_with_options(BufWriter::with_capacity(1 << 20, f), &schema, compression.options()?)
-            .map_err(|e| CoreError::shard(path, format!("cannot start shard: {e}")))?;
-        Ok(Self { path: path.to_path_buf(), tmp, schema, writer: Some(w), rows: 0 })
+        let w = FileWriter::try_new_with_options(
+            BufWriter::with_capacity(1 << 20, f),
+            &schema,
+            compression.options()?,
+        )
+        .map_err(|e| CoreError::shard(path, format!("cannot start shard: {e}")))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            schema,
+            writer: Some(w),
+            rows: 0,
+        })
     }
 
     pub fn schema(&self) -> &SchemaRef {
@@ -151,8 +165,12 @@ impl ShardWriter {
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
-        let w = self.writer.as_mut().ok_or_else(|| CoreError::shard(&self.path, "writer already finished"))?;
-        w.write(batch).map_err(|e| CoreError::shard(&self.path, format!("write failed: {e}")))?;
+        let w = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| CoreError::shard(&self.path, "writer already finished"))?;
+        w.write(batch)
+            .map_err(|e| CoreError::shard(&self.path, format!("write failed: {e}")))?;
         self.rows += batch.num_rows();
         Ok(())
     }
@@ -167,18 +185,27 @@ impl ShardWriter {
 
     /// Footer, flush, fsync, rename, fsync the directory. Returns the row count.
     pub fn finish(mut self) -> Result<usize> {
-        let mut w = self.writer.take().ok_or_else(|| CoreError::shard(&self.path, "writer already finished"))?;
+        let mut w = self
+            .writer
+            .take()
+            .ok_or_else(|| CoreError::shard(&self.path, "writer already finished"))?;
         let path = self.path.clone();
         let err = |m: String| CoreError::shard(&path, m);
         w.finish().map_err(|e| err(format!("finishing shard: {e}")))?;
         let buf = w.into_inner().map_err(|e| err(format!("flushing shard: {e}")))?;
-        let f = buf.into_inner().map_err(|e| err(format!("flushing shard: {}", e.error())))?;
+        let f = buf
+            .into_inner()
+            .map_err(|e| err(format!("flushing shard: {}", e.error())))?;
         f.sync_all().map_err(|e| CoreError::io(&self.tmp, e))?;
         drop(f);
         std::fs::rename(&self.tmp, &self.path).map_err(|e| CoreError::io(&self.path, e))?;
         if let Some(dir) = self.path.parent() {
             // Make the rename itself durable; not all filesystems allow opening a directory.
-            if let Ok(d) = File::open(if dir.as_os_str().is_empty() { Path::new(".") } else { dir }) {
+            if let Ok(d) = File::open(if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            }) {
                 let _ = d.sync_all();
             }
         }
@@ -196,20 +223,32 @@ impl Drop for ShardWriter {
 
 fn open(path: &Path) -> Result<FileReader<File>> {
     let f = File::open(path).map_err(|e| CoreError::io(path, e))?;
-    FileReader::try_new(f, None).map_err(|e| CoreError::shard(path, format!("not a readable Arrow IPC file (truncated or corrupt?): {e}")))
+    FileReader::try_new(f, None).map_err(|e| {
+        CoreError::shard(
+            path,
+            format!("not a readable Arrow IPC file (truncated or corrupt?): {e}"),
+        )
+    })
 }
 
 /// Read every batch; fails on truncation or corrupt bodies. Returns the row count.
 pub fn verify(path: &Path) -> Result<usize> {
     let mut n = 0;
     for b in open(path)? {
-        n += b.map_err(|e| CoreError::shard(path, format!("corrupt record batch: {e}")))?.num_rows();
+        n += b
+            .map_err(|e| CoreError::shard(path, format!("corrupt record batch: {e}")))?
+            .num_rows();
     }
     Ok(n)
 }
 
 pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    Ok(open(path)?.schema().metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+    Ok(open(path)?
+        .schema()
+        .metadata()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect())
 }
 
 fn col<'a, T: 'static>(b: &'a RecordBatch, path: &Path, name: &str) -> Result<&'a T> {
@@ -226,16 +265,28 @@ pub fn batch_to_samples(b: &RecordBatch, path: &Path) -> Result<Vec<Sample>> {
         .iter()
         .map(|n| col::<Int32Array>(b, path, n))
         .collect::<Result<Vec<_>>>()?;
-    let fl = ["fx", "fy", "cx", "cy"].iter().map(|n| col::<Float32Array>(b, path, n)).collect::<Result<Vec<_>>>()?;
+    let fl = ["fx", "fy", "cx", "cy"]
+        .iter()
+        .map(|n| col::<Float32Array>(b, path, n))
+        .collect::<Result<Vec<_>>>()?;
     let image = col::<BinaryArray>(b, path, "image")?;
-    let depth = if b.schema().field_with_name("depth").is_ok() { Some(col::<BinaryArray>(b, path, "depth")?) } else { None };
+    let depth = if b.schema().field_with_name("depth").is_ok() {
+        Some(col::<BinaryArray>(b, path, "depth")?)
+    } else {
+        None
+    };
     let mut out = Vec::with_capacity(b.num_rows());
     for r in 0..b.num_rows() {
         let d = depth.and_then(|d| {
             if d.is_null(r) {
                 None
             } else {
-                Some(d.value(r).chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect())
+                Some(
+                    d.value(r)
+                        .chunks_exact(2)
+                        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                        .collect(),
+                )
             }
         });
         out.push(Sample {
@@ -307,7 +358,8 @@ mod tests {
         // An abandoned writer leaves nothing behind.
         let p = dir.path().join("abandoned.arrow");
         {
-            let mut w = ShardWriter::create(&p, sample_schema(false, HashMap::new()), Compression::Zstd).unwrap();
+            let mut w =
+                ShardWriter::create(&p, sample_schema(false, HashMap::new()), Compression::Zstd).unwrap();
             w.write_samples(&[sample(3, None)]).unwrap();
         }
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);

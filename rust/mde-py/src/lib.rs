@@ -15,15 +15,28 @@ use mde_core::project::{self, DepthMode};
 use mde_core::resize::{self, ImageFilter, SparseResize};
 use mde_core::shard::{self, Compression, ShardWriter};
 use numpy::ndarray::{Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArray, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 create_exception!(_native, MdeError, PyException, "Base class of mde's errors.");
-create_exception!(_native, KittiFormatError, MdeError, "Malformed KITTI input (calibration, scan, PNG, split).");
-create_exception!(_native, ShardError, MdeError, "A shard that cannot be written or read back.");
+create_exception!(
+    _native,
+    KittiFormatError,
+    MdeError,
+    "Malformed KITTI input (calibration, scan, PNG, split)."
+);
+create_exception!(
+    _native,
+    ShardError,
+    MdeError,
+    "A shard that cannot be written or read back."
+);
 
 fn err(e: CoreError) -> PyErr {
     let msg = e.to_string();
@@ -90,7 +103,8 @@ fn read_velodyne<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyA
 }
 
 fn parse_mode(mode: &str) -> PyResult<DepthMode> {
-    DepthMode::parse(mode).ok_or_else(|| bad(format!("depth mode must be 'camera_z' or 'velo_x', got {mode:?}")))
+    DepthMode::parse(mode)
+        .ok_or_else(|| bad(format!("depth mode must be 'camera_z' or 'velo_x', got {mode:?}")))
 }
 
 /// Project an (N, 4) scan into camera 2 or 3 of `date_dir`: an (H, W) float32 depth map (0 = none).
@@ -108,12 +122,19 @@ fn project_velodyne<'py>(
         return Err(bad(format!("points must be (N, 4), got {:?}", points.shape())));
     }
     let arr = points.as_array();
-    let pts: Vec<[f32; 4]> =
-        arr.rows().into_iter().map(|r| [r[0], r[1], r[2], if r.len() > 3 { r[3] } else { 0.0 }]).collect();
+    let pts: Vec<[f32; 4]> = arr
+        .rows()
+        .into_iter()
+        .map(|r| [r[0], r[1], r[2], if r.len() > 3 { r[3] } else { 0.0 }])
+        .collect();
     let (d, w, h) = py
         .detach(|| -> Result<_, CoreError> {
             let c = StereoCalib::load(&date_dir, camera)?;
-            Ok((project::project(&pts, &c, mode), c.width as usize, c.height as usize))
+            Ok((
+                project::project(&pts, &c, mode),
+                c.width as usize,
+                c.height as usize,
+            ))
         })
         .map_err(err)?;
     Ok(Array2::from_shape_vec((h, w), d).unwrap().into_pyarray(py))
@@ -131,17 +152,23 @@ fn project_points<'py>(
     mode: &str,
 ) -> PyResult<Bound<'py, PyArray2<f32>>> {
     let mode = parse_mode(mode)?;
-    let m = velo_to_image.as_slice().map_err(|_| bad("velo_to_image must be a contiguous (3, 4) float64 array"))?;
+    let m = velo_to_image
+        .as_slice()
+        .map_err(|_| bad("velo_to_image must be a contiguous (3, 4) float64 array"))?;
     if m.len() != 12 {
         return Err(bad("velo_to_image must be (3, 4)"));
     }
-    let flat = points.as_slice().map_err(|_| bad("points must be a contiguous (N, 4) float32 array"))?;
+    let flat = points
+        .as_slice()
+        .map_err(|_| bad("points must be a contiguous (N, 4) float32 array"))?;
     if points.shape()[1] != 4 {
         return Err(bad(format!("points must be (N, 4), got {:?}", points.shape())));
     }
     let pts: &[[f32; 4]] = bytemuck_cast(flat);
     let d = py.detach(|| project::project_with_matrix(pts, m.try_into().unwrap(), width, height, mode));
-    Ok(Array2::from_shape_vec((height as usize, width as usize), d).unwrap().into_pyarray(py))
+    Ok(Array2::from_shape_vec((height as usize, width as usize), d)
+        .unwrap()
+        .into_pyarray(py))
 }
 
 fn bytemuck_cast(flat: &[f32]) -> &[[f32; 4]] {
@@ -155,14 +182,22 @@ fn bytemuck_cast(flat: &[f32]) -> &[[f32; 4]] {
 #[pyfunction]
 fn read_rgb_png<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray3<u8>>> {
     let img = py.detach(|| image::read_rgb8(&path)).map_err(err)?;
-    Ok(Array3::from_shape_vec((img.height as usize, img.width as usize, 3), img.data).unwrap().into_pyarray(py))
+    Ok(
+        Array3::from_shape_vec((img.height as usize, img.width as usize, 3), img.data)
+            .unwrap()
+            .into_pyarray(py),
+    )
 }
 
 /// Decode a 16-bit greyscale PNG as (H, W) uint16 (KITTI depth: metres × 256).
 #[pyfunction]
 fn read_depth_png<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray2<u16>>> {
     let g = py.detach(|| image::read_gray16(&path)).map_err(err)?;
-    Ok(Array2::from_shape_vec((g.height as usize, g.width as usize), g.data).unwrap().into_pyarray(py))
+    Ok(
+        Array2::from_shape_vec((g.height as usize, g.width as usize), g.data)
+            .unwrap()
+            .into_pyarray(py),
+    )
 }
 
 /// Write (H, W, 3) uint8 as RGB PNG or (H, W) uint16 as 16-bit grey PNG, atomically.
@@ -174,14 +209,25 @@ fn write_png(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyUntypedArray>) -
             return Err(bad(format!("uint8 images must be (H, W, 3), got {shape:?}")));
         }
         let data = a.readonly().as_array().iter().copied().collect();
-        let img = Rgb8 { width: shape[1] as u32, height: shape[0] as u32, data };
+        let img = Rgb8 {
+            width: shape[1] as u32,
+            height: shape[0] as u32,
+            data,
+        };
         py.detach(|| image::encode_rgb8(&img)).map_err(err)?
     } else if let Ok(a) = array.cast::<PyArray2<u16>>() {
         let data = a.readonly().as_array().iter().copied().collect();
-        let g = Gray16 { width: shape[1] as u32, height: shape[0] as u32, data };
+        let g = Gray16 {
+            width: shape[1] as u32,
+            height: shape[0] as u32,
+            data,
+        };
         py.detach(|| image::encode_gray16(&g)).map_err(err)?
     } else {
-        return Err(bad(format!("write_png takes (H, W, 3) uint8 or (H, W) uint16, got {shape:?} {}", array.dtype())));
+        return Err(bad(format!(
+            "write_png takes (H, W, 3) uint8 or (H, W) uint16, got {shape:?} {}",
+            array.dtype()
+        )));
     };
     py.detach(|| image::write_atomic(&path, &bytes)).map_err(err)
 }
@@ -209,9 +255,19 @@ fn resize_image<'py>(
     if s[2] != 3 {
         return Err(bad(format!("image must be (H, W, 3), got {s:?}")));
     }
-    let img = Rgb8 { width: s[1] as u32, height: s[0] as u32, data: image.as_array().iter().copied().collect() };
-    let out = py.detach(|| resize::resize_rgb8(&img, width, height, f)).map_err(err)?;
-    Ok(Array3::from_shape_vec((height as usize, width as usize, 3), out.data).unwrap().into_pyarray(py))
+    let img = Rgb8 {
+        width: s[1] as u32,
+        height: s[0] as u32,
+        data: image.as_array().iter().copied().collect(),
+    };
+    let out = py
+        .detach(|| resize::resize_rgb8(&img, width, height, f))
+        .map_err(err)?;
+    Ok(
+        Array3::from_shape_vec((height as usize, width as usize, 3), out.data)
+            .unwrap()
+            .into_pyarray(py),
+    )
 }
 
 /// Resize a sparse depth map (float32 metres or uint16 KITTI units) without blending values.
@@ -231,14 +287,31 @@ fn resize_depth<'py>(
     }
     if let Ok(a) = depth.cast::<PyArray2<f32>>() {
         let v: Vec<f32> = a.readonly().as_array().iter().copied().collect();
-        let out = py.detach(|| resize::resize_sparse(&v, s[1], s[0], width, height, m)).map_err(err)?;
-        Ok(Array2::from_shape_vec((height, width), out).unwrap().into_pyarray(py).into_any().cast_into().unwrap())
+        let out = py
+            .detach(|| resize::resize_sparse(&v, s[1], s[0], width, height, m))
+            .map_err(err)?;
+        Ok(Array2::from_shape_vec((height, width), out)
+            .unwrap()
+            .into_pyarray(py)
+            .into_any()
+            .cast_into()
+            .unwrap())
     } else if let Ok(a) = depth.cast::<PyArray2<u16>>() {
         let v: Vec<u16> = a.readonly().as_array().iter().copied().collect();
-        let out = py.detach(|| resize::resize_sparse(&v, s[1], s[0], width, height, m)).map_err(err)?;
-        Ok(Array2::from_shape_vec((height, width), out).unwrap().into_pyarray(py).into_any().cast_into().unwrap())
+        let out = py
+            .detach(|| resize::resize_sparse(&v, s[1], s[0], width, height, m))
+            .map_err(err)?;
+        Ok(Array2::from_shape_vec((height, width), out)
+            .unwrap()
+            .into_pyarray(py)
+            .into_any()
+            .cast_into()
+            .unwrap())
     } else {
-        Err(bad(format!("depth must be float32 or uint16, got {}", depth.dtype())))
+        Err(bad(format!(
+            "depth must be float32 or uint16, got {}",
+            depth.dtype()
+        )))
     }
 }
 
@@ -248,7 +321,8 @@ fn crop_box(name: &str, height: usize, width: usize) -> PyResult<(usize, usize, 
     let b = match name {
         "garg" => crop::garg(height, width),
         "eigen" => crop::eigen(height, width),
-        "kb" => crop::kb(height, width).ok_or_else(|| bad(format!("{height}x{width} is smaller than the KB crop 352x1216")))?,
+        "kb" => crop::kb(height, width)
+            .ok_or_else(|| bad(format!("{height}x{width} is smaller than the KB crop 352x1216")))?,
         _ => return Err(bad(format!("crop must be garg, eigen or kb, got {name:?}"))),
     };
     Ok((b.top, b.bottom, b.left, b.right))
@@ -257,7 +331,9 @@ fn crop_box(name: &str, height: usize, width: usize) -> PyResult<(usize, usize, 
 /// Read a split file (either line format) into canonical keys.
 #[pyfunction]
 fn read_split(py: Python<'_>, path: PathBuf) -> PyResult<Vec<String>> {
-    let frames = py.detach(|| mde_core::kitti::layout::read_split(&path)).map_err(err)?;
+    let frames = py
+        .detach(|| mde_core::kitti::layout::read_split(&path))
+        .map_err(err)?;
     Ok(frames.iter().map(FrameRef::key).collect())
 }
 
@@ -302,15 +378,21 @@ impl PrepareWriter {
         metadata: Option<HashMap<String, String>>,
         workers: usize,
     ) -> PyResult<Self> {
-        let depth = DepthSource::parse(depth)
-            .ok_or_else(|| bad(format!("depth must be none, annotated, camera_z or velo_x, got {depth:?}")))?;
-        if let Some((h, w)) = size {
-            if h == 0 || w == 0 {
-                return Err(bad(format!("size must be positive, got {h}x{w}")));
-            }
+        let depth = DepthSource::parse(depth).ok_or_else(|| {
+            bad(format!(
+                "depth must be none, annotated, camera_z or velo_x, got {depth:?}"
+            ))
+        })?;
+        if let Some((h, w)) = size
+            && (h == 0 || w == 0)
+        {
+            return Err(bad(format!("size must be positive, got {h}x{w}")));
         }
-        let compression = Compression::parse(compression)
-            .ok_or_else(|| bad(format!("compression must be zstd, lz4 or none, got {compression:?}")))?;
+        let compression = Compression::parse(compression).ok_or_else(|| {
+            bad(format!(
+                "compression must be zstd, lz4 or none, got {compression:?}"
+            ))
+        })?;
         let options = PrepareOptions {
             raw_root,
             annotated_root,
@@ -322,22 +404,35 @@ impl PrepareWriter {
         };
         let schema = shard::sample_schema(depth != DepthSource::None, metadata.unwrap_or_default());
         let w = ShardWriter::create(&path, schema, compression).map_err(err)?;
-        Ok(Self { writer: Mutex::new(Some(w)), options, pool: pool(workers)? })
+        Ok(Self {
+            writer: Mutex::new(Some(w)),
+            options,
+            pool: pool(workers)?,
+        })
     }
 
     /// Prepare and append these frames (canonical keys) as one record batch. Returns
     /// the keys whose depth came out null (missing annotated GT).
     fn add(&self, py: Python<'_>, keys: Vec<String>) -> PyResult<Vec<String>> {
-        let frames = keys.iter().map(|k| FrameRef::parse_line(k).map_err(bad)).collect::<PyResult<Vec<_>>>()?;
+        let frames = keys
+            .iter()
+            .map(|k| FrameRef::parse_line(k).map_err(bad))
+            .collect::<PyResult<Vec<_>>>()?;
         py.detach(|| -> Result<Vec<String>, CoreError> {
             let mut guard = self.writer.lock().unwrap();
-            let w = guard.as_mut().ok_or_else(|| CoreError::Invalid("writer already finished".into()))?;
+            let w = guard
+                .as_mut()
+                .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?;
             let calibs = prepare::load_calibs(&self.options.raw_root, &frames)?;
             let samples = prepare::prepare_frames(&frames, &calibs, &self.options, &self.pool)?;
             let nulls = if self.options.depth == DepthSource::None {
                 vec![]
             } else {
-                samples.iter().filter(|s| s.depth.is_none()).map(|s| s.key.clone()).collect()
+                samples
+                    .iter()
+                    .filter(|s| s.depth.is_none())
+                    .map(|s| s.key.clone())
+                    .collect()
             };
             w.write_samples(&samples)?;
             Ok(nulls)
@@ -347,7 +442,12 @@ impl PrepareWriter {
 
     /// Finish the file (footer, fsync, rename). Returns the number of rows.
     fn finish(&self, py: Python<'_>) -> PyResult<usize> {
-        let w = self.writer.lock().unwrap().take().ok_or_else(|| bad("writer already finished"))?;
+        let w = self
+            .writer
+            .lock()
+            .unwrap()
+            .take()
+            .ok_or_else(|| bad("writer already finished"))?;
         py.detach(|| w.finish()).map_err(err)
     }
 
@@ -373,9 +473,17 @@ fn read_shard<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyList
         d.set_item("height", r.height)?;
         d.set_item("width", r.width)?;
         let (h, w) = (r.height as usize, r.width as usize);
-        d.set_item("image", Array3::from_shape_vec((h, w, 3), r.image).unwrap().into_pyarray(py))?;
+        d.set_item(
+            "image",
+            Array3::from_shape_vec((h, w, 3), r.image)
+                .unwrap()
+                .into_pyarray(py),
+        )?;
         match r.depth {
-            Some(v) => d.set_item("depth", Array2::from_shape_vec((h, w), v).unwrap().into_pyarray(py))?,
+            Some(v) => d.set_item(
+                "depth",
+                Array2::from_shape_vec((h, w), v).unwrap().into_pyarray(py),
+            )?,
             None => d.set_item("depth", py.None())?,
         }
         out.append(d)?;
@@ -387,7 +495,7 @@ fn read_shard<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyList
 mod _native {
     #[pymodule_export]
     use super::{
-        MdeError, KittiFormatError, PrepareWriter, ShardError, crop_box, load_stereo_calib, parse_key,
+        KittiFormatError, MdeError, PrepareWriter, ShardError, crop_box, load_stereo_calib, parse_key,
         project_points, project_velodyne, read_calib, read_depth_png, read_rgb_png, read_shard, read_split,
         read_velodyne, resize_depth, resize_image, verify_shard, write_png,
     };
@@ -396,7 +504,14 @@ mod _native {
     fn init(m: &pyo3::Bound<'_, pyo3::types::PyModule>) -> pyo3::PyResult<()> {
         use pyo3::types::PyModuleMethods;
         m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-        m.add("build_profile", if cfg!(debug_assertions) { "debug" } else { "release" })?;
+        m.add(
+            "build_profile",
+            if cfg!(debug_assertions) {
+                "debug"
+            } else {
+                "release"
+            },
+        )?;
         m.add("shard_format_version", mde_core::shard::FORMAT_VERSION)?;
         Ok(())
     }

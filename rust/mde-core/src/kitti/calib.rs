@@ -19,7 +19,10 @@ impl CalibFile {
     }
 
     pub fn parse(path: &Path, s: &str) -> Result<Self> {
-        let mut out = CalibFile { path: path.to_path_buf(), ..Default::default() };
+        let mut out = CalibFile {
+            path: path.to_path_buf(),
+            ..Default::default()
+        };
         for (lineno, line) in s.lines().enumerate() {
             let line = line.trim();
             if line.is_empty() {
@@ -53,7 +56,10 @@ impl CalibFile {
         match self.numeric.get(key) {
             Some(v) if v.len() == n => {
                 if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
-                    return Err(CoreError::format(&self.path, format!("key {key}: non-finite value {bad}")));
+                    return Err(CoreError::format(
+                        &self.path,
+                        format!("key {key}: non-finite value {bad}"),
+                    ));
                 }
                 Ok(v)
             }
@@ -66,7 +72,10 @@ impl CalibFile {
                     &self.path,
                     format!("key {key}: malformed number in {t:?} (expected {n} numbers)"),
                 )),
-                None => Err(CoreError::format(&self.path, format!("missing calibration key {key}"))),
+                None => Err(CoreError::format(
+                    &self.path,
+                    format!("missing calibration key {key}"),
+                )),
             },
         }
     }
@@ -107,10 +116,16 @@ impl StereoCalib {
         let tv = v2c.get("T", 3)?;
         let (w, h) = (s[0], s[1]);
         if !(w >= 1.0 && h >= 1.0 && w.fract() == 0.0 && h.fract() == 0.0 && w <= 65535.0 && h <= 65535.0) {
-            return Err(CoreError::format(&c2c.path, format!("S_rect_02: bad image size {w} x {h}")));
+            return Err(CoreError::format(
+                &c2c.path,
+                format!("S_rect_02: bad image size {w} x {h}"),
+            ));
         }
         if p[0] == 0.0 {
-            return Err(CoreError::format(&c2c.path, format!("P_rect_0{cam}: zero focal length")));
+            return Err(CoreError::format(
+                &c2c.path,
+                format!("P_rect_0{cam}: zero focal length"),
+            ));
         }
         let mut out = StereoCalib {
             p_rect: [0.0; 12],
@@ -192,7 +207,9 @@ P_rect_03: 721.5 0 609.5 -339.5 0 721.5 172.8 2.2 0 0 1 0.002\n";
         assert!(e.contains("c.txt") && e.contains("malformed number"), "{e}");
         let e = c.get("R_rect_00", 9).unwrap_err().to_string();
         assert!(e.contains("missing calibration key R_rect_00"), "{e}");
-        let bad = CalibFile::parse(Path::new("c.txt"), "no colon here\n").unwrap_err().to_string();
+        let bad = CalibFile::parse(Path::new("c.txt"), "no colon here\n")
+            .unwrap_err()
+            .to_string();
         assert!(bad.contains("line 1"), "{bad}");
     }
 

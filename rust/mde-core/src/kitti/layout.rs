@@ -61,12 +61,21 @@ impl FrameRef {
         if parts[0].ends_with(".png") {
             let p: Vec<&str> = parts[0].split('/').collect();
             if p.len() != 5 || p[3] != "data" {
-                return Err(format!("expected <date>/<drive>/image_0c/data/<frame>.png, got {:?}", parts[0]));
+                return Err(format!(
+                    "expected <date>/<drive>/image_0c/data/<frame>.png, got {:?}",
+                    parts[0]
+                ));
             }
             let side = Side::parse(p[2]).ok_or_else(|| format!("unknown camera folder {:?}", p[2]))?;
             let frame = p[4].trim_end_matches(".png");
-            let frame = frame.parse::<u32>().map_err(|_| format!("bad frame number {frame:?}"))?;
-            return Ok(FrameRef { drive: format!("{}/{}", p[0], p[1]), frame, side });
+            let frame = frame
+                .parse::<u32>()
+                .map_err(|_| format!("bad frame number {frame:?}"))?;
+            return Ok(FrameRef {
+                drive: format!("{}/{}", p[0], p[1]),
+                frame,
+                side,
+            });
         }
         if parts.len() != 3 {
             return Err(format!("expected `<date>/<drive> <frame> <l|r>`, got {line:?}"));
@@ -75,9 +84,15 @@ impl FrameRef {
         if drive.split('/').count() != 2 {
             return Err(format!("expected <date>/<drive>, got {drive:?}"));
         }
-        let frame = parts[1].parse::<u32>().map_err(|_| format!("bad frame number {:?}", parts[1]))?;
+        let frame = parts[1]
+            .parse::<u32>()
+            .map_err(|_| format!("bad frame number {:?}", parts[1]))?;
         let side = Side::parse(parts[2]).ok_or_else(|| format!("side must be l or r, got {:?}", parts[2]))?;
-        Ok(FrameRef { drive: drive.to_string(), frame, side })
+        Ok(FrameRef {
+            drive: drive.to_string(),
+            frame,
+            side,
+        })
     }
 
     pub fn date(&self) -> &str {
@@ -96,7 +111,10 @@ impl FrameRef {
     }
 
     pub fn velodyne_path(&self, raw: &Path) -> PathBuf {
-        raw.join(&self.drive).join("velodyne_points").join("data").join(format!("{:010}.bin", self.frame))
+        raw.join(&self.drive)
+            .join("velodyne_points")
+            .join("data")
+            .join(format!("{:010}.bin", self.frame))
     }
 
     pub fn date_dir(&self, raw: &Path) -> PathBuf {
@@ -112,7 +130,11 @@ impl FrameRef {
             .join(format!("image_0{}", self.side.camera()))
             .join(format!("{:010}.png", self.frame));
         for sub in ["train", "val", ""] {
-            let p = if sub.is_empty() { root.join(&tail) } else { root.join(sub).join(&tail) };
+            let p = if sub.is_empty() {
+                root.join(&tail)
+            } else {
+                root.join(sub).join(&tail)
+            };
             if p.is_file() {
                 return Some(p);
             }
@@ -130,7 +152,8 @@ pub fn read_split(path: &Path) -> Result<Vec<FrameRef>> {
             continue;
         }
         out.push(
-            FrameRef::parse_line(line).map_err(|m| CoreError::format(path, format!("line {}: {m}", i + 1)))?,
+            FrameRef::parse_line(line)
+                .map_err(|m| CoreError::format(path, format!("line {}: {m}", i + 1)))?,
         );
     }
     Ok(out)
@@ -157,7 +180,13 @@ mod tests {
     fn paths() {
         let f = FrameRef::parse_line("2011_09_26/2011_09_26_drive_0001_sync 5 r").unwrap();
         let p = f.image_path(Path::new("/raw"));
-        assert_eq!(p, Path::new("/raw/2011_09_26/2011_09_26_drive_0001_sync/image_03/data/0000000005.png"));
-        assert!(f.velodyne_path(Path::new("/raw")).ends_with("velodyne_points/data/0000000005.bin"));
+        assert_eq!(
+            p,
+            Path::new("/raw/2011_09_26/2011_09_26_drive_0001_sync/image_03/data/0000000005.png")
+        );
+        assert!(
+            f.velodyne_path(Path::new("/raw"))
+                .ends_with("velodyne_points/data/0000000005.bin")
+        );
     }
 }

@@ -12,7 +12,7 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
 }
 
 pub fn parse_velodyne(path: &Path, bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(CoreError::format(
             path,
             format!(
@@ -28,7 +28,10 @@ pub fn parse_velodyne(path: &Path, bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
         if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
             return Err(CoreError::format(
                 path,
-                format!("point {i} has a non-finite coordinate ({}, {}, {})", p[0], p[1], p[2]),
+                format!(
+                    "point {i} has a non-finite coordinate ({}, {}, {})",
+                    p[0], p[1], p[2]
+                ),
             ));
         }
         pts.push(p);
@@ -43,12 +46,22 @@ mod tests {
     #[test]
     fn rejects_odd_sizes_and_nan() {
         let p = Path::new("x.bin");
-        assert!(parse_velodyne(p, &[0u8; 17]).unwrap_err().to_string().contains("multiple of 16"));
+        assert!(
+            parse_velodyne(p, &[0u8; 17])
+                .unwrap_err()
+                .to_string()
+                .contains("multiple of 16")
+        );
         let mut b = Vec::new();
         for v in [1.0f32, f32::NAN, 0.0, 0.0] {
             b.extend_from_slice(&v.to_le_bytes());
         }
-        assert!(parse_velodyne(p, &b).unwrap_err().to_string().contains("non-finite"));
+        assert!(
+            parse_velodyne(p, &b)
+                .unwrap_err()
+                .to_string()
+                .contains("non-finite")
+        );
         let mut ok = Vec::new();
         for v in [1.0f32, 2.0, 3.0, 0.5] {
             ok.extend_from_slice(&v.to_le_bytes());
