@@ -37,7 +37,6 @@ pub fn project_with_matrix(
 ) -> Vec<f32> {
     let (w, h) = (width as usize, height as usize);
     let mut depth = vec![f32::INFINITY; w * h];
-    let mut hit = vec![false; w * h];
     for p in points {
         let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
         if x < 0.0 {
@@ -60,10 +59,10 @@ pub fn project_with_matrix(
         if d < depth[i] {
             depth[i] = d;
         }
-        hit[i] = true;
     }
-    for (d, &h) in depth.iter_mut().zip(&hit) {
-        if !h || *d < 0.0 {
+    // +inf marks pixels no point reached (a real depth is always finite).
+    for d in depth.iter_mut() {
+        if *d == f32::INFINITY || *d < 0.0 {
             *d = 0.0;
         }
     }

@@ -1,0 +1,199 @@
+#!/usr/bin/env python3
+"""Benchmark: the Rust data core vs a plain PIL + numpy implementation, in the same run.
+
+1. Per-frame lidar projection, one thread: mde's Rust core vs a vectorised numpy version.
+2. End-to-end `prepare-kitti` images/s vs a plain PIL + numpy script doing the same work
+   (decode the PNG, read and project the scan, resize image and sparse depth, write the image
+   and a 16-bit PNG depth map per image), both on the same cores.
+
+Uses the real KITTI sample frames in ../shared/data (or --raw). Prints a table; the last line
+is one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+ROOT = Path(__file__).resolve().parents[1]
+DATE = "2011_09_26"
+
+
+def calib(raw: Path) -> dict[str, np.ndarray]:
+    out = {}
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+        for line in (raw / DATE / name).read_text().splitlines():
+            k, v = line.split(":", 1)
+            try:
+                out[k] = np.array([float(x) for x in v.split()])
+            except ValueError:
+                pass
+    return out
+
+
+def np_matrix(c: dict[str, np.ndarray], cam: int) -> tuple[np.ndarray, int, int]:
+    rt = np.eye(4)
+    rt[:3, :3] = c["R"].reshape(3, 3)
+    rt[:3, 3] = c["T"]
+    rr = np.eye(4)
+    rr[:3, :3] = c["R_rect_00"].reshape(3, 3)
+    m = c[f"P_rect_0{cam}"].reshape(3, 4) @ rr @ rt
+    w, h = c["S_rect_02"].astype(int)
+    return m, int(w), int(h)
+
+
+def np_project(pts: np.ndarray, m: np.ndarray, w: int, h: int, velo_x: bool = False) -> np.ndarray:
+    """The usual vectorised numpy projection (closest point wins via a depth-sorted write)."""
+    pts = pts[pts[:, 0] >= 0]
+    im = pts[:, :3].astype(np.float64) @ m[:, :3].T + m[:, 3]
+    u = np.round(im[:, 0] / im[:, 2]) - 1
+    v = np.round(im[:, 1] / im[:, 2]) - 1
+    d = pts[:, 0].astype(np.float64) if velo_x else im[:, 2]
+    k = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    u, v, d = u[k].astype(np.intp), v[k].astype(np.intp), d[k]
+    order = np.argsort(-d, kind="stable")  # later writes win: write far → near
+    out = np.zeros((h, w), np.float32)
+    out[v[order], u[order]] = d[order]
+    out[out < 0] = 0
+    return out
+
+
+def frames(raw: Path) -> list[tuple[str, str]]:
+    return [
+        (d.name, f.stem)
+        for d in sorted((raw / DATE).glob("*_sync"))
+        for f in sorted((d / "velodyne_points" / "data").glob("*.bin"))
+    ]
+
+
+def bench_projection(raw: Path, reps: int) -> dict[str, float]:
+    from mde import _native
+
+    c = calib(raw)
+    m, w, h = np_matrix(c, 2)
+    scans = [
+        np.fromfile(raw / DATE / d / "velodyne_points" / "data" / f"{f}.bin", "<f4").reshape(-1, 4)
+        for d, f in frames(raw)
+    ]
+    mat = _native.load_stereo_calib(raw / DATE, 2)["velo_to_image"]
+    for s in scans:  # warm up, and check both agree
+        a = _native.project_points(s, mat, w, h, "camera_z")
+        b = np_project(s, m, w, h)
+        assert np.array_equal(a > 0, b > 0) and np.allclose(a, b, rtol=1e-6), "implementations disagree"
+    t = time.perf_counter()
+    for _ in range(reps):
+        for s in scans:
+            _native.project_points(s, mat, w, h, "camera_z")
+    rust = (time.perf_counter() - t) / (reps * len(scans))
+    t = time.perf_counter()
+    for _ in range(reps):
+        for s in scans:
+            np_project(s, m, w, h)
+    ref = (time.perf_counter() - t) / (reps * len(scans))
+    return {"rust_ms": rust * 1e3, "numpy_ms": ref * 1e3, "points": float(np.mean([len(s) for s in scans]))}
+
+
+# ---- the plain PIL + numpy pipeline --------------------------------------------------------
+
+_C: dict = {}
+
+
+def _baseline_one(job: tuple[str, str, str, str, bool]) -> None:
+    raw, out, drive, frame_side, native = job
+    raw_p, out_p = Path(raw), Path(out)
+    frame, side = frame_side.split()
+    cam = 2 if side == "l" else 3
+    if cam not in _C:
+        _C[cam] = np_matrix(calib(raw_p), cam)
+    m, w, h = _C[cam]
+    img = np.asarray(Image.open(raw_p / drive / f"image_0{cam}" / "data" / f"{frame}.png").convert("RGB"))
+    pts = np.fromfile(raw_p / drive / "velodyne_points" / "data" / f"{frame}.bin", "<f4").reshape(-1, 4)
+    depth = np_project(pts, m, w, h, velo_x=native)
+    q = np.clip(np.round(depth * 256), 0, 65535).astype(np.uint16)
+    if not native:
+        img = np.asarray(Image.fromarray(img).resize((512, 256), Image.Resampling.BILINEAR))
+        q = np.asarray(Image.fromarray(q).resize((512, 256), Image.Resampling.NEAREST))
+    stem = f"{drive.replace('/', '_')}_{frame}_{side}"
+    Image.fromarray(img).save(out_p / f"{stem}.png")
+    Image.fromarray(q).save(out_p / f"{stem}_depth.png")
+
+
+def bench_end_to_end(raw: Path, workers: int, reps: int) -> dict[str, float]:
+    from mde.kitti.prepare import PrepareConfig, prepare
+
+    fr = frames(raw)
+    tmp = Path(tempfile.mkdtemp(prefix="mde-bench-"))
+    try:
+        train = tmp / "train.txt"
+        train.write_text("".join(f"{DATE}/{d} {f} l\n" for d, f in fr))
+        test = tmp / "test.txt"
+        test.write_text("".join(f"{DATE}/{d} {f} l\n" for d, f in fr))
+        drives = tmp / "drives.txt"
+        drives.write_text("".join(sorted({f"{DATE}/{d}\n" for d, _ in fr})))
+        n_images = 2 * len(fr) + len(fr)  # labeled (both cameras) + test (left, native)
+        mde_times, base_times = [], []
+        for r in range(reps):
+            out = tmp / f"mde-{r}"
+            cfg = PrepareConfig(raw=raw, out=out, train_split=str(train), test_split=str(test),
+                                labeled_drives=[line for line in drives.read_text().split()],
+                                allow_overlap=True, workers=workers, progress=False, train_gt="raw")
+            t = time.perf_counter()
+            prepare(cfg)
+            mde_times.append(time.perf_counter() - t)
+            bout = tmp / f"base-{r}"
+            bout.mkdir()
+            jobs = [(str(raw), str(bout), f"{DATE}/{d}", f"{f} {s}", False) for d, f in fr for s in "lr"]
+            jobs += [(str(raw), str(bout), f"{DATE}/{d}", f"{f} l", True) for d, f in fr]
+            t = time.perf_counter()
+            with mp.get_context("fork").Pool(workers) as pool:
+                pool.map(_baseline_one, jobs, chunksize=1)
+            base_times.append(time.perf_counter() - t)
+        return {
+            "images": n_images,
+            "mde_images_s": n_images / min(mde_times),
+            "baseline_images_s": n_images / min(base_times),
+        }
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--raw", type=Path, default=ROOT.parent / "shared" / "data" / "kitti_raw_sample")
+    ap.add_argument("--workers", type=int, default=min(len(os.sched_getaffinity(0)), 2))
+    ap.add_argument("--reps", type=int, default=3)
+    a = ap.parse_args()
+    if not (a.raw / DATE).is_dir():
+        print(f"no KITTI sample at {a.raw}", file=sys.stderr)
+        return 2
+    p = bench_projection(a.raw, reps=10 * a.reps)
+    e = bench_end_to_end(a.raw, a.workers, a.reps)
+    proj_x = p["numpy_ms"] / p["rust_ms"]
+    e2e_x = e["mde_images_s"] / e["baseline_images_s"]
+    print(f"{'measure':<44}{'mde':>12}{'baseline':>12}{'speed-up':>10}")
+    print(f"{'projection per frame, 1 thread (ms)':<44}{p['rust_ms']:>12.2f}{p['numpy_ms']:>12.2f}{proj_x:>9.1f}x")
+    print(f"{f'prepare-kitti end to end, {a.workers} workers (img/s)':<44}{e['mde_images_s']:>12.1f}"
+          f"{e['baseline_images_s']:>12.1f}{e2e_x:>9.1f}x")
+    print(f"({e['images']} images per run: both cameras at 256x512 + native test GT; best of {a.reps}; "
+          f"{p['points']:.0f} points per scan)")
+    print(json.dumps({
+        "projection_rust_ms": round(p["rust_ms"], 3), "projection_numpy_ms": round(p["numpy_ms"], 3),
+        "projection_speedup": round(proj_x, 2), "prepare_mde_images_s": round(e["mde_images_s"], 2),
+        "prepare_baseline_images_s": round(e["baseline_images_s"], 2), "prepare_speedup": round(e2e_x, 2),
+        "workers": a.workers, "images_per_run": e["images"],
+    }))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
