@@ -49,7 +49,8 @@ MAX_DEPTH = 80.0
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "silog", "log10")
 # The seven columns of the thesis's tables, in order.
 TABLE_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-LOWER_IS_BETTER = {m: not m.startswith("a") for m in METRIC_NAMES}
+# δ accuracies (a1..a3) are higher-is-better; every error (abs_rel included) lower-is-better.
+LOWER_IS_BETTER = {m: m not in ("a1", "a2", "a3") for m in METRIC_NAMES}
 
 
 def clamp_prediction(

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from mde.eval.errors import EvalInputError
-from mde.eval.metrics import TABLE_METRICS
+from mde.eval.metrics import LOWER_IS_BETTER, TABLE_METRICS
 
 __all__ = [
     "new_figure",
@@ -183,7 +183,7 @@ def plot_metrics_per_generation(table: Any, out_png: str | Path,
     for i, m in enumerate(metrics):
         ax = fig.add_subplot(nrows, cols, i + 1)
         ax.plot(x, [r[m] for r in rows], marker="o")
-        ax.set_title(HEADERS.get(m, m) + (" ↑" if m.startswith("a") else " ↓"))
+        ax.set_title(HEADERS.get(m, m) + (" ↓" if LOWER_IS_BETTER.get(m, True) else " ↑"))
         ax.set_xticks(x)
         ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
         ax.grid(True, alpha=0.3)
