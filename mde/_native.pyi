@@ -8,10 +8,15 @@ import numpy.typing as npt
 
 __all__ = [
     "KittiFormatError",
+    "Loader",
+    "LoaderIterator",
     "MdeError",
     "PrepareWriter",
+    "PseudoWriter",
     "ShardError",
     "__version__",
+    "augment_preset",
+    "augment_sample",
     "build_profile",
     "crop_box",
     "load_stereo_calib",
@@ -20,6 +25,7 @@ __all__ = [
     "project_velodyne",
     "read_calib",
     "read_depth_png",
+    "read_pseudo",
     "read_rgb_png",
     "read_shard",
     "read_split",
@@ -89,3 +95,89 @@ class PrepareWriter:
     def abort(self) -> None: ...
     @property
     def rows(self) -> int: ...
+
+# ---- augmentation, loader and pseudo-label shards (docs/loader.md) -------------------------
+
+def augment_preset(name: str) -> dict[str, Any]: ...
+def augment_sample(
+    image: npt.NDArray[np.uint8],
+    depth: npt.NDArray[np.float32] | None,
+    config: str | dict[str, Any] | None,
+    seed: int,
+    epoch: int,
+    index: int,
+    *,
+    output_size: tuple[int, int] | None = None,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], dict[str, Any]]: ...
+@final
+class Loader:
+    def __new__(
+        cls,
+        sources: list[tuple[_Path, _Path | None, float]],
+        batch_size: int,
+        *,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle: bool = True,
+        drop_last: bool = True,
+        threads: int = 2,
+        prefetch: int = 2,
+        normalize: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None,
+        augment: str | dict[str, Any] | None = None,
+        weights: list[float] | None = None,
+        output_size: tuple[int, int] | None = None,
+        cache_mb: int = 256,
+    ) -> Loader: ...
+    def key(self, row: int) -> str: ...
+    def epoch_indices(self, epoch: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+    def load_batch(self, epoch: int, number: int) -> dict[str, Any]: ...
+    def iter(self, epoch: int, start_batch: int = 0) -> LoaderIterator: ...
+    @property
+    def num_samples(self) -> int: ...
+    @property
+    def num_rows(self) -> int: ...
+    @property
+    def epoch_len(self) -> int: ...
+    @property
+    def output_size(self) -> tuple[int, int]: ...
+    @property
+    def num_batches(self) -> int: ...
+    @property
+    def source_counts(self) -> list[int]: ...
+    @property
+    def augment(self) -> dict[str, Any]: ...
+@final
+class LoaderIterator:
+    def __iter__(self) -> LoaderIterator: ...
+    def __next__(self) -> dict[str, Any]: ...
+    def next_into(
+        self, image: npt.NDArray[np.float32], depth: npt.NDArray[np.float32]
+    ) -> dict[str, Any] | None: ...
+    def close(self) -> None: ...
+    @property
+    def remaining(self) -> int: ...
+@final
+class PseudoWriter:
+    def __new__(
+        cls,
+        path: _Path,
+        height: int,
+        width: int,
+        *,
+        compression: str = "zstd",
+        metadata: dict[str, str] | None = None,
+    ) -> PseudoWriter: ...
+    def write(
+        self,
+        keys: list[str],
+        depth: npt.NDArray[np.float32],
+        confidence: npt.NDArray[Any] | None = None,
+    ) -> None: ...
+    def finish(self) -> int: ...
+    def abort(self) -> None: ...
+    @property
+    def rows(self) -> int: ...
+    @property
+    def path(self) -> str: ...
+def read_pseudo(path: _Path) -> list[tuple[str, npt.NDArray[np.uint16]]]: ...

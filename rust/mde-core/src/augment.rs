@@ -6,8 +6,9 @@
 //! switched on. They are then applied in a fixed order:
 //!
 //! 1. **crop-rescale** (or a plain resize when the output size differs from the stored size):
-//!    an integer box of side scale `s` of the frame, resized back to the output size, antialiased
-//!    bilinear for the image and sparse-aware nearest ([`resize_sparse`]) for depth;
+//!    an integer box of side scale `s` of the frame, resized back to the output size, bilinear
+//!    for the image (antialiased when it shrinks) and sparse-aware nearest for depth (bit-identical
+//!    to [`crate::resize::resize_sparse`]);
 //! 2. **rotation** by `angle` degrees about the output centre (counter-clockwise for a positive
 //!    angle): bilinear for the image, nearest for depth; pixels whose source falls outside the
 //!    frame become black / invalid (0) depth;
@@ -30,7 +31,6 @@ use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{CoreError, Result};
-use crate::resize::{SparseResize, resize_sparse};
 
 /// Which augmentations run and with which ranges. Ranges are `[lo, hi]`, drawn uniformly.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -122,15 +122,22 @@ impl AugmentConfig {
         let obj = v.as_object_mut().ok_or_else(|| bad("must be an object".into()))?;
         let base = match obj.remove("preset") {
             None => Self::none(),
-            Some(serde_json::Value::String(p)) => Self::preset(&p)
-                .ok_or_else(|| bad(format!("unknown preset {p:?} (expected one of {:?})", Self::PRESETS)))?,
+            Some(serde_json::Value::String(p)) => Self::preset(&p).ok_or_else(|| {
+                bad(format!(
+                    "unknown preset {p:?} (expected one of {:?})",
+                    Self::PRESETS
+                ))
+            })?,
             Some(other) => return Err(bad(format!("preset must be a string, got {other}"))),
         };
         let mut merged = serde_json::to_value(&base).expect("config serialises");
         let m = merged.as_object_mut().expect("config is an object");
         for (k, val) in obj.iter() {
             if !m.contains_key(k) {
-                return Err(bad(format!("unknown key {k:?} (expected one of {:?})", m.keys().collect::<Vec<_>>())));
+                return Err(bad(format!(
+                    "unknown key {k:?} (expected one of {:?})",
+                    m.keys().collect::<Vec<_>>()
+                )));
             }
             m.insert(k.clone(), val.clone());
         }
@@ -145,7 +152,12 @@ impl AugmentConfig {
 
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(CoreError::Invalid(format!("augmentation config: {m}")));
-        for (n, p) in [("hflip_p", self.hflip_p), ("color_p", self.color_p), ("crop_p", self.crop_p), ("rotate_p", self.rotate_p)] {
+        for (n, p) in [
+            ("hflip_p", self.hflip_p),
+            ("color_p", self.color_p),
+            ("crop_p", self.crop_p),
+            ("rotate_p", self.rotate_p),
+        ] {
             if !(0.0..=1.0).contains(&p) {
                 return bad(format!("{n} = {p} must be in [0, 1]"));
             }
@@ -157,12 +169,16 @@ impl AugmentConfig {
             ("saturation", self.saturation, 0.0),
         ] {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi && lo >= min) {
-                return bad(format!("{n} = [{lo}, {hi}] must be finite, ordered and non-negative (gamma positive)"));
+                return bad(format!(
+                    "{n} = [{lo}, {hi}] must be finite, ordered and non-negative (gamma positive)"
+                ));
             }
         }
         let [lo, hi] = self.crop_scale;
         if !(lo > 0.0 && lo <= hi && hi <= 1.0) {
-            return bad(format!("crop_scale = [{lo}, {hi}] must satisfy 0 < lo <= hi <= 1"));
+            return bad(format!(
+                "crop_scale = [{lo}, {hi}] must satisfy 0 < lo <= hi <= 1"
+            ));
         }
         if !(0.0..=45.0).contains(&self.rotate_deg) {
             return bad(format!("rotate_deg = {} must be in [0, 45]", self.rotate_deg));
@@ -243,7 +259,12 @@ impl AugmentParams {
             let cw = ((scale * width as f64).round() as usize).clamp(1, width);
             let top = ((u_top * (height - ch + 1) as f64) as usize).min(height - ch);
             let left = ((u_left * (width - cw + 1) as f64) as usize).min(width - cw);
-            p.crop = Some(CropBox { top, left, height: ch, width: cw });
+            p.crop = Some(CropBox {
+                top,
+                left,
+                height: ch,
+                width: cw,
+            });
             p.crop_scale = scale;
         }
         if u_rot < cfg.rotate_p {
@@ -269,7 +290,10 @@ pub fn keyed_rng(seed: u64, epoch: u64, index: u64, stream: u64) -> Pcg64 {
     let b = mix64(a ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let c = mix64(b ^ mix64(index ^ 0x1319_8A2E_0370_7344));
     let s = mix64(stream ^ 0xA409_3822_299F_31D0);
-    Pcg64::new(((b as u128) << 64) | c as u128, ((s as u128) << 64) | 0x5851_F42D_4C95_7F2D)
+    Pcg64::new(
+        ((b as u128) << 64) | c as u128,
+        ((s as u128) << 64) | 0x5851_F42D_4C95_7F2D,
+    )
 }
 
 /// The generator of one sample's augmentation parameters.
@@ -302,7 +326,10 @@ pub struct Normalize {
 }
 
 impl Normalize {
-    pub const IMAGENET: Self = Self { mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] };
+    pub const IMAGENET: Self = Self {
+        mean: [0.485, 0.456, 0.406],
+        std: [0.229, 0.224, 0.225],
+    };
 }
 
 /// The photometric lookup table of channel `c`: input byte → value in [0, 1].
@@ -317,17 +344,31 @@ pub fn color_lut(p: &AugmentParams, c: usize) -> [f32; 256] {
 
 fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
     if got != want {
-        return Err(CoreError::Invalid(format!("{what} has {got} values, expected {want}")));
+        return Err(CoreError::Invalid(format!(
+            "{what} has {got} values, expected {want}"
+        )));
     }
     Ok(())
 }
 
 fn full_box(h: usize, w: usize) -> CropBox {
-    CropBox { top: 0, left: 0, height: h, width: w }
+    CropBox {
+        top: 0,
+        left: 0,
+        height: h,
+        width: w,
+    }
 }
 
 /// Step 1 for the image: crop box (or the whole frame) resized to the output size.
-fn crop_resize_rgb8<'a>(src: &'a [u8], h: usize, w: usize, oh: usize, ow: usize, b: CropBox) -> Result<Cow<'a, [u8]>> {
+fn crop_resize_rgb8<'a>(
+    src: &'a [u8],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    b: CropBox,
+) -> Result<Cow<'a, [u8]>> {
     if b == full_box(h, w) && (oh, ow) == (h, w) {
         return Ok(Cow::Borrowed(src));
     }
@@ -342,17 +383,121 @@ fn crop_resize_rgb8<'a>(src: &'a [u8], h: usize, w: usize, oh: usize, ow: usize,
     let img = ImageRef::new(w as u32, h as u32, src, PixelType::U8x3)
         .map_err(|e| CoreError::Invalid(format!("augment: image buffer: {e}")))?;
     let mut dst = Image::new(ow as u32, oh as u32, PixelType::U8x3);
-    let opts = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear)).crop(
-        b.left as f64,
-        b.top as f64,
-        b.width as f64,
-        b.height as f64,
-    );
-    Resizer::new().resize(&img, &mut dst, &opts).map_err(|e| CoreError::Invalid(format!("augment: resize: {e}")))?;
+    let opts = ResizeOptions::new()
+        .resize_alg(ResizeAlg::Convolution(FilterType::Bilinear))
+        .crop(b.left as f64, b.top as f64, b.width as f64, b.height as f64);
+    Resizer::new()
+        .resize(&img, &mut dst, &opts)
+        .map_err(|e| CoreError::Invalid(format!("augment: resize: {e}")))?;
     Ok(Cow::Owned(dst.into_vec()))
 }
 
-/// Step 1 for depth: crop box resized with sparse-aware nearest.
+/// Step 1 for depth: the crop box resized with sparse-aware nearest. Bit-identical to
+/// [`crate::resize::resize_sparse`] (`Nearest`) applied to the cropped map — the same footprints,
+/// the same f64 distances, the same row-major tie-break — but with the per-axis footprints and
+/// squared distances computed once instead of per pixel, and no copy of the crop.
+fn sparse_nearest<T: Copy + PartialOrd + Default>(
+    src: &[T],
+    w: usize,
+    b: CropBox,
+    ow: usize,
+    oh: usize,
+    out: &mut Vec<T>,
+) {
+    // For each target index along an axis: its footprint (crop-local) and the squared distance
+    // of every footprint pixel centre to the target centre.
+    fn axis(src: usize, dst: usize) -> (Vec<(usize, usize)>, Vec<Vec<f64>>) {
+        let s = src as f64 / dst as f64;
+        let mut spans = Vec::with_capacity(dst);
+        let mut d2 = Vec::with_capacity(dst);
+        for i in 0..dst {
+            let a = (((i as f64) * s).floor() as usize).min(src - 1);
+            let e = ((((i + 1) as f64) * s).ceil() as usize).clamp(a + 1, src);
+            let c = (i as f64 + 0.5) * s;
+            spans.push((a, e));
+            d2.push(
+                (a..e)
+                    .map(|k| {
+                        let d = k as f64 + 0.5 - c;
+                        d * d
+                    })
+                    .collect(),
+            );
+        }
+        (spans, d2)
+    }
+    let (cols, cd2) = axis(b.width, ow);
+    let (rows, rd2) = axis(b.height, oh);
+    let zero = T::default();
+    out.clear();
+    out.resize(ow * oh, zero);
+    if cols.iter().chain(&rows).all(|(a, e)| e - a <= 2) {
+        // Upscaling: at most 2×2 candidates, visited in row-major order as resize_sparse does.
+        let c0: Vec<usize> = cols.iter().map(|c| c.0).collect();
+        let c2: Vec<bool> = cols.iter().map(|c| c.1 - c.0 == 2).collect();
+        let dxa: Vec<f64> = cd2.iter().map(|d| d[0]).collect();
+        let dxb: Vec<f64> = cd2.iter().map(|d| *d.get(1).unwrap_or(&f64::INFINITY)).collect();
+        for (i, orow) in out.chunks_exact_mut(ow).enumerate() {
+            let (r0, r1) = rows[i];
+            let row0 = &src[(b.top + r0) * w + b.left..][..b.width];
+            let row1 = if r1 - r0 == 2 {
+                Some(&src[(b.top + r0 + 1) * w + b.left..][..b.width])
+            } else {
+                None
+            };
+            let (dya, dyb) = (rd2[i][0], *rd2[i].get(1).unwrap_or(&f64::INFINITY));
+            for (j, o) in orow.iter_mut().enumerate() {
+                let (c, two) = (c0[j], c2[j]);
+                let mut best = zero;
+                let mut key = f64::INFINITY;
+                // Validity first: the distance is computed only for valid candidates, exactly
+                // as resize_sparse does (and in the same row-major order).
+                let mut visit = |v: T, dx2: f64, dy2: f64| {
+                    if v > zero {
+                        let d2 = dx2 + dy2;
+                        if d2 < key {
+                            key = d2;
+                            best = v;
+                        }
+                    }
+                };
+                visit(row0[c], dxa[j], dya);
+                if two {
+                    visit(row0[c + 1], dxb[j], dya);
+                }
+                if let Some(row1) = row1 {
+                    visit(row1[c], dxa[j], dyb);
+                    if two {
+                        visit(row1[c + 1], dxb[j], dyb);
+                    }
+                }
+                *o = best;
+            }
+        }
+        return;
+    }
+    for (i, orow) in out.chunks_exact_mut(ow).enumerate() {
+        let (r0, r1) = rows[i];
+        for (j, o) in orow.iter_mut().enumerate() {
+            let (c0, c1) = cols[j];
+            let mut best = zero;
+            let mut best_key = f64::INFINITY;
+            for (r, dy2) in (r0..r1).zip(&rd2[i]) {
+                let base = (b.top + r) * w + b.left;
+                for (v, dx2) in src[base + c0..base + c1].iter().zip(&cd2[j]) {
+                    // Invalid (0, or NaN for floats) pixels never win.
+                    let d2 = dx2 + dy2;
+                    if *v > zero && d2 < best_key {
+                        best_key = d2;
+                        best = *v;
+                    }
+                }
+            }
+            *o = best;
+        }
+    }
+}
+
 fn crop_resize_sparse<'a, T: Copy + PartialOrd + Default>(
     src: &'a [T],
     h: usize,
@@ -360,23 +505,20 @@ fn crop_resize_sparse<'a, T: Copy + PartialOrd + Default>(
     oh: usize,
     ow: usize,
     b: CropBox,
-) -> Result<Cow<'a, [T]>> {
+    scratch: &'a mut Vec<T>,
+) -> &'a [T] {
     if b == full_box(h, w) && (oh, ow) == (h, w) {
-        return Ok(Cow::Borrowed(src));
+        return src;
     }
-    let crop: Cow<[T]> = if b == full_box(h, w) {
-        Cow::Borrowed(src)
-    } else {
-        let mut v = Vec::with_capacity(b.height * b.width);
-        for r in b.top..b.top + b.height {
-            v.extend_from_slice(&src[r * w + b.left..r * w + b.left + b.width]);
-        }
-        Cow::Owned(v)
-    };
     if (b.height, b.width) == (oh, ow) {
-        return Ok(Cow::Owned(crop.into_owned()));
+        scratch.clear();
+        for r in b.top..b.top + b.height {
+            scratch.extend_from_slice(&src[r * w + b.left..r * w + b.left + b.width]);
+        }
+        return scratch;
     }
-    Ok(Cow::Owned(resize_sparse(&crop, b.width, b.height, ow, oh, SparseResize::Nearest)?))
+    sparse_nearest(src, w, b, ow, oh, scratch);
+    scratch
 }
 
 /// The inverse rotation map shared by image and depth: output pixel centre → source point, or
@@ -394,61 +536,209 @@ struct Rotation {
 impl Rotation {
     fn new(angle_deg: f64, h: usize, w: usize) -> Self {
         let (sin, cos) = angle_deg.to_radians().sin_cos();
-        Self { sin, cos, cx: w as f64 / 2.0, cy: h as f64 / 2.0, w: w as f64, h: h as f64 }
+        Self {
+            sin,
+            cos,
+            cx: w as f64 / 2.0,
+            cy: h as f64 / 2.0,
+            w: w as f64,
+            h: h as f64,
+        }
     }
     #[inline]
     fn source(&self, x: usize, y: usize) -> Option<(f64, f64)> {
-        let dx = x as f64 + 0.5 - self.cx;
-        let dy = y as f64 + 0.5 - self.cy;
-        let sx = self.cx + self.cos * dx - self.sin * dy;
-        let sy = self.cy + self.sin * dx + self.cos * dy;
+        let (sx, sy) = self.map(x, y);
         (sx >= 0.0 && sx < self.w && sy >= 0.0 && sy < self.h).then_some((sx, sy))
     }
+
+    /// The inverse map of output pixel (x, y), inside the frame or not.
+    #[inline]
+    fn map(&self, x: usize, y: usize) -> (f64, f64) {
+        let dx = x as f64 + 0.5 - self.cx;
+        let dy = y as f64 + 0.5 - self.cy;
+        (
+            self.cx + self.cos * dx - self.sin * dy,
+            self.cy + self.sin * dx + self.cos * dy,
+        )
+    }
+
+    /// The covered pixels `[start, end)` of output row `y` (of `ow`), exactly those for which
+    /// [`Self::source`] is `Some`. Coverage of a row is an interval (two linear constraints), so
+    /// an analytic estimate is refined with the exact predicate at its two ends only.
+    fn span(&self, y: usize, ow: usize) -> (usize, usize) {
+        let covered = |x: usize| self.source(x, y).is_some();
+        let (a, b) = self.map(0, y); // ux = a + cos·x, uy = b + sin·x
+        let (mut lo, mut hi) = ((0.0 - a) / self.cos, (self.w - a) / self.cos);
+        if self.sin > 0.0 {
+            lo = lo.max((0.0 - b) / self.sin);
+            hi = hi.min((self.h - b) / self.sin);
+        } else if self.sin < 0.0 {
+            lo = lo.max((self.h - b) / self.sin);
+            hi = hi.min((0.0 - b) / self.sin);
+        } else if !(0.0..self.h).contains(&b) {
+            return (0, 0);
+        }
+        let owf = ow as f64;
+        let mut s = lo.clamp(0.0, owf) as usize;
+        while s > 0 && covered(s - 1) {
+            s -= 1;
+        }
+        while s < ow && !covered(s) {
+            s += 1;
+        }
+        if s == ow {
+            return (0, 0);
+        }
+        let mut e = (hi.clamp(0.0, owf) as usize).max(s + 1);
+        while e < ow && covered(e) {
+            e += 1;
+        }
+        while e > s + 1 && !covered(e - 1) {
+            e -= 1;
+        }
+        (s, e)
+    }
 }
 
-/// Step 2 for the image: bilinear rotation of an RGB8 frame, black where uncovered.
-fn rotate_rgb8(src: &[u8], h: usize, w: usize, angle: f64) -> Vec<u8> {
+/// 32.32 fixed point for stepping source coordinates along an output row.
+const FIX: f64 = 4294967296.0;
+const WBITS: u32 = 11;
+const WONE: u32 = 1 << WBITS;
+
+/// Bilinear blend of four taps with 11-bit weights, rounded (wrapping ops: no overflow is
+/// possible, 255·2¹¹·2¹¹ < 2³², and dev builds would otherwise check every step).
+#[inline(always)]
+fn bilerp(p00: u8, p01: u8, p10: u8, p11: u8, wx: u32, wy: u32) -> u8 {
+    let l = |a: u8, b: u8| {
+        (a as u32)
+            .wrapping_mul(WONE - wx)
+            .wrapping_add((b as u32).wrapping_mul(wx))
+    };
+    let (top, bot) = (l(p00, p01), l(p10, p11));
+    let val = top.wrapping_mul(WONE - wy).wrapping_add(bot.wrapping_mul(wy));
+    (val.wrapping_add(1 << (2 * WBITS - 1)) >> (2 * WBITS)) as u8
+}
+
+/// Steps 1–2 in one pass for the image: output pixel → rotation about the output centre →
+/// crop box scaled onto the output → bilinear sample of the source (edge-clamped taps, 11-bit
+/// weights), black where the rotation uncovers the frame. Used when the crop box is not larger
+/// than the output (an upscale, i.e. plain bilinear interpolation), so no antialiasing is lost.
+#[allow(clippy::too_many_arguments)]
+fn warp_rgb8(
+    src: &[u8],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    b: CropBox,
+    angle: f64,
+    out: &mut Vec<u8>,
+) {
+    let rot = Rotation::new(angle, oh, ow);
+    let (kx, ky) = (b.width as f64 / ow as f64, b.height as f64 / oh as f64);
+    // Source sample position (pixel-centre convention) + 1, so that it is always positive.
+    let (ox, oy) = (b.left as f64 + 0.5, b.top as f64 + 0.5);
+    let (du, dv) = ((kx * rot.cos * FIX) as i64, (ky * rot.sin * FIX) as i64);
+    out.clear();
+    out.resize(oh * ow * 3, 0);
+    let (wm, hm) = (w as i64 - 1, h as i64 - 1);
+    let w3 = w * 3;
+    for y in 0..oh {
+        let (s, e) = rot.span(y, ow);
+        if s == e {
+            continue;
+        }
+        let (ux, uy) = rot.map(s, y);
+        let mut u = ((ox + ux * kx) * FIX) as i64;
+        let mut v = ((oy + uy * ky) * FIX) as i64;
+        for px in out[(y * ow + s) * 3..(y * ow + e) * 3].chunks_exact_mut(3) {
+            let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
+            let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
+            let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
+            let px: &mut [u8; 3] = px.try_into().unwrap();
+            if xi >= 0 && xi < wm && yi >= 0 && yi < hm {
+                // Interior: the four taps are two 2-pixel runs (index arithmetic cannot overflow:
+                // it stays inside the source frame).
+                let i = (yi as usize)
+                    .wrapping_mul(w)
+                    .wrapping_add(xi as usize)
+                    .wrapping_mul(3);
+                let (r0, r1) = (&src[i..i + 6], &src[i + w3..i + w3 + 6]);
+                for k in 0..3 {
+                    px[k] = bilerp(r0[k], r0[k + 3], r1[k], r1[k + 3], wx, wy);
+                }
+            } else {
+                let xa = xi.clamp(0, wm) as usize;
+                let xb = (xi + 1).clamp(0, wm) as usize;
+                let ya = yi.clamp(0, hm) as usize;
+                let yb = (yi + 1).clamp(0, hm) as usize;
+                let g = |y: usize, x: usize, k: usize| src[(y * w + x) * 3 + k];
+                for k in 0..3 {
+                    px[k] = bilerp(g(ya, xa, k), g(ya, xb, k), g(yb, xa, k), g(yb, xb, k), wx, wy);
+                }
+            }
+            u = u.wrapping_add(du);
+            v = v.wrapping_add(dv);
+        }
+    }
+}
+
+/// Steps 2–3 for depth: nearest rotation (0 where uncovered, the same coverage as the image)
+/// and the flip, writing `f(value)` straight into `out`.
+fn rotate_flip_into<T: Copy + Default, U: Copy>(
+    src: &[T],
+    h: usize,
+    w: usize,
+    angle: f64,
+    flip: bool,
+    out: &mut [U],
+    f: impl Fn(T) -> U,
+) {
+    if angle == 0.0 {
+        for (srow, orow) in src.chunks_exact(w).zip(out.chunks_exact_mut(w)) {
+            if flip {
+                for (o, v) in orow.iter_mut().zip(srow.iter().rev()) {
+                    *o = f(*v);
+                }
+            } else {
+                for (o, v) in orow.iter_mut().zip(srow) {
+                    *o = f(*v);
+                }
+            }
+        }
+        return;
+    }
+    let zero = f(T::default());
     let rot = Rotation::new(angle, h, w);
-    let mut out = vec![0u8; h * w * 3];
-    let (wi, hi) = (w as isize - 1, h as isize - 1);
-    for y in 0..h {
-        let row = &mut out[y * w * 3..(y + 1) * w * 3];
-        for x in 0..w {
-            let Some((sx, sy)) = rot.source(x, y) else { continue };
-            let (u, v) = (sx - 0.5, sy - 0.5);
-            let (x0, y0) = (u.floor(), v.floor());
-            let (fx, fy) = ((u - x0) as f32, (v - y0) as f32);
-            let (x0, y0) = (x0 as isize, y0 as isize);
-            let xa = x0.clamp(0, wi) as usize;
-            let xb = (x0 + 1).clamp(0, wi) as usize;
-            let ya = y0.clamp(0, hi) as usize;
-            let yb = (y0 + 1).clamp(0, hi) as usize;
-            let (p00, p01) = ((ya * w + xa) * 3, (ya * w + xb) * 3);
-            let (p10, p11) = ((yb * w + xa) * 3, (yb * w + xb) * 3);
-            for c in 0..3 {
-                let top = src[p00 + c] as f32 * (1.0 - fx) + src[p01 + c] as f32 * fx;
-                let bot = src[p10 + c] as f32 * (1.0 - fx) + src[p11 + c] as f32 * fx;
-                let val = top * (1.0 - fy) + bot * fy;
-                row[x * 3 + c] = (val + 0.5).clamp(0.0, 255.0) as u8;
+    let (du, dv) = ((rot.cos * FIX) as i64, (rot.sin * FIX) as i64);
+    let (wm, hm) = (w as i64 - 1, h as i64 - 1);
+    for (y, orow) in out.chunks_exact_mut(w).enumerate() {
+        let (s, e) = rot.span(y, w);
+        // Output columns [s, e) are covered; flipped, they land on [w - e, w - s).
+        let (a, b) = if flip { (w - e, w - s) } else { (s, e) };
+        orow[..a].fill(zero);
+        orow[b..].fill(zero);
+        if s == e {
+            continue;
+        }
+        let (ux, uy) = rot.map(s, y);
+        let (mut u, mut v) = ((ux * FIX) as i64, (uy * FIX) as i64);
+        let mut sample = || {
+            let (ix, iy) = ((u >> 32).clamp(0, wm) as usize, (v >> 32).clamp(0, hm) as usize);
+            u = u.wrapping_add(du);
+            v = v.wrapping_add(dv);
+            f(src[iy.wrapping_mul(w).wrapping_add(ix)]) // clamped: cannot overflow
+        };
+        if flip {
+            for o in orow[a..b].iter_mut().rev() {
+                *o = sample();
+            }
+        } else {
+            for o in &mut orow[a..b] {
+                *o = sample();
             }
         }
     }
-    out
-}
-
-/// Step 2 for depth: nearest rotation, 0 where uncovered.
-fn rotate_nearest<T: Copy + Default>(src: &[T], h: usize, w: usize, angle: f64) -> Vec<T> {
-    let rot = Rotation::new(angle, h, w);
-    let mut out = vec![T::default(); h * w];
-    for y in 0..h {
-        for x in 0..w {
-            if let Some((sx, sy)) = rot.source(x, y) {
-                let (ix, iy) = ((sx as usize).min(w - 1), (sy as usize).min(h - 1));
-                out[y * w + x] = src[iy * w + ix];
-            }
-        }
-    }
-    out
 }
 
 /// Augment an interleaved RGB8 frame of `h`×`w` into `out`: planar (3, oh, ow) f32, values in
@@ -464,13 +754,47 @@ pub fn augment_image(
     norm: Option<&Normalize>,
     out: &mut [f32],
 ) -> Result<()> {
+    augment_image_with(src, h, w, oh, ow, p, norm, out, &mut Vec::new())
+}
+
+/// [`augment_image`] with a caller-owned scratch buffer for the geometric stage (reused across
+/// calls, it spares a large allocation and its page faults per sample).
+#[allow(clippy::too_many_arguments)]
+pub fn augment_image_with(
+    src: &[u8],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    norm: Option<&Normalize>,
+    out: &mut [f32],
+    scratch: &mut Vec<u8>,
+) -> Result<()> {
     check_len("image", src.len(), h * w * 3)?;
     check_len("image output", out.len(), oh * ow * 3)?;
     if h == 0 || w == 0 || oh == 0 || ow == 0 {
         return Err(CoreError::Invalid("augment: sizes must be positive".into()));
     }
-    let geo = crop_resize_rgb8(src, h, w, oh, ow, p.crop.unwrap_or(full_box(h, w)))?;
-    let geo: Cow<[u8]> = if p.angle != 0.0 { Cow::Owned(rotate_rgb8(&geo, oh, ow, p.angle)) } else { geo };
+    let bx = p.crop.unwrap_or(full_box(h, w));
+    let geo: &[u8] = if bx.height <= oh && bx.width <= ow && (p.angle != 0.0 || bx != full_box(oh, ow)) {
+        // Crop-rescale (an upscale) and rotation folded into one bilinear pass.
+        warp_rgb8(src, h, w, oh, ow, bx, p.angle, scratch);
+        scratch
+    } else {
+        // Downscaling needs the antialiased resize first; then rotate the output if asked.
+        match crop_resize_rgb8(src, h, w, oh, ow, bx)? {
+            Cow::Borrowed(g) if p.angle == 0.0 => g,
+            g if p.angle == 0.0 => {
+                *scratch = g.into_owned();
+                scratch
+            }
+            g => {
+                warp_rgb8(&g, oh, ow, oh, ow, full_box(oh, ow), p.angle, scratch);
+                scratch
+            }
+        }
+    };
     let plane = oh * ow;
     let saturate = p.saturation != 1.0;
     for c in 0..3 {
@@ -486,8 +810,8 @@ pub fn augment_image(
             let srow = &geo[y * ow * 3..(y + 1) * ow * 3];
             let drow = &mut dst[y * ow..(y + 1) * ow];
             if p.flip {
-                for (x, d) in drow.iter_mut().enumerate() {
-                    *d = lut[srow[(ow - 1 - x) * 3 + c] as usize];
+                for (d, px) in drow.iter_mut().zip(srow.chunks_exact(3).rev()) {
+                    *d = lut[px[c] as usize];
                 }
             } else {
                 for (d, px) in drow.iter_mut().zip(srow.chunks_exact(3)) {
@@ -498,16 +822,23 @@ pub fn augment_image(
     }
     if saturate {
         let s = p.saturation as f32;
+        let (m, sd) = norm.map_or(([0.0; 3], [1.0; 3]), |n| (n.mean, n.std));
+        let normed = norm.is_some();
         let (r, rest) = out.split_at_mut(plane);
         let (g, b) = rest.split_at_mut(plane);
         for ((r, g), b) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()) {
             let grey = 0.299f32 * *r + 0.587f32 * *g + 0.114f32 * *b;
-            *r = (grey + s * (*r - grey)).clamp(0.0, 1.0);
-            *g = (grey + s * (*g - grey)).clamp(0.0, 1.0);
-            *b = (grey + s * (*b - grey)).clamp(0.0, 1.0);
-        }
-        if let Some(n) = norm {
-            normalize_planar(out, plane, n);
+            let (x, y, z) = (
+                (grey + s * (*r - grey)).clamp(0.0, 1.0),
+                (grey + s * (*g - grey)).clamp(0.0, 1.0),
+                (grey + s * (*b - grey)).clamp(0.0, 1.0),
+            );
+            // The same f32 operations as `normalize_planar`, fused into this pass.
+            if normed {
+                (*r, *g, *b) = ((x - m[0]) / sd[0], (y - m[1]) / sd[1], (z - m[2]) / sd[2]);
+            } else {
+                (*r, *g, *b) = (x, y, z);
+            }
         }
     }
     Ok(())
@@ -533,28 +864,51 @@ pub fn augment_depth<T: Copy + PartialOrd + Default>(
     p: &AugmentParams,
     out: &mut [T],
 ) -> Result<()> {
+    augment_depth_map(src, h, w, oh, ow, p, out, |v| v)
+}
+
+/// [`augment_depth`], writing `f(value)` (e.g. KITTI units → metres) straight into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn augment_depth_map<T: Copy + PartialOrd + Default, U: Copy>(
+    src: &[T],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    out: &mut [U],
+    f: impl Fn(T) -> U,
+) -> Result<()> {
+    augment_depth_map_with(src, h, w, oh, ow, p, out, f, &mut Vec::new())
+}
+
+/// [`augment_depth_map`] with a caller-owned scratch buffer for the crop-rescale stage.
+#[allow(clippy::too_many_arguments)]
+pub fn augment_depth_map_with<T: Copy + PartialOrd + Default, U: Copy>(
+    src: &[T],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    out: &mut [U],
+    f: impl Fn(T) -> U,
+    scratch: &mut Vec<T>,
+) -> Result<()> {
     check_len("depth", src.len(), h * w)?;
     check_len("depth output", out.len(), oh * ow)?;
     if h == 0 || w == 0 || oh == 0 || ow == 0 {
         return Err(CoreError::Invalid("augment: sizes must be positive".into()));
     }
-    let geo = crop_resize_sparse(src, h, w, oh, ow, p.crop.unwrap_or(full_box(h, w)))?;
-    let geo: Cow<[T]> = if p.angle != 0.0 { Cow::Owned(rotate_nearest(&geo, oh, ow, p.angle)) } else { geo };
-    for (srow, drow) in geo.chunks_exact(ow).zip(out.chunks_exact_mut(ow)) {
-        if p.flip {
-            for (d, s) in drow.iter_mut().zip(srow.iter().rev()) {
-                *d = *s;
-            }
-        } else {
-            drow.copy_from_slice(srow);
-        }
-    }
+    let geo = crop_resize_sparse(src, h, w, oh, ow, p.crop.unwrap_or(full_box(h, w)), scratch);
+    rotate_flip_into(geo, oh, ow, p.angle, p.flip, out, f);
     Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::resize::{SparseResize, resize_sparse};
 
     fn frame(h: usize, w: usize) -> (Vec<u8>, Vec<u16>) {
         let mut img = vec![0u8; h * w * 3];
@@ -590,7 +944,10 @@ mod tests {
                 assert!(p.gain.iter().all(|g| (0.8..=1.2).contains(g)));
                 assert!((0.8..=1.2).contains(&p.saturation));
             } else {
-                assert_eq!((p.gamma, p.brightness, p.gain, p.saturation), (1.0, 1.0, [1.0; 3], 1.0));
+                assert_eq!(
+                    (p.gamma, p.brightness, p.gain, p.saturation),
+                    (1.0, 1.0, [1.0; 3], 1.0)
+                );
             }
             if let Some(c) = p.crop {
                 crops += 1;
@@ -604,6 +961,81 @@ mod tests {
         // Different epoch → different draws.
         let c = AugmentParams::draw(&cfg, &mut sample_rng(1, 3, 3), 64, 128);
         assert_ne!(a, c);
+    }
+
+    #[test]
+    fn fast_sparse_nearest_equals_resize_sparse() {
+        let mut rng = sample_rng(3, 1, 4);
+        for (h, w, b, oh, ow) in [
+            (
+                20,
+                30,
+                CropBox {
+                    top: 2,
+                    left: 3,
+                    height: 16,
+                    width: 25,
+                },
+                20,
+                30,
+            ),
+            (
+                20,
+                30,
+                CropBox {
+                    top: 0,
+                    left: 0,
+                    height: 20,
+                    width: 30,
+                },
+                9,
+                13,
+            ),
+            (
+                17,
+                23,
+                CropBox {
+                    top: 1,
+                    left: 5,
+                    height: 11,
+                    width: 17,
+                },
+                40,
+                51,
+            ),
+            (
+                64,
+                128,
+                CropBox {
+                    top: 6,
+                    left: 11,
+                    height: 53,
+                    width: 107,
+                },
+                64,
+                128,
+            ),
+        ] {
+            for density in [0.05, 0.3, 1.0] {
+                let src: Vec<u16> = (0..h * w)
+                    .map(|_| {
+                        if unit(&mut rng) < density {
+                            1 + below(&mut rng, 999) as u16
+                        } else {
+                            0
+                        }
+                    })
+                    .collect();
+                let mut crop = Vec::new();
+                for r in b.top..b.top + b.height {
+                    crop.extend_from_slice(&src[r * w + b.left..r * w + b.left + b.width]);
+                }
+                let want = resize_sparse(&crop, b.width, b.height, ow, oh, SparseResize::Nearest).unwrap();
+                let mut got = Vec::new();
+                sparse_nearest(&src, w, b, ow, oh, &mut got);
+                assert_eq!(got, want, "{h}x{w} {b:?} -> {oh}x{ow} @ {density}");
+            }
+        }
     }
 
     #[test]
@@ -640,7 +1072,13 @@ mod tests {
     fn geometry_never_blends_depth() {
         let (h, w) = (32, 48);
         let (img, d) = frame(h, w);
-        let cfg = AugmentConfig { rotate_p: 1.0, rotate_deg: 10.0, crop_p: 1.0, crop_scale: [0.5, 0.9], ..AugmentConfig::none() };
+        let cfg = AugmentConfig {
+            rotate_p: 1.0,
+            rotate_deg: 10.0,
+            crop_p: 1.0,
+            crop_scale: [0.5, 0.9],
+            ..AugmentConfig::none()
+        };
         for i in 0..20 {
             let p = AugmentParams::draw(&cfg, &mut sample_rng(0, 0, i), h, w);
             let mut od = vec![0u16; h * w];
@@ -685,6 +1123,9 @@ mod tests {
         augment_image(&img, h, w, h, w, &p, None, &mut a).unwrap();
         normalize_planar(&mut a, h * w, &n);
         augment_image(&img, h, w, h, w, &p, Some(&n), &mut b).unwrap();
-        assert_eq!(a, b, "folding the normalisation into the table must not change a bit");
+        assert_eq!(
+            a, b,
+            "folding the normalisation into the table must not change a bit"
+        );
     }
 }

@@ -20,13 +20,21 @@ use crate::shard::{Compression, ShardWriter};
 /// Metres → KITTI units: `round(d·256)` clamped to [1, 65535] for finite d > 0, else 0.
 #[inline]
 pub fn quantize_depth(d: f32) -> u16 {
-    if d.is_finite() && d > 0.0 { (d as f64 * 256.0).round().clamp(1.0, 65535.0) as u16 } else { 0 }
+    if d.is_finite() && d > 0.0 {
+        (d as f64 * 256.0).round().clamp(1.0, 65535.0) as u16
+    } else {
+        0
+    }
 }
 
 /// Confidence in [0, 1] → `round(c·255)` (clamped); non-finite → 0.
 #[inline]
 pub fn quantize_confidence(c: f32) -> u8 {
-    if c.is_finite() { (c.clamp(0.0, 1.0) as f64 * 255.0).round() as u8 } else { 0 }
+    if c.is_finite() {
+        (c.clamp(0.0, 1.0) as f64 * 255.0).round() as u8
+    } else {
+        0
+    }
 }
 
 pub fn pseudo_schema(with_confidence: bool, metadata: HashMap<String, String>) -> Schema {
@@ -65,12 +73,16 @@ impl PseudoWriter {
         metadata: HashMap<String, String>,
     ) -> Result<Self> {
         if height == 0 || width == 0 || height > i32::MAX as usize || width > i32::MAX as usize {
-            return Err(CoreError::Invalid(format!("pseudo-label size {height}x{width} must be positive")));
+            return Err(CoreError::Invalid(format!(
+                "pseudo-label size {height}x{width} must be positive"
+            )));
         }
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            if !dir.is_dir() {
-                return Err(CoreError::NotFound { path: dir.to_path_buf() });
-            }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty())
+            && !dir.is_dir()
+        {
+            return Err(CoreError::NotFound {
+                path: dir.to_path_buf(),
+            });
         }
         Ok(Self {
             path: path.to_path_buf(),
@@ -98,7 +110,11 @@ impl PseudoWriter {
                 "{}: confidence was {} in earlier writes; every write must {}",
                 self.path.display(),
                 if c { "given" } else { "absent" },
-                if c { "pass a confidence map" } else { "omit the confidence map" }
+                if c {
+                    "pass a confidence map"
+                } else {
+                    "omit the confidence map"
+                }
             ))),
             Some(_) => Ok(()),
             None => {
@@ -113,7 +129,12 @@ impl PseudoWriter {
     }
 
     /// Append `keys.len()` rows: `depth` is N·H·W quantised values, `confidence` N·H·W bytes.
-    pub fn write_quantized(&mut self, keys: &[String], depth: &[u16], confidence: Option<&[u8]>) -> Result<()> {
+    pub fn write_quantized(
+        &mut self,
+        keys: &[String],
+        depth: &[u16],
+        confidence: Option<&[u8]>,
+    ) -> Result<()> {
         let plane = self.height * self.width;
         let n = keys.len();
         if depth.len() != n * plane {
@@ -124,10 +145,13 @@ impl PseudoWriter {
                 self.width
             )));
         }
-        if let Some(c) = confidence {
-            if c.len() != n * plane {
-                return Err(CoreError::Invalid(format!("confidence has {} values for {n} keys", c.len())));
-            }
+        if let Some(c) = confidence
+            && c.len() != n * plane
+        {
+            return Err(CoreError::Invalid(format!(
+                "confidence has {} values for {n} keys",
+                c.len()
+            )));
         }
         self.ensure_writer(confidence.is_some())?;
         if n == 0 {
@@ -183,32 +207,61 @@ pub struct PseudoRow {
 /// Read every row (tests and tools; training reads through the loader).
 pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
     let f = File::open(path).map_err(|e| CoreError::io(path, e))?;
-    let r = FileReader::try_new(f, None)
-        .map_err(|e| CoreError::shard(path, format!("not a readable Arrow IPC file (truncated or corrupt?): {e}")))?;
+    let r = FileReader::try_new(f, None).map_err(|e| {
+        CoreError::shard(
+            path,
+            format!("not a readable Arrow IPC file (truncated or corrupt?): {e}"),
+        )
+    })?;
     let mut out = Vec::new();
     for b in r {
         let b = b.map_err(|e| CoreError::shard(path, format!("corrupt record batch: {e}")))?;
-        let col = |n: &str| b.column_by_name(n).ok_or_else(|| CoreError::shard(path, format!("column {n} missing")));
+        let col = |n: &str| {
+            b.column_by_name(n)
+                .ok_or_else(|| CoreError::shard(path, format!("column {n} missing")))
+        };
         let bad = |n: &str| CoreError::shard(path, format!("column {n} has the wrong type"));
-        let key = col("key")?.as_any().downcast_ref::<StringArray>().ok_or_else(|| bad("key"))?;
-        let h = col("height")?.as_any().downcast_ref::<Int32Array>().ok_or_else(|| bad("height"))?;
-        let w = col("width")?.as_any().downcast_ref::<Int32Array>().ok_or_else(|| bad("width"))?;
-        let d = col("depth")?.as_any().downcast_ref::<BinaryArray>().ok_or_else(|| bad("depth"))?;
+        let key = col("key")?
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| bad("key"))?;
+        let h = col("height")?
+            .as_any()
+            .downcast_ref::<Int32Array>()
+            .ok_or_else(|| bad("height"))?;
+        let w = col("width")?
+            .as_any()
+            .downcast_ref::<Int32Array>()
+            .ok_or_else(|| bad("width"))?;
+        let d = col("depth")?
+            .as_any()
+            .downcast_ref::<BinaryArray>()
+            .ok_or_else(|| bad("depth"))?;
         let conf = match b.column_by_name("confidence") {
-            Some(c) => Some(c.as_any().downcast_ref::<BinaryArray>().ok_or_else(|| bad("confidence"))?),
+            Some(c) => Some(
+                c.as_any()
+                    .downcast_ref::<BinaryArray>()
+                    .ok_or_else(|| bad("confidence"))?,
+            ),
             None => None,
         };
         for i in 0..b.num_rows() {
             let (hh, ww) = (h.value(i).max(0) as usize, w.value(i).max(0) as usize);
             let raw = d.value(i);
             if raw.len() != hh * ww * 2 {
-                return Err(CoreError::shard(path, format!("row {i}: depth has {} bytes for {hh}x{ww}", raw.len())));
+                return Err(CoreError::shard(
+                    path,
+                    format!("row {i}: depth has {} bytes for {hh}x{ww}", raw.len()),
+                ));
             }
             out.push(PseudoRow {
                 key: key.value(i).to_string(),
                 height: hh,
                 width: ww,
-                depth: raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
+                depth: raw
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
                 confidence: conf.filter(|c| !c.is_null(i)).map(|c| c.value(i).to_vec()),
             });
         }
@@ -239,7 +292,10 @@ mod tests {
     #[test]
     fn roundtrip_abort_and_schema_consistency() {
         let dir = tempfile::tempdir().unwrap();
-        for (i, c) in [Compression::None, Compression::Lz4, Compression::Zstd].into_iter().enumerate() {
+        for (i, c) in [Compression::None, Compression::Lz4, Compression::Zstd]
+            .into_iter()
+            .enumerate()
+        {
             let p = dir.path().join(format!("p{i}.arrow"));
             let md = HashMap::from([("mde".to_string(), "{\"generation\":1}".to_string())]);
             let mut w = PseudoWriter::create(&p, 2, 3, c, md).unwrap();
@@ -247,14 +303,17 @@ mod tests {
             let depth: Vec<f32> = (0..12).map(|v| v as f32 * 0.7).collect();
             let conf: Vec<f32> = (0..12).map(|v| v as f32 / 11.0).collect();
             w.write(&keys, &depth, Some(&conf)).unwrap();
-            assert!(w.write(&keys, &depth, None).is_err(), "schema is fixed by the first write");
+            assert!(
+                w.write(&keys, &depth, None).is_err(),
+                "schema is fixed by the first write"
+            );
             assert!(!p.exists());
             assert_eq!(w.finish().unwrap(), 2);
             let rows = read_pseudo(&p).unwrap();
             assert_eq!(rows.len(), 2);
             assert_eq!(rows[1].key, "b");
             assert_eq!(rows[1].depth[0], quantize_depth(6.0 * 0.7));
-            assert_eq!(rows[0].confidence.as_ref().unwrap()[11], 255);
+            assert_eq!(rows[1].confidence.as_ref().unwrap()[5], 255);
         }
         let p = dir.path().join("aborted.arrow");
         let mut w = PseudoWriter::create(&p, 2, 2, Compression::Zstd, HashMap::new()).unwrap();

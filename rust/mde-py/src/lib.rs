@@ -24,6 +24,8 @@ use pyo3::exceptions::{PyException, PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
+mod loader;
+
 create_exception!(_native, MdeError, PyException, "Base class of mde's errors.");
 create_exception!(
     _native,
@@ -493,6 +495,8 @@ fn read_shard<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyList
 
 #[pymodule]
 mod _native {
+    #[pymodule_export]
+    use super::loader::{Loader, LoaderIterator, PseudoWriter, augment_preset, augment_sample, read_pseudo};
     #[pymodule_export]
     use super::{
         KittiFormatError, MdeError, PrepareWriter, ShardError, crop_box, load_stereo_calib, parse_key,

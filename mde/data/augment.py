@@ -1,0 +1,71 @@
+"""Augmentation presets and the per-sample augmentation used by the loader (implemented in Rust).
+
+Presets (SPEC §1.6; ``student`` is a [decision]):
+
+==========  ======  ===========================================================  ========  ==========
+preset      h-flip  colour block (all-or-nothing)                                crop      rotation
+==========  ======  ===========================================================  ========  ==========
+none        —       —                                                            —         —
+default     p 0.5   p 0.5: gamma, brightness, per-channel gain each U(0.9, 1.1)  —         U(±1°)
+student     p 0.5   p 0.5: gamma U(0.9, 1.1); brightness, gain, saturation       p 0.5,    U(±2.5°)
+                    U(0.8, 1.2)                                                  s U(0.8, 1)
+==========  ======  ===========================================================  ========  ==========
+
+A config dict has the keys of ``preset("none")`` (``hflip_p``, ``color_p``, ``gamma``,
+``brightness``, ``gain``, ``saturation``, ``crop_p``, ``crop_scale``, ``rotate_p``,
+``rotate_deg``) and may name a base with ``"preset"``: ``{"preset": "default", "rotate_p": 0}``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+PRESETS = ("none", "default", "student")
+
+AugmentSpec = str | Mapping[str, Any] | None
+
+
+def preset(name: str) -> dict[str, Any]:
+    """The full configuration dict of a preset."""
+    from mde import _native
+
+    return _native.augment_preset(name)
+
+
+def resolve(augment: AugmentSpec) -> str | dict[str, Any] | None:
+    """Validate an ``augment=`` argument early (a preset name or a config dict)."""
+    if augment is None or isinstance(augment, str):
+        if augment is not None and augment not in PRESETS:
+            raise ValueError(f"augment must be one of {PRESETS} or a dict, got {augment!r}")
+        return augment
+    if isinstance(augment, Mapping):
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in augment.items()}
+    raise TypeError(f"augment must be a preset name or a dict, got {type(augment).__name__}")
+
+
+def augment_sample(
+    image: np.ndarray,
+    depth: np.ndarray | None,
+    config: AugmentSpec,
+    seed: int,
+    epoch: int,
+    index: int,
+    *,
+    output_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Augment one sample exactly as the loader does for ``(seed, epoch, index)``.
+
+    ``image`` is (H, W, 3) uint8, ``depth`` (H, W) float32 metres (0 = invalid) or None.
+    Returns the image as (3, H, W) float32 in [0, 1] (not normalised), the depth (H, W) float32
+    and the drawn parameters (``flip``, ``color``, ``gamma``, ``brightness``, ``gain``,
+    ``saturation``, ``crop``, ``crop_scale``, ``crop_box`` = (top, left, height, width) or None,
+    ``rotate``, ``angle`` in degrees).
+    """
+    from mde import _native
+
+    image = np.ascontiguousarray(image, dtype=np.uint8)
+    if depth is not None:
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+    return _native.augment_sample(image, depth, resolve(config), seed, epoch, index, output_size=output_size)

@@ -1,0 +1,229 @@
+"""``mde train``, ``mde pseudo-label``, ``mde iterate`` and ``mde demo`` (mounted by mde.cli).
+
+Heavy imports (torch, timm) happen inside the run functions, so ``mde --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mde.errors import EXIT_OK, MissingInputError
+
+__all__ = [
+    "add_train_arguments", "run_train", "add_pseudo_arguments", "run_pseudo",
+    "add_iterate_arguments", "run_iterate", "add_demo_arguments", "run_demo",
+]
+
+CONFIG_HELP = ("YAML/TOML config file, or a preset name: thesis (default: B7, noisy teacher), "
+               "thesis-plain-teacher, tiny, small")
+
+TRAIN_DESCRIPTION = """\
+Supervised training on prepared shards (thesis schedule by default: Adam, lr 1e-4 halved every
+10 epochs from epoch 30, 50 epochs, batch 4). Trains on DATA/labeled, plus DATA/unlabeled with
+depth from --pseudo GEN_DIR when given. Validates on DATA/val each epoch.
+
+Writes OUT/checkpoint.pt (a model file `mde evaluate --checkpoint` reads, and the resume
+state), OUT/history.jsonl, OUT/scalars.csv, OUT/config.json. Checkpoints are written every
+epoch, every train.checkpoint_every steps and on SIGTERM/SIGINT; --resume continues from the
+saved step. DDP: torchrun --standalone --nproc-per-node=G -m mde.cli train ...
+
+Examples:
+  mde train --data data/prepared --out runs/teacher --config thesis --set model.noise=true
+  mde train --data data/prepared --out runs/t --config tiny --set train.epochs=3 --resume
+"""
+
+PSEUDO_DESCRIPTION = """\
+Run a teacher checkpoint (eval mode, no noise, no augmentation) over every frame of
+DATA/unlabeled at its stored size and write the depth as a pseudo-label generation:
+OUT/pseudo-RRRRR-of-WWWWW-PPPPP.arrow shards (uint16 depth·256, keyed like the source rows)
+and OUT/manifest.json. Resumable per shard; under torchrun each rank labels every W-th frame.
+"""
+
+ITERATE_DESCRIPTION = """\
+The thesis's loop: train the teacher on DATA/labeled, pseudo-label DATA/unlabeled, train a
+student from scratch with noise on labeled + pseudo-labeled frames, promote it, repeat
+--generations times. RUN keeps every generation (gen0/, gen1/pseudo/, gen1/, ...), run.json,
+results.md/json (Table 4.12 layout on DATA/test) and plots/. Rerunning resumes and never
+recomputes a finished step.
+"""
+
+DEMO_DESCRIPTION = """\
+End to end on CPU in minutes: make a synthetic KITTI-format world, prepare it (labeled frames
+from a few drives, unlabeled from others, unseen test drives), run 2 generations of iterate
+with a tiny B0 preset, print the table and write the plots. Resumable. The table shows the
+loop runs and the numbers are sane; at this size it is no evidence for or against the method.
+"""
+
+
+def _add_config(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    p.add_argument("--config", default=default, help=CONFIG_HELP + (f" (default {default})" if default else ""))
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set train.epochs=3 (repeatable)")
+    p.add_argument("--device", default=None, help="auto (default), cpu, cuda, cuda:1 ...")
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bars")
+
+
+def _load(a: argparse.Namespace):  # -> Config
+    from mde.train.config import load_config
+
+    ov = list(a.overrides)
+    if a.device is not None:
+        ov.append(f"train.device={a.device}")
+    if a.progress is False:
+        ov.append("train.progress=false")
+    return load_config(a.config, ov)
+
+
+def _need_dir(p: Path, what: str) -> Path:
+    if not Path(p).is_dir():
+        raise MissingInputError(f"{what} {p}: no such directory")
+    return Path(p)
+
+
+# --- train -------------------------------------------------------------------------------------
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = TRAIN_DESCRIPTION
+    p.add_argument("--data", required=True, type=Path, help="prepared dataset (holds labeled/, val/, unlabeled/)")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    _add_config(p, "thesis")
+    p.add_argument("--pseudo", type=Path, action="append", default=[], metavar="GEN_DIR",
+                   help="also train on DATA/unlabeled with depth from this pseudo-label generation")
+    p.add_argument("--split", default="labeled", help="labeled split name (default labeled)")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt (a complete one is left as is)")
+    p.add_argument("--name", default=None, help="row label for tables (default Teacher / Student-g)")
+    p.add_argument("--generation", type=int, default=None, help="generation number stored in the checkpoint "
+                   "(default 0, or 1 with --pseudo)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config as YAML and exit")
+
+
+def run_train(a: argparse.Namespace) -> int:
+    from mde.eval.predictor import default_name
+    from mde.train.config import dump_yaml
+    from mde.train.data import SourceSpec
+    from mde.train.loop import TrainJob, train
+
+    cfg = _load(a)
+    if a.print_config:
+        print(dump_yaml(cfg), end="")
+        return EXIT_OK
+    data = _need_dir(a.data, "--data")
+    sources = [SourceSpec(data / a.split)]
+    for pd in a.pseudo:
+        _need_dir(pd, "--pseudo")
+        sources.append(SourceSpec(data / "unlabeled", depth_from=pd, weight=cfg.data.pseudo_weight))
+    for s in sources:
+        if not (s.path / "manifest.json").is_file():
+            raise MissingInputError(f"{s.path}: no prepared split here (no manifest.json)")
+    gen = a.generation if a.generation is not None else (1 if a.pseudo else 0)
+    name = a.name or default_name(gen)
+    res = train(TrainJob(config=cfg, sources=sources, out=a.out, val_data=data, name=name, generation=gen,
+                         train_data="GT" if not a.pseudo else "unl. + GT", resume=a.resume))
+    state = "already complete" if res.already_complete else f"{res.steps} steps, {res.epochs} epochs"
+    print(f"{name}: {state}; checkpoint {res.checkpoint} (sha256 {res.sha256[:12]})")
+    if res.history:
+        last = res.history[-1]
+        extra = "".join(f", val {k[4:]} {last[k]:.4f}" for k in ("val_abs_rel", "val_rmse", "val_a1") if k in last)
+        print(f"  last epoch {last['epoch']}: loss {last['loss']:.4f}{extra}")
+    _teardown()
+    return EXIT_OK
+
+
+# --- pseudo-label -------------------------------------------------------------------------------
+
+
+def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = PSEUDO_DESCRIPTION
+    p.add_argument("--teacher", required=True, type=Path, help="teacher checkpoint (checkpoint.pt of mde train)")
+    p.add_argument("--data", required=True, type=Path, help="prepared dataset (or the split directory itself)")
+    p.add_argument("--out", required=True, type=Path, help="output generation directory")
+    p.add_argument("--split", default="unlabeled", help="split to label (default unlabeled)")
+    p.add_argument("--generation", type=int, default=None, help="generation number (default teacher's + 1)")
+    p.add_argument("--confidence", action="store_true", help="also store per-pixel flip-consistency confidence")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
+    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast on CUDA (coarser than the 1/256 m labels)")
+    p.add_argument("--overwrite", action="store_true", help="replace a generation of another teacher in --out")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+def run_pseudo(a: argparse.Namespace) -> int:
+    from mde.train.pseudo import PseudoJob, pseudo_label
+
+    if a.batch_size < 1 or a.shard_rows < 1:
+        from mde.errors import MdeUserError
+
+        raise MdeUserError("--batch-size and --shard-rows must be ≥ 1")
+    res = pseudo_label(PseudoJob(
+        teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
+        batch_size=a.batch_size, shard_rows=a.shard_rows, confidence=a.confidence, compression=a.compression,
+        device=a.device, amp=a.bf16, threads=a.threads, progress=a.progress, overwrite=a.overwrite,
+    ))
+    from mde.train import ddp
+
+    if ddp.is_main():
+        state = "already complete" if res.already_complete else f"labelled {res.labeled_here} frames on rank 0"
+        print(f"pseudo-labels generation {res.generation} in {res.out}: {res.rows} rows ({state}); "
+              f"fingerprint {res.fingerprint[:12]}")
+    _teardown()
+    return EXIT_OK
+
+
+# --- iterate ------------------------------------------------------------------------------------
+
+
+def add_iterate_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ITERATE_DESCRIPTION
+    p.add_argument("--data", required=True, type=Path, help="prepared dataset (labeled/, unlabeled/, val/, test/)")
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    _add_config(p, "thesis")
+    p.add_argument("--generations", type=int, default=None, help="student generations (default iterate.generations = 2)")
+
+
+def run_iterate(a: argparse.Namespace) -> int:
+    from mde.train.iterate import IterateJob, iterate
+
+    cfg = _load(a)
+    _need_dir(a.data, "--data")
+    summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out, generations=a.generations))
+    if summary:
+        print(summary["markdown"])
+        print(f"results: {summary['results_md']}; plots: {', '.join(summary['plots'])}")
+    _teardown()
+    return EXIT_OK
+
+
+# --- demo ---------------------------------------------------------------------------------------
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = DEMO_DESCRIPTION
+    p.add_argument("--out", type=Path, default=Path("mde-demo"), help="work directory (default ./mde-demo)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the world and of training (default 0)")
+    p.add_argument("--preset", choices=["tiny", "small"], default="tiny",
+                   help="tiny: B0 64x128, ~5 min on 2 cores (default); small: B0 128x256, longer")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+def run_demo(a: argparse.Namespace) -> int:
+    from mde.train.demo import DEMO_NOTE, run_demo as _run
+
+    s = _run(a.out, seed=a.seed, preset=a.preset, device=a.device, progress=a.progress)
+    print(s["markdown"])
+    print(DEMO_NOTE)
+    print(f"\nresults: {s['results_md']}\nplots: {', '.join(s['plots'])}\n"
+          f"demo finished in {s['seconds']:.0f} s (data {s['data_seconds']:.0f} s)")
+    return EXIT_OK
+
+
+def _teardown() -> None:
+    from mde.train import ddp
+
+    ddp.teardown()
+

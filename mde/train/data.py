@@ -1,0 +1,103 @@
+"""Training batches: ``mde.data.ShardLoader`` (the Rust loader) behind a small adapter.
+
+The loop only needs ``len(loader)`` (batches per epoch on this rank) and ``epoch(e, start)``
+(an iterator over epoch ``e``'s batches from batch ``start`` on, for mid-epoch resume); batches
+are dicts ``{"image": N×3×H×W float32 (ImageNet-normalised), "depth": N×1×H×W float32 metres,
+0 = invalid, "keys": [...], "index": ...}``. The loader's rules (docs/loader.md): each epoch's
+order depends only on ``(seed, epoch)``, rank r takes ``perm[r::W]`` truncated to an equal
+count, and a sample's augmentation depends only on ``(seed, epoch, index)``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mde.errors import MissingInputError, MdeUserError
+
+__all__ = ["SourceSpec", "make_loader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_images"]
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """A prepared split directory, optionally with depth from a pseudo-label generation."""
+
+    path: Path
+    depth_from: Path | None = None
+    weight: float = 1.0
+
+
+def _manifest(split_dir: Path) -> dict[str, Any]:
+    p = Path(split_dir) / "manifest.json"
+    if not p.is_file():
+        raise MissingInputError(f"{split_dir}: no manifest.json (not a prepared split or pseudo-label directory)")
+    man = json.loads(p.read_text())
+    if not man.get("complete", True):
+        raise MdeUserError(f"{split_dir}: incomplete (manifest says complete=false); rerun the command that writes it")
+    return man
+
+
+def split_size(split_dir: Path) -> tuple[int, int]:
+    """Stored image size (H, W) of a prepared split, from its manifest or first row."""
+    man = _manifest(split_dir)
+    if man.get("stored_size"):
+        h, w = man["stored_size"]
+        return int(h), int(w)
+    import pyarrow as pa
+
+    first = Path(split_dir) / man["shards"][0]["file"]
+    with pa.memory_map(str(first)) as src:
+        b = pa.ipc.open_file(src).get_batch(0)
+        return int(b.column("height")[0].as_py()), int(b.column("width")[0].as_py())
+
+
+def normalize_images(images_u8: np.ndarray) -> np.ndarray:
+    """N×H×W×3 uint8 → N×3×H×W float32, ImageNet mean/std (as the loader and the predictor)."""
+    x = images_u8.astype(np.float32) * np.float32(1.0 / 255.0)
+    x = (x - IMAGENET_MEAN) / IMAGENET_STD
+    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+
+
+class _NativeAdapter:
+    """``mde.data.ShardLoader`` seen through the ``len`` / ``epoch(e, start)`` interface."""
+
+    def __init__(self, loader: Any) -> None:
+        self.loader = loader
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def epoch(self, epoch: int, start_batch: int = 0) -> Iterator[dict[str, Any]]:
+        ld = self.loader
+        ld.set_epoch(epoch)
+        it = ld.iter(start_batch)
+        try:
+            yield from it
+        finally:
+            it.close()  # stops the producer thread when the caller stops early
+
+
+def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str, seed: int, rank: int = 0,
+                world_size: int = 1, shuffle: bool = True, drop_last: bool = True, threads: int | None = None,
+                prefetch: int = 2, output_size: tuple[int, int] | None = None) -> _NativeAdapter:
+    from mde.data import ShardLoader, Source
+
+    for s in sources:
+        if not Path(s.path).is_dir():
+            raise MissingInputError(f"{s.path}: no such data directory")
+        if s.depth_from is not None and not Path(s.depth_from).is_dir():
+            raise MissingInputError(f"{s.depth_from}: no such pseudo-label directory")
+    srcs = [Source(str(s.path), depth_from=None if s.depth_from is None else str(s.depth_from), weight=s.weight)
+            for s in sources]
+    ld = ShardLoader(srcs, batch_size, augment=augment, seed=seed, rank=rank, world_size=world_size,
+                     shuffle=shuffle, drop_last=drop_last, threads=threads, prefetch=prefetch,
+                     normalize="imagenet", output_size=output_size)
+    return _NativeAdapter(ld)

@@ -1,0 +1,109 @@
+"""``mde demo``: synthetic KITTI world → prepared shards → 2 generations of iterate, on CPU.
+
+Writes under OUT (default ``./mde-demo``)::
+
+    OUT/world/   the synthetic KITTI-format world (mde.synthetic.make_synthetic)
+    OUT/splits/  the train list used (labeled/val drives: frames with annotated GT only)
+    OUT/data/    prepared shards: labeled (a few drives), val (one drive), unlabeled (the other
+                 train drives), test (unseen drives, annotated GT at native resolution)
+    OUT/run/     the iterate run: gen0 (teacher), gen1, gen2 (students), results.md, plots/
+
+Every stage resumes, so rerunning the command after an interruption continues where it
+stopped. The table proves only that the loop runs and the numbers are sane: at this size the
+seed-to-seed spread is as large as any teacher/student difference.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mde.shards import write_lines_atomic
+
+__all__ = ["DEMO_PRESETS", "DemoPreset", "make_dataset", "run_demo", "DEMO_NOTE"]
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    drives: int
+    frames: int
+    image_size: tuple[int, int]
+    config: str  # a mde.train.config preset name
+
+
+DEMO_PRESETS = {
+    "tiny": DemoPreset(drives=10, frames=10, image_size=(64, 128), config="tiny"),
+    "small": DemoPreset(drives=14, frames=14, image_size=(128, 256), config="small"),
+}
+
+DEMO_NOTE = (
+    "**Read this table as a smoke test, not as evidence.** It shows that the loop runs end to end "
+    "(teacher → pseudo-labels → students from scratch → evaluation) and that the numbers are sane "
+    "(errors well below a constant guess, δ1 far above 0). A B0 at low resolution trained for a few "
+    "hundred CPU steps on a tiny synthetic world varies from seed to seed about as much as the "
+    "teacher/student differences shown here; the thesis's effect needs its full setup (B7, 256×512, "
+    "50 epochs, 40k images)."
+)
+
+
+def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
+                 progress: bool = False, shard_rows: int = 64) -> Path:
+    """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
+
+    Labeled and val drives keep only frames with annotated GT (the first and last frame of a
+    synthetic drive have none, as in KITTI); one unlabeled drive is held out as val.
+    """
+    from mde.kitti.prepare import PrepareConfig, prepare
+    from mde.synthetic import make_synthetic
+
+    out = Path(out)
+    world = out / "world"
+    info = make_synthetic(world, drives=drives, frames=frames, seed=seed, annotated=True, progress=progress)
+    date = info.date
+    labeled = [f"{date}/{d}" for d in info.labeled_drives]
+    others = [f"{date}/{d}" for d in info.train_drives if d not in info.labeled_drives]
+    val = others[-1:] if len(others) >= 2 else []
+    lines = []
+    for d in info.train_drives:
+        dd = f"{date}/{d}"
+        keep = info.annotated_frames.get(d, []) if dd in labeled or dd in val else info.frames[d]
+        lines += [f"{dd} {f:010d} l" for f in keep]
+    write_lines_atomic(out / "splits" / "train.txt", lines)
+    cfg = PrepareConfig(
+        raw=world, out=out / "data", annotated=world / "data_depth_annotated",
+        train_split=str(out / "splits" / "train.txt"), test_split=str(info.split_files["test"]),
+        image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled, val_drives=val or None, test_gt="annotated",
+        shard_rows=shard_rows, progress=progress, workers=2,
+    )
+    prepare(cfg)
+    return out / "data"
+
+
+def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny", device: str = "auto",
+             progress: bool = True, generations: int = 2) -> dict[str, Any]:
+    from mde.train.config import load_config
+    from mde.train.iterate import IterateJob, iterate
+
+    if preset not in DEMO_PRESETS:
+        from mde.errors import MdeUserError
+
+        raise MdeUserError(f"--preset must be one of {', '.join(DEMO_PRESETS)}, got {preset!r}")
+    p = DEMO_PRESETS[preset]
+    out = Path(out)
+    t0 = time.perf_counter()
+    print(f"[demo] 1/3 synthetic world + prepared shards in {out} ({p.drives} drives × {p.frames} frames, "
+          f"{p.image_size[0]}x{p.image_size[1]})", file=sys.stderr, flush=True)
+    data = make_dataset(out, drives=p.drives, frames=p.frames, image_size=p.image_size, seed=seed,
+                        progress=progress)
+    t1 = time.perf_counter()
+    cfg = load_config(p.config, [f"train.seed={seed}"])
+    print(f"[demo] 2/3 iterate: teacher + {generations} students ({cfg.model.name}, preset {p.config}) "
+          f"[data ready in {t1 - t0:.0f} s]", file=sys.stderr, flush=True)
+    summary = iterate(IterateJob(config=cfg, data=data, out=out / "run", generations=generations,
+                                 device=device, progress=progress, note=DEMO_NOTE))
+    summary["seconds"] = time.perf_counter() - t0
+    summary["data_seconds"] = t1 - t0
+    return summary

@@ -1,0 +1,166 @@
+"""Pseudo-label shard files: the writer (Rust ``mde._native.PseudoWriter``) and a reader.
+
+Schema (ENGINEERING §3.3, variable-size form): ``key: utf8``, ``height: int32``, ``width: int32``,
+``depth: binary`` (H·W uint16 little-endian, metres·256, 0 = invalid), and with confidences
+``confidence: binary`` (H·W uint8, round(c·255)). Schema metadata ``"mde"`` holds the JSON
+provenance. Quantisation: ``round(d·256)`` clamped to [1, 65535] for finite d > 0, else 0.
+
+:class:`PyPseudoWriter` is a plain-pyarrow implementation of the same file format: the reference the
+tests compare the Rust writer against, and the writer :func:`open_writer` falls back to on a
+native build without ``PseudoWriter``. Files written by either are interchangeable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["open_writer", "PyPseudoWriter", "quantize_depth", "quantize_confidence", "read_pseudo",
+           "read_shard_metadata", "native_writer_available"]
+
+
+def quantize_depth(depth: np.ndarray) -> np.ndarray:
+    d = np.asarray(depth, np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    q = np.clip(np.floor(np.where(ok, d, 0.0) * 256.0 + 0.5), 1, 65535)  # round half away from 0 (d > 0)
+    return np.where(ok, q, 0).astype("<u2")
+
+
+def quantize_confidence(conf: np.ndarray) -> np.ndarray:
+    c = np.asarray(conf, np.float64)
+    ok = np.isfinite(c)
+    return np.where(ok, np.floor(np.clip(np.where(ok, c, 0.0), 0, 1) * 255.0 + 0.5), 0).astype(np.uint8)
+
+
+def native_writer_available() -> bool:
+    from mde import _native
+
+    return hasattr(_native, "PseudoWriter")
+
+
+class PyPseudoWriter:
+    """``PseudoWriter(path, height, width, *, compression, metadata)`` in pyarrow: temp file,
+    footer, fsync, rename on :meth:`finish`; :meth:`abort` leaves nothing under ``path``."""
+
+    def __init__(self, path: str | os.PathLike[str], height: int, width: int, *, compression: str = "zstd",
+                 metadata: dict[str, str] | None = None) -> None:
+        self.path = Path(path)
+        self.h, self.w = int(height), int(width)
+        if self.h < 1 or self.w < 1:
+            raise ValueError(f"pseudo-label size {height}x{width} must be positive")
+        if not self.path.parent.is_dir():
+            raise FileNotFoundError(f"{self.path.parent}: no such directory")
+        self.compression = None if compression == "none" else compression
+        self.metadata = {k.encode(): v.encode() for k, v in (metadata or {}).items()}
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self._writer: Any = None
+        self._sink: Any = None
+        self._conf: bool | None = None
+        self._rows = 0
+
+    @property
+    def rows(self) -> int:
+        return self._rows
+
+    def _schema(self, conf: bool) -> Any:
+        import pyarrow as pa
+
+        fields = [pa.field("key", pa.utf8(), False), pa.field("height", pa.int32(), False),
+                  pa.field("width", pa.int32(), False), pa.field("depth", pa.binary(), False)]
+        if conf:
+            fields.append(pa.field("confidence", pa.binary(), False))
+        return pa.schema(fields, metadata=self.metadata)
+
+    def write(self, keys: list[str], depth: np.ndarray, confidence: np.ndarray | None = None) -> None:
+        import pyarrow as pa
+
+        depth = np.asarray(depth)
+        n = len(keys)
+        if depth.shape != (n, self.h, self.w):
+            raise ValueError(f"depth has shape {depth.shape}, expected ({n}, {self.h}, {self.w})")
+        conf = confidence is not None
+        if self._conf is None:
+            self._conf = conf
+            self._sink = pa.OSFile(str(self.tmp), "wb")
+            opts = pa.ipc.IpcWriteOptions(compression=self.compression)
+            self._arrow_schema = self._schema(conf)
+            self._writer = pa.ipc.new_file(self._sink, self._arrow_schema, options=opts)
+        elif self._conf != conf:
+            raise ValueError(f"{self.path}: every write must {'pass' if self._conf else 'omit'} a confidence map")
+        if n == 0:
+            return
+        q = quantize_depth(depth).reshape(n, -1)
+        cols = [pa.array(keys, pa.utf8()), pa.array([self.h] * n, pa.int32()), pa.array([self.w] * n, pa.int32()),
+                pa.array([r.tobytes() for r in q], pa.binary())]
+        if conf:
+            c = quantize_confidence(np.asarray(confidence).reshape(n, -1))
+            cols.append(pa.array([r.tobytes() for r in c], pa.binary()))
+        self._writer.write_batch(pa.record_batch(cols, schema=self._arrow_schema))
+        self._rows += n
+
+    def finish(self) -> int:
+        if self._writer is None:
+            self.write([], np.zeros((0, self.h, self.w), np.float32))
+        self._writer.close()
+        self._sink.close()
+        with open(self.tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(self.tmp, self.path)
+        self._writer = None
+        return self._rows
+
+    def abort(self) -> None:
+        try:
+            if self._writer is not None:
+                self._writer.close()
+                self._sink.close()
+        except Exception:
+            pass
+        self._writer = None
+        self.tmp.unlink(missing_ok=True)
+
+
+def open_writer(path: Path, height: int, width: int, *, compression: str, metadata: dict[str, str]) -> Any:
+    from mde import _native
+
+    if hasattr(_native, "PseudoWriter"):
+        return _native.PseudoWriter(str(path), height, width, compression=compression, metadata=metadata)
+    return PyPseudoWriter(path, height, width, compression=compression, metadata=metadata)
+
+
+def read_shard_metadata(path: str | Path) -> dict[str, Any]:
+    import pyarrow as pa
+
+    with pa.memory_map(str(path)) as src:
+        r = pa.ipc.open_file(src)
+        raw = (r.schema.metadata or {}).get(b"mde")
+    return json.loads(raw) if raw else {}
+
+
+def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, Any]:
+    """``{key: depth H×W float32 metres}`` (or ``{key: (depth, confidence)}``) of a generation,
+    every shard listed in its manifest."""
+    import pyarrow as pa
+
+    gen_dir = Path(gen_dir)
+    man = json.loads((gen_dir / "manifest.json").read_text())
+    out: dict[str, Any] = {}
+    for e in man["shards"]:
+        with pa.memory_map(str(gen_dir / e["file"])) as src:
+            t = pa.ipc.open_file(src).read_all()
+        keys = t.column("key").to_pylist()
+        hs, ws = t.column("height").to_pylist(), t.column("width").to_pylist()
+        ds = t.column("depth").to_pylist()
+        cs = t.column("confidence").to_pylist() if confidence and "confidence" in t.column_names else None
+        for i, k in enumerate(keys):
+            d = np.frombuffer(ds[i], "<u2").reshape(hs[i], ws[i]).astype(np.float32) / np.float32(256.0)
+            if cs is not None:
+                c = np.frombuffer(cs[i], np.uint8).reshape(hs[i], ws[i]).astype(np.float32) / 255.0
+                out[k] = (d, c)
+            else:
+                out[k] = d
+    return out

@@ -1,0 +1,301 @@
+#!/usr/bin/env python
+"""Benchmarks of the iteration's moving parts.
+
+1. **Pseudo-labelling throughput** on CPU: frames/s of ``mde.train.pseudo.pseudo_label`` with a
+   (randomly initialised) teacher over a synthetic unlabeled split, and the share of the time
+   spent in the model vs reading/normalising inputs vs quantising/writing shards.
+2. **Pseudo-label storage** per 256×512 map: write time, read time and bytes of Arrow shards
+   (``mde._native.PseudoWriter``, zstd and lz4) vs one 16-bit PNG file per map (PIL, and
+   ``mde._native.write_png``), in the same run. Maps: the synthetic world's exact dense depth
+   resized to 256×512 (sky filled with 80 m), the smooth case a trained teacher approaches, and
+   the same plus 2 cm Gaussian noise (an undertrained teacher's low bits).
+3. ``--demo``: end-to-end wall time of ``mde demo`` (minutes).
+4. On CUDA only: training samples/s of ``--gpu-model`` at 256×512 (bf16 autocast, channels_last),
+   fed by the Rust loader vs by one in-memory batch.
+
+The last stdout line is one JSON object with every figure; the lines above are a readable
+summary. Progress goes to stderr.
+
+    PYTHONPATH=. .venv/bin/python tools/bench_iterate.py
+    PYTHONPATH=. .venv/bin/python tools/bench_iterate.py --frames 64 --demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def save_random_teacher(model: str, size: tuple[int, int], path: Path) -> Path:
+    import torch
+
+    from mde.model import create
+    from mde.train.checkpoint import save_atomic
+
+    torch.manual_seed(0)
+    m = create(model)
+    save_atomic({"model_config": m.config.to_dict(), "model": m.state_dict(), "input_size": list(size),
+                 "name": "Teacher", "generation": 0, "data_fingerprint": "bench"}, path)
+    return path
+
+
+def bench_pseudo(tmp: Path, frames: int, model: str, size: tuple[int, int], batch: int) -> dict:
+    import torch
+
+    from mde.data.synth import write_split
+    from mde.train.pseudo import PseudoJob, pseudo_label
+
+    h, w = size
+    data = tmp / "data"
+    write_split(data / "unlabeled", frames, h, w, depth=False, shard_rows=64, compression="zstd")
+    teacher = save_random_teacher(model, size, tmp / "teacher.pt")
+    # Warm-up (first-call allocations), then the measured run.
+    pseudo_label(PseudoJob(teacher=teacher, data=data, out=tmp / "warm", batch_size=batch, progress=False,
+                           shard_rows=512))
+    t0 = time.perf_counter()
+    res = pseudo_label(PseudoJob(teacher=teacher, data=data, out=tmp / "gen1", batch_size=batch, progress=False,
+                                 shard_rows=512))
+    wall = time.perf_counter() - t0
+    t = res.timings
+    return {
+        "model": model, "size": f"{h}x{w}", "frames": frames, "batch": batch, "threads": torch.get_num_threads(),
+        "frames_per_s": frames / wall, "wall_s": wall,
+        "share_model": t["model"] / wall, "share_read": t["read"] / wall, "share_write": t["write"] / wall,
+        "share_other": 1 - (t["model"] + t["read"] + t["write"]) / wall,
+    }
+
+
+def depth_maps(tmp: Path, n_frames: int) -> np.ndarray:
+    """Dense synthetic depth resized to 256x512 (sky → 80 m), float32 metres, (N, 256, 512)."""
+    import torch
+    import torch.nn.functional as F
+
+    from mde.synthetic import make_synthetic
+
+    world = tmp / "world"
+    info = make_synthetic(world, drives=2, frames=max(2, n_frames // 4), seed=0, annotated=False, progress=False)
+    maps = []
+    for d in info.drives:
+        for p in sorted((world / info.date / d / "dense_depth").glob("image_0*/*.npy")):
+            z = np.load(p).astype(np.float32)
+            z[z <= 0] = 80.0
+            z = np.minimum(z, 80.0)
+            t = F.interpolate(torch.from_numpy(z)[None, None], size=(256, 512), mode="bilinear", align_corners=False,
+                              antialias=True)
+            maps.append(t[0, 0].numpy())
+    return np.stack(maps[:n_frames]).astype(np.float32)
+
+
+def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> dict:
+    from PIL import Image
+
+    from mde import _native
+    from mde.train.pseudo_io import open_writer, quantize_depth, read_pseudo
+
+    n = len(maps)
+    keys = [f"2011_09_26/2011_09_26_drive_9001_sync {i:010d} l" for i in range(n)]
+    q = quantize_depth(maps)
+    out: dict = {"maps": n, "raw_bytes_per_map": 256 * 512 * 2}
+
+    def best(fn):
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    for comp in ("zstd", "lz4", "none"):
+        d = tmp / f"arrow-{label}-{comp}"
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / "pseudo-00000-of-00001-00000.arrow"
+
+        def write():
+            w = open_writer(path, 256, 512, compression=comp, metadata={"mde": "{}"})
+            for i in range(0, n, 16):
+                w.write(keys[i : i + 16], maps[i : i + 16])
+            w.finish()
+
+        tw = best(write)
+        (d / "manifest.json").write_text(json.dumps({"shards": [{"file": path.name}]}))
+        tr = best(lambda: read_pseudo(d))
+        trn = best(lambda: _native.read_pseudo(str(path))) if hasattr(_native, "read_pseudo") else None
+        back = read_pseudo(d)
+        assert all(np.array_equal(quantize_depth(back[k]), q[i]) for i, k in enumerate(keys))
+        out[f"arrow_{comp}"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n,
+                                "read_native_ms": None if trn is None else 1e3 * trn / n,
+                                "bytes": path.stat().st_size / n}
+
+    pd = tmp / f"png-{label}"
+    pd.mkdir(exist_ok=True)
+
+    def write_pil():
+        for i in range(n):
+            Image.fromarray(q[i]).save(pd / f"{i:05d}.png")  # PIL picks I;16, zlib level 6
+
+    def read_pil():
+        for i in range(n):
+            np.asarray(Image.open(pd / f"{i:05d}.png"), dtype=np.uint16)
+
+    tw = best(write_pil)
+    tr = best(read_pil)
+    size = sum((pd / f"{i:05d}.png").stat().st_size for i in range(n)) / n
+    assert np.array_equal(np.asarray(Image.open(pd / "00000.png"), dtype=np.uint16), q[0])
+    out["png_pil"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n, "bytes": size}
+    if hasattr(_native, "write_png"):
+        nd = tmp / f"pngn-{label}"
+        nd.mkdir(exist_ok=True)
+        tw = best(lambda: [_native.write_png(str(nd / f"{i:05d}.png"), q[i]) for i in range(n)])
+        tr = best(lambda: [_native.read_depth_png(str(nd / f"{i:05d}.png")) for i in range(n)])
+        size = sum((nd / f"{i:05d}.png").stat().st_size for i in range(n)) / n
+        out["png_native"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n, "bytes": size}
+    a, p = out["arrow_zstd"], out["png_pil"]
+    out["zstd_vs_png_pil"] = {"write_speedup": p["write_ms"] / a["write_ms"], "read_speedup": p["read_ms"] / a["read_ms"],
+                              "size_ratio": a["bytes"] / p["bytes"]}
+    return out
+
+
+def bench_demo(tmp: Path) -> dict:
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "mde.cli", "demo", "--out", str(tmp / "demo"), "--no-progress"],
+                       capture_output=True, text=True, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    wall = time.perf_counter() - t0
+    if p.returncode:
+        log(p.stderr[-3000:])
+    rows = json.loads((tmp / "demo" / "run" / "results.json").read_text())["tables"][0]["rows"] if not p.returncode else []
+    return {"rc": p.returncode, "wall_s": wall, "rows": [{"model": r["model"], **{k: r["metrics"][k] for k in ("abs_rel", "rmse", "a1")}} for r in rows]}
+
+
+def bench_gpu_training(tmp: Path, model: str, batch: int, steps: int) -> dict | None:
+    import torch
+
+    if not torch.cuda.is_available():
+        return None
+    from mde.data import ShardLoader
+    from mde.data.synth import write_split
+    from mde.model import create, silog_loss
+
+    write_split(tmp / "gpu" / "labeled", max(256, batch * (steps + 10)), 256, 512, shard_rows=128)
+    dev = "cuda"
+    torch.backends.cudnn.benchmark = True
+    m = create(model, noise=True).to(dev).to(memory_format=torch.channels_last).train()
+    opt = torch.optim.Adam(m.parameters(), 1e-4)
+
+    def step(x, y):
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            p = m(x)
+        loss = silog_loss(p.float(), y)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    x0 = torch.randn(batch, 3, 256, 512, device=dev).contiguous(memory_format=torch.channels_last)
+    y0 = torch.rand(batch, 1, 256, 512, device=dev) * 80
+    for _ in range(5):
+        step(x0, y0)
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step(x0, y0)
+    torch.cuda.synchronize()
+    mem = batch * steps / (time.perf_counter() - t0)
+    loader = ShardLoader([str(tmp / "gpu" / "labeled")], batch, augment="default", seed=0)
+    it = iter(loader)
+    for _ in range(3):
+        b = next(it)
+        step(torch.from_numpy(b["image"]).to(dev, non_blocking=True).contiguous(memory_format=torch.channels_last),
+             torch.from_numpy(b["depth"]).to(dev, non_blocking=True))
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        b = next(it)
+        step(torch.from_numpy(b["image"]).to(dev, non_blocking=True).contiguous(memory_format=torch.channels_last),
+             torch.from_numpy(b["depth"]).to(dev, non_blocking=True))
+    torch.cuda.synchronize()
+    ld = batch * steps / (time.perf_counter() - t0)
+    return {"model": model, "batch": batch, "samples_per_s_in_memory": mem, "samples_per_s_loader": ld,
+            "loader_efficiency": ld / mem, "device": torch.cuda.get_device_name()}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=32, help="frames for the pseudo-labelling and storage runs")
+    ap.add_argument("--model", default="effnet-b0-wasp", help="teacher for the pseudo-labelling run")
+    ap.add_argument("--size", default="256x512", help="pseudo-labelling input size HxW")
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--skip-storage", action="store_true", help="only the pseudo-labelling run")
+    ap.add_argument("--demo", action="store_true", help="also time `mde demo` end to end (minutes)")
+    ap.add_argument("--gpu-model", default="effnet-b7-wasp")
+    ap.add_argument("--gpu-batch", type=int, default=4)
+    ap.add_argument("--gpu-steps", type=int, default=30)
+    a = ap.parse_args()
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    import torch
+
+    torch.set_flush_denormal(True)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    h, w = (int(v) for v in a.size.split("x"))
+    res: dict = {"torch": torch.__version__, "cpu_threads": torch.get_num_threads()}
+    with tempfile.TemporaryDirectory(prefix="mde-bench-") as td:
+        tmp = Path(td)
+        log(f"pseudo-labelling {a.frames} frames at {h}x{w} with {a.model} ...")
+        res["pseudo_label"] = bench_pseudo(tmp, a.frames, a.model, (h, w), a.batch)
+        if not a.skip_storage:
+            log("storage: Arrow shards vs 16-bit PNG ...")
+            maps = depth_maps(tmp, a.frames)
+            res["storage_smooth"] = bench_storage(tmp, maps, "smooth")
+            noisy = maps + np.random.default_rng(0).normal(0, 0.02, maps.shape).astype(np.float32)
+            res["storage_noisy2cm"] = bench_storage(tmp, np.clip(noisy, 0.01, 80), "noisy")
+        if a.demo:
+            log("mde demo ...")
+            res["demo"] = bench_demo(tmp)
+        gpu = bench_gpu_training(tmp, a.gpu_model, a.gpu_batch, a.gpu_steps)
+        res["gpu_training"] = gpu
+
+    p = res["pseudo_label"]
+    print(f"pseudo-labelling ({p['model']}, {p['size']}, CPU {p['threads']} threads): {p['frames_per_s']:.2f} frames/s; "
+          f"model {100 * p['share_model']:.0f}%, read {100 * p['share_read']:.0f}%, write {100 * p['share_write']:.0f}%, "
+          f"other {100 * p['share_other']:.0f}%")
+    for label in ("storage_smooth", "storage_noisy2cm"):
+        if label not in res:
+            continue
+        s = res[label]
+        print(f"{label} (per 256x512 map; raw {s['raw_bytes_per_map']} B):")
+        for k in ("arrow_zstd", "arrow_lz4", "arrow_none", "png_pil", "png_native"):
+            if k in s:
+                v = s[k]
+                print(f"  {k:<11} write {v['write_ms']:7.2f} ms  read {v['read_ms']:6.2f} ms  {v['bytes'] / 1024:7.1f} KiB")
+        r = s["zstd_vs_png_pil"]
+        print(f"  zstd vs PIL PNG: write {r['write_speedup']:.1f}x faster, read {r['read_speedup']:.1f}x faster, "
+              f"size {r['size_ratio']:.2f}x")
+    if "demo" in res:
+        print(f"mde demo: {res['demo']['wall_s']:.0f} s (rc {res['demo']['rc']})")
+    if gpu:
+        print(f"GPU {gpu['device']}: {gpu['model']} b{gpu['batch']} 256x512: {gpu['samples_per_s_in_memory']:.1f} samples/s "
+              f"in memory, {gpu['samples_per_s_loader']:.1f} with the loader ({100 * gpu['loader_efficiency']:.0f}%)")
+    else:
+        print("GPU: none available (training samples/s not measured)")
+    print(json.dumps(res, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
