@@ -71,8 +71,8 @@ class PngDataset:
         im = im.rotate(angle, resample=Image.BILINEAR)
         d = d.rotate(angle, resample=Image.NEAREST)
         if rng.random() < 0.5:
-            im = im.transpose(Image.FLIP_LEFT_RIGHT)
-            d = d.transpose(Image.FLIP_LEFT_RIGHT)
+            im = im.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
+            d = d.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
         if rng.random() < 0.5:  # the colour block
             im = ImageEnhance.Color(im).enhance(rng.uniform(0.8, 1.2))
             x = np.asarray(im, np.float32) / 255.0
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             "cores": len(os.sched_getaffinity(0)),
             "load_avg_1m_at_start": round(os.getloadavg()[0], 2),
         }
-        rows = []
+        rows: list[tuple[str, float, float | None]] = []
         for t in args.threads:
             r, cpu = bench_loader(root / "shards", t, args.batch, args.epochs)
             res[f"loader_{t}t_samples_s"], res[f"loader_{t}t_cpu_ms_per_sample"] = r, cpu

@@ -290,11 +290,11 @@ class EpochIterator(Iterator[dict[str, Any]]):
             b = next(self._it)
         else:
             img, dep = self._buffers[self._k % len(self._buffers)]
-            b = self._it.next_into(img, dep)
-            if b is None:
+            meta = self._it.next_into(img, dep)
+            if meta is None:
                 raise StopIteration
-            n = b.pop("n")
-            b["image"], b["depth"] = img[:n], dep[:n]
+            n = meta.pop("n")
+            b = {"image": img[:n], "depth": dep[:n], **meta}
             self._k += 1
         if self._loader._token == self._token:
             self._loader._consumed = b["batch"] + 1
