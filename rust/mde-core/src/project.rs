@@ -36,7 +36,10 @@ pub fn project_with_matrix(
     mode: DepthMode,
 ) -> Vec<f32> {
     let (w, h) = (width as usize, height as usize);
-    let mut depth = vec![f32::INFINITY; w * h];
+    // Zero-initialised (calloc: no fill pass); 0 doubles as "no point yet" — a point at exactly
+    // 0 m would end as 0 either way.
+    let mut depth = vec![0.0f32; w * h];
+    let mut negative = Vec::new();
     for p in points {
         let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
         if x < 0.0 {
@@ -56,15 +59,17 @@ pub fn project_with_matrix(
             DepthMode::CameraZ => ww,
             DepthMode::VeloX => x,
         } as f32;
-        if d < depth[i] {
+        let cur = depth[i];
+        if cur == 0.0 || d < cur {
             depth[i] = d;
+            if d < 0.0 {
+                negative.push(i);
+            }
         }
     }
-    // +inf marks pixels no point reached (a real depth is always finite).
-    for d in depth.iter_mut() {
-        if *d == f32::INFINITY || *d < 0.0 {
-            *d = 0.0;
-        }
+    // The reference keeps the per-pixel minimum and then zeroes negatives.
+    for i in negative {
+        depth[i] = 0.0;
     }
     depth
 }
