@@ -17,43 +17,20 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 import random
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mde.shards import sha256_file, write_bytes_atomic
 
 __all__ = ["FORMAT", "VERSION", "save_atomic", "load", "sha256_file", "rng_state", "set_rng_state",
            "write_bytes_atomic"]
 
 FORMAT = "mde-train-checkpoint"
 VERSION = 1
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
-    return h.hexdigest()
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def canonical(obj: Any) -> Any:

@@ -272,6 +272,26 @@ fn resize_image<'py>(
     )
 }
 
+fn resize_sparse_array<'py, T>(
+    py: Python<'py>,
+    a: &Bound<'py, PyArray2<T>>,
+    (width, height): (usize, usize),
+    mode: SparseResize,
+) -> PyResult<Bound<'py, PyUntypedArray>>
+where
+    T: numpy::Element + Copy + PartialOrd + Default + Send + Sync,
+{
+    let (h, w) = (a.shape()[0], a.shape()[1]);
+    let v: Vec<T> = a.readonly().as_array().iter().copied().collect();
+    let out = py
+        .detach(|| resize::resize_sparse(&v, w, h, width, height, mode))
+        .map_err(err)?;
+    let arr = Array2::from_shape_vec((height, width), out)
+        .unwrap()
+        .into_pyarray(py);
+    Ok(arr.into_any().cast_into().unwrap())
+}
+
 /// Resize a sparse depth map (float32 metres or uint16 KITTI units) without blending values.
 #[pyfunction]
 #[pyo3(signature = (depth, height, width, mode = "nearest"))]
@@ -288,27 +308,9 @@ fn resize_depth<'py>(
         return Err(bad(format!("depth must be (H, W), got {s:?}")));
     }
     if let Ok(a) = depth.cast::<PyArray2<f32>>() {
-        let v: Vec<f32> = a.readonly().as_array().iter().copied().collect();
-        let out = py
-            .detach(|| resize::resize_sparse(&v, s[1], s[0], width, height, m))
-            .map_err(err)?;
-        Ok(Array2::from_shape_vec((height, width), out)
-            .unwrap()
-            .into_pyarray(py)
-            .into_any()
-            .cast_into()
-            .unwrap())
+        resize_sparse_array(py, a, (width, height), m)
     } else if let Ok(a) = depth.cast::<PyArray2<u16>>() {
-        let v: Vec<u16> = a.readonly().as_array().iter().copied().collect();
-        let out = py
-            .detach(|| resize::resize_sparse(&v, s[1], s[0], width, height, m))
-            .map_err(err)?;
-        Ok(Array2::from_shape_vec((height, width), out)
-            .unwrap()
-            .into_pyarray(py)
-            .into_any()
-            .cast_into()
-            .unwrap())
+        resize_sparse_array(py, a, (width, height), m)
     } else {
         Err(bad(format!(
             "depth must be float32 or uint16, got {}",
