@@ -87,6 +87,7 @@ class PrepareWriter:
         depth_resize: str = "nearest",
         missing_depth_is_null: bool = False,
         compression: str = "zstd",
+        compression_level: int | None = None,
         metadata: dict[str, str] | None = None,
         workers: int = 1,
     ) -> PrepareWriter: ...

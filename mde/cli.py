@@ -83,6 +83,8 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-drives", type=_lines, metavar="FILE", help="with --labeled-drives: drives held out as val")
     p.add_argument("--cameras", choices=["both", "left"], default="both", help="cameras per frame (default both, as the thesis counts)")
     p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd", help="Arrow body compression (default zstd)")
+    p.add_argument("--compression-level", type=int, metavar="N",
+                   help="zstd level, 1-22 (default 1: camera frames are ~3%% larger than at zstd's usual 3, written ~3x faster)")
     p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
     p.add_argument("--workers", type=int, default=min(len(os.sched_getaffinity(0)), 8), help="worker threads (default: available cores, at most 8)")
     p.add_argument("--skip-missing", action="store_true", help="leave out images with missing files (listed in OUT/missing.txt) instead of failing")
@@ -98,7 +100,7 @@ def _run_prepare(a: argparse.Namespace) -> int:
         image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed, train_gt=a.train_gt,
         test_gt=a.test_gt, val=a.val, labeled_drives=a.labeled_drives, val_drives=a.val_drives,
         sides=("l", "r") if a.cameras == "both" else ("l",), compression=a.compression,
-        shard_rows=a.shard_rows, workers=a.workers, skip_missing=a.skip_missing,
+        compression_level=a.compression_level, shard_rows=a.shard_rows, workers=a.workers, skip_missing=a.skip_missing,
         allow_overlap=a.allow_overlap, progress=a.progress,
     )
     s = prepare(cfg)

@@ -90,16 +90,20 @@ def bench_projection(raw: Path, reps: int) -> dict[str, float]:
         a = _native.project_points(s, mat, w, h, "camera_z")
         b = np_project(s, m, w, h)
         assert np.array_equal(a > 0, b > 0) and np.allclose(a, b, rtol=1e-6), "implementations disagree"
-    t = time.perf_counter()
-    for _ in range(reps):
-        for s in scans:
-            _native.project_points(s, mat, w, h, "camera_z")
-    rust = (time.perf_counter() - t) / (reps * len(scans))
-    t = time.perf_counter()
-    for _ in range(reps):
-        for s in scans:
-            np_project(s, m, w, h)
-    ref = (time.perf_counter() - t) / (reps * len(scans))
+    # Best round per implementation (as timeit advises: on a shared machine the minimum is the
+    # least disturbed figure). Each side runs its rounds back to back, so neither inherits the
+    # other's cache and heap state.
+    def best_round(fn) -> float:
+        best = float("inf")
+        for _ in range(reps):
+            t = time.perf_counter()
+            for s in scans:
+                fn(s)
+            best = min(best, (time.perf_counter() - t) / len(scans))
+        return best
+
+    rust = best_round(lambda s: _native.project_points(s, mat, w, h, "camera_z"))
+    ref = best_round(lambda s: np_project(s, m, w, h))
     return {"rust_ms": rust * 1e3, "numpy_ms": ref * 1e3, "points": float(np.mean([len(s) for s in scans]))}
 
 

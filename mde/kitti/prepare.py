@@ -39,6 +39,7 @@ class PrepareConfig:
     val_drives: list[str] | None = None
     sides: tuple[str, ...] = ("l", "r")
     compression: str = "zstd"
+    compression_level: int | None = None  # zstd only; None = 1 (images barely compress further)
     image_filter: str = "bilinear"
     depth_resize: str = "nearest"
     shard_rows: int = 512
@@ -185,6 +186,8 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         raise MissingInputError(f"--annotated {cfg.annotated}: not a directory")
     if cfg.shard_rows < 1 or cfg.batch_rows < 1:
         raise MdeUserError("--shard-rows and batch size must be positive")
+    if cfg.compression_level is not None and (cfg.compression != "zstd" or not 1 <= cfg.compression_level <= 22):
+        raise MdeUserError(f"--compression-level {cfg.compression_level}: only zstd takes a level, from 1 to 22")
     plans, info = plan(cfg)
     _check_calibration(cfg, plans)
 
@@ -272,6 +275,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
                 depth_resize=cfg.depth_resize,
                 missing_depth_is_null=p.null_ok,
                 compression=cfg.compression,
+                compression_level=cfg.compression_level,
                 metadata={"mde": json.dumps(meta, sort_keys=True)},
                 workers=cfg.workers,
             )

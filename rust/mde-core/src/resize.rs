@@ -69,6 +69,22 @@ pub fn resize_rgb8(img: &Rgb8, width: u32, height: u32, filter: ImageFilter) -> 
     })
 }
 
+/// For each source index along an axis, the range of target indices whose footprint holds it
+/// (contiguous, since both footprint ends grow with the target index).
+fn inverse_footprints(src: usize, dst: usize) -> Vec<(usize, usize)> {
+    let mut inv = vec![(usize::MAX, 0); src];
+    for t in 0..dst {
+        let (a, b) = footprint(t, src, dst);
+        for e in &mut inv[a..b] {
+            e.0 = e.0.min(t);
+            e.1 = t + 1;
+        }
+    }
+    inv.iter()
+        .map(|&(a, b)| if a == usize::MAX { (0, 0) } else { (a, b) })
+        .collect()
+}
+
 /// Footprint of target index `i` along an axis of `src` source pixels mapped to `dst`:
 /// [floor(i·s), ceil((i+1)·s)) with s = src/dst, at least one pixel wide.
 #[inline]
@@ -98,43 +114,57 @@ pub fn resize_sparse<T: Copy + PartialOrd + Default>(
     if dst_w == 0 || dst_h == 0 || src_w == 0 || src_h == 0 {
         return Err(CoreError::Invalid("sizes must be positive".into()));
     }
+    // Scatter rather than gather: walk the (few) valid source pixels in row-major order and
+    // offer each to every target whose footprint holds it. Each target sees its candidates in
+    // the same order as a per-target scan would, so ties resolve identically, but the work is
+    // one pass over the source plus the valid pixels, not every footprint of every target.
     let zero = T::default();
-    let cols: Vec<(usize, usize)> = (0..dst_w).map(|j| footprint(j, src_w, dst_w)).collect();
+    let rows = inverse_footprints(src_h, dst_h);
+    let cols = inverse_footprints(src_w, dst_w);
     let (sx, sy) = (src_w as f64 / dst_w as f64, src_h as f64 / dst_h as f64);
+    let cx: Vec<f64> = (0..dst_w).map(|j| (j as f64 + 0.5) * sx).collect();
     let mut out = vec![zero; dst_w * dst_h];
-    for i in 0..dst_h {
-        let (r0, r1) = footprint(i, src_h, dst_h);
-        let cy = (i as f64 + 0.5) * sy;
-        for (j, &(c0, c1)) in cols.iter().enumerate() {
-            let cx = (j as f64 + 0.5) * sx;
-            let mut best = zero;
-            let mut best_key = f64::INFINITY;
-            for r in r0..r1 {
-                let row = &src[r * src_w..(r + 1) * src_w];
-                let dy = r as f64 + 0.5 - cy;
-                for (c, &v) in row[c0..c1].iter().enumerate() {
-                    if v.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater) {
-                        continue;
-                    }
+    let mut key = match mode {
+        SparseResize::Nearest => vec![f64::INFINITY; dst_w * dst_h],
+        SparseResize::MinPool => Vec::new(),
+    };
+    for (r, row) in src.chunks_exact(src_w).enumerate() {
+        let (i0, i1) = rows[r];
+        // Skip empty runs 16 at a time (a branch-free test that vectorises; lidar maps are ~95% empty).
+        let valid = row
+            .chunks(16)
+            .enumerate()
+            .filter(|(_, ch)| ch.iter().fold(false, |a, &v| a | (v > zero)))
+            .flat_map(|(k, ch)| ch.iter().enumerate().map(move |(o, &v)| (16 * k + o, v)));
+        for (c, v) in valid {
+            // `>` is false for NaN, so NaN counts as invalid like 0.
+            if v.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater) {
+                continue;
+            }
+            let (j0, j1) = cols[c];
+            for i in i0..i1 {
+                let dy = r as f64 + 0.5 - (i as f64 + 0.5) * sy;
+                let base = i * dst_w;
+                for j in j0..j1 {
+                    let o = base + j;
                     match mode {
                         SparseResize::Nearest => {
-                            let dx = (c0 + c) as f64 + 0.5 - cx;
+                            let dx = c as f64 + 0.5 - cx[j];
                             let d2 = dx * dx + dy * dy;
                             // Strict `<`: ties keep the first pixel in row-major order.
-                            if d2 < best_key {
-                                best_key = d2;
-                                best = v;
+                            if d2 < key[o] {
+                                key[o] = d2;
+                                out[o] = v;
                             }
                         }
                         SparseResize::MinPool => {
-                            if best == zero || v < best {
-                                best = v;
+                            if out[o] == zero || v < out[o] {
+                                out[o] = v;
                             }
                         }
                     }
                 }
             }
-            out[i * dst_w + j] = best;
         }
     }
     Ok(out)
@@ -170,6 +200,92 @@ mod tests {
             resize_sparse(&src2, w, h, 4, 2, SparseResize::Nearest).unwrap()[0],
             300
         );
+    }
+
+    /// The straightforward per-target scan the scatter form replaced: same answers, tie for tie.
+    fn gather<T: Copy + PartialOrd + Default>(
+        src: &[T],
+        sw: usize,
+        sh: usize,
+        dw: usize,
+        dh: usize,
+        mode: SparseResize,
+    ) -> Vec<T> {
+        let zero = T::default();
+        let (sx, sy) = (sw as f64 / dw as f64, sh as f64 / dh as f64);
+        let mut out = vec![zero; dw * dh];
+        for i in 0..dh {
+            let (r0, r1) = footprint(i, sh, dh);
+            for j in 0..dw {
+                let (c0, c1) = footprint(j, sw, dw);
+                let (cx, cy) = ((j as f64 + 0.5) * sx, (i as f64 + 0.5) * sy);
+                let (mut best, mut key) = (zero, f64::INFINITY);
+                for r in r0..r1 {
+                    for c in c0..c1 {
+                        let v = src[r * sw + c];
+                        if v.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater) {
+                            continue;
+                        }
+                        let (dx, dy) = (c as f64 + 0.5 - cx, r as f64 + 0.5 - cy);
+                        match mode {
+                            SparseResize::Nearest if dx * dx + dy * dy < key => {
+                                key = dx * dx + dy * dy;
+                                best = v;
+                            }
+                            SparseResize::MinPool if best == zero || v < best => best = v,
+                            _ => {}
+                        }
+                    }
+                }
+                out[i * dw + j] = best;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn scatter_equals_gather() {
+        let mut st = 1u64;
+        let mut next = || {
+            st = st
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (st >> 33) as u32
+        };
+        for &(sw, sh, dw, dh) in &[
+            (1242, 375, 512, 256),
+            (37, 23, 16, 9),
+            (16, 9, 37, 23),
+            (50, 40, 50, 40),
+            (7, 5, 3, 2),
+        ] {
+            // Dense enough for many ties and multi-candidate footprints; a few NaNs in the f32 copy.
+            let src: Vec<u16> = (0..sw * sh)
+                .map(|_| {
+                    if next() % 4 == 0 {
+                        (next() % 5 + 1) as u16
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let srcf: Vec<f32> = src
+                .iter()
+                .enumerate()
+                .map(|(k, &v)| if k % 31 == 0 { f32::NAN } else { v as f32 })
+                .collect();
+            for mode in [SparseResize::Nearest, SparseResize::MinPool] {
+                assert_eq!(
+                    resize_sparse(&src, sw, sh, dw, dh, mode).unwrap(),
+                    gather(&src, sw, sh, dw, dh, mode)
+                );
+                let (a, b) = (
+                    resize_sparse(&srcf, sw, sh, dw, dh, mode).unwrap(),
+                    gather(&srcf, sw, sh, dw, dh, mode),
+                );
+                assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+        }
     }
 
     #[test]

@@ -34,15 +34,21 @@ impl Compression {
             _ => None,
         }
     }
-    fn options(self) -> Result<IpcWriteOptions> {
+    fn options(self, level: Option<i32>) -> Result<IpcWriteOptions> {
         let ct = match self {
             Self::None => None,
             Self::Lz4 => Some(CompressionType::LZ4_FRAME),
             Self::Zstd => Some(CompressionType::ZSTD),
         };
-        IpcWriteOptions::default()
-            .try_with_compression(ct)
-            .map_err(|e| CoreError::Invalid(format!("compression {self:?}: {e}")))
+        let bad = |e| CoreError::Invalid(format!("compression {self:?} level {level:?}: {e}"));
+        let o = IpcWriteOptions::default().try_with_compression(ct).map_err(bad)?;
+        match (self, level) {
+            (Self::Zstd, Some(_)) => o.try_with_compression_level(level).map_err(bad),
+            (_, Some(_)) => Err(CoreError::Invalid(format!(
+                "a compression level applies to zstd only, not {self:?}"
+            ))),
+            (_, None) => Ok(o),
+        }
     }
 }
 
@@ -92,7 +98,11 @@ pub fn sample_schema(with_depth: bool, metadata: HashMap<String, String>) -> Sch
 }
 
 fn u16_bytes(v: &[u16]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    if cfg!(target_endian = "little") {
+        bytemuck::cast_slice(v).to_vec()
+    } else {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
 }
 
 pub fn samples_to_batch(rows: &[Sample], schema: &SchemaRef) -> Result<RecordBatch> {
@@ -138,15 +148,22 @@ pub struct ShardWriter {
 
 impl ShardWriter {
     pub fn create(path: &Path, schema: Schema, compression: Compression) -> Result<Self> {
+        Self::create_with_level(path, schema, compression, None)
+    }
+
+    /// As [`create`](Self::create) with an explicit zstd level (`None`: zstd's default, 3).
+    pub fn create_with_level(
+        path: &Path,
+        schema: Schema,
+        compression: Compression,
+        level: Option<i32>,
+    ) -> Result<Self> {
+        let options = compression.options(level)?;
         let tmp = crate::image::tmp_name(path);
         let f = File::create(&tmp).map_err(|e| CoreError::io(&tmp, e))?;
         let schema = Arc::new(schema);
-        let w = FileWriter::try_new_with_options(
-            BufWriter::with_capacity(1 << 20, f),
-            &schema,
-            compression.options()?,
-        )
-        .map_err(|e| CoreError::shard(path, format!("cannot start shard: {e}")))?;
+        let w = FileWriter::try_new_with_options(BufWriter::with_capacity(1 << 20, f), &schema, options)
+            .map_err(|e| CoreError::shard(path, format!("cannot start shard: {e}")))?;
         Ok(Self {
             path: path.to_path_buf(),
             tmp,
@@ -210,6 +227,76 @@ impl ShardWriter {
             }
         }
         Ok(self.rows)
+    }
+}
+
+/// A [`ShardWriter`] on its own thread: encoding and compressing one batch overlaps preparing
+/// the next. At most one batch waits in the hand-over, so memory stays bounded. A write error
+/// surfaces at the next `write` or at `finish`; dropping it unfinished removes the temporary file.
+pub struct BackgroundWriter {
+    tx: Option<crossbeam_channel::Sender<Vec<Sample>>>,
+    worker: Option<std::thread::JoinHandle<Result<ShardWriter>>>,
+    rows: usize,
+}
+
+impl BackgroundWriter {
+    pub fn new(mut w: ShardWriter) -> Self {
+        let (tx, rx) = crossbeam_channel::bounded::<Vec<Sample>>(1);
+        let worker = std::thread::Builder::new()
+            .name("mde-shard-writer".into())
+            .spawn(move || {
+                for batch in rx {
+                    w.write_samples(&batch)?;
+                }
+                Ok(w)
+            })
+            .expect("spawning the shard writer thread");
+        Self {
+            tx: Some(tx),
+            worker: Some(worker),
+            rows: 0,
+        }
+    }
+
+    /// Rows handed over so far (written or about to be).
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    pub fn write(&mut self, rows: Vec<Sample>) -> Result<()> {
+        let n = rows.len();
+        let sent = self.tx.as_ref().map(|tx| tx.send(rows).is_ok()).unwrap_or(false);
+        if !sent {
+            // The thread stopped early: its error is the one to report.
+            return Err(self
+                .join()
+                .err()
+                .unwrap_or_else(|| CoreError::Invalid("shard writer stopped".into())));
+        }
+        self.rows += n;
+        Ok(())
+    }
+
+    fn join(&mut self) -> Result<ShardWriter> {
+        self.tx.take();
+        match self.worker.take() {
+            Some(h) => h
+                .join()
+                .unwrap_or_else(|_| Err(CoreError::Invalid("shard writer thread panicked".into()))),
+            None => Err(CoreError::Invalid("shard writer already finished".into())),
+        }
+    }
+
+    /// Wait for every batch, then footer, fsync and rename as [`ShardWriter::finish`].
+    pub fn finish(mut self) -> Result<usize> {
+        self.join()?.finish()
+    }
+}
+
+impl Drop for BackgroundWriter {
+    fn drop(&mut self) {
+        // Unfinished: let the thread drain, then its ShardWriter's Drop removes the temp file.
+        let _ = self.join();
     }
 }
 
@@ -363,6 +450,76 @@ mod tests {
             w.write_samples(&[sample(3, None)]).unwrap();
         }
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
+    }
+
+    #[test]
+    fn background_writer_matches_and_cleans_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows: Vec<Sample> = (0..7).map(|i| sample(i, Some(vec![i as u16; 6]))).collect();
+        let direct = dir.path().join("direct.arrow");
+        let mut w = ShardWriter::create_with_level(
+            &direct,
+            sample_schema(true, HashMap::new()),
+            Compression::Zstd,
+            Some(1),
+        )
+        .unwrap();
+        for ch in rows.chunks(3) {
+            w.write_samples(ch).unwrap();
+        }
+        w.finish().unwrap();
+        let bg = dir.path().join("bg.arrow");
+        let mut b = BackgroundWriter::new(
+            ShardWriter::create_with_level(
+                &bg,
+                sample_schema(true, HashMap::new()),
+                Compression::Zstd,
+                Some(1),
+            )
+            .unwrap(),
+        );
+        for ch in rows.chunks(3) {
+            b.write(ch.to_vec()).unwrap();
+        }
+        assert_eq!(b.rows(), 7);
+        assert!(!bg.exists());
+        assert_eq!(b.finish().unwrap(), 7);
+        assert_eq!(std::fs::read(&bg).unwrap(), std::fs::read(&direct).unwrap());
+        // A level only means something for zstd; out-of-range levels are refused up front.
+        let lz = ShardWriter::create_with_level(
+            &dir.path().join("x.arrow"),
+            sample_schema(true, HashMap::new()),
+            Compression::Lz4,
+            Some(1),
+        );
+        assert!(lz.err().unwrap().to_string().contains("zstd only"));
+        assert!(
+            ShardWriter::create_with_level(
+                &dir.path().join("y.arrow"),
+                sample_schema(true, HashMap::new()),
+                Compression::Zstd,
+                Some(99)
+            )
+            .is_err()
+        );
+        // A write error (batch that does not fit the schema) surfaces, and nothing is left behind.
+        let bad = dir.path().join("bad.arrow");
+        let wrong = Schema::new(vec![Field::new("key", DataType::Int32, false)]);
+        let mut b = BackgroundWriter::new(ShardWriter::create(&bad, wrong, Compression::None).unwrap());
+        let mut first = Ok(());
+        for _ in 0..3 {
+            first = first.and(b.write(vec![sample(1, Some(vec![1; 6]))]));
+        }
+        let e = first
+            .and_then(|_| b.finish().map(|_| ()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("building batch"), "{e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 2, "{left:?}");
     }
 
     #[test]

@@ -13,7 +13,10 @@ use mde_core::kitti::{CalibFile, FrameRef, StereoCalib};
 use mde_core::prepare::{self, DepthSource, PrepareOptions};
 use mde_core::project::{self, DepthMode};
 use mde_core::resize::{self, ImageFilter, SparseResize};
-use mde_core::shard::{self, Compression, ShardWriter};
+use mde_core::shard::{self, BackgroundWriter, Compression, ShardWriter};
+
+/// zstd level of `prepare-kitti` shards unless the caller picks one.
+const PREPARE_ZSTD_LEVEL: i32 = 1;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArray,
@@ -357,7 +360,7 @@ fn verify_shard(py: Python<'_>, path: PathBuf) -> PyResult<usize> {
 /// in Rust, and land in `path` only when `finish()` succeeds.
 #[pyclass(module = "mde._native")]
 struct PrepareWriter {
-    writer: Mutex<Option<ShardWriter>>,
+    writer: Mutex<Option<BackgroundWriter>>,
     options: PrepareOptions,
     pool: rayon::ThreadPool,
 }
@@ -367,7 +370,7 @@ impl PrepareWriter {
     #[new]
     #[pyo3(signature = (path, raw_root, depth = "none", *, annotated_root = None, size = None,
                         image_filter = "bilinear", depth_resize = "nearest", missing_depth_is_null = false,
-                        compression = "zstd", metadata = None, workers = 1))]
+                        compression = "zstd", compression_level = None, metadata = None, workers = 1))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         path: PathBuf,
@@ -379,6 +382,7 @@ impl PrepareWriter {
         depth_resize: &str,
         missing_depth_is_null: bool,
         compression: &str,
+        compression_level: Option<i32>,
         metadata: Option<HashMap<String, String>>,
         workers: usize,
     ) -> PyResult<Self> {
@@ -407,9 +411,14 @@ impl PrepareWriter {
             missing_depth_is_null,
         };
         let schema = shard::sample_schema(depth != DepthSource::None, metadata.unwrap_or_default());
-        let w = ShardWriter::create(&path, schema, compression).map_err(err)?;
+        // Camera frames are noise-rich: zstd 1 stores them ~3% larger than zstd 3 at ~3x the speed.
+        let level = match (compression, compression_level) {
+            (Compression::Zstd, None) => Some(PREPARE_ZSTD_LEVEL),
+            (_, l) => l,
+        };
+        let w = ShardWriter::create_with_level(&path, schema, compression, level).map_err(err)?;
         Ok(Self {
-            writer: Mutex::new(Some(w)),
+            writer: Mutex::new(Some(BackgroundWriter::new(w))),
             options,
             pool: pool(workers)?,
         })
@@ -438,7 +447,8 @@ impl PrepareWriter {
                     .map(|s| s.key.clone())
                     .collect()
             };
-            w.write_samples(&samples)?;
+            // Compressed and written on the writer's thread while the next batch is prepared.
+            w.write(samples)?;
             Ok(nulls)
         })
         .map_err(err)
