@@ -4,7 +4,8 @@
 1. Per-frame lidar projection, one thread: mde's Rust core vs a vectorised numpy version.
 2. End-to-end `prepare-kitti` images/s vs a plain PIL + numpy script doing the same work
    (decode the PNG, read and project the scan, resize image and sparse depth, write the image
-   and a 16-bit PNG depth map per image), both on the same cores.
+   and a 16-bit PNG depth map per image), both on the same cores. The 9 sample frames are
+   fed in several symlinked copies (--copies) so a run measures throughput, not start-up.
 
 Uses the real KITTI sample frames in ../shared/data (or --raw). Prints a table; the last line
 is one JSON object with the figures.
@@ -132,11 +133,27 @@ def _baseline_one(job: tuple[str, str, str, str, bool]) -> None:
     Image.fromarray(q).save(out_p / f"{stem}_depth.png")
 
 
-def bench_end_to_end(raw: Path, workers: int, reps: int) -> dict[str, float]:
+def replicate(raw: Path, out: Path, copies: int) -> Path:
+    """A raw tree holding `copies` symlinked copies of each sample drive (drive numbers offset
+    by 100 per copy): the same real frames, enough of them that throughput, not start-up,
+    is measured."""
+    date = out / DATE
+    date.mkdir(parents=True)
+    for f in (raw / DATE).glob("calib_*.txt"):
+        (date / f.name).symlink_to(f.resolve())
+    for d in sorted((raw / DATE).glob("*_sync")):
+        n = int(d.name.split("_drive_")[1][:4])
+        for k in range(copies):
+            (date / f"{DATE}_drive_{n + 100 * k:04d}_sync").symlink_to(d.resolve())
+    return out
+
+
+def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[str, float]:
     from mde.kitti.prepare import PrepareConfig, prepare
 
-    fr = frames(raw)
     tmp = Path(tempfile.mkdtemp(prefix="mde-bench-"))
+    raw = replicate(raw, tmp / "raw", copies)
+    fr = frames(raw)
     try:
         train = tmp / "train.txt"
         train.write_text("".join(f"{DATE}/{d} {f} l\n" for d, f in fr))
@@ -176,25 +193,28 @@ def main() -> int:
     ap.add_argument("--raw", type=Path, default=ROOT.parent / "shared" / "data" / "kitti_raw_sample")
     ap.add_argument("--workers", type=int, default=min(len(os.sched_getaffinity(0)), 2))
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--copies", type=int, default=6,
+                    help="symlinked copies of each sample drive for the end-to-end run (default 6: 162 images)")
     a = ap.parse_args()
     if not (a.raw / DATE).is_dir():
         print(f"no KITTI sample at {a.raw}", file=sys.stderr)
         return 2
     p = bench_projection(a.raw, reps=10 * a.reps)
-    e = bench_end_to_end(a.raw, a.workers, a.reps)
+    e = bench_end_to_end(a.raw, a.workers, a.reps, a.copies)
     proj_x = p["numpy_ms"] / p["rust_ms"]
     e2e_x = e["mde_images_s"] / e["baseline_images_s"]
     print(f"{'measure':<44}{'mde':>12}{'baseline':>12}{'speed-up':>10}")
     print(f"{'projection per frame, 1 thread (ms)':<44}{p['rust_ms']:>12.2f}{p['numpy_ms']:>12.2f}{proj_x:>9.1f}x")
     print(f"{f'prepare-kitti end to end, {a.workers} workers (img/s)':<44}{e['mde_images_s']:>12.1f}"
           f"{e['baseline_images_s']:>12.1f}{e2e_x:>9.1f}x")
-    print(f"({e['images']} images per run: both cameras at 256x512 + native test GT; best of {a.reps}; "
+    print(f"({e['images']} images per run: both cameras at 256x512 + native test GT, the {len(frames(a.raw))} sample "
+          f"frames in {a.copies} symlinked copies; best of {a.reps}; "
           f"{p['points']:.0f} points per scan)")
     print(json.dumps({
         "projection_rust_ms": round(p["rust_ms"], 3), "projection_numpy_ms": round(p["numpy_ms"], 3),
         "projection_speedup": round(proj_x, 2), "prepare_mde_images_s": round(e["mde_images_s"], 2),
         "prepare_baseline_images_s": round(e["baseline_images_s"], 2), "prepare_speedup": round(e2e_x, 2),
-        "workers": a.workers, "images_per_run": e["images"],
+        "workers": a.workers, "images_per_run": e["images"], "copies": a.copies,
     }))
     return 0
 

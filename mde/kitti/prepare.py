@@ -278,6 +278,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
                 compression_level=cfg.compression_level,
                 metadata={"mde": json.dumps(meta, sort_keys=True)},
                 workers=cfg.workers,
+                batch_rows=cfg.batch_rows,
             )
             nulls: list[str] = []
             try:

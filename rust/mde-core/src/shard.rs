@@ -230,9 +230,12 @@ impl ShardWriter {
     }
 }
 
-/// A [`ShardWriter`] on its own thread: encoding and compressing one batch overlaps preparing
-/// the next. At most one batch waits in the hand-over, so memory stays bounded. A write error
-/// surfaces at the next `write` or at `finish`; dropping it unfinished removes the temporary file.
+/// A [`ShardWriter`] on its own thread: encoding and compressing one record batch overlaps
+/// preparing the next. Rows arrive in any grouping and leave as record batches of
+/// `rows_per_batch` (the last may be shorter), so the file layout does not depend on how the
+/// caller chunks its work. At most one hand-over waits in the channel, so memory stays bounded.
+/// A write error surfaces at the next `write` or at `finish`; dropping it unfinished removes
+/// the temporary file.
 pub struct BackgroundWriter {
     tx: Option<crossbeam_channel::Sender<Vec<Sample>>>,
     worker: Option<std::thread::JoinHandle<Result<ShardWriter>>>,
@@ -240,14 +243,23 @@ pub struct BackgroundWriter {
 }
 
 impl BackgroundWriter {
-    pub fn new(mut w: ShardWriter) -> Self {
+    pub fn new(mut w: ShardWriter, rows_per_batch: usize) -> Self {
+        let per = rows_per_batch.max(1);
         let (tx, rx) = crossbeam_channel::bounded::<Vec<Sample>>(1);
         let worker = std::thread::Builder::new()
             .name("mde-shard-writer".into())
             .spawn(move || {
-                for batch in rx {
-                    w.write_samples(&batch)?;
+                let mut pending: Vec<Sample> = Vec::with_capacity(per);
+                for rows in rx {
+                    for r in rows {
+                        pending.push(r);
+                        if pending.len() == per {
+                            w.write_samples(&pending)?;
+                            pending.clear();
+                        }
+                    }
                 }
+                w.write_samples(&pending)?;
                 Ok(w)
             })
             .expect("spawning the shard writer thread");
@@ -477,8 +489,10 @@ mod tests {
                 Some(1),
             )
             .unwrap(),
+            3,
         );
-        for ch in rows.chunks(3) {
+        // Handed over in other groupings, stored as the same batches of 3 (3 + 3 + 1).
+        for ch in [&rows[..1], &rows[1..5], &rows[5..5], &rows[5..]] {
             b.write(ch.to_vec()).unwrap();
         }
         assert_eq!(b.rows(), 7);
@@ -505,7 +519,7 @@ mod tests {
         // A write error (batch that does not fit the schema) surfaces, and nothing is left behind.
         let bad = dir.path().join("bad.arrow");
         let wrong = Schema::new(vec![Field::new("key", DataType::Int32, false)]);
-        let mut b = BackgroundWriter::new(ShardWriter::create(&bad, wrong, Compression::None).unwrap());
+        let mut b = BackgroundWriter::new(ShardWriter::create(&bad, wrong, Compression::None).unwrap(), 1);
         let mut first = Ok(());
         for _ in 0..3 {
             first = first.and(b.write(vec![sample(1, Some(vec![1; 6]))]));

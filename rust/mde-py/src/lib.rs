@@ -370,7 +370,8 @@ impl PrepareWriter {
     #[new]
     #[pyo3(signature = (path, raw_root, depth = "none", *, annotated_root = None, size = None,
                         image_filter = "bilinear", depth_resize = "nearest", missing_depth_is_null = false,
-                        compression = "zstd", compression_level = None, metadata = None, workers = 1))]
+                        compression = "zstd", compression_level = None, metadata = None, workers = 1,
+                        batch_rows = 16))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         path: PathBuf,
@@ -385,7 +386,11 @@ impl PrepareWriter {
         compression_level: Option<i32>,
         metadata: Option<HashMap<String, String>>,
         workers: usize,
+        batch_rows: usize,
     ) -> PyResult<Self> {
+        if batch_rows == 0 {
+            return Err(bad("batch_rows must be positive"));
+        }
         let depth = DepthSource::parse(depth).ok_or_else(|| {
             bad(format!(
                 "depth must be none, annotated, camera_z or velo_x, got {depth:?}"
@@ -418,14 +423,14 @@ impl PrepareWriter {
         };
         let w = ShardWriter::create_with_level(&path, schema, compression, level).map_err(err)?;
         Ok(Self {
-            writer: Mutex::new(Some(BackgroundWriter::new(w))),
+            writer: Mutex::new(Some(BackgroundWriter::new(w, batch_rows))),
             options,
             pool: pool(workers)?,
         })
     }
 
-    /// Prepare and append these frames (canonical keys) as one record batch. Returns
-    /// the keys whose depth came out null (missing annotated GT).
+    /// Prepare and append these frames (canonical keys); rows are stored in record batches of
+    /// `batch_rows`. Returns the keys whose depth came out null (missing annotated GT).
     fn add(&self, py: Python<'_>, keys: Vec<String>) -> PyResult<Vec<String>> {
         let frames = keys
             .iter()
@@ -437,18 +442,22 @@ impl PrepareWriter {
                 .as_mut()
                 .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?;
             let calibs = prepare::load_calibs(&self.options.raw_root, &frames)?;
-            let samples = prepare::prepare_frames(&frames, &calibs, &self.options, &self.pool)?;
-            let nulls = if self.options.depth == DepthSource::None {
-                vec![]
-            } else {
-                samples
-                    .iter()
-                    .filter(|s| s.depth.is_none())
-                    .map(|s| s.key.clone())
-                    .collect()
-            };
-            // Compressed and written on the writer's thread while the next batch is prepared.
-            w.write(samples)?;
+            // Small groups keep the writer thread (encoding, compression) busy alongside the
+            // pool instead of idle until the end; the file's batches do not depend on this.
+            let group = 2 * self.pool.current_num_threads();
+            let mut nulls = Vec::new();
+            for chunk in frames.chunks(group) {
+                let samples = prepare::prepare_frames(chunk, &calibs, &self.options, &self.pool)?;
+                if self.options.depth != DepthSource::None {
+                    nulls.extend(
+                        samples
+                            .iter()
+                            .filter(|s| s.depth.is_none())
+                            .map(|s| s.key.clone()),
+                    );
+                }
+                w.write(samples)?;
+            }
             Ok(nulls)
         })
         .map_err(err)
