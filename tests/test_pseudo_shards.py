@@ -52,15 +52,41 @@ def test_roundtrip_with_pyarrow(tmp_path, compression):
     assert json.loads(schema.metadata[b"mde"]) == meta
     assert t.column("key").to_pylist() == keys
     assert t.column("height").to_pylist() == [H] * 7 and t.column("width").to_pylist() == [W] * 7
-    q = np.stack([np.frombuffer(b, "<u2").reshape(H, W) for b in t.column("depth").to_pylist()])
+    # The documented layout, decoded here independently of mde: row deltas as byte planes.
+    assert schema.metadata[b"depth_encoding"] == b"vdelta_byteplanes"
+    cells = [np.frombuffer(b, np.uint8).reshape(2, H, W) for b in t.column("depth").to_pylist()]
+    deltas = np.stack([c[0].astype(np.int64) + 256 * c[1].astype(np.int64) for c in cells])
+    q = (np.cumsum(deltas, axis=1) % 65536).astype(np.uint16)
     assert (q[:, 0, :4] == 0).all()  # 0, negative, NaN, inf → invalid
     assert (q[:, 0, 4] == 1).all() and (q[:, 0, 5] == 65535).all()
     ok = np.isfinite(d) & (d >= 1 / 512) & (d < 255.99)  # below 1/512 clamps to 1 (still valid)
     assert (q[ok] > 0).all()
     assert np.abs(d[ok] - q[ok] / 256.0).max() <= 1 / 512 + 1e-6
-    # The Rust reader agrees.
+    # The Rust reader and the numpy helpers agree.
     back = _native.read_pseudo(str(p))
     assert [k for k, _ in back] == keys and all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(back))
+    from mde.train.pseudo_io import decode_depth, encode_depth, quantize_depth
+
+    cells_b = t.column("depth").to_pylist()
+    assert all(np.array_equal(decode_depth(c, H, W), q[i]) for i, c in enumerate(cells_b))
+    assert all(encode_depth(q[i]) == c for i, c in enumerate(cells_b))
+    assert np.array_equal(q, quantize_depth(d))
+
+
+def test_raw_depth_cells_still_read(tmp_path):
+    """Files from before the encoding (no depth_encoding key) read as plain uint16 maps."""
+    from mde.train.pseudo_io import read_pseudo
+
+    q = np.arange(H * W, dtype="<u2").reshape(H, W) * 3
+    schema = pa.schema([pa.field("key", pa.utf8(), False), pa.field("height", pa.int32(), False),
+                        pa.field("width", pa.int32(), False), pa.field("depth", pa.binary(), False)])
+    p = tmp_path / "old.arrow"
+    with pa.OSFile(str(p), "wb") as f, pa.ipc.new_file(f, schema) as w:
+        w.write_batch(pa.record_batch([pa.array(["k"]), pa.array([H], pa.int32()), pa.array([W], pa.int32()),
+                                       pa.array([q.tobytes()], pa.binary())], schema=schema))
+    assert np.array_equal(_native.read_pseudo(str(p))[0][1], q)
+    (tmp_path / "manifest.json").write_text(json.dumps({"shards": [{"file": "old.arrow"}]}))
+    assert np.array_equal(read_pseudo(tmp_path)["k"], q.astype(np.float32) / 256)
 
 
 def test_confidence_column(tmp_path):

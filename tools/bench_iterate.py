@@ -132,13 +132,15 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
 
         tw = best(write)
         (d / "manifest.json").write_text(json.dumps({"shards": [{"file": path.name}]}))
-        tr = best(lambda: read_pseudo(d))
-        trn = best(lambda: _native.read_pseudo(str(path))) if hasattr(_native, "read_pseudo") else None
+        # Like for like with PIL's uint16 arrays: the native reader returns the uint16 maps.
+        # `read_pseudo` (a dict of float32 metres, pyarrow + numpy decode) is reported beside it.
+        tr = best(lambda: _native.read_pseudo(str(path)))
+        trp = best(lambda: read_pseudo(d))
         back = read_pseudo(d)
         assert all(np.array_equal(quantize_depth(back[k]), q[i]) for i, k in enumerate(keys))
+        assert all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(_native.read_pseudo(str(path))))
         out[f"arrow_{comp}"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n,
-                                "read_native_ms": None if trn is None else 1e3 * trn / n,
-                                "bytes": path.stat().st_size / n}
+                                "read_py_metres_ms": 1e3 * trp / n, "bytes": path.stat().st_size / n}
 
     pd = tmp / f"png-{label}"
     pd.mkdir(exist_ok=True)
@@ -282,7 +284,8 @@ def main() -> int:
         for k in ("arrow_zstd", "arrow_lz4", "arrow_none", "png_pil", "png_native"):
             if k in s:
                 v = s[k]
-                print(f"  {k:<11} write {v['write_ms']:7.2f} ms  read {v['read_ms']:6.2f} ms  {v['bytes'] / 1024:7.1f} KiB")
+                extra = f"  (read_pseudo, float metres: {v['read_py_metres_ms']:.2f} ms)" if "read_py_metres_ms" in v else ""
+                print(f"  {k:<11} write {v['write_ms']:7.2f} ms  read {v['read_ms']:6.2f} ms  {v['bytes'] / 1024:7.1f} KiB{extra}")
         r = s["zstd_vs_png_pil"]
         print(f"  zstd vs PIL PNG: write {r['write_speedup']:.1f}x faster, read {r['read_speedup']:.1f}x faster, "
               f"size {r['size_ratio']:.2f}x")

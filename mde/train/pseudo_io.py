@@ -1,9 +1,13 @@
 """Pseudo-label shard files: the writer (Rust ``mde._native.PseudoWriter``) and a reader.
 
 Schema (ENGINEERING §3.3, variable-size form): ``key: utf8``, ``height: int32``, ``width: int32``,
-``depth: binary`` (H·W uint16 little-endian, metres·256, 0 = invalid), and with confidences
-``confidence: binary`` (H·W uint8, round(c·255)). Schema metadata ``"mde"`` holds the JSON
-provenance. Quantisation: ``round(d·256)`` clamped to [1, 65535] for finite d > 0, else 0.
+``depth: binary``, and with confidences ``confidence: binary`` (H·W uint8, round(c·255)). Schema
+metadata ``"mde"`` holds the JSON provenance and ``"depth_encoding"`` the layout of a depth cell:
+``vdelta_byteplanes`` (written now: the H·W uint16 map, metres·256, 0 = invalid, with every row
+replaced by its wrapping difference to the row above, stored as all low bytes then all high
+bytes; :func:`decode_depth` undoes it in two numpy steps) or ``raw`` / absent (plain H·W
+uint16 little-endian, files from before the encoding). Quantisation: ``round(d·256)`` clamped to
+[1, 65535] for finite d > 0, else 0.
 
 :class:`PyPseudoWriter` is a plain-pyarrow implementation of the same file format: the reference the
 tests compare the Rust writer against, and the writer :func:`open_writer` falls back to on a
@@ -20,7 +24,27 @@ from typing import Any
 import numpy as np
 
 __all__ = ["open_writer", "PyPseudoWriter", "quantize_depth", "quantize_confidence", "read_pseudo",
-           "read_shard_metadata", "native_writer_available"]
+           "read_shard_metadata", "native_writer_available", "encode_depth", "decode_depth", "ENCODING"]
+
+ENCODING = "vdelta_byteplanes"
+
+
+def encode_depth(q: np.ndarray) -> bytes:
+    """One H×W uint16 map → a ``vdelta_byteplanes`` cell."""
+    q = np.asarray(q, "<u2")
+    d = q.copy()
+    d[1:] -= q[:-1]  # wraps modulo 2^16
+    return d.view(np.uint8).reshape(-1, 2).T.tobytes()
+
+
+def decode_depth(cell: bytes, height: int, width: int, encoding: str | None = ENCODING) -> np.ndarray:
+    """A ``depth`` cell → the H×W uint16 map (KITTI units), for either encoding."""
+    if encoding in (None, "raw"):
+        return np.frombuffer(cell, "<u2").reshape(height, width)
+    if encoding != ENCODING:
+        raise ValueError(f"unknown depth encoding {encoding!r} (written by a newer mde?)")
+    b = np.frombuffer(cell, np.uint8).reshape(2, height, width).astype(np.uint16)
+    return np.cumsum(b[0] | (b[1] << 8), axis=0, dtype=np.uint16)
 
 
 def quantize_depth(depth: np.ndarray) -> np.ndarray:
@@ -73,7 +97,7 @@ class PyPseudoWriter:
                   pa.field("width", pa.int32(), False), pa.field("depth", pa.binary(), False)]
         if conf:
             fields.append(pa.field("confidence", pa.binary(), False))
-        return pa.schema(fields, metadata=self.metadata)
+        return pa.schema(fields, metadata={**self.metadata, b"depth_encoding": ENCODING.encode()})
 
     def write(self, keys: list[str], depth: np.ndarray, confidence: np.ndarray | None = None) -> None:
         import pyarrow as pa
@@ -93,9 +117,9 @@ class PyPseudoWriter:
             raise ValueError(f"{self.path}: every write must {'pass' if self._conf else 'omit'} a confidence map")
         if n == 0:
             return
-        q = quantize_depth(depth).reshape(n, -1)
+        q = quantize_depth(depth)
         cols = [pa.array(keys, pa.utf8()), pa.array([self.h] * n, pa.int32()), pa.array([self.w] * n, pa.int32()),
-                pa.array([r.tobytes() for r in q], pa.binary())]
+                pa.array([encode_depth(r) for r in q], pa.binary())]
         if conf:
             c = quantize_confidence(np.asarray(confidence).reshape(n, -1))
             cols.append(pa.array([r.tobytes() for r in c], pa.binary()))
@@ -152,12 +176,13 @@ def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, A
     for e in man["shards"]:
         with pa.memory_map(str(gen_dir / e["file"])) as src:
             t = pa.ipc.open_file(src).read_all()
+        enc = (t.schema.metadata or {}).get(b"depth_encoding", b"raw").decode()
         keys = t.column("key").to_pylist()
         hs, ws = t.column("height").to_pylist(), t.column("width").to_pylist()
         ds = t.column("depth").to_pylist()
         cs = t.column("confidence").to_pylist() if confidence and "confidence" in t.column_names else None
         for i, k in enumerate(keys):
-            d = np.frombuffer(ds[i], "<u2").reshape(hs[i], ws[i]).astype(np.float32) / np.float32(256.0)
+            d = decode_depth(ds[i], hs[i], ws[i], enc).astype(np.float32) / np.float32(256.0)
             if cs is not None:
                 c = np.frombuffer(cs[i], np.uint8).reshape(hs[i], ws[i]).astype(np.float32) / 255.0
                 out[k] = (d, c)

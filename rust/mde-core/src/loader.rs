@@ -98,6 +98,8 @@ struct ShardFile {
     /// Cumulative row starts, `batches.len() + 1` entries.
     starts: Vec<u64>,
     has: [bool; NCOL],
+    /// `depth` cells hold [`crate::pseudo::VDELTA_BYTEPLANES`] rather than raw uint16.
+    depth_encoded: bool,
 }
 
 impl ShardFile {
@@ -266,6 +268,20 @@ fn parse_shard(path: &Path) -> Result<ShardFile> {
             arrow_ipc::convert::try_fb_to_schema(s).map_err(|e| sherr(path, format!("corrupt schema: {e}")))
         })?;
     let plan = column_plan(&schema, path)?;
+    let depth_encoded = match schema
+        .metadata()
+        .get(crate::pseudo::DEPTH_ENCODING_KEY)
+        .map(String::as_str)
+    {
+        None | Some(crate::pseudo::RAW) => false,
+        Some(crate::pseudo::VDELTA_BYTEPLANES) => true,
+        Some(other) => {
+            return Err(sherr(
+                path,
+                format!("unknown depth encoding {other:?} (written by a newer mde?)"),
+            ));
+        }
+    };
     let blocks = footer
         .recordBatches()
         .ok_or_else(|| sherr(path, "footer lists no record batches"))?;
@@ -364,6 +380,7 @@ fn parse_shard(path: &Path) -> Result<ShardFile> {
         batches,
         starts,
         has,
+        depth_encoded,
     })
 }
 
@@ -969,7 +986,17 @@ impl Dataset {
                 let [ph, pw] = j.sizes[prow as usize];
                 let (ph, pw) = (ph as usize, pw as usize);
                 let ppath = &self.files[pf].path;
-                if !self.read_var(rt, pf, pb, pr, Col::Depth, &mut s.depth)? {
+                let present = if self.files[pf].depth_encoded {
+                    let ok = self.read_var(rt, pf, pb, pr, Col::Depth, &mut s.encoded)?;
+                    if ok {
+                        crate::pseudo::decode_vdelta_planes(&s.encoded, ph, pw, &mut s.depth)
+                            .map_err(|e| sherr(ppath, format!("{}: {e}", key())))?;
+                    }
+                    ok
+                } else {
+                    self.read_var(rt, pf, pb, pr, Col::Depth, &mut s.depth)?
+                };
+                if !present {
                     return Err(sherr(ppath, format!("{}: pseudo-label depth is null", key())));
                 }
                 if s.depth.len() != ph * pw {
@@ -984,7 +1011,13 @@ impl Dataset {
                 Ok(true)
             }
             None if sf.has[Col::Depth as usize] => {
-                if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Depth, &mut s.depth)? {
+                if sf.depth_encoded {
+                    if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Depth, &mut s.encoded)? {
+                        return Ok(false);
+                    }
+                    crate::pseudo::decode_vdelta_planes(&s.encoded, h, w, &mut s.depth)
+                        .map_err(|e| sherr(&sf.path, format!("{}: {e}", key())))?;
+                } else if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Depth, &mut s.depth)? {
                     return Ok(false);
                 }
                 if s.depth.len() != h * w {
@@ -1005,6 +1038,8 @@ impl Dataset {
 struct Scratch {
     image: Vec<u8>,
     depth: Vec<u16>,
+    /// An encoded pseudo-label cell before decoding.
+    encoded: Vec<u8>,
     geo: Vec<u8>,
     dgeo: Vec<u16>,
 }

@@ -11,20 +11,86 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow_array::{Array, ArrayRef, BinaryArray, Int32Array, RecordBatch, StringArray};
+use arrow_buffer::{Buffer, OffsetBuffer};
 use arrow_ipc::reader::FileReader;
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
 use crate::error::{CoreError, Result};
 use crate::shard::{Compression, ShardWriter};
 
-/// Metres → KITTI units: `round(d·256)` clamped to [1, 65535] for finite d > 0, else 0.
+/// Metres → KITTI units: `round(d·256)` (half away from zero) clamped to [1, 65535] for finite
+/// d > 0, else 0. Branch-free and without libm (`round` is a call on baseline x86_64), so a
+/// whole map vectorises: d·256 is exact, and below 65536 so is adding 0.5, so truncation gives
+/// exactly floor(d·256 + 0.5).
 #[inline]
 pub fn quantize_depth(d: f32) -> u16 {
-    if d.is_finite() && d > 0.0 {
-        (d as f64 * 256.0).round().clamp(1.0, 65535.0) as u16
-    } else {
-        0
+    let q = (((d * 256.0).min(65535.0) + 0.5) as u16).max(1);
+    if d.is_finite() && d > 0.0 { q } else { 0 }
+}
+
+/// Schema-metadata key naming how `depth` cells are laid out; absent means [`RAW`].
+pub const DEPTH_ENCODING_KEY: &str = "depth_encoding";
+/// H·W uint16 little-endian, as in prepared shards (files written before encodings existed).
+pub const RAW: &str = "raw";
+/// The H·W uint16 map with each row replaced by its difference to the row above (wrapping;
+/// the first row as is), stored as two byte planes: all low bytes, then all high bytes.
+/// Smooth depth turns into long runs of small values that zstd packs below a 16-bit PNG, at a
+/// fraction of its cost; decoding is two numpy lines (docs/training.md).
+pub const VDELTA_BYTEPLANES: &str = "vdelta_byteplanes";
+
+/// Encode one H·W map as [`VDELTA_BYTEPLANES`] into `out` (2·H·W bytes, replacing its contents).
+pub fn encode_vdelta_planes(q: &[u16], width: usize, out: &mut Vec<u8>) {
+    let n = q.len();
+    out.clear();
+    out.resize(2 * n, 0);
+    let (lo, hi) = out.split_at_mut(n);
+    for (i, row) in q.chunks(width.max(1)).enumerate() {
+        let o = i * width;
+        let (lo, hi) = (&mut lo[o..o + row.len()], &mut hi[o..o + row.len()]);
+        if i == 0 {
+            for (k, &v) in row.iter().enumerate() {
+                lo[k] = v as u8;
+                hi[k] = (v >> 8) as u8;
+            }
+        } else {
+            let above = &q[o - width..o];
+            for k in 0..row.len() {
+                let d = row[k].wrapping_sub(above[k]);
+                lo[k] = d as u8;
+                hi[k] = (d >> 8) as u8;
+            }
+        }
     }
+}
+
+/// Decode a [`VDELTA_BYTEPLANES`] cell of an H·W map into `out`.
+pub fn decode_vdelta_planes(bytes: &[u8], height: usize, width: usize, out: &mut Vec<u16>) -> Result<()> {
+    let n = height * width;
+    if bytes.len() != 2 * n {
+        return Err(CoreError::Invalid(format!(
+            "encoded depth has {} bytes for {height}x{width} (expected {})",
+            bytes.len(),
+            2 * n
+        )));
+    }
+    let (lo, hi) = bytes.split_at(n);
+    out.clear();
+    out.resize(n, 0);
+    for r in 0..height {
+        let o = r * width;
+        let (done, rest) = out.split_at_mut(o);
+        let row = &mut rest[..width];
+        for k in 0..width {
+            row[k] = lo[o + k] as u16 | (hi[o + k] as u16) << 8;
+        }
+        if r > 0 {
+            let above = &done[o - width..];
+            for k in 0..width {
+                row[k] = row[k].wrapping_add(above[k]);
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Confidence in [0, 1] → `round(c·255)` (clamped); non-finite → 0.
@@ -118,7 +184,9 @@ impl PseudoWriter {
             ))),
             Some(_) => Ok(()),
             None => {
-                let schema = pseudo_schema(with_confidence, self.metadata.clone());
+                let mut md = self.metadata.clone();
+                md.insert(DEPTH_ENCODING_KEY.into(), VDELTA_BYTEPLANES.into());
+                let schema = pseudo_schema(with_confidence, md);
                 let w = ShardWriter::create(&self.path, schema, self.compression)?;
                 self.schema = Some(w.schema().clone());
                 self.writer = Some(w);
@@ -157,15 +225,25 @@ impl PseudoWriter {
         if n == 0 {
             return Ok(());
         }
-        let bytes: Vec<u8> = depth.iter().flat_map(|v| v.to_le_bytes()).collect();
+        // Encode straight into one values buffer and hand it to Arrow without another copy.
+        let mut bytes = vec![0u8; 2 * n * plane];
+        let mut cell = Vec::new();
+        for (q, dst) in depth.chunks_exact(plane).zip(bytes.chunks_exact_mut(2 * plane)) {
+            encode_vdelta_planes(q, self.width, &mut cell);
+            dst.copy_from_slice(&cell);
+        }
+        let fixed = |v: Vec<u8>, cell: usize| -> ArrayRef {
+            let offsets = OffsetBuffer::from_lengths(std::iter::repeat_n(cell, n));
+            Arc::new(BinaryArray::new(offsets, Buffer::from_vec(v), None))
+        };
         let mut cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from_iter_values(keys.iter())),
             Arc::new(Int32Array::from_value(self.height as i32, n)),
             Arc::new(Int32Array::from_value(self.width as i32, n)),
-            Arc::new(BinaryArray::from_iter_values(bytes.chunks_exact(plane * 2))),
+            fixed(bytes, 2 * plane),
         ];
         if let Some(c) = confidence {
-            cols.push(Arc::new(BinaryArray::from_iter_values(c.chunks_exact(plane))));
+            cols.push(fixed(c.to_vec(), plane));
         }
         let schema = self.schema.clone().expect("writer created");
         let batch = RecordBatch::try_new(schema, cols)
@@ -213,6 +291,16 @@ pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
             format!("not a readable Arrow IPC file (truncated or corrupt?): {e}"),
         )
     })?;
+    let encoded = match r.schema().metadata().get(DEPTH_ENCODING_KEY).map(String::as_str) {
+        None | Some(RAW) => false,
+        Some(VDELTA_BYTEPLANES) => true,
+        Some(other) => {
+            return Err(CoreError::shard(
+                path,
+                format!("unknown depth encoding {other:?} (written by a newer mde?)"),
+            ));
+        }
+    };
     let mut out = Vec::new();
     for b in r {
         let b = b.map_err(|e| CoreError::shard(path, format!("corrupt record batch: {e}")))?;
@@ -254,14 +342,21 @@ pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
                     format!("row {i}: depth has {} bytes for {hh}x{ww}", raw.len()),
                 ));
             }
+            let mut depth = Vec::new();
+            if encoded {
+                decode_vdelta_planes(raw, hh, ww, &mut depth)
+                    .map_err(|e| CoreError::shard(path, format!("row {i}: {e}")))?;
+            } else {
+                depth = raw
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect();
+            }
             out.push(PseudoRow {
                 key: key.value(i).to_string(),
                 height: hh,
                 width: ww,
-                depth: raw
-                    .chunks_exact(2)
-                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                    .collect(),
+                depth,
                 confidence: conf.filter(|c| !c.is_null(i)).map(|c| c.value(i).to_vec()),
             });
         }
@@ -272,6 +367,13 @@ pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn read_metadata_key(p: &Path) -> Option<String> {
+        crate::shard::read_metadata(p)
+            .unwrap()
+            .get(DEPTH_ENCODING_KEY)
+            .cloned()
+    }
 
     #[test]
     fn quantisation() {
@@ -287,6 +389,48 @@ mod tests {
         }
         assert_eq!(quantize_confidence(0.5), 128);
         assert_eq!(quantize_confidence(2.0), 255);
+    }
+
+    #[test]
+    fn quantisation_matches_f64_rounding() {
+        // The reference: floor(d·256 + 0.5) in f64, clamped (numpy's form in pseudo_io.py).
+        let mut st = 3u64;
+        for i in 0..300_000u32 {
+            st = st
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let d = match i % 3 {
+                0 => (st >> 40) as f32 / (1u64 << 24) as f32 * 300.0,
+                1 => (i / 3) as f32 / 512.0, // every half-unit tie up to ~195 m
+                _ => f32::from_bits((st >> 32) as u32),
+            };
+            let want = if d.is_finite() && d > 0.0 {
+                ((d as f64 * 256.0 + 0.5).floor()).clamp(1.0, 65535.0) as u16
+            } else {
+                0
+            };
+            assert_eq!(quantize_depth(d), want, "{d}");
+        }
+    }
+
+    #[test]
+    fn vdelta_planes_roundtrip() {
+        for (h, w) in [(1, 1), (1, 7), (5, 1), (4, 6), (256, 512)] {
+            let q: Vec<u16> = (0..h * w)
+                .map(|i| ((i * 7919) % 65536) as u16 ^ (i as u16).rotate_left(5))
+                .collect();
+            let mut enc = Vec::new();
+            encode_vdelta_planes(&q, w, &mut enc);
+            assert_eq!(enc.len(), 2 * h * w);
+            let mut back = vec![9; 3];
+            decode_vdelta_planes(&enc, h, w, &mut back).unwrap();
+            assert_eq!(back, q);
+            assert!(decode_vdelta_planes(&enc[1..], h, w, &mut back).is_err());
+        }
+        // Row 1 minus row 0, low bytes first: the layout the docs decode with numpy.
+        let mut enc = Vec::new();
+        encode_vdelta_planes(&[1, 258, 3, 0], 2, &mut enc);
+        assert_eq!(enc, vec![1, 2, 2, 254, 0, 1, 0, 254]);
     }
 
     #[test]
@@ -313,6 +457,11 @@ mod tests {
             assert_eq!(rows.len(), 2);
             assert_eq!(rows[1].key, "b");
             assert_eq!(rows[1].depth[0], quantize_depth(6.0 * 0.7));
+            assert_eq!(
+                rows[0].depth,
+                depth[..6].iter().map(|&d| quantize_depth(d)).collect::<Vec<_>>()
+            );
+            assert_eq!(read_metadata_key(&p), Some(VDELTA_BYTEPLANES.to_string()));
             assert_eq!(rows[1].confidence.as_ref().unwrap()[5], 255);
         }
         let p = dir.path().join("aborted.arrow");
