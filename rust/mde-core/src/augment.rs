@@ -434,42 +434,35 @@ fn sparse_nearest<T: Copy + PartialOrd + Default>(
     if cols.iter().chain(&rows).all(|(a, e)| e - a <= 2) {
         // Upscaling: at most 2×2 candidates, visited in row-major order as resize_sparse does.
         let c0: Vec<usize> = cols.iter().map(|c| c.0).collect();
-        let c2: Vec<bool> = cols.iter().map(|c| c.1 - c.0 == 2).collect();
         let dxa: Vec<f64> = cd2.iter().map(|d| d[0]).collect();
         let dxb: Vec<f64> = cd2.iter().map(|d| *d.get(1).unwrap_or(&f64::INFINITY)).collect();
+        // Branch-free: an absent candidate reads a valid index but has distance ∞, which never
+        // beats the running key (∞ < ∞ is false), so the selects below reproduce the visit order.
+        let cb: Vec<usize> = cols.iter().map(|c| (c.0 + 1).min(b.width - 1)).collect();
         for (i, orow) in out.chunks_exact_mut(ow).enumerate() {
             let (r0, r1) = rows[i];
             let row0 = &src[(b.top + r0) * w + b.left..][..b.width];
             let row1 = if r1 - r0 == 2 {
-                Some(&src[(b.top + r0 + 1) * w + b.left..][..b.width])
+                &src[(b.top + r0 + 1) * w + b.left..][..b.width]
             } else {
-                None
+                row0
             };
             let (dya, dyb) = (rd2[i][0], *rd2[i].get(1).unwrap_or(&f64::INFINITY));
             for (j, o) in orow.iter_mut().enumerate() {
-                let (c, two) = (c0[j], c2[j]);
+                let (ca, cb) = (c0[j], cb[j]);
+                let (dxa, dxb) = (dxa[j], dxb[j]);
                 let mut best = zero;
                 let mut key = f64::INFINITY;
-                // Validity first: the distance is computed only for valid candidates, exactly
-                // as resize_sparse does (and in the same row-major order).
-                let mut visit = |v: T, dx2: f64, dy2: f64| {
-                    if v > zero {
-                        let d2 = dx2 + dy2;
-                        if d2 < key {
-                            key = d2;
-                            best = v;
-                        }
-                    }
-                };
-                visit(row0[c], dxa[j], dya);
-                if two {
-                    visit(row0[c + 1], dxb[j], dya);
-                }
-                if let Some(row1) = row1 {
-                    visit(row1[c], dxa[j], dyb);
-                    if two {
-                        visit(row1[c + 1], dxb[j], dyb);
-                    }
+                // Validity first, then strictly nearer, in resize_sparse's row-major order.
+                for (v, d2) in [
+                    (row0[ca], dxa + dya),
+                    (row0[cb], dxb + dya),
+                    (row1[ca], dxa + dyb),
+                    (row1[cb], dxb + dyb),
+                ] {
+                    let better = (v > zero) & (d2 < key);
+                    key = if better { d2 } else { key };
+                    best = if better { v } else { best };
                 }
                 *o = best;
             }
@@ -797,47 +790,57 @@ pub fn augment_image_with(
     };
     let plane = oh * ow;
     let saturate = p.saturation != 1.0;
-    for c in 0..3 {
-        let mut lut = color_lut(p, c);
-        if let (Some(n), false) = (norm, saturate) {
-            // Fold the normalisation into the table: the same f32 operations, 256 times.
+    let mut luts = [color_lut(p, 0), color_lut(p, 1), color_lut(p, 2)];
+    if let (Some(n), false) = (norm, saturate) {
+        // Fold the normalisation into the tables: the same f32 operations, 256 times.
+        for (c, lut) in luts.iter_mut().enumerate() {
             for v in lut.iter_mut() {
                 *v = (*v - n.mean[c]) / n.std[c];
             }
         }
-        let dst = &mut out[c * plane..(c + 1) * plane];
-        for y in 0..oh {
-            let srow = &geo[y * ow * 3..(y + 1) * ow * 3];
-            let drow = &mut dst[y * ow..(y + 1) * ow];
-            if p.flip {
-                for (d, px) in drow.iter_mut().zip(srow.chunks_exact(3).rev()) {
-                    *d = lut[px[c] as usize];
-                }
-            } else {
-                for (d, px) in drow.iter_mut().zip(srow.chunks_exact(3)) {
-                    *d = lut[px[c] as usize];
-                }
-            }
-        }
     }
-    if saturate {
-        let s = p.saturation as f32;
-        let (m, sd) = norm.map_or(([0.0; 3], [1.0; 3]), |n| (n.mean, n.std));
-        let normed = norm.is_some();
-        let (r, rest) = out.split_at_mut(plane);
-        let (g, b) = rest.split_at_mut(plane);
-        for ((r, g), b) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()) {
-            let grey = 0.299f32 * *r + 0.587f32 * *g + 0.114f32 * *b;
-            let (x, y, z) = (
-                (grey + s * (*r - grey)).clamp(0.0, 1.0),
-                (grey + s * (*g - grey)).clamp(0.0, 1.0),
-                (grey + s * (*b - grey)).clamp(0.0, 1.0),
-            );
-            // The same f32 operations as `normalize_planar`, fused into this pass.
-            if normed {
-                (*r, *g, *b) = ((x - m[0]) / sd[0], (y - m[1]) / sd[1], (z - m[2]) / sd[2]);
-            } else {
-                (*r, *g, *b) = (x, y, z);
+    let s = p.saturation as f32;
+    let (m, sd) = norm.map_or(([0.0; 3], [1.0; 3]), |n| (n.mean, n.std));
+    let normed = norm.is_some();
+    let (r_out, rest) = out.split_at_mut(plane);
+    let (g_out, b_out) = rest.split_at_mut(plane);
+    // One pass: colour tables, then (when asked) saturation and normalisation, per pixel, with
+    // the same f32 operations in the same order as separate passes would use.
+    let pixel = |px: &[u8]| -> (f32, f32, f32) {
+        let (r, g, b) = (
+            luts[0][px[0] as usize],
+            luts[1][px[1] as usize],
+            luts[2][px[2] as usize],
+        );
+        if !saturate {
+            return (r, g, b);
+        }
+        let grey = 0.299f32 * r + 0.587f32 * g + 0.114f32 * b;
+        let (x, y, z) = (
+            (grey + s * (r - grey)).clamp(0.0, 1.0),
+            (grey + s * (g - grey)).clamp(0.0, 1.0),
+            (grey + s * (b - grey)).clamp(0.0, 1.0),
+        );
+        if normed {
+            ((x - m[0]) / sd[0], (y - m[1]) / sd[1], (z - m[2]) / sd[2])
+        } else {
+            (x, y, z)
+        }
+    };
+    for y in 0..oh {
+        let srow = &geo[y * ow * 3..(y + 1) * ow * 3];
+        let o = y * ow..(y + 1) * ow;
+        let dst = r_out[o.clone()]
+            .iter_mut()
+            .zip(&mut g_out[o.clone()])
+            .zip(&mut b_out[o]);
+        if p.flip {
+            for (((r, g), b), px) in dst.zip(srow.chunks_exact(3).rev()) {
+                (*r, *g, *b) = pixel(px);
+            }
+        } else {
+            for (((r, g), b), px) in dst.zip(srow.chunks_exact(3)) {
+                (*r, *g, *b) = pixel(px);
             }
         }
     }
