@@ -95,7 +95,9 @@ mod kernels {
     ) {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx") {
+            // The AVX kernel converts pixel indices through i32.
+            let small = (width as u64) * (height as u64) <= i32::MAX as u64;
+            if small && std::arch::is_x86_feature_detected!("avx") {
                 // SAFETY: AVX is present (checked just above).
                 unsafe { x86::avx(points, m, width, height, mode, out) };
             } else {
@@ -295,9 +297,9 @@ mod kernels {
                 if bits == 0 {
                     continue;
                 }
-                // v·w + u is an exact integer below 2^31 for in-bounds lanes (the caller checks
-                // the map size), so the truncating conversion is exact; f64 → f32 rounds to
-                // nearest like `as f32`.
+                // v·w + u is an exact integer below 2^31 for in-bounds lanes (`project_into`
+                // sends larger maps elsewhere), so the truncating conversion is exact; f64 → f32
+                // rounds to nearest like `as f32`.
                 // SAFETY: the arrays hold four 32-bit values each.
                 unsafe {
                     let i = _mm256_cvttpd_epi32(_mm256_add_pd(_mm256_mul_pd(v, wv), u));
