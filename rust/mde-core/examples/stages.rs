@@ -84,7 +84,7 @@ fn main() {
         let t = Instant::now();
         let mut len = 0;
         for _ in 0..n {
-            len = lz4_flex::frame::FrameEncoder::new(Vec::new()).tap(&data);
+            len = lz4_len(&data);
         }
         println!(
             "lz4 {name:<10} {:.2} ms ({len})",
@@ -92,13 +92,9 @@ fn main() {
         );
     }
 }
-trait Tap {
-    fn tap(self, d: &[u8]) -> usize;
-}
-impl Tap for lz4_flex::frame::FrameEncoder<Vec<u8>> {
-    fn tap(mut self, d: &[u8]) -> usize {
-        use std::io::Write;
-        self.write_all(d).unwrap();
-        self.finish().unwrap().len()
-    }
+fn lz4_len(d: &[u8]) -> usize {
+    use std::io::Write;
+    let mut e = lz4_flex::frame::FrameEncoder::new(Vec::new());
+    e.write_all(d).unwrap();
+    e.finish().unwrap().len()
 }

@@ -268,20 +268,13 @@ fn parse_shard(path: &Path) -> Result<ShardFile> {
             arrow_ipc::convert::try_fb_to_schema(s).map_err(|e| sherr(path, format!("corrupt schema: {e}")))
         })?;
     let plan = column_plan(&schema, path)?;
-    let depth_encoded = match schema
-        .metadata()
-        .get(crate::pseudo::DEPTH_ENCODING_KEY)
-        .map(String::as_str)
-    {
-        None | Some(crate::pseudo::RAW) => false,
-        Some(crate::pseudo::VDELTA_BYTEPLANES) => true,
-        Some(other) => {
-            return Err(sherr(
-                path,
-                format!("unknown depth encoding {other:?} (written by a newer mde?)"),
-            ));
-        }
-    };
+    let depth_encoded = crate::pseudo::depth_is_encoded(
+        schema
+            .metadata()
+            .get(crate::pseudo::DEPTH_ENCODING_KEY)
+            .map(String::as_str),
+    )
+    .map_err(|e| sherr(path, e))?;
     let blocks = footer
         .recordBatches()
         .ok_or_else(|| sherr(path, "footer lists no record batches"))?;
@@ -962,6 +955,27 @@ impl Dataset {
         }
     }
 
+    /// The depth cell at (file, batch, row) as H·W KITTI units into `s.depth`, decoding it when
+    /// the file stores [`crate::pseudo::VDELTA_BYTEPLANES`]. Returns false for a null.
+    fn read_depth(
+        &self,
+        rt: &Runtime,
+        (file, batch, row): (usize, usize, usize),
+        (h, w): (usize, usize),
+        s: &mut Scratch,
+        key: &str,
+    ) -> Result<bool> {
+        if !self.files[file].depth_encoded {
+            return self.read_var(rt, file, batch, row, Col::Depth, &mut s.depth);
+        }
+        if !self.read_var(rt, file, batch, row, Col::Depth, &mut s.encoded)? {
+            return Ok(false);
+        }
+        crate::pseudo::decode_vdelta_planes(&s.encoded, h, w, &mut s.depth)
+            .map_err(|e| sherr(&self.files[file].path, format!("{key}: {e}")))?;
+        Ok(true)
+    }
+
     /// The stored image (H·W·3) and depth (H·W KITTI units) of a global row, into the scratch
     /// buffers. Returns whether the row has depth.
     fn read_row(&self, rt: &Runtime, row: u64, s: &mut Scratch) -> Result<bool> {
@@ -986,16 +1000,7 @@ impl Dataset {
                 let [ph, pw] = j.sizes[prow as usize];
                 let (ph, pw) = (ph as usize, pw as usize);
                 let ppath = &self.files[pf].path;
-                let present = if self.files[pf].depth_encoded {
-                    let ok = self.read_var(rt, pf, pb, pr, Col::Depth, &mut s.encoded)?;
-                    if ok {
-                        crate::pseudo::decode_vdelta_planes(&s.encoded, ph, pw, &mut s.depth)
-                            .map_err(|e| sherr(ppath, format!("{}: {e}", key())))?;
-                    }
-                    ok
-                } else {
-                    self.read_var(rt, pf, pb, pr, Col::Depth, &mut s.depth)?
-                };
+                let present = self.read_depth(rt, (pf, pb, pr), (ph, pw), s, key())?;
                 if !present {
                     return Err(sherr(ppath, format!("{}: pseudo-label depth is null", key())));
                 }
@@ -1011,13 +1016,7 @@ impl Dataset {
                 Ok(true)
             }
             None if sf.has[Col::Depth as usize] => {
-                if sf.depth_encoded {
-                    if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Depth, &mut s.encoded)? {
-                        return Ok(false);
-                    }
-                    crate::pseudo::decode_vdelta_planes(&s.encoded, h, w, &mut s.depth)
-                        .map_err(|e| sherr(&sf.path, format!("{}: {e}", key())))?;
-                } else if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Depth, &mut s.depth)? {
+                if !self.read_depth(rt, (loc.file, loc.batch, loc.row), (h, w), s, key())? {
                     return Ok(false);
                 }
                 if s.depth.len() != h * w {

@@ -75,15 +75,16 @@ impl DepthMap {
 /// reject after a true rounding.
 #[inline(always)]
 fn round_half_even_nonneg(x: f64) -> f64 {
-    const C: f64 = 4_503_599_627_370_496.0; // 2^52
-    (x + C) - C
+    (x + TWO52) - TWO52
 }
 
-/// The per-point projection kernels: a scalar reference, and on x86_64 SSE2 (2 points per
-/// instruction, always present) and AVX (4, detected at run time). All compute the same f64
-/// expressions in the same order, so they agree bit for bit (tested below).
+const TWO52: f64 = 4_503_599_627_370_496.0;
+
+/// The per-point projection kernels: a scalar one (also the reference), and on x86_64 an AVX
+/// one (4 points per instruction, detected at run time). Both compute the same f64 expressions
+/// in the same order, so they agree bit for bit (tested below).
 mod kernels {
-    use super::{DepthMap, DepthMode, round_half_even_nonneg};
+    use super::{DepthMap, DepthMode, TWO52, round_half_even_nonneg};
 
     pub(super) fn project_into(
         points: &[[f32; 4]],
@@ -100,11 +101,9 @@ mod kernels {
             if small && std::arch::is_x86_feature_detected!("avx") {
                 // SAFETY: AVX is present (checked just above).
                 unsafe { x86::avx(points, m, width, height, mode, out) };
-            } else {
-                x86::sse2(points, m, width, height, mode, out);
+                return;
             }
         }
-        #[cfg(not(target_arch = "x86_64"))]
         scalar(points, m, width, height, mode, out);
     }
 
@@ -144,70 +143,7 @@ mod kernels {
     pub(super) mod x86 {
         use std::arch::x86_64::*;
 
-        use super::{DepthMap, DepthMode, scalar};
-
-        const TWO52: f64 = 4_503_599_627_370_496.0;
-
-        /// SSE2 is part of the x86_64 baseline, so this needs no detection.
-        pub fn sse2(
-            points: &[[f32; 4]],
-            m: &[f64; 12],
-            width: u32,
-            height: u32,
-            mode: DepthMode,
-            out: &mut DepthMap,
-        ) {
-            let (pairs, rest) = points.as_chunks::<2>();
-            // SAFETY: SSE2 is always available on x86_64; loads are unaligned-safe.
-            unsafe {
-                let mm: [__m128d; 12] = std::array::from_fn(|i| _mm_set1_pd(m[i]));
-                let (c, one, zero) = (_mm_set1_pd(TWO52), _mm_set1_pd(1.0), _mm_setzero_pd());
-                let (wv, hv) = (_mm_set1_pd(width as f64), _mm_set1_pd(height as f64));
-                let mut idx = [0.0f64; 2];
-                let mut dep = [0.0f64; 2];
-                for pr in pairs {
-                    let p0 = _mm_loadu_ps(pr[0].as_ptr());
-                    let p1 = _mm_loadu_ps(pr[1].as_ptr());
-                    let lo = _mm_unpacklo_ps(p0, p1); // x0 x1 y0 y1
-                    let hi = _mm_unpackhi_ps(p0, p1); // z0 z1 r0 r1
-                    let x = _mm_cvtps_pd(lo);
-                    let front = _mm_cmpge_pd(x, zero);
-                    if _mm_movemask_pd(front) == 0 {
-                        continue;
-                    }
-                    let y = _mm_cvtps_pd(_mm_movehl_ps(lo, lo));
-                    let z = _mm_cvtps_pd(hi);
-                    let row = |a: __m128d, b: __m128d, cc: __m128d, d: __m128d| {
-                        _mm_add_pd(
-                            _mm_add_pd(_mm_add_pd(_mm_mul_pd(a, x), _mm_mul_pd(b, y)), _mm_mul_pd(cc, z)),
-                            d,
-                        )
-                    };
-                    let uw = row(mm[0], mm[1], mm[2], mm[3]);
-                    let vw = row(mm[4], mm[5], mm[6], mm[7]);
-                    let ww = row(mm[8], mm[9], mm[10], mm[11]);
-                    let u = _mm_sub_pd(_mm_sub_pd(_mm_add_pd(_mm_div_pd(uw, ww), c), c), one);
-                    let v = _mm_sub_pd(_mm_sub_pd(_mm_add_pd(_mm_div_pd(vw, ww), c), c), one);
-                    let inb = _mm_and_pd(
-                        _mm_and_pd(_mm_cmpge_pd(u, zero), _mm_cmpge_pd(v, zero)),
-                        _mm_and_pd(_mm_cmplt_pd(u, wv), _mm_cmplt_pd(v, hv)),
-                    );
-                    let bits = _mm_movemask_pd(_mm_and_pd(front, inb));
-                    if bits == 0 {
-                        continue;
-                    }
-                    // v·w + u is an exact integer in f64 for any image that fits in memory.
-                    _mm_storeu_pd(idx.as_mut_ptr(), _mm_add_pd(_mm_mul_pd(v, wv), u));
-                    _mm_storeu_pd(dep.as_mut_ptr(), if mode == DepthMode::CameraZ { ww } else { x });
-                    for k in 0..2 {
-                        if bits & (1 << k) != 0 {
-                            out.deposit(idx[k] as usize, dep[k] as f32);
-                        }
-                    }
-                }
-            }
-            scalar(rest, m, width, height, mode, out);
-        }
+        use super::{DepthMap, DepthMode, TWO52, scalar};
 
         /// # Safety
         /// The CPU must support AVX.
@@ -408,12 +344,9 @@ mod tests {
         assert_eq!(to_u16(&sweep), want);
     }
 
-    /// A cheap deterministic generator, so the core needs no rand dev-dependency here.
-    fn lcg(state: &mut u64) -> f32 {
-        *state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    /// Uniform in [−1, 1), from the crate's seeded generator.
+    fn sym(rng: &mut rand_pcg::Pcg64) -> f32 {
+        (crate::augment::unit(rng) * 2.0 - 1.0) as f32
     }
 
     type Kernel = fn(&[[f32; 4]], &[f64; 12], u32, u32, DepthMode, &mut DepthMap);
@@ -436,11 +369,11 @@ mod tests {
         m[3] += 11.0;
         m[9] += 0.01;
         m[11] += 0.2;
-        let mut st = 7u64;
+        let mut st = crate::augment::sample_rng(7, 0, 0);
         let mut pts = Vec::new();
         for i in 0..20_001 {
-            let x = 40.0 * lcg(&mut st);
-            let mut p = [x, 30.0 * lcg(&mut st), 10.0 * lcg(&mut st), 0.0];
+            let x = 40.0 * sym(&mut st);
+            let mut p = [x, 30.0 * sym(&mut st), 10.0 * sym(&mut st), 0.0];
             if i % 97 == 0 {
                 p[0] = 0.0; // on the camera plane: ww may hit 0 or go negative
             }
@@ -457,7 +390,6 @@ mod tests {
             #[cfg(target_arch = "x86_64")]
             for n in [pts.len(), 3, 5, 7] {
                 let want = run(kernels::scalar, &pts[..n], &m, mode);
-                assert_eq!(run(kernels::x86::sse2, &pts[..n], &m, mode), want);
                 if std::arch::is_x86_feature_detected!("avx") {
                     let avx = |p: &[[f32; 4]], m: &[f64; 12], w, h, mode, out: &mut DepthMap| unsafe {
                         kernels::x86::avx(p, m, w, h, mode, out)

@@ -38,28 +38,28 @@ pub const RAW: &str = "raw";
 /// fraction of its cost; decoding is two numpy lines (docs/training.md).
 pub const VDELTA_BYTEPLANES: &str = "vdelta_byteplanes";
 
-/// Encode one H·W map as [`VDELTA_BYTEPLANES`] into `out` (2·H·W bytes, replacing its contents).
-pub fn encode_vdelta_planes(q: &[u16], width: usize, out: &mut Vec<u8>) {
+/// Whether a shard's [`DEPTH_ENCODING_KEY`] metadata value says its `depth` cells are
+/// [`VDELTA_BYTEPLANES`] (false: raw uint16). An unknown name is an error: a newer mde wrote it.
+pub fn depth_is_encoded(encoding: Option<&str>) -> std::result::Result<bool, String> {
+    match encoding {
+        None | Some(RAW) => Ok(false),
+        Some(VDELTA_BYTEPLANES) => Ok(true),
+        Some(other) => Err(format!(
+            "unknown depth encoding {other:?} (written by a newer mde?)"
+        )),
+    }
+}
+
+/// Encode one H·W map as [`VDELTA_BYTEPLANES`] into `out` (exactly 2·H·W bytes).
+pub fn encode_vdelta_planes(q: &[u16], width: usize, out: &mut [u8]) {
     let n = q.len();
-    out.clear();
-    out.resize(2 * n, 0);
+    assert_eq!(out.len(), 2 * n, "encoded cell size");
     let (lo, hi) = out.split_at_mut(n);
-    for (i, row) in q.chunks(width.max(1)).enumerate() {
-        let o = i * width;
-        let (lo, hi) = (&mut lo[o..o + row.len()], &mut hi[o..o + row.len()]);
-        if i == 0 {
-            for (k, &v) in row.iter().enumerate() {
-                lo[k] = v as u8;
-                hi[k] = (v >> 8) as u8;
-            }
-        } else {
-            let above = &q[o - width..o];
-            for k in 0..row.len() {
-                let d = row[k].wrapping_sub(above[k]);
-                lo[k] = d as u8;
-                hi[k] = (d >> 8) as u8;
-            }
-        }
+    for i in 0..n {
+        // The first row is its difference to a row of zeros.
+        let d = q[i].wrapping_sub(if i >= width { q[i - width] } else { 0 });
+        lo[i] = d as u8;
+        hi[i] = (d >> 8) as u8;
     }
 }
 
@@ -76,19 +76,9 @@ pub fn decode_vdelta_planes(bytes: &[u8], height: usize, width: usize, out: &mut
     let (lo, hi) = bytes.split_at(n);
     out.clear();
     out.resize(n, 0);
-    for r in 0..height {
-        let o = r * width;
-        let (done, rest) = out.split_at_mut(o);
-        let row = &mut rest[..width];
-        for k in 0..width {
-            row[k] = lo[o + k] as u16 | (hi[o + k] as u16) << 8;
-        }
-        if r > 0 {
-            let above = &done[o - width..];
-            for k in 0..width {
-                row[k] = row[k].wrapping_add(above[k]);
-            }
-        }
+    for i in 0..n {
+        let d = lo[i] as u16 | (hi[i] as u16) << 8;
+        out[i] = d.wrapping_add(if i >= width { out[i - width] } else { 0 });
     }
     Ok(())
 }
@@ -227,10 +217,8 @@ impl PseudoWriter {
         }
         // Encode straight into one values buffer and hand it to Arrow without another copy.
         let mut bytes = vec![0u8; 2 * n * plane];
-        let mut cell = Vec::new();
         for (q, dst) in depth.chunks_exact(plane).zip(bytes.chunks_exact_mut(2 * plane)) {
-            encode_vdelta_planes(q, self.width, &mut cell);
-            dst.copy_from_slice(&cell);
+            encode_vdelta_planes(q, self.width, dst);
         }
         let fixed = |v: Vec<u8>, cell: usize| -> ArrayRef {
             let offsets = OffsetBuffer::from_lengths(std::iter::repeat_n(cell, n));
@@ -291,16 +279,8 @@ pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
             format!("not a readable Arrow IPC file (truncated or corrupt?): {e}"),
         )
     })?;
-    let encoded = match r.schema().metadata().get(DEPTH_ENCODING_KEY).map(String::as_str) {
-        None | Some(RAW) => false,
-        Some(VDELTA_BYTEPLANES) => true,
-        Some(other) => {
-            return Err(CoreError::shard(
-                path,
-                format!("unknown depth encoding {other:?} (written by a newer mde?)"),
-            ));
-        }
-    };
+    let encoded = depth_is_encoded(r.schema().metadata().get(DEPTH_ENCODING_KEY).map(String::as_str))
+        .map_err(|e| CoreError::shard(path, e))?;
     let mut out = Vec::new();
     for b in r {
         let b = b.map_err(|e| CoreError::shard(path, format!("corrupt record batch: {e}")))?;
@@ -394,15 +374,13 @@ mod tests {
     #[test]
     fn quantisation_matches_f64_rounding() {
         // The reference: floor(d·256 + 0.5) in f64, clamped (numpy's form in pseudo_io.py).
-        let mut st = 3u64;
+        use rand_core::Rng;
+        let mut st = crate::augment::sample_rng(3, 0, 0);
         for i in 0..300_000u32 {
-            st = st
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
             let d = match i % 3 {
-                0 => (st >> 40) as f32 / (1u64 << 24) as f32 * 300.0,
+                0 => crate::augment::unit(&mut st) as f32 * 300.0,
                 1 => (i / 3) as f32 / 512.0, // every half-unit tie up to ~195 m
-                _ => f32::from_bits((st >> 32) as u32),
+                _ => f32::from_bits(st.next_u32()),
             };
             let want = if d.is_finite() && d > 0.0 {
                 ((d as f64 * 256.0 + 0.5).floor()).clamp(1.0, 65535.0) as u16
@@ -419,7 +397,7 @@ mod tests {
             let q: Vec<u16> = (0..h * w)
                 .map(|i| ((i * 7919) % 65536) as u16 ^ (i as u16).rotate_left(5))
                 .collect();
-            let mut enc = Vec::new();
+            let mut enc = vec![0u8; 2 * h * w];
             encode_vdelta_planes(&q, w, &mut enc);
             assert_eq!(enc.len(), 2 * h * w);
             let mut back = vec![9; 3];
@@ -428,7 +406,7 @@ mod tests {
             assert!(decode_vdelta_planes(&enc[1..], h, w, &mut back).is_err());
         }
         // Row 1 minus row 0, low bytes first: the layout the docs decode with numpy.
-        let mut enc = Vec::new();
+        let mut enc = vec![0u8; 8];
         encode_vdelta_planes(&[1, 258, 3, 0], 2, &mut enc);
         assert_eq!(enc, vec![1, 2, 2, 254, 0, 1, 0, 254]);
     }

@@ -245,13 +245,9 @@ mod tests {
 
     #[test]
     fn scatter_equals_gather() {
-        let mut st = 1u64;
-        let mut next = || {
-            st = st
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (st >> 33) as u32
-        };
+        use rand_core::Rng;
+        let mut st = crate::augment::sample_rng(1, 0, 0);
+        let mut next = || st.next_u32();
         for &(sw, sh, dw, dh) in &[
             (1242, 375, 512, 256),
             (37, 23, 16, 9),
