@@ -173,7 +173,7 @@ class PseudoWriter:
     def write(
         self,
         keys: list[str],
-        depth: npt.NDArray[np.float32],
+        depth: npt.NDArray[np.float32] | npt.NDArray[np.uint16],
         confidence: npt.NDArray[Any] | None = None,
     ) -> None: ...
     def finish(self) -> int: ...

@@ -46,17 +46,25 @@ def test_roundtrip_with_pyarrow(tmp_path, compression):
     assert w.finish() == 7
     assert sorted(x.name for x in tmp_path.iterdir()) == [p.name]  # no temporary left
     schema, t, nb = read_arrow(p)
-    assert nb == 2
+    assert nb == 2  # one record batch per write
     assert [f.name for f in schema] == ["key", "height", "width", "depth"]
     assert schema.field("key").type == pa.utf8() and schema.field("depth").type == pa.binary()
     assert json.loads(schema.metadata[b"mde"]) == meta
     assert t.column("key").to_pylist() == keys
     assert t.column("height").to_pylist() == [H] * 7 and t.column("width").to_pylist() == [W] * 7
-    # The documented layout, decoded here independently of mde: row deltas as byte planes.
-    assert schema.metadata[b"depth_encoding"] == b"vdelta_byteplanes"
-    cells = [np.frombuffer(b, np.uint8).reshape(2, H, W) for b in t.column("depth").to_pylist()]
-    deltas = np.stack([c[0].astype(np.int64) + 256 * c[1].astype(np.int64) for c in cells])
-    q = (np.cumsum(deltas, axis=1) % 65536).astype(np.uint16)
+    # The documented layout, decoded here independently of mde (integer arithmetic, no wrapping
+    # dtypes): byte planes → zigzag → planar residuals → 2-D prefix sums modulo 2^16.
+    # zstd: each cell is one zstd frame (in a file without IPC compression); otherwise the planes.
+    zstd = compression == "zstd"
+    assert schema.metadata[b"depth_encoding"] == (b"dxdy_zigzag_byteplanes_zstd" if zstd else b"dxdy_zigzag_byteplanes")
+    zc = pa.Codec("zstd")
+    raw = t.column("depth").to_pylist()
+    assert all((c[:4] == b"\x28\xb5\x2f\xfd") == zstd for c in raw)  # the zstd frame magic
+    planes = [zc.decompress(c, decompressed_size=2 * H * W, asbytes=True) if zstd else c for c in raw]
+    cells = [np.frombuffer(c, np.uint8).reshape(2, H, W) for c in planes]
+    z = np.stack([c[0].astype(np.int64) + 256 * c[1].astype(np.int64) for c in cells])
+    r = np.where(z % 2 == 0, z // 2, -(z + 1) // 2)
+    q = (np.cumsum(np.cumsum(r, axis=2), axis=1) % 65536).astype(np.uint16)
     assert (q[:, 0, :4] == 0).all()  # 0, negative, NaN, inf → invalid
     assert (q[:, 0, 4] == 1).all() and (q[:, 0, 5] == 65535).all()
     ok = np.isfinite(d) & (d >= 1 / 512) & (d < 255.99)  # below 1/512 clamps to 1 (still valid)
@@ -67,23 +75,35 @@ def test_roundtrip_with_pyarrow(tmp_path, compression):
     assert [k for k, _ in back] == keys and all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(back))
     from mde.train.pseudo_io import decode_depth, encode_depth, quantize_depth
 
-    cells_b = t.column("depth").to_pylist()
-    assert all(np.array_equal(decode_depth(c, H, W), q[i]) for i, c in enumerate(cells_b))
-    assert all(encode_depth(q[i]) == c for i, c in enumerate(cells_b))
+    enc = schema.metadata[b"depth_encoding"].decode()
+    assert all(np.array_equal(decode_depth(c, H, W, enc), q[i]) for i, c in enumerate(raw))
+    # The numpy reference encoder gives the same planes (zstd frames may differ byte-wise).
+    assert all(encode_depth(q[i], zstd=False) == planes[i] for i in range(len(q)))
+    assert all(np.array_equal(decode_depth(encode_depth(q[i]), H, W), q[i]) for i in range(len(q)))
     assert np.array_equal(q, quantize_depth(d))
 
 
-def test_raw_depth_cells_still_read(tmp_path):
-    """Files from before the encoding (no depth_encoding key) read as plain uint16 maps."""
+@pytest.mark.parametrize("encoding", [None, "vdelta_byteplanes"])
+def test_older_depth_encodings_still_read(tmp_path, encoding):
+    """Files from before the current encoding: no depth_encoding key (plain uint16 maps) and
+    row-delta byte planes. Both readers decode them."""
     from mde.train.pseudo_io import read_pseudo
 
-    q = np.arange(H * W, dtype="<u2").reshape(H, W) * 3
+    q = (np.arange(H * W, dtype=np.int64).reshape(H, W) * 2654435761 % 65536).astype("<u2")
+    if encoding is None:
+        cell, md = q.tobytes(), None
+    else:
+        d = q.astype(np.int64)
+        d[1:] -= q[:-1].astype(np.int64)
+        d %= 65536
+        cell, md = (d % 256).astype(np.uint8).tobytes() + (d // 256).astype(np.uint8).tobytes(), {
+            b"depth_encoding": encoding.encode()}
     schema = pa.schema([pa.field("key", pa.utf8(), False), pa.field("height", pa.int32(), False),
-                        pa.field("width", pa.int32(), False), pa.field("depth", pa.binary(), False)])
+                        pa.field("width", pa.int32(), False), pa.field("depth", pa.binary(), False)], metadata=md)
     p = tmp_path / "old.arrow"
     with pa.OSFile(str(p), "wb") as f, pa.ipc.new_file(f, schema) as w:
         w.write_batch(pa.record_batch([pa.array(["k"]), pa.array([H], pa.int32()), pa.array([W], pa.int32()),
-                                       pa.array([q.tobytes()], pa.binary())], schema=schema))
+                                       pa.array([cell], pa.binary())], schema=schema))
     assert np.array_equal(_native.read_pseudo(str(p))[0][1], q)
     (tmp_path / "manifest.json").write_text(json.dumps({"shards": [{"file": "old.arrow"}]}))
     assert np.array_equal(read_pseudo(tmp_path)["k"], q.astype(np.float32) / 256)
@@ -100,7 +120,10 @@ def test_confidence_column(tmp_path):
     assert w.finish() == 4
     schema, t, _ = read_arrow(p)
     assert schema.field("confidence").type == pa.binary()
-    c = np.stack([np.frombuffer(b, np.uint8).reshape(H, W) for b in t.column("confidence").to_pylist()])
+    assert schema.metadata[b"confidence_encoding"] == b"zstd"
+    zc = pa.Codec("zstd")
+    c = np.stack([np.frombuffer(zc.decompress(b, decompressed_size=H * W, asbytes=True), np.uint8).reshape(H, W)
+                  for b in t.column("confidence").to_pylist()])
     assert np.array_equal(c[:3], np.round(conf * 255).astype(np.uint8)) and (c[3] == 200).all()
 
 
@@ -117,6 +140,19 @@ def test_abort_and_drop_leave_no_file(tmp_path):
     w2.write(["a"], depth_maps(1))
     del w2
     assert list(tmp_path.iterdir()) == []
+
+
+def test_uint16_input_equals_metres(tmp_path):
+    """Maps already in KITTI units (uint16) give the same shard content as metres."""
+    from mde.train.pseudo_io import quantize_depth
+
+    d = depth_maps(3)
+    for name, arr in (("f", d), ("q", quantize_depth(d)), ("strided", quantize_depth(d)[:, :, ::-1].copy()[:, :, ::-1])):
+        w = _native.PseudoWriter(str(tmp_path / f"{name}.arrow"), H, W, metadata={"mde": "{}"})
+        w.write(["a", "b", "c"], arr)
+        w.finish()
+    f, q, s = (_native.read_pseudo(str(tmp_path / f"{n}.arrow")) for n in ("f", "q", "strided"))
+    assert all(np.array_equal(a[1], b[1]) and np.array_equal(a[1], c[1]) for a, b, c in zip(f, q, s))
 
 
 def test_bad_arguments(tmp_path):

@@ -6,9 +6,12 @@
    spent in the model vs reading/normalising inputs vs quantising/writing shards.
 2. **Pseudo-label storage** per 256×512 map: write time, read time and bytes of Arrow shards
    (``mde._native.PseudoWriter``, zstd and lz4) vs one 16-bit PNG file per map (PIL, and
-   ``mde._native.write_png``), in the same run. Maps: the synthetic world's exact dense depth
-   resized to 256×512 (sky filled with 80 m), the smooth case a trained teacher approaches, and
-   the same plus 2 cm Gaussian noise (an undertrained teacher's low bits).
+   ``mde._native.write_png``), in the same run, both sides handed the same uint16 maps (the
+   write from float metres is reported beside it). Wall time is the figure (mde encodes and
+   decodes maps in parallel on all cores, PIL in one thread); CPU time over all threads is
+   reported too. Maps: the synthetic world's exact dense depth resized to 256×512 (sky filled
+   with 80 m), the smooth case a trained teacher approaches, and the same plus 2 cm Gaussian
+   noise (an undertrained teacher's low bits).
 3. ``--demo``: end-to-end wall time of ``mde demo`` (minutes).
 4. On CUDA only: training samples/s of ``--gpu-model`` at 256×512 (bf16 autocast, channels_last),
    fed by the Rust loader vs by one in-memory batch.
@@ -24,13 +27,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+# numpy's OpenBLAS pool would otherwise spin idle threads against mde's writer threads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -112,11 +119,12 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
     out: dict = {"maps": n, "raw_bytes_per_map": 256 * 512 * 2}
 
     def best(fn):
+        """(best wall seconds, CPU seconds of that round over all threads)."""
         ts = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            ts.append(time.perf_counter() - t0)
+            ts.append((time.perf_counter() - t0, time.process_time() - c0))
         return min(ts)
 
     for comp in ("zstd", "lz4", "none"):
@@ -124,22 +132,26 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
         d.mkdir(parents=True, exist_ok=True)
         path = d / "pseudo-00000-of-00001-00000.arrow"
 
-        def write():
+        def write(src):
             w = open_writer(path, 256, 512, compression=comp, metadata={"mde": "{}"})
             for i in range(0, n, 16):
-                w.write(keys[i : i + 16], maps[i : i + 16])
+                w.write(keys[i : i + 16], src[i : i + 16])
             w.finish()
 
-        tw = best(write)
+        # Like for like with PIL, which is handed the uint16 maps: write the same uint16 maps.
+        # From float metres (what pseudo-labelling passes; quantised in Rust) beside it.
+        tm, _ = best(lambda: write(maps))
+        tw, cw = best(lambda: write(q))
         (d / "manifest.json").write_text(json.dumps({"shards": [{"file": path.name}]}))
         # Like for like with PIL's uint16 arrays: the native reader returns the uint16 maps.
         # `read_pseudo` (a dict of float32 metres, pyarrow + numpy decode) is reported beside it.
-        tr = best(lambda: _native.read_pseudo(str(path)))
-        trp = best(lambda: read_pseudo(d))
+        tr, cr = best(lambda: _native.read_pseudo(str(path)))
+        trp, _ = best(lambda: read_pseudo(d))
         back = read_pseudo(d)
         assert all(np.array_equal(quantize_depth(back[k]), q[i]) for i, k in enumerate(keys))
         assert all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(_native.read_pseudo(str(path))))
-        out[f"arrow_{comp}"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n,
+        out[f"arrow_{comp}"] = {"write_ms": 1e3 * tw / n, "write_cpu_ms": 1e3 * cw / n, "write_metres_ms": 1e3 * tm / n,
+                                "read_ms": 1e3 * tr / n, "read_cpu_ms": 1e3 * cr / n,
                                 "read_py_metres_ms": 1e3 * trp / n, "bytes": path.stat().st_size / n}
 
     pd = tmp / f"png-{label}"
@@ -153,21 +165,25 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
         for i in range(n):
             np.asarray(Image.open(pd / f"{i:05d}.png"), dtype=np.uint16)
 
-    tw = best(write_pil)
-    tr = best(read_pil)
+    tw, cw = best(write_pil)
+    tr, cr = best(read_pil)
     size = sum((pd / f"{i:05d}.png").stat().st_size for i in range(n)) / n
     assert np.array_equal(np.asarray(Image.open(pd / "00000.png"), dtype=np.uint16), q[0])
-    out["png_pil"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n, "bytes": size}
+    out["png_pil"] = {"write_ms": 1e3 * tw / n, "write_cpu_ms": 1e3 * cw / n, "read_ms": 1e3 * tr / n,
+                      "read_cpu_ms": 1e3 * cr / n, "bytes": size}
     if hasattr(_native, "write_png"):
         nd = tmp / f"pngn-{label}"
         nd.mkdir(exist_ok=True)
-        tw = best(lambda: [_native.write_png(str(nd / f"{i:05d}.png"), q[i]) for i in range(n)])
-        tr = best(lambda: [_native.read_depth_png(str(nd / f"{i:05d}.png")) for i in range(n)])
+        tw, _ = best(lambda: [_native.write_png(str(nd / f"{i:05d}.png"), q[i]) for i in range(n)])
+        tr, _ = best(lambda: [_native.read_depth_png(str(nd / f"{i:05d}.png")) for i in range(n)])
         size = sum((nd / f"{i:05d}.png").stat().st_size for i in range(n)) / n
         out["png_native"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n, "bytes": size}
     a, p = out["arrow_zstd"], out["png_pil"]
     out["zstd_vs_png_pil"] = {"write_speedup": p["write_ms"] / a["write_ms"], "read_speedup": p["read_ms"] / a["read_ms"],
-                              "size_ratio": a["bytes"] / p["bytes"]}
+                              "size_ratio": a["bytes"] / p["bytes"],
+                              # CPU time over all threads: mde encodes and decodes maps in parallel.
+                              "write_cpu_speedup": p["write_cpu_ms"] / a["write_cpu_ms"],
+                              "read_cpu_speedup": p["read_cpu_ms"] / a["read_cpu_ms"]}
     return out
 
 
@@ -284,11 +300,15 @@ def main() -> int:
         for k in ("arrow_zstd", "arrow_lz4", "arrow_none", "png_pil", "png_native"):
             if k in s:
                 v = s[k]
-                extra = f"  (read_pseudo, float metres: {v['read_py_metres_ms']:.2f} ms)" if "read_py_metres_ms" in v else ""
-                print(f"  {k:<11} write {v['write_ms']:7.2f} ms  read {v['read_ms']:6.2f} ms  {v['bytes'] / 1024:7.1f} KiB{extra}")
+                cpu = (f"  CPU write {v['write_cpu_ms']:5.2f} read {v['read_cpu_ms']:5.2f} ms" if "write_cpu_ms" in v
+                       else "")
+                extra = (f"  (from metres: write {v['write_metres_ms']:.2f} ms; read_pseudo to metres: "
+                         f"{v['read_py_metres_ms']:.2f} ms)" if "read_py_metres_ms" in v else "")
+                print(f"  {k:<11} write {v['write_ms']:7.2f} ms  read {v['read_ms']:6.2f} ms  {v['bytes'] / 1024:7.1f} KiB"
+                      f"{cpu}{extra}")
         r = s["zstd_vs_png_pil"]
         print(f"  zstd vs PIL PNG: write {r['write_speedup']:.1f}x faster, read {r['read_speedup']:.1f}x faster, "
-              f"size {r['size_ratio']:.2f}x")
+              f"size {r['size_ratio']:.2f}x; CPU time: write {r['write_cpu_speedup']:.1f}x, read {r['read_cpu_speedup']:.1f}x")
     if "demo" in res:
         print(f"mde demo: {res['demo']['wall_s']:.0f} s (rc {res['demo']['rc']})")
     if gpu:

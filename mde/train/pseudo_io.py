@@ -3,11 +3,15 @@
 Schema (ENGINEERING §3.3, variable-size form): ``key: utf8``, ``height: int32``, ``width: int32``,
 ``depth: binary``, and with confidences ``confidence: binary`` (H·W uint8, round(c·255)). Schema
 metadata ``"mde"`` holds the JSON provenance and ``"depth_encoding"`` the layout of a depth cell:
-``vdelta_byteplanes`` (written now: the H·W uint16 map, metres·256, 0 = invalid, with every row
-replaced by its wrapping difference to the row above, stored as all low bytes then all high
-bytes; :func:`decode_depth` undoes it in two numpy steps) or ``raw`` / absent (plain H·W
-uint16 little-endian, files from before the encoding). Quantisation: ``round(d·256)`` clamped to
-[1, 65535] for finite d > 0, else 0.
+``dxdy_zigzag_byteplanes_zstd`` (written with zstd, the default: one zstd frame per cell, in an
+Arrow file without IPC compression) or ``dxdy_zigzag_byteplanes`` (with lz4 or none): the H·W
+uint16 map, metres·256, 0 = invalid, replaced by the residual of the planar predictor
+``q[i,j] − q[i−1,j] − q[i,j−1] + q[i−1,j−1]`` (wrapping, pixels outside the map 0), zigzag-mapped
+as int16 (``(r << 1) ^ (r >> 15)``), stored as all low bytes then all high bytes;
+:func:`decode_depth` undoes it. Older files: ``vdelta_byteplanes`` (row deltas, same byte planes,
+no zigzag) or ``raw`` / absent (plain H·W uint16 little-endian). ``"confidence_encoding"`` is
+``zstd`` when confidence cells are zstd frames (zstd shards), absent for raw H·W bytes.
+Quantisation: ``round(d·256)`` clamped to [1, 65535] for finite d > 0, else 0.
 
 :class:`PyPseudoWriter` is a plain-pyarrow implementation of the same file format: the reference the
 tests compare the Rust writer against, and the writer :func:`open_writer` falls back to on a
@@ -24,27 +28,57 @@ from typing import Any
 import numpy as np
 
 __all__ = ["open_writer", "PyPseudoWriter", "quantize_depth", "quantize_confidence", "read_pseudo",
-           "read_shard_metadata", "native_writer_available", "encode_depth", "decode_depth", "ENCODING"]
+           "read_shard_metadata", "native_writer_available", "encode_depth", "decode_depth", "decode_confidence",
+           "ENCODING", "PLANES", "VDELTA"]
 
-ENCODING = "vdelta_byteplanes"
+PLANES = "dxdy_zigzag_byteplanes"
+ENCODING = PLANES + "_zstd"  # what zstd shards (the default) are written with
+VDELTA = "vdelta_byteplanes"
+ZSTD_LEVEL = 1  # as the Rust writer
 
 
-def encode_depth(q: np.ndarray) -> bytes:
-    """One H×W uint16 map → a ``vdelta_byteplanes`` cell."""
+def encode_depth(q: np.ndarray, *, zstd: bool = True) -> bytes:
+    """One H×W uint16 map → a ``dxdy_zigzag_byteplanes`` cell, as one zstd frame when ``zstd``."""
+    import pyarrow as pa
+
     q = np.asarray(q, "<u2")
-    d = q.copy()
-    d[1:] -= q[:-1]  # wraps modulo 2^16
-    return d.view(np.uint8).reshape(-1, 2).T.tobytes()
+    v = q.copy()
+    v[1:] -= q[:-1]  # wraps modulo 2^16
+    r = v.copy()
+    r[:, 1:] -= v[:, :-1]
+    s = r.view(np.int16)
+    z = ((s << 1) ^ (s >> 15)).view(np.uint16)
+    planes = z.astype("<u2").view(np.uint8).reshape(-1, 2).T.tobytes()
+    return pa.Codec("zstd", compression_level=ZSTD_LEVEL).compress(planes, asbytes=True) if zstd else planes
 
 
 def decode_depth(cell: bytes, height: int, width: int, encoding: str | None = ENCODING) -> np.ndarray:
-    """A ``depth`` cell → the H×W uint16 map (KITTI units), for either encoding."""
+    """A ``depth`` cell → the H×W uint16 map (KITTI units), for any of the encodings."""
+    import pyarrow as pa
+
     if encoding in (None, "raw"):
         return np.frombuffer(cell, "<u2").reshape(height, width)
-    if encoding != ENCODING:
+    if encoding not in (ENCODING, PLANES, VDELTA):
         raise ValueError(f"unknown depth encoding {encoding!r} (written by a newer mde?)")
+    if encoding == ENCODING:
+        cell = pa.Codec("zstd").decompress(cell, decompressed_size=2 * height * width, asbytes=True)
     b = np.frombuffer(cell, np.uint8).reshape(2, height, width).astype(np.uint16)
-    return np.cumsum(b[0] | (b[1] << 8), axis=0, dtype=np.uint16)
+    z = b[0] | (b[1] << 8)
+    if encoding == VDELTA:
+        return np.cumsum(z, axis=0, dtype=np.uint16)
+    r = (z >> 1) ^ -(z & 1)
+    return np.cumsum(np.cumsum(r, axis=1, dtype=np.uint16), axis=0, dtype=np.uint16)
+
+
+def decode_confidence(cell: bytes, height: int, width: int, encoding: str | None) -> np.ndarray:
+    """A ``confidence`` cell → H×W uint8 (``encoding``: the ``confidence_encoding`` metadata)."""
+    import pyarrow as pa
+
+    if encoding == "zstd":
+        cell = pa.Codec("zstd").decompress(cell, decompressed_size=height * width, asbytes=True)
+    elif encoding is not None:
+        raise ValueError(f"unknown confidence encoding {encoding!r} (written by a newer mde?)")
+    return np.frombuffer(cell, np.uint8).reshape(height, width)
 
 
 def quantize_depth(depth: np.ndarray) -> np.ndarray:
@@ -79,6 +113,7 @@ class PyPseudoWriter:
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"{self.path.parent}: no such directory")
         self.compression = None if compression == "none" else compression
+        self.zstd = compression == "zstd"
         self.metadata = {k.encode(): v.encode() for k, v in (metadata or {}).items()}
         self.tmp = self.path.with_name(f".{self.path.name}.tmp")
         self._writer: Any = None
@@ -97,7 +132,10 @@ class PyPseudoWriter:
                   pa.field("width", pa.int32(), False), pa.field("depth", pa.binary(), False)]
         if conf:
             fields.append(pa.field("confidence", pa.binary(), False))
-        return pa.schema(fields, metadata={**self.metadata, b"depth_encoding": ENCODING.encode()})
+        md = {**self.metadata, b"depth_encoding": (ENCODING if self.zstd else PLANES).encode()}
+        if conf and self.zstd:
+            md[b"confidence_encoding"] = b"zstd"
+        return pa.schema(fields, metadata=md)
 
     def write(self, keys: list[str], depth: np.ndarray, confidence: np.ndarray | None = None) -> None:
         import pyarrow as pa
@@ -110,7 +148,8 @@ class PyPseudoWriter:
         if self._conf is None:
             self._conf = conf
             self._sink = pa.OSFile(str(self.tmp), "wb")
-            opts = pa.ipc.IpcWriteOptions(compression=self.compression)
+            # zstd: compressed cells in an uncompressed file, as the Rust writer.
+            opts = pa.ipc.IpcWriteOptions(compression=None if self.zstd else self.compression)
             self._arrow_schema = self._schema(conf)
             self._writer = pa.ipc.new_file(self._sink, self._arrow_schema, options=opts)
         elif self._conf != conf:
@@ -119,10 +158,12 @@ class PyPseudoWriter:
             return
         q = quantize_depth(depth)
         cols = [pa.array(keys, pa.utf8()), pa.array([self.h] * n, pa.int32()), pa.array([self.w] * n, pa.int32()),
-                pa.array([encode_depth(r) for r in q], pa.binary())]
+                pa.array([encode_depth(r, zstd=self.zstd) for r in q], pa.binary())]
         if conf:
             c = quantize_confidence(np.asarray(confidence).reshape(n, -1))
-            cols.append(pa.array([r.tobytes() for r in c], pa.binary()))
+            zc = pa.Codec("zstd", compression_level=ZSTD_LEVEL)
+            cols.append(pa.array([zc.compress(r.tobytes(), asbytes=True) if self.zstd else r.tobytes() for r in c],
+                                 pa.binary()))
         self._writer.write_batch(pa.record_batch(cols, schema=self._arrow_schema))
         self._rows += n
 
@@ -176,7 +217,9 @@ def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, A
     for e in man["shards"]:
         with pa.memory_map(str(gen_dir / e["file"])) as src:
             t = pa.ipc.open_file(src).read_all()
-        enc = (t.schema.metadata or {}).get(b"depth_encoding", b"raw").decode()
+        md = t.schema.metadata or {}
+        enc = md.get(b"depth_encoding", b"raw").decode()
+        cenc = md[b"confidence_encoding"].decode() if b"confidence_encoding" in md else None
         keys = t.column("key").to_pylist()
         hs, ws = t.column("height").to_pylist(), t.column("width").to_pylist()
         ds = t.column("depth").to_pylist()
@@ -184,7 +227,7 @@ def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, A
         for i, k in enumerate(keys):
             d = decode_depth(ds[i], hs[i], ws[i], enc).astype(np.float32) / np.float32(256.0)
             if cs is not None:
-                c = np.frombuffer(cs[i], np.uint8).reshape(hs[i], ws[i]).astype(np.float32) / 255.0
+                c = decode_confidence(cs[i], hs[i], ws[i], cenc).astype(np.float32) / 255.0
                 out[k] = (d, c)
             else:
                 out[k] = d

@@ -98,8 +98,8 @@ struct ShardFile {
     /// Cumulative row starts, `batches.len() + 1` entries.
     starts: Vec<u64>,
     has: [bool; NCOL],
-    /// `depth` cells hold [`crate::pseudo::VDELTA_BYTEPLANES`] rather than raw uint16.
-    depth_encoded: bool,
+    /// The layout of the `depth` cells (raw uint16 in prepared shards).
+    depth_encoding: crate::pseudo::DepthEncoding,
 }
 
 impl ShardFile {
@@ -268,7 +268,7 @@ fn parse_shard(path: &Path) -> Result<ShardFile> {
             arrow_ipc::convert::try_fb_to_schema(s).map_err(|e| sherr(path, format!("corrupt schema: {e}")))
         })?;
     let plan = column_plan(&schema, path)?;
-    let depth_encoded = crate::pseudo::depth_is_encoded(
+    let depth_encoding = crate::pseudo::DepthEncoding::from_metadata(
         schema
             .metadata()
             .get(crate::pseudo::DEPTH_ENCODING_KEY)
@@ -373,7 +373,7 @@ fn parse_shard(path: &Path) -> Result<ShardFile> {
         batches,
         starts,
         has,
-        depth_encoded,
+        depth_encoding,
     })
 }
 
@@ -956,7 +956,7 @@ impl Dataset {
     }
 
     /// The depth cell at (file, batch, row) as H·W KITTI units into `s.depth`, decoding it when
-    /// the file stores [`crate::pseudo::VDELTA_BYTEPLANES`]. Returns false for a null.
+    /// the file stores an encoded layout. Returns false for a null.
     fn read_depth(
         &self,
         rt: &Runtime,
@@ -965,13 +965,14 @@ impl Dataset {
         s: &mut Scratch,
         key: &str,
     ) -> Result<bool> {
-        if !self.files[file].depth_encoded {
+        let enc = self.files[file].depth_encoding;
+        if enc == crate::pseudo::DepthEncoding::Raw {
             return self.read_var(rt, file, batch, row, Col::Depth, &mut s.depth);
         }
         if !self.read_var(rt, file, batch, row, Col::Depth, &mut s.encoded)? {
             return Ok(false);
         }
-        crate::pseudo::decode_vdelta_planes(&s.encoded, h, w, &mut s.depth)
+        enc.decode(&s.encoded, h, w, &mut s.depth, &mut s.planes)
             .map_err(|e| sherr(&self.files[file].path, format!("{key}: {e}")))?;
         Ok(true)
     }
@@ -1039,6 +1040,8 @@ struct Scratch {
     depth: Vec<u16>,
     /// An encoded pseudo-label cell before decoding.
     encoded: Vec<u8>,
+    /// Its byte planes, when the cell is a zstd frame.
+    planes: Vec<u8>,
     geo: Vec<u8>,
     dgeo: Vec<u16>,
 }

@@ -14,7 +14,7 @@ use std::time::Duration;
 use mde_core::augment::{self, AugmentConfig, AugmentParams, Normalize};
 use mde_core::error::CoreError;
 use mde_core::loader::{self as core, Batch, EpochIter, LoaderOptions, Next, SourceSpec};
-use mde_core::pseudo::{self, quantize_confidence, quantize_depth};
+use mde_core::pseudo::{self, quantize_confidence};
 use mde_core::shard::Compression;
 use numpy::ndarray::{Array1, Array2, Array3, Array4};
 use numpy::{
@@ -420,13 +420,14 @@ impl LoaderIterator {
 }
 
 enum Msg {
-    Write(Vec<String>, Vec<u16>, Option<Vec<u8>>),
+    /// Keys, encoded depth cells, encoded confidence cells.
+    Write(Vec<String>, Vec<Vec<u8>>, Option<Vec<Vec<u8>>>),
     Finish(std::sync::mpsc::SyncSender<Result<usize, CoreError>>),
     Abort(std::sync::mpsc::SyncSender<()>),
 }
 
-/// Writes a pseudo-label shard. `write` quantises in Rust with the GIL released and hands the
-/// batch to a background thread that encodes, compresses and writes it; `finish` waits for it,
+/// Writes a pseudo-label shard. `write` quantises, encodes and compresses in Rust with the GIL
+/// released (maps in parallel) and hands the cells to a background thread that writes them; `finish` waits for it,
 /// writes the footer, fsyncs and renames. Errors of the background thread surface on the next
 /// `write` or on `finish`.
 #[pyclass(module = "mde._native", frozen)]
@@ -440,6 +441,9 @@ pub struct PseudoWriter {
     rows: AtomicUsize,
     /// Fixed by the first write: whether rows carry a confidence map.
     with_confidence: Mutex<Option<bool>>,
+    /// How `depth` cells are encoded (fixed by the compression).
+    encoding: pseudo::DepthEncoding,
+    confidence_zstd: bool,
 }
 
 impl PseudoWriter {
@@ -476,9 +480,10 @@ impl PseudoWriter {
         })?;
         let mut w = pseudo::PseudoWriter::create(&path, height, width, c, metadata.unwrap_or_default())
             .map_err(err)?;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Msg>(2);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Msg>(4);
         let error: Arc<Mutex<Option<CoreError>>> = Arc::new(Mutex::new(None));
         let e2 = error.clone();
+        let (encoding, confidence_zstd) = (w.encoding(), w.confidence_zstd());
         let handle = std::thread::Builder::new()
             .name("mde-pseudo-writer".into())
             .spawn(move || {
@@ -489,7 +494,7 @@ impl PseudoWriter {
                             if failed {
                                 continue;
                             }
-                            if let Err(e) = w.write_quantized(&keys, &depth, conf.as_deref()) {
+                            if let Err(e) = w.write_cells(&keys, &depth, conf.as_deref()) {
                                 *e2.lock().unwrap() = Some(e);
                                 failed = true;
                             }
@@ -525,27 +530,44 @@ impl PseudoWriter {
             error,
             rows: AtomicUsize::new(0),
             with_confidence: Mutex::new(None),
+            encoding,
+            confidence_zstd,
         })
     }
 
-    /// Append rows: `keys` (N), `depth` float32 (N, H, W) metres (≤0 or non-finite = invalid),
-    /// `confidence` (N, H, W) float32 in [0, 1] or uint8, or None (fixed by the first write).
+    /// Append rows: `keys` (N), `depth` (N, H, W) float32 metres (≤0 or non-finite = invalid)
+    /// or uint16 already in KITTI units (metres·256, 0 = invalid), `confidence` (N, H, W)
+    /// float32 in [0, 1] or uint8, or None (fixed by the first write).
     #[pyo3(signature = (keys, depth, confidence = None))]
     fn write(
         &self,
         py: Python<'_>,
         keys: Vec<String>,
-        depth: PyReadonlyArray3<'_, f32>,
+        depth: &Bound<'_, PyUntypedArray>,
         confidence: Option<&Bound<'_, PyUntypedArray>>,
     ) -> PyResult<()> {
         self.take_error()?;
         let shape = [keys.len(), self.height, self.width];
         if depth.shape() != shape {
             return Err(bad(format!(
-                "depth must be float32 {shape:?} (one map per key), got {:?}",
+                "depth must be {shape:?} (one map per key), got {:?}",
                 depth.shape()
             )));
         }
+        enum Depth<'a> {
+            F(numpy::PyReadonlyArray3<'a, f32>),
+            Q(numpy::PyReadonlyArray3<'a, u16>),
+        }
+        let depth = if let Ok(a) = depth.cast::<numpy::PyArray3<f32>>() {
+            Depth::F(a.readonly())
+        } else if let Ok(a) = depth.cast::<numpy::PyArray3<u16>>() {
+            Depth::Q(a.readonly())
+        } else {
+            return Err(pyo3::exceptions::PyTypeError::new_err(format!(
+                "depth must be float32 (metres) or uint16 (KITTI units), got {}",
+                depth.dtype()
+            )));
+        };
         enum Conf<'a> {
             F(numpy::PyReadonlyArray3<'a, f32>),
             U(numpy::PyReadonlyArray3<'a, u8>),
@@ -582,18 +604,17 @@ impl PseudoWriter {
                 _ => *wc = Some(conf.is_some()),
             }
         }
-        let dv = depth.as_array();
+        enum View<'a> {
+            F(numpy::ndarray::ArrayView3<'a, f32>),
+            Q(numpy::ndarray::ArrayView3<'a, u16>),
+        }
+        let dv = match &depth {
+            Depth::F(a) => View::F(a.as_array()),
+            Depth::Q(a) => View::Q(a.as_array()),
+        };
         let cv = conf.as_ref().map(|c| match c {
             Conf::F(a) => either_f(a.as_array()),
             Conf::U(a) => either_u(a.as_array()),
-        });
-        let (q, cq) = py.detach(move || {
-            let q: Vec<u16> = match dv.as_slice() {
-                Some(s) => s.iter().map(|&d| quantize_depth(d)).collect(),
-                None => dv.iter().map(|&d| quantize_depth(d)).collect(),
-            };
-            let cq: Option<Vec<u8>> = cv.map(|c| c.into_bytes());
-            (q, cq)
         });
         let tx = self
             .tx
@@ -602,7 +623,42 @@ impl PseudoWriter {
             .clone()
             .ok_or_else(|| bad("writer already finished or aborted"))?;
         let n = keys.len();
-        let sent = py.detach(move || tx.send(Msg::Write(keys, q, cq)).is_ok());
+        let (plane, width) = (self.height * self.width, self.width);
+        let (encoding, confidence_zstd) = (self.encoding, self.confidence_zstd);
+        // Quantised, encoded and compressed here, map by map in parallel; the writer thread
+        // only appends the cells, overlapping the caller's next batch.
+        let sent = py
+            .detach(move || -> Result<bool, CoreError> {
+                let contiguous: Vec<f32>;
+                let contiguous_q: Vec<u16>;
+                let maps = match &dv {
+                    View::F(a) => pseudo::Maps::Metres(match a.as_slice() {
+                        Some(s) => s,
+                        None => {
+                            contiguous = a.iter().copied().collect();
+                            &contiguous
+                        }
+                    }),
+                    View::Q(a) => pseudo::Maps::Units(match a.as_slice() {
+                        Some(s) => s,
+                        None => {
+                            contiguous_q = a.iter().copied().collect();
+                            &contiguous_q
+                        }
+                    }),
+                };
+                let cells = pseudo::encode_cells(maps, width, plane, encoding)?;
+                let conf = match cv {
+                    Some(c) => Some(pseudo::encode_confidence_cells(
+                        &c.into_bytes(),
+                        plane,
+                        confidence_zstd,
+                    )?),
+                    None => None,
+                };
+                Ok(tx.send(Msg::Write(keys, cells, conf)).is_ok())
+            })
+            .map_err(err)?;
         if !sent {
             self.take_error()?;
             return Err(PyRuntimeError::new_err(format!(
