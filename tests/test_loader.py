@@ -70,7 +70,7 @@ def np_color(img: np.ndarray, p: dict) -> np.ndarray:
 
 
 def np_normalize(x: np.ndarray) -> np.ndarray:
-    return (x - MEAN[:, None, None]) / STD[:, None, None]
+    return (x - MEAN[:, None, None]) * (np.float32(1) / STD)[:, None, None]  # the loader multiplies
 
 
 def np_rotation_source(h: int, w: int, angle: float):

@@ -17,7 +17,8 @@
 //!    values in [0, 1]: `x ← clip(x^gamma · brightness · gain[c], 0, 1)` per channel (computed in
 //!    f64 on the 256 possible inputs, then rounded to f32), then optionally
 //!    `x ← clip(grey + saturation·(x − grey), 0, 1)` with `grey = 0.299 r + 0.587 g + 0.114 b` (f32);
-//! 5. optional normalisation `(x − mean[c]) / std[c]` in f32 (the loader's, not the augmentation's).
+//! 5. optional normalisation `(x − mean[c]) · (1 / std[c])` in f32 (the loader's, not the
+//!    augmentation's; a multiply, not a division per value: within one ulp of the quotient).
 //!
 //! Geometric operations move image and depth identically and never blend depth values: every
 //! output depth is a source depth or 0.
@@ -634,41 +635,146 @@ fn warp_rgb8(
     let (du, dv) = ((kx * rot.cos * FIX) as i64, (ky * rot.sin * FIX) as i64);
     out.clear();
     out.resize(oh * ow * 3, 0);
-    let (wm, hm) = (w as i64 - 1, h as i64 - 1);
-    let w3 = w * 3;
+    #[cfg(target_arch = "x86_64")]
+    let sse41 = std::arch::is_x86_feature_detected!("sse4.1");
     for y in 0..oh {
         let (s, e) = rot.span(y, ow);
         if s == e {
             continue;
         }
         let (ux, uy) = rot.map(s, y);
-        let mut u = ((ox + ux * kx) * FIX) as i64;
-        let mut v = ((oy + uy * ky) * FIX) as i64;
-        for px in out[(y * ow + s) * 3..(y * ow + e) * 3].chunks_exact_mut(3) {
-            let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
+        let u = ((ox + ux * kx) * FIX) as i64;
+        let v = ((oy + uy * ky) * FIX) as i64;
+        let span = &mut out[(y * ow + s) * 3..(y * ow + e) * 3];
+        #[cfg(target_arch = "x86_64")]
+        if sse41 {
+            // SAFETY: SSE4.1 was detected at run time.
+            unsafe { x86::warp_span_sse41(src, w, h, span, (u, v), (du, dv)) };
+            continue;
+        }
+        warp_span(src, w, h, span, (u, v), (du, dv));
+    }
+}
+
+/// The taps of bilinear sample `(u, v)` (32.32 fixed point, +1) clamped to the frame:
+/// `(x0, x1, y0, y1, wx, wy)`.
+#[inline(always)]
+fn taps(w: usize, h: usize, u: i64, v: i64) -> (usize, usize, usize, usize, u32, u32) {
+    let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
+    let (wm, hm) = (w as i64 - 1, h as i64 - 1);
+    let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
+    let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
+    (
+        xi.clamp(0, wm) as usize,
+        (xi + 1).clamp(0, wm) as usize,
+        yi.clamp(0, hm) as usize,
+        (yi + 1).clamp(0, hm) as usize,
+        wx,
+        wy,
+    )
+}
+
+/// One edge-clamped bilinear RGB sample into `px`.
+#[inline(always)]
+fn sample_clamped(src: &[u8], w: usize, h: usize, u: i64, v: i64, px: &mut [u8]) {
+    let (xa, xb, ya, yb, wx, wy) = taps(w, h, u, v);
+    let g = |y: usize, x: usize, k: usize| src[(y * w + x) * 3 + k];
+    for k in 0..3 {
+        px[k] = bilerp(g(ya, xa, k), g(ya, xb, k), g(yb, xa, k), g(yb, xb, k), wx, wy);
+    }
+}
+
+/// The output pixels of one row span, source position `(u, v)` stepping by `(du, dv)`.
+fn warp_span(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    out: &mut [u8],
+    (mut u, mut v): (i64, i64),
+    (du, dv): (i64, i64),
+) {
+    let (wm, hm) = (w as i64 - 1, h as i64 - 1);
+    let w3 = w * 3;
+    for px in out.chunks_exact_mut(3) {
+        let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
+        if xi >= 0 && xi < wm && yi >= 0 && yi < hm {
+            // Interior: the four taps are two 2-pixel runs (index arithmetic cannot overflow:
+            // it stays inside the source frame).
             let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
             let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
-            let px: &mut [u8; 3] = px.try_into().unwrap();
-            if xi >= 0 && xi < wm && yi >= 0 && yi < hm {
-                // Interior: the four taps are two 2-pixel runs (index arithmetic cannot overflow:
-                // it stays inside the source frame).
-                let i = (yi as usize)
-                    .wrapping_mul(w)
-                    .wrapping_add(xi as usize)
-                    .wrapping_mul(3);
-                let (r0, r1) = (&src[i..i + 6], &src[i + w3..i + w3 + 6]);
-                for k in 0..3 {
-                    px[k] = bilerp(r0[k], r0[k + 3], r1[k], r1[k + 3], wx, wy);
-                }
+            let i = (yi as usize)
+                .wrapping_mul(w)
+                .wrapping_add(xi as usize)
+                .wrapping_mul(3);
+            let (r0, r1) = (&src[i..i + 6], &src[i + w3..i + w3 + 6]);
+            for k in 0..3 {
+                px[k] = bilerp(r0[k], r0[k + 3], r1[k], r1[k + 3], wx, wy);
+            }
+        } else {
+            sample_clamped(src, w, h, u, v, px);
+        }
+        u = u.wrapping_add(du);
+        v = v.wrapping_add(dv);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{WBITS, WONE, sample_clamped};
+    use std::arch::x86_64::*;
+
+    /// [`super::warp_span`] with the interior blend in SSE4.1: both taps of a row become
+    /// (left, right) 16-bit pairs per channel (the row's bytes interleaved with themselves
+    /// shifted by one pixel), `pmaddwd` blends them horizontally and 32-bit multiplies
+    /// vertically. The integers are exactly the scalar ones: the bilinear form has no
+    /// intermediate rounding, so its evaluation order does not matter.
+    ///
+    /// # Safety
+    /// The CPU must support SSE4.1.
+    #[target_feature(enable = "sse4.1")]
+    pub unsafe fn warp_span_sse41(
+        src: &[u8],
+        w: usize,
+        h: usize,
+        out: &mut [u8],
+        (mut u, mut v): (i64, i64),
+        (du, dv): (i64, i64),
+    ) {
+        let (wm, hm) = (w as i64 - 1, h as i64 - 1);
+        let w3 = w * 3;
+        let zero = _mm_setzero_si128();
+        let round = _mm_set1_epi32(1 << (2 * WBITS - 1));
+        for px in out.chunks_exact_mut(3) {
+            let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
+            let i = (yi as usize)
+                .wrapping_mul(w)
+                .wrapping_add(xi as usize)
+                .wrapping_mul(3);
+            // Each row load takes 8 bytes (6 used), so the last pixels stay scalar.
+            if xi >= 0 && xi < wm && yi >= 0 && yi < hm && i + w3 + 8 <= src.len() {
+                let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
+                let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
+                let wxv = _mm_set1_epi32(((wx << 16) | (WONE - wx)) as i32);
+                // SAFETY: i + w3 + 8 ≤ src.len() was checked above.
+                let (r0, r1) = unsafe {
+                    let p = src.as_ptr().add(i);
+                    (
+                        _mm_loadl_epi64(p as *const __m128i),
+                        _mm_loadl_epi64(p.add(w3) as *const __m128i),
+                    )
+                };
+                let pairs = |r| _mm_unpacklo_epi8(_mm_unpacklo_epi8(r, _mm_srli_si128::<3>(r)), zero);
+                let top = _mm_madd_epi16(pairs(r0), wxv);
+                let bot = _mm_madd_epi16(pairs(r1), wxv);
+                let val = _mm_add_epi32(
+                    _mm_mullo_epi32(top, _mm_set1_epi32((WONE - wy) as i32)),
+                    _mm_mullo_epi32(bot, _mm_set1_epi32(wy as i32)),
+                );
+                let q = _mm_srli_epi32::<{ 2 * WBITS as i32 }>(_mm_add_epi32(val, round));
+                let b = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packus_epi32(q, zero), zero)) as u32;
+                (px[0], px[1], px[2]) = (b as u8, (b >> 8) as u8, (b >> 16) as u8);
             } else {
-                let xa = xi.clamp(0, wm) as usize;
-                let xb = (xi + 1).clamp(0, wm) as usize;
-                let ya = yi.clamp(0, hm) as usize;
-                let yb = (yi + 1).clamp(0, hm) as usize;
-                let g = |y: usize, x: usize, k: usize| src[(y * w + x) * 3 + k];
-                for k in 0..3 {
-                    px[k] = bilerp(g(ya, xa, k), g(ya, xb, k), g(yb, xa, k), g(yb, xb, k), wx, wy);
-                }
+                sample_clamped(src, w, h, u, v, px);
             }
             u = u.wrapping_add(du);
             v = v.wrapping_add(dv);
@@ -795,63 +901,71 @@ pub fn augment_image_with(
         // Fold the normalisation into the tables: the same f32 operations, 256 times.
         for (c, lut) in luts.iter_mut().enumerate() {
             for v in lut.iter_mut() {
-                *v = (*v - n.mean[c]) / n.std[c];
+                *v = (*v - n.mean[c]) * (1.0 / n.std[c]);
             }
         }
     }
     let s = p.saturation as f32;
     let (m, sd) = norm.map_or(([0.0; 3], [1.0; 3]), |n| (n.mean, n.std));
+    let inv = sd.map(|s| 1.0 / s);
     let normed = norm.is_some();
     let (r_out, rest) = out.split_at_mut(plane);
     let (g_out, b_out) = rest.split_at_mut(plane);
-    // One pass: colour tables, then (when asked) saturation and normalisation, per pixel, with
-    // the same f32 operations in the same order as separate passes would use.
-    let pixel = |px: &[u8]| -> (f32, f32, f32) {
-        let (r, g, b) = (
-            luts[0][px[0] as usize],
-            luts[1][px[1] as usize],
-            luts[2][px[2] as usize],
-        );
-        if !saturate {
-            return (r, g, b);
-        }
+    // Per row: the colour tables (a gather, scalar) straight into the output planes, then,
+    // when asked, saturation and normalisation over those planar rows (element-wise, so it
+    // vectorises), with the same f32 operations in the same order as separate passes would use.
+    let sat = |r: f32, g: f32, b: f32| {
         let grey = 0.299f32 * r + 0.587f32 * g + 0.114f32 * b;
-        let (x, y, z) = (
+        (
             (grey + s * (r - grey)).clamp(0.0, 1.0),
             (grey + s * (g - grey)).clamp(0.0, 1.0),
             (grey + s * (b - grey)).clamp(0.0, 1.0),
-        );
-        if normed {
-            ((x - m[0]) / sd[0], (y - m[1]) / sd[1], (z - m[2]) / sd[2])
-        } else {
-            (x, y, z)
-        }
+        )
     };
     for y in 0..oh {
         let srow = &geo[y * ow * 3..(y + 1) * ow * 3];
         let o = y * ow..(y + 1) * ow;
-        let dst = r_out[o.clone()]
-            .iter_mut()
-            .zip(&mut g_out[o.clone()])
-            .zip(&mut b_out[o]);
+        let (rr, gg, bb) = (&mut r_out[o.clone()], &mut g_out[o.clone()], &mut b_out[o]);
+        let dst = rr.iter_mut().zip(gg.iter_mut()).zip(bb.iter_mut());
+        let lookup = |px: &[u8]| {
+            (
+                luts[0][px[0] as usize],
+                luts[1][px[1] as usize],
+                luts[2][px[2] as usize],
+            )
+        };
         if p.flip {
             for (((r, g), b), px) in dst.zip(srow.chunks_exact(3).rev()) {
-                (*r, *g, *b) = pixel(px);
+                (*r, *g, *b) = lookup(px);
             }
         } else {
             for (((r, g), b), px) in dst.zip(srow.chunks_exact(3)) {
-                (*r, *g, *b) = pixel(px);
+                (*r, *g, *b) = lookup(px);
+            }
+        }
+        if !saturate {
+            continue;
+        }
+        let dst = rr.iter_mut().zip(gg.iter_mut()).zip(bb.iter_mut());
+        if normed {
+            for ((r, g), b) in dst {
+                let (x, y, z) = sat(*r, *g, *b);
+                (*r, *g, *b) = ((x - m[0]) * inv[0], (y - m[1]) * inv[1], (z - m[2]) * inv[2]);
+            }
+        } else {
+            for ((r, g), b) in dst {
+                (*r, *g, *b) = sat(*r, *g, *b);
             }
         }
     }
     Ok(())
 }
 
-/// `(x − mean[c]) / std[c]` in place on a planar (3, plane) buffer.
+/// `(x − mean[c]) · (1 / std[c])` in place on a planar (3, plane) buffer.
 pub fn normalize_planar(out: &mut [f32], plane: usize, n: &Normalize) {
     for (c, ch) in out.chunks_exact_mut(plane).enumerate().take(3) {
         for v in ch {
-            *v = (*v - n.mean[c]) / n.std[c];
+            *v = (*v - n.mean[c]) * (1.0 / n.std[c]);
         }
     }
 }
@@ -964,6 +1078,30 @@ mod tests {
         // Different epoch → different draws.
         let c = AugmentParams::draw(&cfg, &mut sample_rng(1, 3, 3), 64, 128);
         assert_ne!(a, c);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn sse41_warp_equals_scalar() {
+        if !std::arch::is_x86_feature_detected!("sse4.1") {
+            return;
+        }
+        let mut st = sample_rng(8, 0, 0);
+        for (h, w) in [(2, 2), (3, 5), (37, 61), (64, 128)] {
+            let src: Vec<u8> = (0..h * w * 3).map(|_| st.next_u32() as u8).collect();
+            for _ in 0..200 {
+                let n = 1 + below(&mut st, 2 * w as u64) as usize;
+                // Start anywhere around the frame (edges, corners, outside), any direction.
+                let pos = |st: &mut Pcg64, size: usize| ((unit(st) * (size + 4) as f64 - 1.0) * FIX) as i64;
+                let uv = (pos(&mut st, w), pos(&mut st, h));
+                let step = |st: &mut Pcg64| ((unit(st) * 2.5 - 1.25) * FIX) as i64;
+                let d = (step(&mut st), step(&mut st));
+                let (mut a, mut b) = (vec![0u8; 3 * n], vec![0u8; 3 * n]);
+                warp_span(&src, w, h, &mut a, uv, d);
+                unsafe { x86::warp_span_sse41(&src, w, h, &mut b, uv, d) };
+                assert_eq!(a, b, "{h}x{w} start {uv:?} step {d:?}");
+            }
+        }
     }
 
     #[test]
