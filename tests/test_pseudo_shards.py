@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import time
 
 import numpy as np
 import pyarrow as pa
@@ -153,6 +155,34 @@ def test_uint16_input_equals_metres(tmp_path):
         w.finish()
     f, q, s = (_native.read_pseudo(str(tmp_path / f"{n}.arrow")) for n in ("f", "q", "strided"))
     assert all(np.array_equal(a[1], b[1]) and np.array_equal(a[1], c[1]) for a, b, c in zip(f, q, s))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_writer_works_in_a_forked_child(tmp_path):
+    """Encoding threads are per call: a child forked after the parent wrote can write too."""
+    w = _native.PseudoWriter(str(tmp_path / "parent.arrow"), H, W)
+    w.write(["a", "b", "c"], depth_maps(3))
+    w.finish()
+    pid = os.fork()
+    if pid == 0:  # the child: exit code says whether it worked
+        code = 1
+        try:
+            c = _native.PseudoWriter(str(tmp_path / "child.arrow"), H, W)
+            c.write(["a", "b", "c"], depth_maps(3))
+            c.finish()
+            code = 0 if len(_native.read_pseudo(str(tmp_path / "child.arrow"))) == 3 else 2
+        finally:
+            os._exit(code)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, 9)
+        pytest.fail("the forked child hung")
+    assert os.waitstatus_to_exitcode(status) == 0
 
 
 def test_bad_arguments(tmp_path):

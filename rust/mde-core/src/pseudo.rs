@@ -1,9 +1,11 @@
 //! Pseudo-label shards: one row per image, keyed like the source rows.
 //!
-//! Schema: `key: utf8`, `height: int32`, `width: int32`, `depth: binary` (H·W uint16 LE,
-//! metres·256, 0 = invalid) and, when confidences are written, `confidence: binary` (H·W uint8,
-//! 0–255 for 0–1). The caller's JSON provenance goes into the schema metadata under `"mde"`.
-//! Files are written through [`ShardWriter`]: temporary name, footer, fsync, rename.
+//! Schema: `key: utf8`, `height: int32`, `width: int32`, `depth: binary` (an H·W uint16 map,
+//! metres·256, 0 = invalid, encoded as the metadata's [`DEPTH_ENCODING_KEY`] says) and, when
+//! confidences are written, `confidence: binary` (H·W uint8, 0–255 for 0–1; a zstd frame of it
+//! when [`CONFIDENCE_ENCODING_KEY`] is [`ZSTD`]). The caller's JSON provenance goes into the
+//! schema metadata under `"mde"`. Files are written through [`ShardWriter`]: temporary name,
+//! footer, fsync, rename.
 
 use std::borrow::Cow;
 use std::collections::HashMap;
@@ -14,7 +16,6 @@ use std::sync::Arc;
 use arrow_array::{Array, ArrayRef, BinaryArray, Int32Array, RecordBatch, StringArray};
 use arrow_ipc::reader::FileReader;
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
-use rayon::prelude::*;
 
 use crate::error::{CoreError, Result};
 use crate::shard::{Compression, ShardWriter};
@@ -262,7 +263,7 @@ impl Maps<'_> {
 
 /// N maps of H·W (`plane` = H·W) → N `depth` cells in `encoding` ([`DepthEncoding::written`]),
 /// quantising metres on the way. The maps are independent cells, so they are encoded (and
-/// zstd-compressed) in parallel on the rayon pool.
+/// zstd-compressed) in parallel.
 pub fn encode_cells(
     maps: Maps<'_>,
     width: usize,
@@ -285,39 +286,71 @@ pub fn encode_cells(
             maps.len()
         )));
     }
-    (0..maps.len() / plane)
-        .into_par_iter()
-        .map_init(
-            || {
-                (
-                    vec![0u8; 2 * plane],
-                    Vec::new(),
-                    None::<zstd::bulk::Compressor<'static>>,
-                )
-            },
-            |(planes, frame, comp), i| {
-                let r = i * plane..(i + 1) * plane;
-                match maps {
-                    Maps::Metres(d) => quantize_encode(&d[r], width, planes),
-                    Maps::Units(q) => encode_dxdy_planes(&q[r], width, planes),
-                }
-                if !zstd {
-                    return Ok(planes.clone());
-                }
-                let zerr = |e: std::io::Error| CoreError::Invalid(format!("zstd: {e}"));
-                if comp.is_none() {
-                    *comp = Some(zstd::bulk::Compressor::new(PSEUDO_ZSTD_LEVEL).map_err(zerr)?);
-                    // Worst case once per thread; reused, it spares the page faults of a fresh
-                    // 2·H·W output buffer per map. The cell is then copied out at its size.
-                    frame.reserve(zstd::zstd_safe::compress_bound(planes.len()));
-                }
-                frame.clear();
-                let c = comp.as_mut().expect("just created");
-                c.compress_to_buffer(planes.as_slice(), frame).map_err(zerr)?;
-                Ok(frame.clone())
-            },
-        )
-        .collect()
+    par_map(
+        maps.len() / plane,
+        || {
+            (
+                vec![0u8; 2 * plane],
+                Vec::new(),
+                None::<zstd::bulk::Compressor<'static>>,
+            )
+        },
+        |(planes, frame, comp), i| {
+            let r = i * plane..(i + 1) * plane;
+            match maps {
+                Maps::Metres(d) => quantize_encode(&d[r], width, planes),
+                Maps::Units(q) => encode_dxdy_planes(&q[r], width, planes),
+            }
+            if !zstd {
+                return Ok(planes.clone());
+            }
+            let zerr = |e: std::io::Error| CoreError::Invalid(format!("zstd: {e}"));
+            if comp.is_none() {
+                *comp = Some(zstd::bulk::Compressor::new(PSEUDO_ZSTD_LEVEL).map_err(zerr)?);
+                // Worst case once per thread; reused, it spares the page faults of a fresh
+                // 2·H·W output buffer per map. The cell is then copied out at its size.
+                frame.reserve(zstd::zstd_safe::compress_bound(planes.len()));
+            }
+            frame.clear();
+            let c = comp.as_mut().expect("just created");
+            c.compress_to_buffer(planes.as_slice(), frame).map_err(zerr)?;
+            Ok(frame.clone())
+        },
+    )
+}
+
+/// `f(state, i)` for `i` in `0..n`, in order, on up to `available_parallelism` scoped threads,
+/// each with its own `init()` state. The threads live for this call only, not in a global pool,
+/// so a process that forks (DataLoader workers, multiprocessing) never inherits dead workers.
+fn par_map<S, T: Send>(
+    n: usize,
+    init: impl Fn() -> S + Sync,
+    f: impl Fn(&mut S, usize) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(n);
+    if threads <= 1 {
+        let mut st = init();
+        return (0..n).map(|i| f(&mut st, i)).collect();
+    }
+    let chunk = n.div_ceil(threads);
+    std::thread::scope(|sc| {
+        let (init, f) = (&init, &f);
+        let workers: Vec<_> = (0..threads)
+            .map(|t| {
+                sc.spawn(move || {
+                    let mut st = init();
+                    (t * chunk..((t + 1) * chunk).min(n))
+                        .map(|i| f(&mut st, i))
+                        .collect::<Result<Vec<T>>>()
+                })
+            })
+            .collect();
+        let mut out = Vec::with_capacity(n);
+        for w in workers {
+            out.extend(w.join().expect("a pseudo-label codec thread panicked")?);
+        }
+        Ok(out)
+    })
 }
 
 /// N quantised confidence maps (N·`plane` bytes) → N `confidence` cells, each one zstd frame
@@ -329,16 +362,19 @@ pub fn encode_confidence_cells(conf: &[u8], plane: usize, zstd: bool) -> Result<
             conf.len()
         )));
     }
-    conf.par_chunks(plane)
-        .map(|c| {
+    par_map(
+        conf.len() / plane,
+        || (),
+        |_, i| {
+            let c = &conf[i * plane..(i + 1) * plane];
             if zstd {
                 zstd::bulk::compress(c, PSEUDO_ZSTD_LEVEL)
                     .map_err(|e| CoreError::Invalid(format!("zstd: {e}")))
             } else {
                 Ok(c.to_vec())
             }
-        })
-        .collect()
+        },
+    )
 }
 
 /// Confidence in [0, 1] → `round(c·255)` (clamped); non-finite → 0.
@@ -641,33 +677,30 @@ pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
             None => None,
         };
         // Rows decode independently (per-cell frames), so in parallel.
-        let rows: Vec<PseudoRow> = (0..b.num_rows())
-            .into_par_iter()
-            .map_init(Vec::new, |scratch, i| {
-                let (hh, ww) = (h.value(i).max(0) as usize, w.value(i).max(0) as usize);
-                let mut depth = Vec::new();
-                encoding
-                    .decode(d.value(i), hh, ww, &mut depth, scratch)
-                    .map_err(|e| CoreError::shard(path, format!("row {i}: {e}")))?;
-                let confidence = match conf.filter(|c| !c.is_null(i)) {
-                    None => None,
-                    Some(c) if conf_zstd => {
-                        let mut v = Vec::new();
-                        unzstd(c.value(i), hh * ww, &mut v)
-                            .map_err(|e| CoreError::shard(path, format!("row {i}: confidence: {e}")))?;
-                        Some(v)
-                    }
-                    Some(c) => Some(c.value(i).to_vec()),
-                };
-                Ok(PseudoRow {
-                    key: key.value(i).to_string(),
-                    height: hh,
-                    width: ww,
-                    depth,
-                    confidence,
-                })
+        let rows: Vec<PseudoRow> = par_map(b.num_rows(), Vec::new, |scratch, i| {
+            let (hh, ww) = (h.value(i).max(0) as usize, w.value(i).max(0) as usize);
+            let mut depth = Vec::new();
+            encoding
+                .decode(d.value(i), hh, ww, &mut depth, scratch)
+                .map_err(|e| CoreError::shard(path, format!("row {i}: {e}")))?;
+            let confidence = match conf.filter(|c| !c.is_null(i)) {
+                None => None,
+                Some(c) if conf_zstd => {
+                    let mut v = Vec::new();
+                    unzstd(c.value(i), hh * ww, &mut v)
+                        .map_err(|e| CoreError::shard(path, format!("row {i}: confidence: {e}")))?;
+                    Some(v)
+                }
+                Some(c) => Some(c.value(i).to_vec()),
+            };
+            Ok(PseudoRow {
+                key: key.value(i).to_string(),
+                height: hh,
+                width: ww,
+                depth,
+                confidence,
             })
-            .collect::<Result<_>>()?;
+        })?;
         out.extend(rows);
     }
     Ok(out)

@@ -427,9 +427,9 @@ enum Msg {
 }
 
 /// Writes a pseudo-label shard. `write` quantises, encodes and compresses in Rust with the GIL
-/// released (maps in parallel) and hands the cells to a background thread that writes them; `finish` waits for it,
-/// writes the footer, fsyncs and renames. Errors of the background thread surface on the next
-/// `write` or on `finish`.
+/// released (maps in parallel, on threads of that call) and hands the cells to a background
+/// thread that writes them; `finish` waits for it, writes the footer, fsyncs and renames. Errors
+/// of the background thread surface on the next `write` or on `finish`.
 #[pyclass(module = "mde._native", frozen)]
 pub struct PseudoWriter {
     path: PathBuf,
