@@ -561,9 +561,9 @@ impl PseudoWriter {
         let fixed = (self.encoding() != DepthEncoding::DxDyZigzagZstd).then_some(2 * plane);
         if depth.len() != n || fixed.is_some_and(|len| depth.iter().any(|c| c.len() != len)) {
             return Err(CoreError::Invalid(format!(
-                "{} depth cells for {n} keys (each {} bytes expected)",
+                "{} depth cells for {n} keys (expected {})",
                 depth.len(),
-                fixed.map_or("zstd".into(), |l| l.to_string())
+                fixed.map_or("zstd frames".into(), |l| format!("{l} bytes each"))
             )));
         }
         if let Some(c) = confidence
