@@ -1,7 +1,8 @@
 //! Per-map cost of writing and reading pseudo-label shards (zstd, per-cell frames): encode
-//! (quantise + planar residuals + zstd, on the rayon pool), write + finish, read + decode.
+//! (quantise + planar residuals + zstd, maps in parallel), write + finish, read + decode.
 //! Maps: a synthetic 256×512 ground plane with 80 m sky, or `MAPS=file` holding N·256·512
-//! little-endian f32 metres (e.g. the benchmark's maps). `RAYON_NUM_THREADS=1` for one core.
+//! little-endian f32 metres (e.g. the benchmark's maps). The codec uses every core the process may
+//! run on: `taskset -c 0` measures one.
 //!
 //!     cargo run --release -p mde-core --example pseudo_timing
 use std::collections::HashMap;
@@ -57,8 +58,8 @@ fn main() {
     let bytes = std::fs::metadata(&p).unwrap().len() as f64 / n as f64;
     let ms = |t: f64| 1e3 * t / n as f64;
     println!(
-        "{n} maps, {} rayon threads: encode {:.3} ms/map, write+finish {:.3} ms/map, read+decode {:.3} ms/map, {:.1} KiB/map",
-        rayon::current_num_threads(),
+        "{n} maps, {} cores: encode {:.3} ms/map, write+finish {:.3} ms/map, read+decode {:.3} ms/map, {:.1} KiB/map",
+        std::thread::available_parallelism().map_or(1, |t| t.get()),
         ms(t_enc),
         ms(t_write),
         ms(t_read),
