@@ -656,14 +656,35 @@ fn warp_rgb8(
     }
 }
 
-/// The taps of bilinear sample `(u, v)` (32.32 fixed point, +1) clamped to the frame:
-/// `(x0, x1, y0, y1, wx, wy)`.
+/// Bilinear sample position `(u, v)` (32.32 fixed point, +1) → top-left tap `(xi, yi)` (may lie
+/// outside the frame) and the 11-bit weights `(wx, wy)`.
+#[inline(always)]
+fn split(u: i64, v: i64) -> (i64, i64, u32, u32) {
+    (
+        (u >> 32) - 1,
+        (v >> 32) - 1,
+        ((u >> (32 - WBITS)) as u32) & (WONE - 1),
+        ((v >> (32 - WBITS)) as u32) & (WONE - 1),
+    )
+}
+
+/// The byte offset of the top-left tap when all four taps lie inside the `w`×`h` frame.
+/// (Index arithmetic cannot overflow then: it stays inside the source frame.)
+#[inline(always)]
+fn interior(xi: i64, yi: i64, w: usize, h: usize) -> Option<usize> {
+    (xi >= 0 && xi < w as i64 - 1 && yi >= 0 && yi < h as i64 - 1).then(|| {
+        (yi as usize)
+            .wrapping_mul(w)
+            .wrapping_add(xi as usize)
+            .wrapping_mul(3)
+    })
+}
+
+/// The taps of bilinear sample `(u, v)` clamped to the frame: `(x0, x1, y0, y1, wx, wy)`.
 #[inline(always)]
 fn taps(w: usize, h: usize, u: i64, v: i64) -> (usize, usize, usize, usize, u32, u32) {
-    let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
+    let (xi, yi, wx, wy) = split(u, v);
     let (wm, hm) = (w as i64 - 1, h as i64 - 1);
-    let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
-    let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
     (
         xi.clamp(0, wm) as usize,
         (xi + 1).clamp(0, wm) as usize,
@@ -693,19 +714,11 @@ fn warp_span(
     (mut u, mut v): (i64, i64),
     (du, dv): (i64, i64),
 ) {
-    let (wm, hm) = (w as i64 - 1, h as i64 - 1);
     let w3 = w * 3;
     for px in out.chunks_exact_mut(3) {
-        let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
-        if xi >= 0 && xi < wm && yi >= 0 && yi < hm {
-            // Interior: the four taps are two 2-pixel runs (index arithmetic cannot overflow:
-            // it stays inside the source frame).
-            let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
-            let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
-            let i = (yi as usize)
-                .wrapping_mul(w)
-                .wrapping_add(xi as usize)
-                .wrapping_mul(3);
+        let (xi, yi, wx, wy) = split(u, v);
+        if let Some(i) = interior(xi, yi, w, h) {
+            // The four taps are two 2-pixel runs.
             let (r0, r1) = (&src[i..i + 6], &src[i + w3..i + w3 + 6]);
             for k in 0..3 {
                 px[k] = bilerp(r0[k], r0[k + 3], r1[k], r1[k + 3], wx, wy);
@@ -720,7 +733,7 @@ fn warp_span(
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{WBITS, WONE, sample_clamped};
+    use super::{WBITS, WONE, interior, sample_clamped, split};
     use std::arch::x86_64::*;
 
     /// [`super::warp_span`] with the interior blend in SSE4.1: both taps of a row become
@@ -740,20 +753,14 @@ mod x86 {
         (mut u, mut v): (i64, i64),
         (du, dv): (i64, i64),
     ) {
-        let (wm, hm) = (w as i64 - 1, h as i64 - 1);
         let w3 = w * 3;
         let zero = _mm_setzero_si128();
         let round = _mm_set1_epi32(1 << (2 * WBITS - 1));
         for px in out.chunks_exact_mut(3) {
-            let (xi, yi) = ((u >> 32) - 1, (v >> 32) - 1);
-            let i = (yi as usize)
-                .wrapping_mul(w)
-                .wrapping_add(xi as usize)
-                .wrapping_mul(3);
+            let (xi, yi, wx, wy) = split(u, v);
             // Each row load takes 8 bytes (6 used), so the last pixels stay scalar.
-            if xi >= 0 && xi < wm && yi >= 0 && yi < hm && i + w3 + 8 <= src.len() {
-                let wx = ((u >> (32 - WBITS)) as u32) & (WONE - 1);
-                let wy = ((v >> (32 - WBITS)) as u32) & (WONE - 1);
+            let fast = interior(xi, yi, w, h).filter(|i| i + w3 + 8 <= src.len());
+            if let Some(i) = fast {
                 let wxv = _mm_set1_epi32(((wx << 16) | (WONE - wx)) as i32);
                 // SAFETY: i + w3 + 8 ≤ src.len() was checked above.
                 let (r0, r1) = unsafe {

@@ -280,14 +280,8 @@ pub fn encode_cells(
             )));
         }
     };
-    if plane == 0 || !maps.len().is_multiple_of(plane) {
-        return Err(CoreError::Invalid(format!(
-            "{} depth values are not whole maps of {plane}",
-            maps.len()
-        )));
-    }
     par_map(
-        maps.len() / plane,
+        whole_maps(maps.len(), plane, "depth")?,
         || {
             (
                 vec![0u8; 2 * plane],
@@ -317,6 +311,16 @@ pub fn encode_cells(
             Ok(frame.clone())
         },
     )
+}
+
+/// How many maps of `plane` values `len` values are; an error unless whole.
+fn whole_maps(len: usize, plane: usize, what: &str) -> Result<usize> {
+    if plane == 0 || !len.is_multiple_of(plane) {
+        return Err(CoreError::Invalid(format!(
+            "{len} {what} values are not whole maps of {plane}"
+        )));
+    }
+    Ok(len / plane)
 }
 
 /// `f(state, i)` for `i` in `0..n`, in order, on up to `available_parallelism` scoped threads,
@@ -356,14 +360,8 @@ fn par_map<S, T: Send>(
 /// N quantised confidence maps (N·`plane` bytes) → N `confidence` cells, each one zstd frame
 /// when `zstd` (see [`CONFIDENCE_ENCODING_KEY`]), else the raw bytes.
 pub fn encode_confidence_cells(conf: &[u8], plane: usize, zstd: bool) -> Result<Vec<Vec<u8>>> {
-    if plane == 0 || !conf.len().is_multiple_of(plane) {
-        return Err(CoreError::Invalid(format!(
-            "{} confidence values are not whole maps of {plane}",
-            conf.len()
-        )));
-    }
     par_map(
-        conf.len() / plane,
+        whole_maps(conf.len(), plane, "confidence")?,
         || (),
         |_, i| {
             let c = &conf[i * plane..(i + 1) * plane];
