@@ -397,13 +397,26 @@ fn crop_resize_rgb8<'a>(
 /// [`crate::resize::resize_sparse`] (`Nearest`) applied to the cropped map — the same footprints,
 /// the same f64 distances, the same row-major tie-break — but with the per-axis footprints and
 /// squared distances computed once instead of per pixel, and no copy of the crop.
-fn sparse_nearest<T: Copy + PartialOrd + Default>(
+fn sparse_nearest<T: Copy + PartialOrd + Default + 'static>(
     src: &[T],
     w: usize,
     b: CropBox,
     ow: usize,
     oh: usize,
     out: &mut Vec<T>,
+) {
+    sparse_nearest_with(src, w, b, ow, oh, out, true)
+}
+
+/// [`sparse_nearest`]; `simd` = false keeps to the scalar loops (for the equality test).
+fn sparse_nearest_with<T: Copy + PartialOrd + Default + 'static>(
+    src: &[T],
+    w: usize,
+    b: CropBox,
+    ow: usize,
+    oh: usize,
+    out: &mut Vec<T>,
+    simd: bool,
 ) {
     // For each target index along an axis: its footprint (crop-local) and the squared distance
     // of every footprint pixel centre to the target centre.
@@ -430,7 +443,7 @@ fn sparse_nearest<T: Copy + PartialOrd + Default>(
     let (cols, cd2) = axis(b.width, ow);
     let (rows, rd2) = axis(b.height, oh);
     let zero = T::default();
-    out.clear();
+    // Both loops below write every output value: no clearing pass.
     out.resize(ow * oh, zero);
     if cols.iter().chain(&rows).all(|(a, e)| e - a <= 2) {
         // Upscaling: at most 2×2 candidates, visited in row-major order as resize_sparse does.
@@ -440,6 +453,19 @@ fn sparse_nearest<T: Copy + PartialOrd + Default>(
         // Branch-free: an absent candidate reads a valid index but has distance ∞, which never
         // beats the running key (∞ < ∞ is false), so the selects below reproduce the visit order.
         let cb: Vec<usize> = cols.iter().map(|c| (c.0 + 1).min(b.width - 1)).collect();
+        // The AVX2 kernel (u16 maps) reads each candidate pair as one 32-bit word, so it stops
+        // before the first column whose right neighbour would lie past the crop row.
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = (simd
+            && std::any::TypeId::of::<T>() == std::any::TypeId::of::<u16>()
+            && b.width <= i32::MAX as usize
+            && std::arch::is_x86_feature_detected!("avx2"))
+        .then(|| {
+            let lim = c0.iter().take_while(|&&c| c + 1 < b.width).count();
+            (c0[..lim].iter().map(|&c| c as i32).collect::<Vec<i32>>(), lim)
+        });
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = simd;
         for (i, orow) in out.chunks_exact_mut(ow).enumerate() {
             let (r0, r1) = rows[i];
             let row0 = &src[(b.top + r0) * w + b.left..][..b.width];
@@ -449,7 +475,25 @@ fn sparse_nearest<T: Copy + PartialOrd + Default>(
                 row0
             };
             let (dya, dyb) = (rd2[i][0], *rd2[i].get(1).unwrap_or(&f64::INFINITY));
-            for (j, o) in orow.iter_mut().enumerate() {
+            #[allow(unused_mut)]
+            let mut done = 0;
+            #[cfg(target_arch = "x86_64")]
+            if let Some((ca, lim)) = &avx2 {
+                // SAFETY: T is u16 (checked above), so these casts only restate the types; AVX2
+                // was detected at run time.
+                unsafe {
+                    let cast = |r: &[T]| std::slice::from_raw_parts(r.as_ptr() as *const u16, r.len());
+                    let o16 = std::slice::from_raw_parts_mut(orow.as_mut_ptr() as *mut u16, orow.len());
+                    done = x86::nearest_2x2_u16_avx2(
+                        (cast(row0), cast(row1)),
+                        ca,
+                        (&dxa[..*lim], &dxb[..*lim]),
+                        (dya, dyb),
+                        o16,
+                    );
+                }
+            }
+            for (j, o) in orow.iter_mut().enumerate().skip(done) {
                 let (ca, cb) = (c0[j], cb[j]);
                 let (dxa, dxb) = (dxa[j], dxb[j]);
                 let mut best = zero;
@@ -492,7 +536,7 @@ fn sparse_nearest<T: Copy + PartialOrd + Default>(
     }
 }
 
-fn crop_resize_sparse<'a, T: Copy + PartialOrd + Default>(
+fn crop_resize_sparse<'a, T: Copy + PartialOrd + Default + 'static>(
     src: &'a [T],
     h: usize,
     w: usize,
@@ -633,12 +677,15 @@ fn warp_rgb8(
     // Source sample position (pixel-centre convention) + 1, so that it is always positive.
     let (ox, oy) = (b.left as f64 + 0.5, b.top as f64 + 0.5);
     let (du, dv) = ((kx * rot.cos * FIX) as i64, (ky * rot.sin * FIX) as i64);
-    out.clear();
+    // No clearing pass: each row's uncovered ends are zeroed below and the rest is written.
     out.resize(oh * ow * 3, 0);
     #[cfg(target_arch = "x86_64")]
     let sse41 = std::arch::is_x86_feature_detected!("sse4.1");
     for y in 0..oh {
         let (s, e) = rot.span(y, ow);
+        let row = &mut out[y * ow * 3..(y + 1) * ow * 3];
+        row[..s * 3].fill(0);
+        row[e.max(s) * 3..].fill(0);
         if s == e {
             continue;
         }
@@ -735,6 +782,70 @@ fn warp_span(
 mod x86 {
     use super::{WBITS, WONE, interior, sample_clamped, split};
     use std::arch::x86_64::*;
+
+    /// The 2×2 loop of [`super::sparse_nearest`] for u16 maps, four output pixels at a time:
+    /// the same f64 sums, the same strict comparisons in the same row-major order, so the
+    /// same result. Candidate pairs `(row[c], row[c + 1])` come in as one 32-bit gather per
+    /// source row. Returns how many leading outputs it wrote (a multiple of 4, ≤ `ca.len()`);
+    /// the caller finishes the row.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2; `ca[j] + 1 < row.len()` for both rows and every `j`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn nearest_2x2_u16_avx2(
+        (row0, row1): (&[u16], &[u16]),
+        ca: &[i32],
+        (dxa, dxb): (&[f64], &[f64]),
+        (dya, dyb): (f64, f64),
+        out: &mut [u16],
+    ) -> usize {
+        let n = ca.len().min(dxa.len()).min(dxb.len()).min(out.len()) / 4 * 4;
+        debug_assert!(
+            ca[..n]
+                .iter()
+                .all(|&c| (c as usize) + 1 < row0.len().min(row1.len()))
+        );
+        let (ya, yb) = (_mm256_set1_pd(dya), _mm256_set1_pd(dyb));
+        let (lo, zero) = (_mm_set1_epi32(0xffff), _mm256_setzero_si256());
+        let mut j = 0;
+        while j < n {
+            // SAFETY: j + 4 ≤ n ≤ every slice's length; the gathered words lie inside the rows
+            // (the caller's contract).
+            unsafe {
+                let idx = _mm_loadu_si128(ca.as_ptr().add(j) as *const __m128i);
+                let g0 = _mm_i32gather_epi32::<2>(row0.as_ptr() as *const i32, idx);
+                let g1 = _mm_i32gather_epi32::<2>(row1.as_ptr() as *const i32, idx);
+                let (xa, xb) = (
+                    _mm256_loadu_pd(dxa.as_ptr().add(j)),
+                    _mm256_loadu_pd(dxb.as_ptr().add(j)),
+                );
+                let cands = [
+                    (_mm_and_si128(g0, lo), _mm256_add_pd(xa, ya)),
+                    (_mm_srli_epi32::<16>(g0), _mm256_add_pd(xb, ya)),
+                    (_mm_and_si128(g1, lo), _mm256_add_pd(xa, yb)),
+                    (_mm_srli_epi32::<16>(g1), _mm256_add_pd(xb, yb)),
+                ];
+                let mut key = _mm256_set1_pd(f64::INFINITY);
+                let mut best = zero;
+                for (v, k) in cands {
+                    let v = _mm256_cvtepu32_epi64(v);
+                    let better = _mm256_and_si256(
+                        _mm256_cmpgt_epi64(v, zero),
+                        _mm256_castpd_si256(_mm256_cmp_pd::<_CMP_LT_OQ>(k, key)),
+                    );
+                    key = _mm256_blendv_pd(key, k, _mm256_castsi256_pd(better));
+                    best = _mm256_blendv_epi8(best, v, better);
+                }
+                let mut lanes = [0u64; 4];
+                _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, best);
+                for (o, l) in out[j..j + 4].iter_mut().zip(lanes) {
+                    *o = l as u16;
+                }
+            }
+            j += 4;
+        }
+        n
+    }
 
     /// [`super::warp_span`] with the interior blend in SSE4.1: both taps of a row become
     /// (left, right) 16-bit pairs per channel (the row's bytes interleaved with themselves
@@ -979,7 +1090,7 @@ pub fn normalize_planar(out: &mut [f32], plane: usize, n: &Normalize) {
 
 /// Apply the geometric part of `p` to a depth map (0 = invalid) of `h`×`w` into `out`
 /// (`oh`×`ow`). Values are moved, never blended.
-pub fn augment_depth<T: Copy + PartialOrd + Default>(
+pub fn augment_depth<T: Copy + PartialOrd + Default + 'static>(
     src: &[T],
     h: usize,
     w: usize,
@@ -993,7 +1104,7 @@ pub fn augment_depth<T: Copy + PartialOrd + Default>(
 
 /// [`augment_depth`], writing `f(value)` (e.g. KITTI units → metres) straight into `out`.
 #[allow(clippy::too_many_arguments)]
-pub fn augment_depth_map<T: Copy + PartialOrd + Default, U: Copy>(
+pub fn augment_depth_map<T: Copy + PartialOrd + Default + 'static, U: Copy>(
     src: &[T],
     h: usize,
     w: usize,
@@ -1008,7 +1119,7 @@ pub fn augment_depth_map<T: Copy + PartialOrd + Default, U: Copy>(
 
 /// [`augment_depth_map`] with a caller-owned scratch buffer for the crop-rescale stage.
 #[allow(clippy::too_many_arguments)]
-pub fn augment_depth_map_with<T: Copy + PartialOrd + Default, U: Copy>(
+pub fn augment_depth_map_with<T: Copy + PartialOrd + Default + 'static, U: Copy>(
     src: &[T],
     h: usize,
     w: usize,
@@ -1163,6 +1274,32 @@ mod tests {
                 64,
                 128,
             ),
+            // Touching the right and bottom edges: the last gathers end at the buffer's end.
+            (
+                40,
+                61,
+                CropBox {
+                    top: 7,
+                    left: 12,
+                    height: 33,
+                    width: 49,
+                },
+                40,
+                61,
+            ),
+            // Exactly 1.25×: candidates at equal distances, where the row-major tie-break decides.
+            (
+                32,
+                40,
+                CropBox {
+                    top: 0,
+                    left: 0,
+                    height: 32,
+                    width: 40,
+                },
+                40,
+                50,
+            ),
         ] {
             for density in [0.05, 0.3, 1.0] {
                 let src: Vec<u16> = (0..h * w)
@@ -1179,9 +1316,12 @@ mod tests {
                     crop.extend_from_slice(&src[r * w + b.left..r * w + b.left + b.width]);
                 }
                 let want = resize_sparse(&crop, b.width, b.height, ow, oh, SparseResize::Nearest).unwrap();
-                let mut got = Vec::new();
-                sparse_nearest(&src, w, b, ow, oh, &mut got);
-                assert_eq!(got, want, "{h}x{w} {b:?} -> {oh}x{ow} @ {density}");
+                // Both the AVX2 kernel (where the CPU has it) and the scalar loop.
+                for simd in [true, false] {
+                    let mut got = Vec::new();
+                    sparse_nearest_with(&src, w, b, ow, oh, &mut got, simd);
+                    assert_eq!(got, want, "{h}x{w} {b:?} -> {oh}x{ow} @ {density}, simd {simd}");
+                }
             }
         }
     }

@@ -499,7 +499,8 @@ trait CellBuf {
 
 impl CellBuf for Vec<u8> {
     fn bytes_mut(&mut self, n: usize, _: &Path) -> Result<&mut [u8]> {
-        self.clear();
+        // The caller overwrites every byte: only a change of length touches memory here (cells
+        // of a split are usually all the same size, so this is free from the second on).
         self.resize(n, 0);
         Ok(self)
     }
@@ -513,7 +514,6 @@ impl CellBuf for Vec<u16> {
                 format!("a uint16 map cannot have {n} bytes (corrupt)"),
             ));
         }
-        self.clear();
         self.resize(n / 2, 0);
         Ok(bytemuck::cast_slice_mut(self))
     }
