@@ -159,6 +159,21 @@ def test_same_seed_identical_batches(split):
     assert keys_of(c) != keys_of(a)
 
 
+def test_recycled_buffers_give_the_same_batches(split):
+    # Batches dropped by the consumer hand their memory back for later batches; those must come
+    # out exactly as fresh ones, including the all-zero depth of rows without ground truth.
+    held = list(ShardLoader(split, 4, augment="student", seed=3, threads=2))
+    addresses, n = set(), 0
+    for b, want in zip(ShardLoader(split, 4, augment="student", seed=3, threads=2), held, strict=True):
+        addresses.add(b["image"].__array_interface__["data"][0])
+        assert b["keys"] == want["keys"]
+        assert np.array_equal(b["image"], want["image"]) and np.array_equal(b["depth"], want["depth"])
+        n += 1
+        del b  # the buffers go back to the pool here
+    assert len(addresses) < n  # memory was in fact reused
+    assert any(not w["depth"][i].any() for w in held for i in range(len(w["keys"])))  # null-depth rows seen
+
+
 def test_epoch_changes_order_and_augmentation(split):
     loader = ShardLoader(split, 5, augment="default", seed=1)
     e0 = list(loader)

@@ -42,7 +42,9 @@ fn main() {
         let mut n = 0;
         let mut it = loader.iter(epoch, 0).unwrap();
         while let Some(b) = it.next_blocking() {
-            n += b.unwrap().len;
+            let b = b.unwrap();
+            n += b.len;
+            loader.recycle(b);
         }
         n
     };

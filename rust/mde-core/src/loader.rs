@@ -1220,6 +1220,62 @@ struct Shared {
     out: (usize, usize),
     /// Samples each source contributes per epoch.
     counts: Vec<u64>,
+    buffers: Arc<BufferPool>,
+}
+
+/// Batch buffers the consumer has finished with, for the next batches. A batch is megabytes of
+/// f32: a fresh one costs a zeroing pass (or, from the kernel, a page fault per 4 KiB), which
+/// is a sizeable share of the loader's work. Reuse is safe because a batch writes every value
+/// of its buffers. Bounded, so a consumer that keeps its batches only stops the recycling.
+#[derive(Debug)]
+pub struct BufferPool {
+    free: Mutex<Vec<Vec<f32>>>,
+    cap: usize,
+}
+
+impl BufferPool {
+    pub fn new(cap: usize) -> Self {
+        Self {
+            free: Mutex::new(Vec::new()),
+            cap,
+        }
+    }
+
+    /// A buffer of `n` values: the smallest returned one that can hold them, its old values
+    /// still in it, or else a new zeroed one.
+    pub fn take(&self, n: usize) -> Vec<f32> {
+        let reused = {
+            let mut free = self.free.lock().unwrap();
+            let best = (0..free.len())
+                .filter(|&i| free[i].capacity() >= n)
+                .min_by_key(|&i| free[i].capacity());
+            best.map(|i| free.swap_remove(i))
+        };
+        match reused {
+            Some(mut v) => {
+                v.resize(n, 0.0); // within capacity: no allocation
+                v
+            }
+            None => vec![0.0; n],
+        }
+    }
+
+    /// Hand a buffer back (dropped instead when the pool is full).
+    pub fn give(&self, v: Vec<f32>) {
+        let mut free = self.free.lock().unwrap();
+        if v.capacity() > 0 && free.len() < self.cap {
+            free.push(v);
+        }
+    }
+
+    /// Buffers waiting to be reused.
+    pub fn len(&self) -> usize {
+        self.free.lock().unwrap().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 pub struct Loader {
@@ -1349,6 +1405,8 @@ impl Loader {
         Ok(Self {
             shared: Arc::new(Shared {
                 ds,
+                // Image and depth buffers of every batch that can be in flight at once.
+                buffers: Arc::new(BufferPool::new(2 * (opts.prefetch + opts.threads + 4))),
                 opts,
                 out,
                 counts,
@@ -1359,6 +1417,17 @@ impl Loader {
 
     pub fn dataset(&self) -> &Dataset {
         &self.shared.ds
+    }
+
+    /// Where finished batches' buffers go back for reuse (see [`Self::recycle`]).
+    pub fn buffer_pool(&self) -> &Arc<BufferPool> {
+        &self.shared.buffers
+    }
+
+    /// Hand a consumed batch's buffers back, so that later batches skip allocating them.
+    pub fn recycle(&self, b: Batch) {
+        self.shared.buffers.give(b.image);
+        self.shared.buffers.give(b.depth);
     }
     pub fn options(&self) -> &LoaderOptions {
         &self.shared.opts
@@ -1571,8 +1640,8 @@ impl Shared {
         let (oh, ow) = self.out;
         let plane = oh * ow;
         let n = draws.len();
-        let mut image = vec![0f32; n * 3 * plane];
-        let mut depth = vec![0f32; n * plane];
+        let mut image = self.buffers.take(n * 3 * plane);
+        let mut depth = self.buffers.take(n * plane);
         image
             .par_chunks_mut(3 * plane)
             .zip(depth.par_chunks_mut(plane))
@@ -1633,6 +1702,8 @@ impl Shared {
                     &mut s.dgeo,
                 )
                 .map_err(ctx)?;
+            } else {
+                dep.fill(0.0); // no ground truth: all invalid (the buffer may be a reused one)
             }
             Ok(())
         })

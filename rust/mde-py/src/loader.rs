@@ -7,19 +7,19 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
 use mde_core::augment::{self, AugmentConfig, AugmentParams, Normalize};
 use mde_core::error::CoreError;
-use mde_core::loader::{self as core, Batch, EpochIter, LoaderOptions, Next, SourceSpec};
+use mde_core::loader::{self as core, Batch, BufferPool, EpochIter, LoaderOptions, Next, SourceSpec};
 use mde_core::pseudo::{self, quantize_confidence};
 use mde_core::shard::Compression;
-use numpy::ndarray::{Array1, Array2, Array3, Array4};
+use numpy::ndarray::{Array1, Array2, Array3, ArrayView4};
 use numpy::{
-    IntoPyArray, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyReadwriteArray4,
-    PyUntypedArray, PyUntypedArrayMethods,
+    IntoPyArray, PyArray2, PyArray3, PyArray4, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3,
+    PyReadwriteArray4, PyUntypedArray, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyRuntimeError, PyStopIteration};
 use pyo3::prelude::*;
@@ -144,21 +144,52 @@ pub fn augment_sample<'py>(
     ))
 }
 
-fn batch_dict<'py>(py: Python<'py>, b: Batch) -> PyResult<Bound<'py, PyDict>> {
+/// The owner of a batch array's memory (its numpy base object). When Python frees the array
+/// (and every tensor sharing it), the buffer goes back to the loader's pool for a later batch.
+#[pyclass(module = "mde._native")]
+struct BatchBuffer {
+    data: Vec<f32>,
+    pool: Weak<BufferPool>,
+}
+
+impl Drop for BatchBuffer {
+    fn drop(&mut self) {
+        if let Some(p) = self.pool.upgrade() {
+            p.give(std::mem::take(&mut self.data));
+        }
+    }
+}
+
+/// `data` as a (n, c, h, w) numpy array without a copy, owned by a [`BatchBuffer`].
+fn pooled_array<'py>(
+    py: Python<'py>,
+    data: Vec<f32>,
+    shape: (usize, usize, usize, usize),
+    pool: &Arc<BufferPool>,
+) -> PyResult<Bound<'py, PyArray4<f32>>> {
+    let (n, c, h, w) = shape;
+    assert_eq!(data.len(), n * c * h * w, "batch buffer size");
+    let owner = Bound::new(
+        py,
+        BatchBuffer {
+            data,
+            pool: Arc::downgrade(pool),
+        },
+    )?;
+    let ptr = owner.borrow_mut().data.as_mut_ptr();
+    // SAFETY: the view spans exactly the Vec's values, and the Vec is never moved, resized or
+    // read by Rust while its owner (the array's base object) is alive.
+    unsafe {
+        let view = ArrayView4::from_shape_ptr(shape, ptr as *const f32);
+        Ok(PyArray4::borrow_from_array(&view, owner.into_any()))
+    }
+}
+
+fn batch_dict<'py>(py: Python<'py>, b: Batch, pool: &Arc<BufferPool>) -> PyResult<Bound<'py, PyDict>> {
     let (n, h, w) = (b.len, b.height, b.width);
     let d = PyDict::new(py);
-    d.set_item(
-        "image",
-        Array4::from_shape_vec((n, 3, h, w), b.image)
-            .unwrap()
-            .into_pyarray(py),
-    )?;
-    d.set_item(
-        "depth",
-        Array4::from_shape_vec((n, 1, h, w), b.depth)
-            .unwrap()
-            .into_pyarray(py),
-    )?;
+    d.set_item("image", pooled_array(py, b.image, (n, 3, h, w), pool)?)?;
+    d.set_item("depth", pooled_array(py, b.depth, (n, 1, h, w), pool)?)?;
     meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
     Ok(d)
 }
@@ -311,7 +342,7 @@ impl Loader {
                 )
             })
             .map_err(err)?;
-        batch_dict(py, b)
+        batch_dict(py, b, self.inner.buffer_pool())
     }
 
     /// Stream `epoch` from batch `start_batch` (a producer thread decodes ahead).
@@ -320,6 +351,7 @@ impl Loader {
         let it = py.detach(|| self.inner.iter(epoch, start_batch)).map_err(err)?;
         Ok(LoaderIterator {
             inner: Mutex::new(Some(it)),
+            buffers: self.inner.buffer_pool().clone(),
         })
     }
 }
@@ -328,6 +360,7 @@ impl Loader {
 #[pyclass(module = "mde._native", frozen)]
 pub struct LoaderIterator {
     inner: Mutex<Option<EpochIter>>,
+    buffers: Arc<BufferPool>,
 }
 
 impl LoaderIterator {
@@ -368,7 +401,7 @@ impl LoaderIterator {
 
     fn __next__<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         match self.pop(py)? {
-            Some(b) => batch_dict(py, b),
+            Some(b) => batch_dict(py, b, &self.buffers),
             None => Err(PyStopIteration::new_err(())),
         }
     }
@@ -400,6 +433,8 @@ impl LoaderIterator {
             img[..b.image.len()].copy_from_slice(&b.image);
             dep[..b.depth.len()].copy_from_slice(&b.depth);
         });
+        self.buffers.give(b.image);
+        self.buffers.give(b.depth);
         let d = PyDict::new(py);
         d.set_item("n", n)?;
         meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
