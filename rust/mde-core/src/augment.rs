@@ -680,7 +680,10 @@ fn warp_rgb8(
     // No clearing pass: each row's uncovered ends are zeroed below and the rest is written.
     out.resize(oh * ow * 3, 0);
     #[cfg(target_arch = "x86_64")]
-    let sse41 = std::arch::is_x86_feature_detected!("sse4.1");
+    let (avx2, sse41) = (
+        std::arch::is_x86_feature_detected!("avx2"),
+        std::arch::is_x86_feature_detected!("sse4.1"),
+    );
     for y in 0..oh {
         let (s, e) = rot.span(y, ow);
         let row = &mut out[y * ow * 3..(y + 1) * ow * 3];
@@ -693,6 +696,12 @@ fn warp_rgb8(
         let u = ((ox + ux * kx) * FIX) as i64;
         let v = ((oy + uy * ky) * FIX) as i64;
         let span = &mut out[(y * ow + s) * 3..(y * ow + e) * 3];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: AVX2 was detected at run time.
+            unsafe { x86::warp_span_avx2(src, w, h, span, (u, v), (du, dv)) };
+            continue;
+        }
         #[cfg(target_arch = "x86_64")]
         if sse41 {
             // SAFETY: SSE4.1 was detected at run time.
@@ -845,6 +854,97 @@ mod x86 {
             j += 4;
         }
         n
+    }
+
+    /// [`warp_span_sse41`] two pixels per step, one in each 128-bit lane, over the stretch of
+    /// the span whose taps all lie well inside the frame (with `xi ≤ w − 3`, so that each
+    /// 8-byte row load stays in the frame); the pixels before and after it, and an odd last
+    /// one, go through [`warp_span_sse41`]. Positions are linear along the span and the
+    /// frame's interior is convex, so that stretch is one interval, found from its two ends.
+    /// Same integers as the scalar kernel.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 (and so SSE4.1).
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn warp_span_avx2(
+        src: &[u8],
+        w: usize,
+        h: usize,
+        out: &mut [u8],
+        (u, v): (i64, i64),
+        (du, dv): (i64, i64),
+    ) {
+        let n = out.len() / 3;
+        let at = |k: usize| {
+            (
+                u.wrapping_add((k as i64).wrapping_mul(du)),
+                v.wrapping_add((k as i64).wrapping_mul(dv)),
+            )
+        };
+        let inside = |k: usize| {
+            let (uk, vk) = at(k);
+            let (xi, yi, _, _) = split(uk, vk);
+            xi >= 0 && xi + 3 <= w as i64 && yi >= 0 && yi + 2 <= h as i64
+        };
+        let Some(a) = (0..n).find(|&k| inside(k)) else {
+            // SAFETY: SSE4.1 comes with AVX2.
+            unsafe { warp_span_sse41(src, w, h, out, (u, v), (du, dv)) };
+            return;
+        };
+        let b = (a..n).rev().find(|&k| inside(k)).map_or(a, |k| k + 1);
+        let pairs_end = a + (b - a) / 2 * 2;
+        let (w3, p) = (w * 3, src.as_ptr());
+        let (zero, round) = (_mm256_setzero_si256(), _mm256_set1_epi32(1 << (2 * WBITS - 1)));
+        let pairs = |r| _mm256_unpacklo_epi8(_mm256_unpacklo_epi8(r, _mm256_srli_si256::<3>(r)), zero);
+        let (mut ua, mut va) = at(a);
+        let mut k = a;
+        while k < pairs_end {
+            let (ub, vb) = (ua.wrapping_add(du), va.wrapping_add(dv));
+            let (xa, ya, wxa, wya) = split(ua, va);
+            let (xb, yb, wxb, wyb) = split(ub, vb);
+            let (ia, ib) = (
+                (ya as usize * w + xa as usize) * 3,
+                (yb as usize * w + xb as usize) * 3,
+            );
+            // SAFETY: both pixels are inside (see above): each 8-byte load ends within the frame.
+            let (r0, r1) = unsafe {
+                let l = |i: usize| _mm_loadl_epi64(p.add(i) as *const __m128i);
+                (
+                    _mm256_set_m128i(l(ib), l(ia)),
+                    _mm256_set_m128i(l(ib + w3), l(ia + w3)),
+                )
+            };
+            let (pa, pb) = (
+                ((wxa << 16) | (WONE - wxa)) as i32,
+                ((wxb << 16) | (WONE - wxb)) as i32,
+            );
+            let wx = _mm256_setr_epi32(pa, pa, pa, pa, pb, pb, pb, pb);
+            let (ta, tb) = ((WONE - wya) as i32, (WONE - wyb) as i32);
+            let (ba, bb) = (wya as i32, wyb as i32);
+            let val = _mm256_add_epi32(
+                _mm256_mullo_epi32(
+                    _mm256_madd_epi16(pairs(r0), wx),
+                    _mm256_setr_epi32(ta, ta, ta, ta, tb, tb, tb, tb),
+                ),
+                _mm256_mullo_epi32(
+                    _mm256_madd_epi16(pairs(r1), wx),
+                    _mm256_setr_epi32(ba, ba, ba, ba, bb, bb, bb, bb),
+                ),
+            );
+            let q = _mm256_srli_epi32::<{ 2 * WBITS as i32 }>(_mm256_add_epi32(val, round));
+            let packed = _mm256_packus_epi16(_mm256_packus_epi32(q, zero), zero);
+            let qa = _mm_cvtsi128_si32(_mm256_castsi256_si128(packed)).to_le_bytes();
+            let qb = _mm_cvtsi128_si32(_mm256_extracti128_si256::<1>(packed)).to_le_bytes();
+            out[k * 3..k * 3 + 3].copy_from_slice(&qa[..3]);
+            out[k * 3 + 3..k * 3 + 6].copy_from_slice(&qb[..3]);
+            (ua, va) = (ub.wrapping_add(du), vb.wrapping_add(dv));
+            k += 2;
+        }
+        // SAFETY: SSE4.1 comes with AVX2.
+        unsafe {
+            warp_span_sse41(src, w, h, &mut out[..a * 3], (u, v), (du, dv));
+            warp_span_sse41(src, w, h, &mut out[pairs_end * 3..], at(pairs_end), (du, dv));
+        }
     }
 
     /// [`super::warp_span`] with the interior blend in SSE4.1: both taps of a row become
@@ -1200,7 +1300,7 @@ mod tests {
 
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn sse41_warp_equals_scalar() {
+    fn simd_warps_equal_scalar() {
         if !std::arch::is_x86_feature_detected!("sse4.1") {
             return;
         }
@@ -1218,6 +1318,11 @@ mod tests {
                 warp_span(&src, w, h, &mut a, uv, d);
                 unsafe { x86::warp_span_sse41(&src, w, h, &mut b, uv, d) };
                 assert_eq!(a, b, "{h}x{w} start {uv:?} step {d:?}");
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    let mut c = vec![0u8; 3 * n];
+                    unsafe { x86::warp_span_avx2(&src, w, h, &mut c, uv, d) };
+                    assert_eq!(a, c, "avx2 {h}x{w} start {uv:?} step {d:?}");
+                }
             }
         }
     }
