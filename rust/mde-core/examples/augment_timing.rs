@@ -5,7 +5,7 @@
 //!     cargo run --release -p mde-core --example augment_timing
 use std::time::Instant;
 
-use mde_core::augment::{AugmentParams, CropBox, Normalize, augment_depth_map_with, augment_image_with};
+use mde_core::augment::{AugmentParams, CropBox, Normalize, augment_depth_metres_with, augment_image_with};
 
 fn best(f: &mut dyn FnMut()) -> f64 {
     (0..7)
@@ -47,20 +47,7 @@ fn main() {
         let dt = if image {
             best(&mut || augment_image_with(&img, h, w, h, w, p, Some(&n), &mut out, &mut geo).unwrap())
         } else {
-            best(&mut || {
-                augment_depth_map_with(
-                    &depth,
-                    h,
-                    w,
-                    h,
-                    w,
-                    p,
-                    &mut dout,
-                    |v: u16| v as f32 / 256.0,
-                    &mut dgeo,
-                )
-                .unwrap()
-            })
+            best(&mut || augment_depth_metres_with(&depth, h, w, h, w, p, &mut dout, &mut dgeo).unwrap())
         };
         println!("{label:<46} {:.3} ms", 1e3 * dt);
     };

@@ -856,6 +856,83 @@ mod x86 {
         n
     }
 
+    /// Nearest rotation of one covered span for u16 depth → f32 metres, eight samples per step:
+    /// sample k reads `src[clamp(v_k >> 32)·w + clamp(u_k >> 32)]` with `(u_k, v_k) = (u, v) +
+    /// k·(du, dv)` (32.32 fixed point, exactly the scalar loop's positions), and goes to
+    /// `out[k]`, or `out[len − 1 − k]` when `rev`. Returns how many leading samples it wrote (a
+    /// multiple of 8); the caller does the rest.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2; `2 ≤ src.len() ≤ i32::MAX` and `src.len() ≥ w·h`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn rotate_span_metres_avx2(
+        src: &[u16],
+        w: usize,
+        h: usize,
+        out: &mut [f32],
+        (u, v): (i64, i64),
+        (du, dv): (i64, i64),
+        rev: bool,
+    ) -> usize {
+        let n = out.len() / 8 * 8;
+        let lanes = |p: i64, d: i64| {
+            let at = |k: i64| p.wrapping_add(k.wrapping_mul(d));
+            (
+                _mm256_setr_epi64x(at(0), at(1), at(2), at(3)),
+                _mm256_setr_epi64x(at(4), at(5), at(6), at(7)),
+            )
+        };
+        let ((mut u0, mut u1), (mut v0, mut v1)) = (lanes(u, du), lanes(v, dv));
+        let (su, sv) = (
+            _mm256_set1_epi64x(du.wrapping_mul(8)),
+            _mm256_set1_epi64x(dv.wrapping_mul(8)),
+        );
+        // The high 32 bits of each 64-bit position, as signed ints: the arithmetic `>> 32`.
+        let odd = _mm256_setr_epi32(1, 3, 5, 7, 1, 3, 5, 7);
+        let high = |a: __m256i, b: __m256i| {
+            _mm256_permute2x128_si256::<0x20>(
+                _mm256_permutevar8x32_epi32(a, odd),
+                _mm256_permutevar8x32_epi32(b, odd),
+            )
+        };
+        let zero = _mm256_setzero_si256();
+        let (wm, hm) = (_mm256_set1_epi32(w as i32 - 1), _mm256_set1_epi32(h as i32 - 1));
+        let (wv, last) = (
+            _mm256_set1_epi32(w as i32),
+            _mm256_set1_epi32(src.len() as i32 - 2),
+        );
+        let (lo16, scale) = (_mm256_set1_epi32(0xffff), _mm256_set1_ps(1.0 / 256.0));
+        let reverse = _mm256_setr_epi32(7, 6, 5, 4, 3, 2, 1, 0);
+        let mut k = 0;
+        while k < n {
+            let ix = _mm256_min_epi32(_mm256_max_epi32(high(u0, u1), zero), wm);
+            let iy = _mm256_min_epi32(_mm256_max_epi32(high(v0, v1), zero), hm);
+            let idx = _mm256_add_epi32(_mm256_mullo_epi32(iy, wv), ix);
+            // A 32-bit gather reads two values; the very last one is read as the high half of
+            // the word before it, so no read passes the end of `src`.
+            let at = _mm256_min_epi32(idx, last);
+            // SAFETY: 0 ≤ at ≤ len − 2, so each 4-byte read lies inside `src`.
+            let word = unsafe { _mm256_i32gather_epi32::<2>(src.as_ptr() as *const i32, at) };
+            let shift = _mm256_slli_epi32::<4>(_mm256_sub_epi32(idx, at));
+            let val = _mm256_and_si256(_mm256_srlv_epi32(word, shift), lo16);
+            // v / 256 == v · (1/256) exactly (a power of two).
+            let m = _mm256_mul_ps(_mm256_cvtepi32_ps(val), scale);
+            // SAFETY: k + 8 ≤ n ≤ out.len(), both for k and for the mirrored position.
+            unsafe {
+                if rev {
+                    let r = _mm256_permutevar8x32_ps(m, reverse);
+                    _mm256_storeu_ps(out.as_mut_ptr().add(out.len() - k - 8), r);
+                } else {
+                    _mm256_storeu_ps(out.as_mut_ptr().add(k), m);
+                }
+            }
+            (u0, u1) = (_mm256_add_epi64(u0, su), _mm256_add_epi64(u1, su));
+            (v0, v1) = (_mm256_add_epi64(v0, sv), _mm256_add_epi64(v1, sv));
+            k += 8;
+        }
+        n
+    }
+
     /// [`warp_span_sse41`] two pixels per step, one in each 128-bit lane, over the stretch of
     /// the span whose taps all lie well inside the frame (with `xi ≤ w − 3`, so that each
     /// 8-byte row load stays in the frame); the pixels before and after it, and an odd last
@@ -1011,6 +1088,23 @@ fn rotate_flip_into<T: Copy + Default, U: Copy>(
     out: &mut [U],
     f: impl Fn(T) -> U,
 ) {
+    rotate_flip_with(src, h, w, angle, flip, out, f, |_, _, _, _, _| 0)
+}
+
+/// [`rotate_flip_into`] with a hook that may fill a covered span faster: called with the
+/// span's output slice, its first source position, the step, and whether it is written
+/// reversed (flip), it returns how many leading samples it wrote; the scalar loop does the rest.
+#[allow(clippy::too_many_arguments)]
+fn rotate_flip_with<T: Copy + Default, U: Copy>(
+    src: &[T],
+    h: usize,
+    w: usize,
+    angle: f64,
+    flip: bool,
+    out: &mut [U],
+    f: impl Fn(T) -> U,
+    fast: impl Fn(&mut [U], (i64, i64), (i64, i64), bool, &[T]) -> usize,
+) {
     if angle == 0.0 {
         for (srow, orow) in src.chunks_exact(w).zip(out.chunks_exact_mut(w)) {
             if flip {
@@ -1040,18 +1134,22 @@ fn rotate_flip_into<T: Copy + Default, U: Copy>(
         }
         let (ux, uy) = rot.map(s, y);
         let (mut u, mut v) = ((ux * FIX) as i64, (uy * FIX) as i64);
+        let done = fast(&mut orow[a..b], (u, v), (du, dv), flip, src);
+        u = u.wrapping_add((done as i64).wrapping_mul(du));
+        v = v.wrapping_add((done as i64).wrapping_mul(dv));
         let mut sample = || {
             let (ix, iy) = ((u >> 32).clamp(0, wm) as usize, (v >> 32).clamp(0, hm) as usize);
             u = u.wrapping_add(du);
             v = v.wrapping_add(dv);
             f(src[iy.wrapping_mul(w).wrapping_add(ix)]) // clamped: cannot overflow
         };
+        let n = b - a;
         if flip {
-            for o in orow[a..b].iter_mut().rev() {
+            for o in orow[a..b - done].iter_mut().rev() {
                 *o = sample();
             }
         } else {
-            for o in &mut orow[a..b] {
+            for o in &mut orow[a + done..a + n] {
                 *o = sample();
             }
         }
@@ -1240,6 +1338,57 @@ pub fn augment_depth_map_with<T: Copy + PartialOrd + Default + 'static, U: Copy>
     Ok(())
 }
 
+/// [`augment_depth_map_with`] for the loader's case, KITTI units (u16) to metres (f32, value /
+/// 256), with an AVX2 kernel for the rotation where the CPU has one. Same values as
+/// `augment_depth_map_with(.., |v| v as f32 / 256.0, ..)`: dividing by 256 is exact.
+#[allow(clippy::too_many_arguments)]
+pub fn augment_depth_metres_with(
+    src: &[u16],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    out: &mut [f32],
+    scratch: &mut Vec<u16>,
+) -> Result<()> {
+    depth_metres(src, h, w, oh, ow, p, out, scratch, true)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn depth_metres(
+    src: &[u16],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    out: &mut [f32],
+    scratch: &mut Vec<u16>,
+    simd: bool,
+) -> Result<()> {
+    check_len("depth", src.len(), h * w)?;
+    check_len("depth output", out.len(), oh * ow)?;
+    if h == 0 || w == 0 || oh == 0 || ow == 0 {
+        return Err(CoreError::Invalid("augment: sizes must be positive".into()));
+    }
+    let geo = crop_resize_sparse(src, h, w, oh, ow, p.crop.unwrap_or(full_box(h, w)), scratch);
+    let metres = |v: u16| v as f32 / 256.0;
+    #[cfg(target_arch = "x86_64")]
+    if simd && std::arch::is_x86_feature_detected!("avx2") && geo.len() >= 2 && geo.len() <= i32::MAX as usize
+    {
+        let fast = |dst: &mut [f32], uv, step, rev, src: &[u16]| {
+            // SAFETY: AVX2 was detected; 2 ≤ src.len() ≤ i32::MAX was checked.
+            unsafe { x86::rotate_span_metres_avx2(src, ow, oh, dst, uv, step, rev) }
+        };
+        rotate_flip_with(geo, oh, ow, p.angle, p.flip, out, metres, fast);
+        return Ok(());
+    }
+    let _ = simd;
+    rotate_flip_into(geo, oh, ow, p.angle, p.flip, out, metres);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1322,6 +1471,49 @@ mod tests {
                     let mut c = vec![0u8; 3 * n];
                     unsafe { x86::warp_span_avx2(&src, w, h, &mut c, uv, d) };
                     assert_eq!(a, c, "avx2 {h}x{w} start {uv:?} step {d:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn metres_depth_path_equals_generic() {
+        // The loader's u16 → metres path (AVX2 rotation where available) against the generic
+        // one, for drawn student parameters (crops, rotations, flips) and odd sizes.
+        let mut st = sample_rng(9, 0, 0);
+        let cfg = AugmentConfig {
+            rotate_deg: 10.0,
+            ..AugmentConfig::student()
+        };
+        for (h, w) in [(1, 1), (1, 9), (2, 3), (5, 8), (17, 23), (64, 128), (37, 200)] {
+            let src: Vec<u16> = (0..h * w)
+                .map(|_| {
+                    if unit(&mut st) < 0.4 {
+                        1 + below(&mut st, 60000) as u16
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            for i in 0..40 {
+                let p = AugmentParams::draw(&cfg, &mut sample_rng(9, 1, i), h, w);
+                let mut want = vec![0f32; h * w];
+                augment_depth_map_with(
+                    &src,
+                    h,
+                    w,
+                    h,
+                    w,
+                    &p,
+                    &mut want,
+                    |v: u16| v as f32 / 256.0,
+                    &mut Vec::new(),
+                )
+                .unwrap();
+                for simd in [true, false] {
+                    let mut got = vec![-1f32; h * w];
+                    depth_metres(&src, h, w, h, w, &p, &mut got, &mut Vec::new(), simd).unwrap();
+                    assert_eq!(got, want, "{h}x{w} {p:?} simd {simd}");
                 }
             }
         }

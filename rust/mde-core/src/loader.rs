@@ -32,7 +32,7 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, bounded};
 use rayon::prelude::*;
 
 use crate::augment::{
-    AugmentConfig, AugmentParams, Normalize, augment_depth_map_with, augment_image_with, keyed_rng,
+    AugmentConfig, AugmentParams, Normalize, augment_depth_metres_with, augment_image_with, keyed_rng,
     sample_rng,
 };
 use crate::error::{CoreError, Result};
@@ -1690,18 +1690,7 @@ impl Shared {
             )
             .map_err(ctx)?;
             if has_depth {
-                augment_depth_map_with(
-                    &s.depth,
-                    h,
-                    w,
-                    oh,
-                    ow,
-                    &p,
-                    dep,
-                    |v: u16| v as f32 / 256.0,
-                    &mut s.dgeo,
-                )
-                .map_err(ctx)?;
+                augment_depth_metres_with(&s.depth, h, w, oh, ow, &p, dep, &mut s.dgeo).map_err(ctx)?;
             } else {
                 dep.fill(0.0); // no ground truth: all invalid (the buffer may be a reused one)
             }
