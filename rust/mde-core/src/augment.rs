@@ -1143,13 +1143,12 @@ fn rotate_flip_with<T: Copy + Default, U: Copy>(
             v = v.wrapping_add(dv);
             f(src[iy.wrapping_mul(w).wrapping_add(ix)]) // clamped: cannot overflow
         };
-        let n = b - a;
         if flip {
             for o in orow[a..b - done].iter_mut().rev() {
                 *o = sample();
             }
         } else {
-            for o in &mut orow[a + done..a + n] {
+            for o in &mut orow[a + done..b] {
                 *o = sample();
             }
         }
@@ -1328,14 +1327,37 @@ pub fn augment_depth_map_with<T: Copy + PartialOrd + Default + 'static, U: Copy>
     f: impl Fn(T) -> U,
     scratch: &mut Vec<T>,
 ) -> Result<()> {
+    let geo = depth_crop(src, h, w, oh, ow, p, out.len(), scratch)?;
+    rotate_flip_into(geo, oh, ow, p.angle, p.flip, out, f);
+    Ok(())
+}
+
+/// The size checks and step 1 (crop-rescale) of every depth path; `out_len` is the output's.
+#[allow(clippy::too_many_arguments)]
+fn depth_crop<'a, T: Copy + PartialOrd + Default + 'static>(
+    src: &'a [T],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    out_len: usize,
+    scratch: &'a mut Vec<T>,
+) -> Result<&'a [T]> {
     check_len("depth", src.len(), h * w)?;
-    check_len("depth output", out.len(), oh * ow)?;
+    check_len("depth output", out_len, oh * ow)?;
     if h == 0 || w == 0 || oh == 0 || ow == 0 {
         return Err(CoreError::Invalid("augment: sizes must be positive".into()));
     }
-    let geo = crop_resize_sparse(src, h, w, oh, ow, p.crop.unwrap_or(full_box(h, w)), scratch);
-    rotate_flip_into(geo, oh, ow, p.angle, p.flip, out, f);
-    Ok(())
+    Ok(crop_resize_sparse(
+        src,
+        h,
+        w,
+        oh,
+        ow,
+        p.crop.unwrap_or(full_box(h, w)),
+        scratch,
+    ))
 }
 
 /// [`augment_depth_map_with`] for the loader's case, KITTI units (u16) to metres (f32, value /
@@ -1367,12 +1389,7 @@ fn depth_metres(
     scratch: &mut Vec<u16>,
     simd: bool,
 ) -> Result<()> {
-    check_len("depth", src.len(), h * w)?;
-    check_len("depth output", out.len(), oh * ow)?;
-    if h == 0 || w == 0 || oh == 0 || ow == 0 {
-        return Err(CoreError::Invalid("augment: sizes must be positive".into()));
-    }
-    let geo = crop_resize_sparse(src, h, w, oh, ow, p.crop.unwrap_or(full_box(h, w)), scratch);
+    let geo = depth_crop(src, h, w, oh, ow, p, out.len(), scratch)?;
     let metres = |v: u16| v as f32 / 256.0;
     #[cfg(target_arch = "x86_64")]
     if simd && std::arch::is_x86_feature_detected!("avx2") && geo.len() >= 2 && geo.len() <= i32::MAX as usize

@@ -126,8 +126,7 @@ impl DepthEncoding {
                 2 * n
             )));
         }
-        out.clear();
-        out.resize(n, 0);
+        out.resize(n, 0); // every value is written below: no clearing pass
         match self {
             Self::Raw => {
                 for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
@@ -143,8 +142,7 @@ impl DepthEncoding {
 
 /// Decompress one zstd frame that must hold exactly `len` bytes into `out`.
 pub fn unzstd(frame: &[u8], len: usize, out: &mut Vec<u8>) -> Result<()> {
-    out.clear();
-    out.resize(len, 0);
+    out.resize(len, 0); // overwritten by the frame (or an error): no clearing pass
     let got = zstd::bulk::decompress_to_buffer(frame, &mut out[..])
         .map_err(|e| CoreError::Invalid(format!("zstd cell: {e} (corrupt, or not {len} bytes)")))?;
     if got != len {

@@ -144,6 +144,14 @@ pub fn augment_sample<'py>(
     ))
 }
 
+/// An array's values in row-major order: borrowed when it is C-contiguous, else copied.
+fn contiguous<'a, T: Copy>(a: &'a numpy::ndarray::ArrayView3<'_, T>) -> std::borrow::Cow<'a, [T]> {
+    match a.as_slice() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(a.iter().copied().collect()),
+    }
+}
+
 /// The owner of a batch array's memory (its numpy base object). When Python frees the array
 /// (and every tensor sharing it), the buffer goes back to the loader's pool for a later batch.
 #[pyclass(module = "mde._native")]
@@ -664,23 +672,16 @@ impl PseudoWriter {
         // only appends the cells, overlapping the caller's next batch.
         let sent = py
             .detach(move || -> Result<bool, CoreError> {
-                let contiguous: Vec<f32>;
-                let contiguous_q: Vec<u16>;
+                let (metres, units);
                 let maps = match &dv {
-                    View::F(a) => pseudo::Maps::Metres(match a.as_slice() {
-                        Some(s) => s,
-                        None => {
-                            contiguous = a.iter().copied().collect();
-                            &contiguous
-                        }
-                    }),
-                    View::Q(a) => pseudo::Maps::Units(match a.as_slice() {
-                        Some(s) => s,
-                        None => {
-                            contiguous_q = a.iter().copied().collect();
-                            &contiguous_q
-                        }
-                    }),
+                    View::F(a) => {
+                        metres = contiguous(a);
+                        pseudo::Maps::Metres(&metres)
+                    }
+                    View::Q(a) => {
+                        units = contiguous(a);
+                        pseudo::Maps::Units(&units)
+                    }
                 };
                 let cells = pseudo::encode_cells(maps, width, plane, encoding)?;
                 let conf = match cv {
