@@ -214,7 +214,8 @@ pub fn quantize_encode(depth: &[f32], width: usize, out: &mut [u8]) {
 fn decode_dxdy_planes(bytes: &[u8], width: usize, out: &mut [u16]) {
     let n = out.len();
     let (lo, hi) = bytes.split_at(n);
-    for i in 0..n / width {
+    // An empty map (a zero side, as a corrupt row can claim) has no rows to decode.
+    for i in 0..n.checked_div(width).unwrap_or(0) {
         let (done, rest) = out.split_at_mut(i * width);
         let row = &mut rest[..width];
         for ((o, l), h) in row.iter_mut().zip(&lo[i * width..]).zip(&hi[i * width..]) {
@@ -711,6 +712,21 @@ mod tests {
             .unwrap()
             .get(DEPTH_ENCODING_KEY)
             .cloned()
+    }
+
+    #[test]
+    fn empty_maps_decode_to_empty() {
+        for enc in [
+            DepthEncoding::Raw,
+            DepthEncoding::VDelta,
+            DepthEncoding::DxDyZigzag,
+        ] {
+            for (h, w) in [(0, 0), (3, 0), (0, 5)] {
+                let mut out = vec![7u16; 4];
+                enc.decode(&[], h, w, &mut out, &mut Vec::new()).unwrap();
+                assert!(out.is_empty(), "{enc:?} {h}x{w}");
+            }
+        }
     }
 
     #[test]
