@@ -120,7 +120,7 @@ def _add_inspect(p: argparse.ArgumentParser) -> None:
 
 
 def _run_inspect(a: argparse.Namespace) -> int:
-    from mde.shards import inspect_path
+    from mde.format.inspect import inspect_path
 
     lines, ok = inspect_path(a.path, deep=not a.quick)
     print("\n".join(lines))

@@ -15,7 +15,7 @@ from mde import _native
 from mde.cli import main
 from mde.kitti.prepare import PrepareConfig, prepare
 from mde.kitti.splits import partition_frames, resolve_split
-from mde.shards import iter_rows, read_manifest
+from mde.format import Manifest, iter_rows
 
 DATE = "2011_09_26"
 
@@ -59,19 +59,19 @@ def test_shards_read_back_with_pyarrow_equal_inputs(synthetic_world, tmp_path, c
     meta = json.loads(r.schema.metadata[b"mde"])
     assert meta["depth_source"] == "velo_x" and meta["compression"] == compression
     assert "depth" not in pa.ipc.open_file(str(out / "unlabeled" / "part-00000.arrow")).schema.names
-    man = read_manifest(out / "labeled")
-    assert man["complete"] and man["rows"] == len(rows)
+    man = Manifest.read(out / "labeled")
+    assert man.complete and man.rows == len(rows)
     assert no_temp_files(out)
 
 
 def test_annotated_test_gt_reports_missing_as_null(synthetic_world, tmp_path):
     out = tmp_path / "prep"
     s = prepare(cfg_for(synthetic_world, out, test_gt="annotated"))
-    man = read_manifest(out / "test")
-    nulls = man["null_depth_keys"]
+    man = Manifest.read(out / "test")
+    nulls = man.null_depth_keys
     assert nulls and s["null_depth"]["test"] == len(nulls)
     rows = {r["key"]: r for r in iter_rows(out / "test")}
-    assert len(rows) == man["rows"]
+    assert len(rows) == man.rows
     for k in nulls:
         assert rows[k]["depth"] is None  # never zero-filled
     assert any(r["depth"] is not None for r in rows.values())
@@ -91,8 +91,8 @@ def test_crash_truncated_shard_is_detected_and_rebuilt(synthetic_world, tmp_path
     assert main(["inspect", str(out)]) == 4
     s = prepare(cfg)
     # Only the damaged shard was rebuilt; every other shard was verified and kept.
-    assert s["built_images"] == read_manifest(out / "unlabeled")["shards"][1]["rows"]
-    n_shards = sum(len(read_manifest(out / d)["shards"]) for d in ("labeled", "unlabeled", "val", "test") if (out / d).exists())
+    assert s["built_images"] == Manifest.read(out / "unlabeled").shards[1].rows
+    n_shards = sum(len(Manifest.read(out / d).shards) for d in ("labeled", "unlabeled", "val", "test") if (out / d).exists())
     assert s["reused_shards"] == n_shards - 1
     assert victim.read_bytes() == before  # rebuilt byte-identical (deterministic)
     assert shards[0].read_bytes() == good

@@ -273,7 +273,7 @@ def _pseudo(teacher, data, out, **kw):
 
 def test_pseudo_labels_read_back_equal_teacher_predictions(teacher, tiny_data, tmp_path, monkeypatch):
     from mde.eval.predictor import load_predictor
-    from mde.shards import iter_rows, sha256_file
+    from mde.format import iter_rows, sha256_file
     from mde.train.pseudo_io import read_pseudo, read_shard_metadata
 
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")

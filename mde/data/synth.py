@@ -81,7 +81,7 @@ def write_split(
     synthetic frames."""
     import pyarrow as pa
 
-    from mde.shards import sha256_file, write_json_atomic
+    from mde.format import Manifest, ShardEntry, part_name, sha256_file
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -90,7 +90,7 @@ def write_split(
     keys = [key_of(first + i, side) for i in range(n)]
     entries = []
     for s, start in enumerate(range(0, n, shard_rows)):
-        name = f"part-{s:05d}.arrow"
+        name = part_name(s)
         path = out / name
         with pa.OSFile(str(path), "wb") as f, pa.ipc.new_file(f, schema, options=opts) as w:
             for b0 in range(start, min(n, start + shard_rows), batch_rows):
@@ -118,8 +118,8 @@ def write_split(
                     ]
                 w.write_batch(pa.record_batch([pa.array(cols[f.name], f.type) for f in schema], schema=schema))
         rows = min(n, start + shard_rows) - start
-        entries.append({"index": s, "file": name, "rows": rows, "bytes": path.stat().st_size, "sha256": sha256_file(path)})
-    write_json_atomic(out / "manifest.json", {"split": "synthetic", "rows": n, "complete": True, "shards": entries})
+        entries.append(ShardEntry(index=s, file=name, rows=rows, bytes=path.stat().st_size, sha256=sha256_file(path)))
+    Manifest(shards=entries, rows=n, complete=True, meta={"split": "synthetic"}).write_atomic(out)
     return keys
 
 
@@ -136,7 +136,7 @@ def write_pseudo_split(
     """Write a pseudo-label generation (``PseudoWriter`` shards + manifest.json) for ``keys``
     with ``depth`` float32 (N, H, W) metres."""
     from mde import _native
-    from mde.shards import sha256_file, write_json_atomic
+    from mde.format import Manifest, ShardEntry, pseudo_name, sha256_file
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -147,7 +147,7 @@ def write_pseudo_split(
     entries, paths = [], []
     parts = list(range(0, n, shard_rows))
     for s, start in enumerate(parts):
-        name = f"pseudo-00000-of-00001-{s:05d}.arrow"
+        name = pseudo_name(0, 1, s)
         p = out / name
         wr = _native.PseudoWriter(str(p), h, w, compression=compression, metadata=meta)
         try:
@@ -158,7 +158,7 @@ def write_pseudo_split(
         except BaseException:
             wr.abort()
             raise
-        entries.append({"file": name, "rows": rows, "bytes": p.stat().st_size, "sha256": sha256_file(p)})
+        entries.append(ShardEntry(file=name, rows=rows, bytes=p.stat().st_size, sha256=sha256_file(p)))
         paths.append(p)
-    write_json_atomic(out / "manifest.json", {"rows": n, "complete": True, "shards": entries})
+    Manifest(shards=entries, rows=n, complete=True).write_atomic(out)
     return paths

@@ -25,15 +25,16 @@ Schema metadata ``b"mde"`` is JSON with at least ``format_version`` (1), ``split
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from mde.errors import MdeUserError
 from mde.eval.errors import EvalInputError
+from mde.format import Manifest, find_split_dir
+from mde.format.rows import decode_depth, decode_image, iter_shard_rows, open_shard, shard_metadata
 
 __all__ = [
     "SUPPORTED_FORMAT_VERSIONS",
@@ -85,55 +86,39 @@ class TestSetInfo:
         return DEPTH_SOURCES.get(self.depth_source, self.depth_source)
 
 
+@contextmanager
+def _as_eval_error() -> Iterator[None]:
+    """``mde.format`` raises mde's own errors; ``mde.eval`` reports bad input as EvalInputError."""
+    try:
+        yield
+    except MdeUserError as exc:
+        raise EvalInputError(str(exc)) from exc
+
+
 def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
     """``DATA/<split>`` if it has a manifest, else ``DATA`` itself if *it* has one."""
-    data_dir = Path(data_dir)
-    for cand in (data_dir / split, data_dir):
-        if (cand / "manifest.json").is_file():
-            return cand
-    raise EvalInputError(
-        f"{data_dir / split / 'manifest.json'}: not found (expected a prepared dataset directory "
-        f"with {split}/manifest.json, as written by `mde prepare-kitti`)"
-    )
+    with _as_eval_error():
+        return find_split_dir(data_dir, split)
 
 
 def _read_manifest(split_dir: Path) -> tuple[list[Path], list[int | None]]:
+    with _as_eval_error():
+        manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
-    try:
-        manifest = json.loads(path.read_text())
-        entries = manifest["shards"]
-        shards = [split_dir / e["file"] for e in entries]
-        rows = [e.get("rows") for e in entries]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise EvalInputError(f"{path}: unreadable manifest ({exc})") from exc
+    shards = [split_dir / e.file for e in manifest.shards]
     if not shards:
         raise EvalInputError(f"{path}: lists no shards")
     for s in shards:
         if not s.is_file():
             raise EvalInputError(f"{s}: listed in {path} but missing")
-    return shards, [None if r is None else int(r) for r in rows]
-
-
-def _open(path: Path) -> Any:
-    import pyarrow as pa
-
-    try:
-        # No context manager: numpy views returned to the caller keep the mapping alive.
-        return pa.ipc.open_file(pa.memory_map(str(path), "r"))
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise EvalInputError(f"{path}: not an Arrow IPC file ({exc})") from exc
+    return shards, [None if e.rows is None else int(e.rows) for e in manifest.shards]
 
 
 def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
-    raw = (reader.schema.metadata or {}).get(b"mde")
-    if raw is None:
+    with _as_eval_error():
+        meta = shard_metadata(reader, path)
+    if meta is None:
         raise EvalInputError(f"{path}: schema metadata has no b'mde' entry")
-    try:
-        meta = json.loads(raw)
-    except ValueError as exc:
-        raise EvalInputError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
-    if not isinstance(meta, dict):
-        raise EvalInputError(f"{path}: b'mde' schema metadata is not a JSON object")
     return meta
 
 
@@ -148,7 +133,8 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     """Describe a prepared split without reading any rows."""
     split_dir = resolve_split_dir(data_dir, split)
     shards, rows = _read_manifest(split_dir)
-    reader = _open(shards[0])
+    with _as_eval_error():
+        reader = open_shard(shards[0])
     _check_schema(shards[0], reader)
     meta = _schema_meta(shards[0], reader)
     version = meta.get("format_version")
@@ -171,22 +157,6 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     )
 
 
-def decode_image(buf: Any, height: int, width: int, *, where: str = "image") -> np.ndarray:
-    """``H × W × 3`` uint8 view of an RGB buffer (read-only)."""
-    a = np.frombuffer(buf, dtype=np.uint8)
-    if a.size != height * width * 3:
-        raise EvalInputError(f"{where}: image has {a.size} bytes, expected {height}*{width}*3")
-    return a.reshape(height, width, 3)
-
-
-def decode_depth(buf: Any, height: int, width: int, *, where: str = "depth") -> np.ndarray:
-    """``H × W`` float32 metres from little-endian uint16 depth·256 (0 stays 0 = invalid)."""
-    a = np.frombuffer(buf, dtype="<u2")
-    if a.size != height * width:
-        raise EvalInputError(f"{where}: depth has {a.size} values, expected {height}*{width}")
-    return a.reshape(height, width).astype(np.float32) / np.float32(256.0)
-
-
 def iter_test_rows(
     data_dir: str | Path, split: str = "test", *, with_images: bool = True
 ) -> Iterator[dict[str, Any]]:
@@ -199,8 +169,8 @@ def iter_test_rows(
     """
     info = read_test_info(data_dir, split)
     for path, expected in zip(info.shards, info.shard_rows):
-        seen = 0
-        reader = _open(path)
+        with _as_eval_error():
+            reader = open_shard(path)
         _check_schema(path, reader)
         meta = _schema_meta(path, reader)
         if meta.get("depth_source") != info.depth_source:
@@ -208,27 +178,15 @@ def iter_test_rows(
                 f"{path}: depth_source {meta.get('depth_source')!r} differs from "
                 f"{info.shards[0].name}'s {info.depth_source!r}"
             )
-        for b in range(reader.num_record_batches):
-            batch = reader.get_batch(b)
-            scalars = {
-                c: batch.column(c).to_pylist() for c in _SCALAR_COLUMNS if c in batch.schema.names
-            }
-            images = batch.column("image")
-            depths = batch.column("depth")
-            for i in range(batch.num_rows):
-                row: dict[str, Any] = {c: v[i] for c, v in scalars.items()}
-                key, h, w = row["key"], int(row["height"]), int(row["width"])
-                where = f"{path} (key {key!r})"
+        names = reader.schema.names
+        columns = [c for c in _SCALAR_COLUMNS if c in names] + (["image"] if with_images else []) + ["depth"]
+        seen = 0
+        with _as_eval_error():
+            for row in iter_shard_rows(path, columns):
+                if with_images and row["image"] is None:
+                    raise EvalInputError(f"{path} (key {row['key']!r}): image is NULL")
+                row.setdefault("image", None)
                 row["shard"] = path
-                if with_images:
-                    img = images[i]
-                    if not img.is_valid:
-                        raise EvalInputError(f"{where}: image is NULL")
-                    row["image"] = decode_image(img.as_buffer(), h, w, where=where)
-                else:
-                    row["image"] = None
-                d = depths[i]
-                row["depth"] = decode_depth(d.as_buffer(), h, w, where=where) if d.is_valid else None
                 seen += 1
                 yield row
         if expected is not None and seen != expected:

@@ -19,7 +19,8 @@ from typing import Any
 from mde import __version__
 from mde.errors import MdeUserError, MissingInputError
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split
-from mde.shards import MANIFEST, check_shard, read_manifest, sha256_file, write_json_atomic, write_lines_atomic
+from mde.format import (MANIFEST, PREPARE_STATE, Manifest, ShardEntry, manifest_path, part_name, sha256_file,
+                        write_json_atomic, write_lines_atomic)
 
 
 @dataclass
@@ -192,7 +193,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     _check_calibration(cfg, plans)
 
     opts = cfg.fingerprint_options()
-    state_path = cfg.out / "prepare.json"
+    state_path = cfg.out / PREPARE_STATE
     if state_path.is_file():
         old = json.loads(state_path.read_text())
         if old.get("options") != opts:
@@ -230,32 +231,32 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
 
     # Work out which shards need (re)building before starting the bar, so ETA is honest.
     todo: list[tuple[SplitPlan, int, list[str]]] = []
-    manifests: dict[str, dict[str, Any]] = {}
+    manifests: dict[str, Manifest] = {}
     for p in plans:
         d = cfg.out / p.name
         d.mkdir(parents=True, exist_ok=True)
         chunks = [p.keys[i : i + cfg.shard_rows] for i in range(0, len(p.keys), cfg.shard_rows)]
-        old = read_manifest(d) if (d / MANIFEST).is_file() else None
+        old = Manifest.read(d) if manifest_path(d).is_file() else None
         man = _new_manifest(cfg, p, info, len(chunks))
-        old_entries = {e["index"]: e for e in old["shards"]} if old and old.get("plan") == man["plan"] else {}
+        old_entries = {e.index: e for e in old.shards} if old and old.plan == man.plan else {}
         for i, keys in enumerate(chunks):
             e = old_entries.get(i)
-            if e is not None and e.get("keys_sha256") == _keys_hash(keys) and check_shard(d, e).ok:
-                man["shards"].append(e)
-                man["null_depth_keys"] += e.get("null_depth_keys", [])
+            if e is not None and e.keys_sha256 == _keys_hash(keys) and e.check(d).ok:
+                man.shards.append(e)
+                man.null_depth_keys = (man.null_depth_keys or []) + (e.null_depth_keys or [])
             else:
                 todo.append((p, i, keys))
         manifests[p.name] = man
-        _clean_stale(d, {f"part-{i:05d}.arrow" for i in range(len(chunks))})
+        _clean_stale(d, {part_name(i) for i in range(len(chunks))})
 
     total = sum(len(k) for _, _, k in todo)
-    reused = sum(len(m["shards"]) for m in manifests.values())
+    reused = sum(len(m.shards) for m in manifests.values())
     bar = _progress(total, cfg.progress)
     t0 = time.perf_counter()
     try:
         for p, i, keys in todo:
             d = cfg.out / p.name
-            name = f"part-{i:05d}.arrow"
+            name = part_name(i)
             meta = {
                 "format_version": _native.shard_format_version,
                 "split": p.name,
@@ -290,27 +291,20 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
             except BaseException:
                 w.abort()
                 raise
-            entry = {
-                "index": i,
-                "file": name,
-                "rows": rows,
-                "bytes": (d / name).stat().st_size,
-                "sha256": sha256_file(d / name),
-                "keys_sha256": _keys_hash(keys),
-                "first_key": keys[0],
-                "null_depth_keys": nulls,
-            }
+            entry = ShardEntry(index=i, file=name, rows=rows, bytes=(d / name).stat().st_size,
+                               sha256=sha256_file(d / name), keys_sha256=_keys_hash(keys), first_key=keys[0],
+                               null_depth_keys=nulls)
             man = manifests[p.name]
-            man["shards"] = sorted([e for e in man["shards"] if e["index"] != i] + [entry], key=lambda e: e["index"])
-            man["null_depth_keys"] += nulls
+            man.shards = sorted([e for e in man.shards if e.index != i] + [entry], key=lambda e: e.index or 0)
+            man.null_depth_keys = (man.null_depth_keys or []) + nulls
             _finalise(man)
-            write_json_atomic(d / MANIFEST, man)
+            man.write_atomic(d)
     finally:
         bar.close()
     for p in plans:
         man = manifests[p.name]
         _finalise(man)
-        write_json_atomic(cfg.out / p.name / MANIFEST, man)
+        man.write_atomic(cfg.out / p.name)
     dt = time.perf_counter() - t0
     return {
         "out": str(cfg.out),
@@ -320,7 +314,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         "seconds": dt,
         "images_per_s": total / dt if dt > 0 and total else None,
         "skipped": {k: len(v) for k, v in skipped.items()},
-        "null_depth": {n: len(m["null_depth_keys"]) for n, m in manifests.items() if m["null_depth_keys"]},
+        "null_depth": {n: len(m.null_depth_keys) for n, m in manifests.items() if m.null_depth_keys},
     }
 
 
@@ -330,10 +324,10 @@ def _keys_hash(keys: list[str]) -> str:
     return hashlib.sha256("\n".join(keys).encode()).hexdigest()
 
 
-def _new_manifest(cfg: PrepareConfig, p: SplitPlan, info: dict[str, Any], n_shards: int) -> dict[str, Any]:
+def _new_manifest(cfg: PrepareConfig, p: SplitPlan, info: dict[str, Any], n_shards: int) -> Manifest:
     from mde import _native
 
-    return {
+    return Manifest(rows=0, complete=False, shards=[], null_depth_keys=[], meta={
         "schema_version": _native.shard_format_version,
         "mde_version": __version__,
         "split": p.name,
@@ -344,16 +338,13 @@ def _new_manifest(cfg: PrepareConfig, p: SplitPlan, info: dict[str, Any], n_shar
         "depth_source": p.depth,
         "stored_size": list(p.size) if p.size else None,
         "plan": {"rows": len(p.keys), "n_shards": n_shards, "keys_sha256": _keys_hash(p.keys)},
-        "rows": 0,
-        "complete": False,
-        "shards": [],
-        "null_depth_keys": [],
-    }
+    })
 
 
-def _finalise(man: dict[str, Any]) -> None:
-    man["rows"] = sum(e["rows"] for e in man["shards"])
-    man["complete"] = len(man["shards"]) == man["plan"]["n_shards"] and man["rows"] == man["plan"]["rows"]
+def _finalise(man: Manifest) -> None:
+    plan = man.plan or {}
+    man.rows = man.total_rows()
+    man.complete = len(man.shards) == plan["n_shards"] and man.rows == plan["rows"]
 
 
 def _clean_stale(d: Path, keep: set[str]) -> None:

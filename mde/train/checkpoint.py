@@ -24,10 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from mde.shards import sha256_file, write_bytes_atomic
+from mde.format.atomic import write_bytes_atomic
 
-__all__ = ["FORMAT", "VERSION", "save_atomic", "load", "sha256_file", "rng_state", "set_rng_state",
-           "write_bytes_atomic"]
+__all__ = ["FORMAT", "VERSION", "save_atomic", "load", "rng_state", "set_rng_state"]
 
 FORMAT = "mde-train-checkpoint"
 VERSION = 1

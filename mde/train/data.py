@@ -10,7 +10,6 @@ count, and a sample's augmentation depends only on ``(seed, epoch, index)``.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import MissingInputError, MdeUserError
+from mde.errors import MissingInputError
+from mde.format import Manifest
+from mde.format.rows import open_shard
 
 __all__ = ["SourceSpec", "make_loader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_images"]
 
@@ -35,28 +36,13 @@ class SourceSpec:
     weight: float = 1.0
 
 
-def _manifest(split_dir: Path) -> dict[str, Any]:
-    p = Path(split_dir) / "manifest.json"
-    if not p.is_file():
-        raise MissingInputError(f"{split_dir}: no manifest.json (not a prepared split or pseudo-label directory)")
-    man = json.loads(p.read_text())
-    if not man.get("complete", True):
-        raise MdeUserError(f"{split_dir}: incomplete (manifest says complete=false); rerun the command that writes it")
-    return man
-
-
 def split_size(split_dir: Path) -> tuple[int, int]:
     """Stored image size (H, W) of a prepared split, from its manifest or first row."""
-    man = _manifest(split_dir)
-    if man.get("stored_size"):
-        h, w = man["stored_size"]
-        return int(h), int(w)
-    import pyarrow as pa
-
-    first = Path(split_dir) / man["shards"][0]["file"]
-    with pa.memory_map(str(first)) as src:
-        b = pa.ipc.open_file(src).get_batch(0)
-        return int(b.column("height")[0].as_py()), int(b.column("width")[0].as_py())
+    man = Manifest.read(split_dir).require_complete(split_dir)
+    if man.stored_size:
+        return man.stored_size
+    b = open_shard(Path(split_dir) / man.shards[0].file).get_batch(0)
+    return int(b.column("height")[0].as_py()), int(b.column("width")[0].as_py())
 
 
 def normalize_images(images_u8: np.ndarray) -> np.ndarray:

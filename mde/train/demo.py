@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mde.shards import write_lines_atomic
+from mde.format import write_lines_atomic
 
 __all__ = ["DEMO_PRESETS", "DemoPreset", "make_dataset", "run_demo", "DEMO_NOTE"]
 

@@ -35,7 +35,7 @@ from typing import Any
 
 from mde import __version__
 from mde.errors import MdeUserError, MissingInputError
-from mde.shards import sha256_file, write_json_atomic
+from mde.format import MANIFEST, manifest_path, sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
@@ -120,8 +120,8 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         raise MissingInputError(f"--data {data}: no such directory")
     need = ["labeled", cfg.iterate.eval_split] + (["unlabeled"] if G >= 1 else [])
     for s in need:
-        if not (data / s / "manifest.json").is_file():
-            raise MissingInputError(f"{data / s}: missing (no {s}/manifest.json); prepare the dataset with "
+        if not manifest_path(data / s).is_file():
+            raise MissingInputError(f"{data / s}: missing (no {s}/{MANIFEST}); prepare the dataset with "
                                     "`mde prepare-kitti` first")
     info = ddp.setup(cfg.train.device)
     t_start = time.perf_counter()
@@ -174,7 +174,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
                 d = _read(pdir / DONE)
                 man = verify_generation(pdir)
                 return bool(man and d.get("teacher_sha256") == teacher_sha
-                            and d.get("manifest_sha256") == sha256_file(pdir / "manifest.json"))
+                            and d.get("manifest_sha256") == sha256_file(manifest_path(pdir)))
 
             if _decide(pseudo_done):
                 _say(f"gen {g}: pseudo-labels by {model_name(g - 1, cfg.iterate.teacher_noise)} done, kept")
@@ -192,7 +192,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
                 if info.main:
                     write_json_atomic(pdir / DONE, {
                         "step": "pseudo", "generation": g, "teacher": str(teacher), "teacher_sha256": teacher_sha,
-                        "fingerprint": res.fingerprint, "manifest_sha256": sha256_file(pdir / "manifest.json"),
+                        "fingerprint": res.fingerprint, "manifest_sha256": sha256_file(manifest_path(pdir)),
                     })
                 record(f"pseudo-{g}", seconds=round(time.perf_counter() - t, 2), rows=res.rows)
                 ddp.barrier()

@@ -38,7 +38,7 @@ import numpy as np
 
 from mde import __version__
 from mde.errors import MdeUserError
-from mde.shards import write_json_atomic, write_lines_atomic
+from mde.format import Manifest, manifest_path, sha256_file, write_json_atomic, write_lines_atomic
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, config_hash, lr_factor
@@ -103,15 +103,15 @@ def data_fingerprint(sources: list[SourceSpec]) -> str:
     sources, the pseudo-label generation's fingerprint (which chains to its teacher)."""
     parts = []
     for s in sources:
-        man = json.loads((Path(s.path) / "manifest.json").read_text())
+        man = Manifest.read(s.path)
         item: dict[str, Any] = {
-            "split": man.get("split"),
-            "shards": [e["sha256"] for e in man["shards"]],
+            "split": man.split,
+            "shards": [e.sha256 for e in man.shards],
             "weight": s.weight,
         }
         if s.depth_from is not None:
-            pm = json.loads((Path(s.depth_from) / "manifest.json").read_text())
-            item["pseudo_fingerprint"] = pm.get("fingerprint") or [e["sha256"] for e in pm["shards"]]
+            pm = Manifest.read(s.depth_from)
+            item["pseudo_fingerprint"] = pm.fingerprint or [e.sha256 for e in pm.shards]
         parts.append(item)
     return config_hash(parts)
 
@@ -325,7 +325,7 @@ def train(job: TrainJob) -> TrainResult:
     main = info.main
 
     for s in job.sources:
-        if not (Path(s.path) / "manifest.json").is_file():
+        if not manifest_path(s.path).is_file():
             raise MdeUserError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
     stored = split_size(job.sources[0].path)
     size: tuple[int, int] = (int(cfg.data.input_size[0]), int(cfg.data.input_size[1])) if cfg.data.input_size \
@@ -365,7 +365,7 @@ def train(job: TrainJob) -> TrainResult:
             if main:  # a run killed between the final checkpoint and the history file
                 write_lines_atomic(out / HISTORY, [json.dumps(r, sort_keys=True) for r in resume_ck.get("history", [])])
             ddp.barrier()
-            return TrainResult(ck_path, ckpt_io.sha256_file(ck_path), int(resume_ck["step"]),
+            return TrainResult(ck_path, sha256_file(ck_path), int(resume_ck["step"]),
                                int(resume_ck["epoch"]), list(resume_ck.get("history", [])),
                                already_complete=True)
 
@@ -440,7 +440,7 @@ def train(job: TrainJob) -> TrainResult:
     val = None
     if main and job.val_data is not None and cfg.data.val_split:
         vdir = Path(job.val_data) / cfg.data.val_split
-        if (vdir / "manifest.json").is_file():
+        if manifest_path(vdir).is_file():
             val = _ValSet(Path(job.val_data), cfg.data.val_split, cfg.data.val_limit)
 
     if main:
@@ -581,7 +581,7 @@ def train(job: TrainJob) -> TrainResult:
             bar.close()
         scalars.close()
     ddp.barrier()
-    sha = ckpt_io.sha256_file(ck_path)
+    sha = sha256_file(ck_path)
     return TrainResult(ck_path, sha, step, epoch, history, resumed_from, time.perf_counter() - t0)
 
 

@@ -39,7 +39,9 @@ import numpy as np
 
 from mde import __version__
 from mde.errors import MdeUserError, MissingInputError
-from mde.shards import sha256_file, write_json_atomic
+from mde.format import (Manifest, ShardEntry, SplitRows, find_split_dir, manifest_path, pseudo_name, pseudo_prefix,
+                        pseudo_world_tag, sha256_file, write_json_atomic)
+from mde.format.rows import shard_keys
 from mde.train import ddp
 from mde.train.config import canonical_json, config_hash
 from mde.train.data import normalize_images
@@ -48,7 +50,6 @@ from mde.train.pseudo_io import open_writer
 
 __all__ = ["PseudoJob", "PseudoResult", "pseudo_label", "CONFIDENCE_FORMULA", "shard_name", "verify_generation"]
 
-MANIFEST = "manifest.json"
 PROGRESS = ".progress"
 DEPTH_SCALE = 256
 CONFIDENCE_FORMULA = "clip(1 - 4*|d - flip(f(flip(x)))| / d, 0, 1)"
@@ -89,65 +90,13 @@ class PseudoResult:
     timings: dict[str, float] = field(default_factory=dict)  # read, model, write seconds (this rank)
 
 
-def shard_name(rank: int, world: int, part: int) -> str:
-    return f"pseudo-{rank:05d}-of-{world:05d}-{part:05d}.arrow"
+shard_name = pseudo_name
 
 
 def _split_dir(data: Path, split: str) -> Path:
-    data = Path(data)
-    if not data.is_dir():
+    if not Path(data).is_dir():
         raise MissingInputError(f"--data {data}: no such directory")
-    for cand in (data / split, data):
-        if (cand / MANIFEST).is_file():
-            return cand
-    raise MissingInputError(f"{data / split}: no prepared '{split}' split here (no {split}/manifest.json)")
-
-
-class _Rows:
-    """Random access to a prepared split's rows by global index (manifest order)."""
-
-    def __init__(self, split_dir: Path) -> None:
-        import pyarrow as pa
-
-        self.dir = split_dir
-        man = json.loads((split_dir / MANIFEST).read_text())
-        if not man.get("complete", True):
-            raise MdeUserError(f"{split_dir}: incomplete split (rerun prepare-kitti)")
-        self.files = [split_dir / e["file"] for e in man["shards"]]
-        self.manifest = man
-        keys: list[str] = []
-        counts = []
-        for f in self.files:
-            with pa.memory_map(str(f)) as src:
-                r = pa.ipc.open_file(src)
-                n0 = len(keys)
-                for i in range(r.num_record_batches):
-                    keys += r.get_batch(i).column("key").to_pylist()
-                counts.append(len(keys) - n0)
-        self.keys = keys
-        self.offsets = np.cumsum([0] + counts)
-        self._cache: dict[int, Any] = {}
-
-    def __len__(self) -> int:
-        return len(self.keys)
-
-    def _table(self, s: int) -> Any:
-        import pyarrow as pa
-
-        if s not in self._cache:
-            if len(self._cache) >= 2:
-                self._cache.pop(next(iter(self._cache)))
-            with pa.memory_map(str(self.files[s])) as src:
-                t = pa.ipc.open_file(src).read_all().select(["key", "height", "width", "image"])
-            self._cache[s] = (t.column("image").combine_chunks(), t.column("height").to_pylist(),
-                              t.column("width").to_pylist())
-        return self._cache[s]
-
-    def image(self, g: int) -> np.ndarray:
-        s = int(np.searchsorted(self.offsets, g, side="right") - 1)
-        col, hs, ws = self._table(s)
-        i = g - int(self.offsets[s])
-        return np.frombuffer(col[i].as_buffer(), np.uint8).reshape(hs[i], ws[i], 3)
+    return find_split_dir(data, split)
 
 
 def _source_epoch() -> int:
@@ -155,24 +104,17 @@ def _source_epoch() -> int:
     return int(v) if v and v.isdigit() else int(time.time())
 
 
-def verify_generation(out: Path, *, deep: bool = False) -> dict[str, Any] | None:
+def verify_generation(out: Path, *, deep: bool = False) -> Manifest | None:
     """The manifest of a complete generation whose shards are all present (and, with ``deep``,
     match their sha256), else None."""
-    p = Path(out) / MANIFEST
-    if not p.is_file():
+    if not manifest_path(out).is_file():
         return None
     try:
-        man = json.loads(p.read_text())
-    except ValueError:
+        man = Manifest.read(out)
+    except MdeUserError:
         return None
-    if not man.get("complete"):
+    if not man.complete or not all(c.ok for c in man.verify(out, deep=deep)):
         return None
-    for e in man["shards"]:
-        f = Path(out) / e["file"]
-        if not f.is_file() or f.stat().st_size != e["bytes"]:
-            return None
-        if deep and sha256_file(f) != e["sha256"]:
-            return None
     return man
 
 
@@ -182,7 +124,6 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
 
     from mde.eval.predictor import load_checkpoint
     from mde.model import create_from_config
-    from mde.train import checkpoint as ckpt_io
 
     t0 = time.perf_counter()
     info = ddp.setup(job.device)
@@ -199,15 +140,15 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
     out = Path(job.out)
 
     ck = load_checkpoint(job.teacher)
-    ck_sha = ckpt_io.sha256_file(job.teacher)
+    ck_sha = sha256_file(job.teacher)
     teacher_gen = int(ck.get("generation") or 0)
     generation = teacher_gen + 1 if job.generation is None else int(job.generation)
     in_size = tuple(int(s) for s in ck["input_size"])
-    rows = _Rows(split_dir)
+    rows = SplitRows(split_dir, Manifest.read(split_dir).require_complete(split_dir))
     n = len(rows)
     if n == 0:
         raise MdeUserError(f"{split_dir}: holds no rows")
-    stored = tuple(rows.manifest.get("stored_size") or rows.image(0).shape[:2])
+    stored = tuple(rows.manifest.stored_size or rows.image(0).shape[:2])
     keys_hash = config_hash(rows.keys)
     label_cfg = {"split_keys_sha256": keys_hash, "input_size": list(in_size), "stored_size": list(stored),
                  "confidence": job.confidence, "depth_scale": DEPTH_SCALE, "precision": "bf16" if job.amp else "fp32"}
@@ -216,14 +157,14 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
     # --- already done? ----------------------------------------------------------------------
     man = verify_generation(out)
     if man is not None:
-        if man.get("fingerprint") == fingerprint:
+        if man.fingerprint == fingerprint:
             ddp.barrier()
-            return PseudoResult(out, int(man["rows"]), len(man["shards"]), fingerprint, generation,
+            return PseudoResult(out, int(man.rows or 0), len(man.shards), fingerprint, generation,
                                 already_complete=True, seconds=time.perf_counter() - t0)
         if not job.overwrite:
             raise MdeUserError(
                 f"{out} holds a pseudo-label generation of another teacher or labelling config "
-                f"(fingerprint {str(man.get('fingerprint'))[:12]}, now {fingerprint[:12]}); use a new --out or --overwrite"
+                f"(fingerprint {str(man.fingerprint)[:12]}, now {fingerprint[:12]}); use a new --out or --overwrite"
             )
     ddp.barrier()
     plan = {"fingerprint": fingerprint, "world_size": world, "shard_rows": job.shard_rows,
@@ -234,9 +175,9 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         prog.mkdir(exist_ok=True)
-        if (out / MANIFEST).is_file():
-            (out / MANIFEST).unlink()  # a stale generation (overwrite) or an unreadable manifest
-        suffix = f"-of-{world:05d}-"
+        if manifest_path(out).is_file():
+            manifest_path(out).unlink()  # a stale generation (overwrite) or an unreadable manifest
+        suffix = pseudo_world_tag(world)
         for f in out.iterdir():
             if f.is_file() and (".tmp" in f.name or (f.name.startswith("pseudo-") and suffix not in f.name)):
                 f.unlink()
@@ -260,10 +201,9 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
         st = {}
     if st.get("plan_id") == plan_id:
         for e in st.get("shards", []):
-            f = out / e["file"]
-            if f.is_file() and f.stat().st_size == e["bytes"] and sha256_file(f) == e["sha256"]:
+            if ShardEntry.from_dict(e).check(out, deep=True).ok:
                 done[int(e["part"])] = e
-    prefix = f"pseudo-{rank:05d}-of-{world:05d}-"
+    prefix = pseudo_prefix(rank, world)
     keep = {e["file"] for e in done.values()}
     for f in out.iterdir():
         if f.name.startswith(prefix) and f.name not in keep:
@@ -386,20 +326,19 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
             entries += s["shards"]
         entries.sort(key=lambda e: e["file"])
         _check_complete(out, entries, rows.keys)
-        manifest = {
+        provenance = {
             "schema_version": 1, "mde_version": __version__, "split": "pseudo", "kind": "pseudo-labels",
             "generation": generation, "source_split": job.split, "source_dir": str(split_dir),
-            "source_manifest_sha256": sha256_file(split_dir / MANIFEST),
+            "source_manifest_sha256": sha256_file(manifest_path(split_dir)),
             "teacher": str(job.teacher), "checkpoint_sha256": ck_sha, "teacher_generation": teacher_gen,
             "config_hash": meta_base["config_hash"], "fingerprint": fingerprint, "labeling": label_cfg,
             "depth_source": "pseudo", "depth_scale": DEPTH_SCALE, "stored_size": list(stored),
             "options": {"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
             "confidence": CONFIDENCE_FORMULA if job.confidence else None,
             "plan": {"rows": n, "n_shards": len(entries), "keys_sha256": keys_hash},
-            "rows": sum(e["rows"] for e in entries), "complete": True, "shards": entries,
-            "null_depth_keys": [],
         }
-        write_json_atomic(out / MANIFEST, manifest)
+        Manifest(shards=[ShardEntry.from_dict(e) for e in entries], rows=sum(e["rows"] for e in entries),
+                 complete=True, null_depth_keys=[], meta=provenance).write_atomic(out)
         shutil.rmtree(prog, ignore_errors=True)
     ddp.barrier()
     return PseudoResult(out, result_rows, -1, fingerprint, generation, labeled_here=total_here,
@@ -408,14 +347,9 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
 
 def _check_complete(out: Path, entries: list[dict[str, Any]], keys: list[str]) -> None:
     """Every key of the source split exactly once across the shards (read back from the files)."""
-    import pyarrow as pa
-
     seen: list[str] = []
     for e in entries:
-        with pa.memory_map(str(out / e["file"])) as src:
-            r = pa.ipc.open_file(src)
-            for i in range(r.num_record_batches):
-                seen += r.get_batch(i).column("key").to_pylist()
+        seen += shard_keys(out / e["file"])
     if len(seen) != len(set(seen)):
         raise MdeUserError(f"{out}: a key was written twice across the shards")
     if set(seen) != set(keys):

@@ -20,7 +20,6 @@ native build without ``PseudoWriter``. Files written by either are interchangeab
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -198,25 +197,21 @@ def open_writer(path: Path, height: int, width: int, *, compression: str, metada
 
 
 def read_shard_metadata(path: str | Path) -> dict[str, Any]:
-    import pyarrow as pa
+    from mde.format.rows import open_shard, shard_metadata
 
-    with pa.memory_map(str(path)) as src:
-        r = pa.ipc.open_file(src)
-        raw = (r.schema.metadata or {}).get(b"mde")
-    return json.loads(raw) if raw else {}
+    return shard_metadata(open_shard(path), path) or {}
 
 
 def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, Any]:
     """``{key: depth H×W float32 metres}`` (or ``{key: (depth, confidence)}``) of a generation,
     every shard listed in its manifest."""
-    import pyarrow as pa
+    from mde.format import Manifest
+    from mde.format.rows import open_shard
 
     gen_dir = Path(gen_dir)
-    man = json.loads((gen_dir / "manifest.json").read_text())
     out: dict[str, Any] = {}
-    for e in man["shards"]:
-        with pa.memory_map(str(gen_dir / e["file"])) as src:
-            t = pa.ipc.open_file(src).read_all()
+    for e in Manifest.read(gen_dir).shards:
+        t = open_shard(gen_dir / e.file).read_all()
         md = t.schema.metadata or {}
         enc = md.get(b"depth_encoding", b"raw").decode()
         cenc = md[b"confidence_encoding"].decode() if b"confidence_encoding" in md else None

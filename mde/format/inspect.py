@@ -1,0 +1,89 @@
+"""What ``mde inspect`` prints: a shard file, a split directory or a whole prepared dataset,
+each split verified against its manifest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mde.format.manifest import Manifest
+from mde.format.naming import MANIFEST, PREPARE_STATE
+
+__all__ = ["describe_shard", "inspect_path"]
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.1f} TiB"
+
+
+def describe_shard(path: Path) -> list[str]:
+    import pyarrow as pa
+
+    lines = []
+    with pa.memory_map(str(path)) as src:
+        r = pa.ipc.open_file(src)
+        rows = sum(r.get_batch(i).num_rows for i in range(r.num_record_batches))
+        meta = {}
+        if r.schema.metadata and b"mde" in r.schema.metadata:
+            meta = json.loads(r.schema.metadata[b"mde"])
+        lines.append(f"{path}: {rows} rows in {r.num_record_batches} record batches, {_fmt_bytes(path.stat().st_size)}")
+        lines.append(f"  compression: {meta.get('compression', 'unknown')}, split: {meta.get('split', '?')}, "
+                     f"depth: {meta.get('depth_source', '-')}, format v{meta.get('format_version', '?')}")
+        lines.append("  columns:")
+        b0 = r.get_batch(0) if r.num_record_batches else None
+        for f in r.schema:
+            extra = ""
+            if b0 is not None and b0.num_rows and pa.types.is_binary(f.type):
+                col = b0.column(f.name)
+                nulls = col.null_count
+                extra = f"  ({_fmt_bytes(col.nbytes / max(1, b0.num_rows))}/row in memory{f', {nulls} null in batch 0' if nulls else ''})"
+            lines.append(f"    {f.name:<14} {str(f.type):<8}{' nullable' if f.nullable else ''}{extra}")
+        if b0 is not None and b0.num_rows:
+            h, w = b0.column("height")[0].as_py(), b0.column("width")[0].as_py()
+            lines.append(f"  stored size (row 0): {h}x{w}")
+    return lines
+
+
+def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
+    """Summary lines for a shard, a split directory or a prepared dataset; and whether all is ok."""
+    path = Path(path)
+    if path.is_file():
+        return describe_shard(path), True
+    if (path / MANIFEST).is_file():
+        return _inspect_split(path, deep=deep)
+    subs = sorted(p for p in path.iterdir() if (p / MANIFEST).is_file()) if path.is_dir() else []
+    if not subs:
+        raise FileNotFoundError(f"{path}: not a shard file, a split directory or a prepared dataset")
+    lines, ok = [], True
+    prep = path / PREPARE_STATE
+    if prep.is_file():
+        info = json.loads(prep.read_text())
+        lines.append(f"dataset {path} (mde {info.get('mde_version')}, seed {info.get('options', {}).get('seed')})")
+    for s in subs:
+        sl, sok = _inspect_split(s, deep=deep)
+        lines += sl
+        ok &= sok
+    return lines, ok
+
+
+def _inspect_split(d: Path, *, deep: bool) -> tuple[list[str], bool]:
+    man = Manifest.read(d)
+    checks = man.verify(d, deep=deep)
+    ok = all(c.ok for c in checks) and bool(man.complete)
+    total = sum(e.bytes or 0 for e in man.shards)
+    lines = [
+        f"{d.name}: {man.rows} rows in {len(man.shards)} shards, {_fmt_bytes(total)}, "
+        f"compression {man.options.get('compression')}, depth {man.depth_source}, "
+        f"size {man.meta.get('stored_size') or 'native'}; "
+        + ("complete" if man.complete else "INCOMPLETE (rerun prepare-kitti to resume)")
+    ]
+    if man.null_depth_keys:
+        lines.append(f"  {len(man.null_depth_keys)} rows without GT of this kind (null depth), e.g. {man.null_depth_keys[0]}")
+    bad = [c for c in checks if not c.ok]
+    lines.append(f"  manifest verification ({'sha256' if deep else 'sizes'}): "
+                 + ("all shards ok" if not bad else f"{len(bad)} bad: " + "; ".join(f"{c.file}: {c.problem}" for c in bad[:5])))
+    return lines, ok
