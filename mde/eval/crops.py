@@ -3,7 +3,9 @@
 All boxes are half-open ``[top, bottom) × [left, right)`` in **full-frame** pixel coordinates of an
 ``H × W`` KITTI frame. The Garg and Eigen boxes are fractions of the frame truncated with ``int()``,
 as every reference implementation does; the KB (KITTI benchmark) crop is a fixed 352×1216 window
-anchored at the bottom and centred horizontally.
+anchored at the bottom and centred horizontally. The boxes themselves come from the Rust core
+(``mde._native.crop_box``, ``rust/mde-core/src/crop.rs``), the one place their fractions are
+written down, so evaluation scores the pixels the data pipeline crops.
 
 Protocols (what pixels are scored):
 
@@ -24,11 +26,6 @@ __all__ = [
     "Box",
     "PROTOCOLS",
     "PROTOCOL_DESCRIPTIONS",
-    "GARG_ROWS",
-    "GARG_COLS",
-    "EIGEN_ROWS",
-    "KB_HEIGHT",
-    "KB_WIDTH",
     "garg_box",
     "eigen_box",
     "kb_crop_box",
@@ -36,15 +33,6 @@ __all__ = [
     "protocol_box",
     "protocol_mask",
 ]
-
-# Fractions of the full frame (SPEC §3). Keep the literals exactly as published: the int()
-# truncation of these products is what defines the per-date pixel table of SPEC §2.5.
-GARG_ROWS = (0.40810811, 0.99189189)
-GARG_COLS = (0.03594771, 0.96405229)
-EIGEN_ROWS = (0.3324324, 0.91351351)
-
-KB_HEIGHT = 352
-KB_WIDTH = 1216
 
 PROTOCOLS = ("garg", "kb-garg", "eigen", "none")
 PROTOCOL_DESCRIPTIONS = {
@@ -85,41 +73,34 @@ def _check_size(height: int, width: int) -> None:
         raise ValueError(f"frame size must be positive, got {height}x{width}")
 
 
-def _fraction_box(height: int, width: int, rows: tuple[float, float]) -> Box:
+def _native_box(name: str, height: int, width: int) -> Box:
+    from mde import _native
+
     _check_size(height, width)
-    return Box(
-        int(rows[0] * height),
-        int(rows[1] * height),
-        int(GARG_COLS[0] * width),
-        int(GARG_COLS[1] * width),
-    )
+    return Box(*_native.crop_box(name, int(height), int(width)))
 
 
 def garg_box(height: int, width: int) -> Box:
     """Garg et al. crop of an ``height × width`` frame (375×1242 → rows 153:371, cols 44:1197)."""
-    return _fraction_box(height, width, GARG_ROWS)
+    return _native_box("garg", height, width)
 
 
 def eigen_box(height: int, width: int) -> Box:
     """Eigen et al. crop: Eigen rows, Garg columns (375×1242 → rows 124:342, cols 44:1197)."""
-    return _fraction_box(height, width, EIGEN_ROWS)
+    return _native_box("eigen", height, width)
 
 
 def kb_crop_box(height: int, width: int) -> Box:
-    """KITTI-benchmark crop: 352×1216 with ``top = H − 352`` and ``left = (W − 1216) // 2``."""
-    _check_size(height, width)
-    if height < KB_HEIGHT or width < KB_WIDTH:
-        raise ValueError(f"KB crop needs a frame of at least {KB_HEIGHT}x{KB_WIDTH}, got {height}x{width}")
-    top = height - KB_HEIGHT
-    left = (width - KB_WIDTH) // 2
-    return Box(top, top + KB_HEIGHT, left, left + KB_WIDTH)
+    """KITTI-benchmark crop: 352×1216 with ``top = H − 352`` and ``left = (W − 1216) // 2``
+    (ValueError on a smaller frame)."""
+    return _native_box("kb", height, width)
 
 
 def kb_garg_box(height: int, width: int) -> Box:
     """``kb-garg``: Garg fractions of the 352×1216 KB crop (rows 143:349, cols 43:1172 inside it),
     returned in full-frame coordinates (375×1242 → rows 166:372, cols 56:1185)."""
     kb = kb_crop_box(height, width)
-    return garg_box(KB_HEIGHT, KB_WIDTH).shifted(kb.top, kb.left)
+    return garg_box(kb.height, kb.width).shifted(kb.top, kb.left)
 
 
 def protocol_box(protocol: str, height: int, width: int) -> Box:

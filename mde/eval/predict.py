@@ -79,21 +79,27 @@ def find_annotated_gt(image: str | Path, root: str | Path) -> Path | None:
 
 
 def load_rgb(path: str | Path) -> np.ndarray:
-    from PIL import Image
+    """(H, W, 3) uint8. PNG (KITTI's format) is decoded by the core, as in prepare-kitti; other
+    formats a user may hand ``mde predict`` (JPEG, …) need Pillow."""
+    from mde import _native
 
     path = Path(path)
     try:
+        if path.suffix.lower() == ".png":
+            return _native.read_rgb_png(path)
+        from PIL import Image
+
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, _native.MdeError) as exc:
         raise EvalInputError(f"{path}: cannot read image ({exc})") from exc
 
 
 def _save_rgb(path: Path, rgb: np.ndarray) -> None:
-    from PIL import Image
+    from mde import _native
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(rgb).save(path)
+    _native.write_png(path, np.ascontiguousarray(rgb, np.uint8))
 
 
 def _as_predictors(checkpoints: Any, flip: bool, device: str) -> list[Any]:

@@ -64,28 +64,24 @@ def stem_to_key(stem: str) -> str:
 
 def read_depth_png(path: str | Path, scale: float = DEPTH_PNG_SCALE) -> np.ndarray:
     """``H × W`` float32 metres from a 16-bit PNG holding depth·``scale`` (KITTI convention)."""
-    from PIL import Image
+    from mde import _native
 
     path = Path(path)
     try:
-        with Image.open(path) as im:
-            a = np.array(im)
-    except (OSError, ValueError) as exc:
-        raise EvalInputError(f"{path}: cannot read PNG ({exc})") from exc
-    if a.ndim != 2 or a.dtype not in (np.uint16, np.int32, np.uint8):
-        raise EvalInputError(f"{path}: expected a single-channel 16-bit PNG, got {a.dtype} {a.shape}")
-    if a.dtype == np.uint8:
-        raise EvalInputError(f"{path}: 8-bit PNG; depth PNGs must be 16-bit (depth·256)")
+        a = _native.read_depth_png(path)
+    except (OSError, _native.MdeError) as exc:
+        raise EvalInputError(f"{path}: cannot read PNG; depth PNGs must be single-channel 16-bit "
+                             f"(depth·256) ({exc})") from exc
     return a.astype(np.float32) / np.float32(scale)
 
 
 def write_depth_png(path: str | Path, depth: np.ndarray, scale: float = DEPTH_PNG_SCALE) -> None:
     """Write ``round(depth·scale)`` clipped to uint16 as a 16-bit grey PNG (NaN → 0)."""
-    from PIL import Image
+    from mde import _native
 
     d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=65535 / scale)
     q = np.clip(np.rint(d * scale), 0, 65535).astype(np.uint16)
-    Image.fromarray(q).save(Path(path))
+    _native.write_png(Path(path), q)
 
 
 class PredictionStore(Protocol):

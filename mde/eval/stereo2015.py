@@ -48,16 +48,14 @@ class StereoFrame:
 
 def read_disparity_png(path: str | Path) -> np.ndarray:
     """Float32 disparity in pixels (uint16 / 256); 0 = invalid."""
-    from PIL import Image
+    from mde import _native
 
     path = Path(path)
     try:
-        with Image.open(path) as im:
-            a = np.array(im)
-    except (OSError, ValueError) as exc:
-        raise EvalInputError(f"{path}: cannot read disparity PNG ({exc})") from exc
-    if a.ndim != 2 or a.dtype == np.uint8:
-        raise EvalInputError(f"{path}: expected a 16-bit single-channel disparity PNG")
+        a = _native.read_depth_png(path)  # KITTI's 16-bit grey PNG, whatever the quantity
+    except (OSError, _native.MdeError) as exc:
+        raise EvalInputError(f"{path}: cannot read disparity PNG; expected a 16-bit single-channel "
+                             f"disparity PNG ({exc})") from exc
     return a.astype(np.float32) / np.float32(256.0)
 
 
@@ -72,33 +70,20 @@ def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> 
     return out
 
 
-def _parse_calib(path: Path) -> dict[str, np.ndarray]:
-    vals: dict[str, np.ndarray] = {}
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise EvalInputError(f"{path}: cannot read calibration ({exc})") from exc
-    for line in text.splitlines():
-        k, sep, v = line.partition(":")
-        if not sep:
-            continue
-        try:
-            vals[k.strip()] = np.array([float(x) for x in v.split()], dtype=np.float64)
-        except ValueError:
-            continue  # non-numeric values such as calib_time
-    return vals
-
-
 def read_stereo_calibration(path: str | Path, left: int = 2, right: int = 3) -> tuple[float, float]:
     """``(focal, baseline)`` from a ``calib_cam_to_cam`` file: focal = ``P_rect_02[0,0]``,
     baseline = ``(P_rect_02[0,3] − P_rect_03[0,3]) / focal`` (metres)."""
+    from mde import _native
+
     path = Path(path)
-    vals = _parse_calib(path)
     try:
-        p_l = vals[f"P_rect_0{left}"].reshape(3, 4)
-        p_r = vals[f"P_rect_0{right}"].reshape(3, 4)
-    except (KeyError, ValueError) as exc:
-        raise EvalInputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)") from exc
+        vals = _native.read_calib(path)  # the KITTI calibration parser of the data pipeline
+    except (OSError, _native.MdeError) as exc:
+        raise EvalInputError(f"{path}: cannot read calibration ({exc})") from exc
+    p_l, p_r = vals.get(f"P_rect_0{left}"), vals.get(f"P_rect_0{right}")
+    if not (isinstance(p_l, list) and len(p_l) == 12 and isinstance(p_r, list) and len(p_r) == 12):
+        raise EvalInputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)")
+    p_l, p_r = np.array(p_l, np.float64).reshape(3, 4), np.array(p_r, np.float64).reshape(3, 4)
     focal = float(p_l[0, 0])
     baseline = float((p_l[0, 3] - p_r[0, 3]) / focal)
     if not (focal > 0 and baseline > 0):
@@ -156,7 +141,7 @@ def evaluate_stereo2015(
     name: str | None = None,
 ) -> EvalResult:
     """Score a Predictor or PredictionStore (keys = file stems) on KITTI 2015 ``disp_occ_0``."""
-    from PIL import Image
+    from mde import _native
 
     frames = find_stereo2015_frames(stereo_dir)
     calib_path = Path(calib) if calib is not None else None
@@ -173,8 +158,10 @@ def evaluate_stereo2015(
                 continue
             pred = source.get(fr.key)
         else:
-            with Image.open(fr.image) as im:
-                rgb = np.asarray(im.convert("RGB"))
+            try:
+                rgb = _native.read_rgb_png(fr.image)
+            except (OSError, _native.MdeError) as exc:
+                raise EvalInputError(f"{fr.image}: cannot read image ({exc})") from exc
             pred = source.predict(rgb)
         scorer.add(fr.key, pred, gt)
     if missing:

@@ -1,16 +1,16 @@
-"""Atomic, deterministic file writing: PNG (8-bit RGB, 16-bit grey), .npy, text.
+"""Atomic, deterministic file writing for the synthetic world: PNG (8-bit RGB, 16-bit grey), .npy, text.
 
-PNGs are encoded here with zlib (no Pillow at runtime) so bytes depend only on the pixel data.
-Every write goes to a hidden temp name in the target directory and is ``os.replace``d into place,
-so a killed run never leaves a half-written file under a real name.
+PNGs are encoded by the Rust core (``mde._native.write_png``), so bytes depend only on the pixel
+data. Every write goes to a temp name in the target directory and is renamed into place, so a
+killed run never leaves a half-written file under a real name. Unlike mde.format.atomic these
+writes skip fsync: the world is regenerated from its seed, and a resumed run removes temp files a
+killed one left.
 """
 
 from __future__ import annotations
 
 import io
 import os
-import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -23,13 +23,19 @@ def temp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
 
 
+def _remove_stale(path: Path) -> None:
+    """Temp files of ``path`` left by a killed run (ours are hidden; the core's are not)."""
+    for pattern in (f".{path.name}{TMP_MARK}*", f"{path.name}{TMP_MARK}*"):
+        for stale in path.parent.glob(pattern):
+            try:
+                stale.unlink()
+            except OSError:
+                pass
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in path.parent.glob(f".{path.name}{TMP_MARK}*"):  # left by a killed run
-        try:
-            stale.unlink()
-        except OSError:
-            pass
+    _remove_stale(path)
     tmp = temp_name(path)
     try:
         with open(tmp, "wb") as f:
@@ -54,42 +60,14 @@ def write_if_changed(path: Path, data: bytes) -> bool:
     return True
 
 
-def _chunk(kind: bytes, payload: bytes) -> bytes:
-    crc = zlib.crc32(kind + payload) & 0xFFFFFFFF
-    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", crc)
+def write_png(path: Path, img: np.ndarray) -> None:
+    """(H, W, 3) uint8 as RGB or (H, W) uint16 as 16-bit grey PNG, encoded (deterministically) and
+    written atomically by the core, the same PNG code that prepare-kitti decodes with."""
+    from mde import _native
 
-
-def _png(raw_rows: np.ndarray, width: int, height: int, bit_depth: int, colour_type: int,
-         level: int) -> bytes:
-    """``raw_rows``: (H, rowbytes) uint8, already filtered, without the filter-type byte."""
-    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour_type, 0, 0, 0)
-    return b"".join([
-        b"\x89PNG\r\n\x1a\n",
-        _chunk(b"IHDR", ihdr),
-        _chunk(b"IDAT", zlib.compress(raw_rows.tobytes(), level)),
-        _chunk(b"IEND", b""),
-    ])
-
-
-def png_rgb8(img: np.ndarray, level: int = 2) -> bytes:
-    """Encode an (H, W, 3) uint8 image; rows use PNG's 'Sub' filter (good on textured images)."""
-    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
-    h, w, _ = img.shape
-    flat = img.reshape(h, w * 3)
-    rows = np.empty((h, w * 3 + 1), dtype=np.uint8)
-    rows[:, 0] = 1  # filter type Sub
-    rows[:, 1:4] = flat[:, :3]
-    np.subtract(flat[:, 3:], flat[:, :-3], out=rows[:, 4:])  # uint8 wraps mod 256, as PNG wants
-    return _png(rows, w, h, 8, 2, level)
-
-
-def png_gray16(img: np.ndarray, level: int = 3) -> bytes:
-    """Encode an (H, W) uint16 image (big-endian samples, filter None)."""
-    assert img.dtype == np.uint16 and img.ndim == 2
-    h, w = img.shape
-    rows = np.zeros((h, w * 2 + 1), dtype=np.uint8)
-    rows[:, 1:] = img.astype(">u2").view(np.uint8).reshape(h, w * 2)
-    return _png(rows, w, h, 16, 0, level)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale(path)
+    _native.write_png(path, img)
 
 
 def npy_bytes(arr: np.ndarray) -> bytes:

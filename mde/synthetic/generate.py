@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import calib
-from .fileio import npy_bytes, png_gray16, png_rgb8, write_atomic, write_if_changed
+from .fileio import npy_bytes, write_atomic, write_if_changed, write_png
 from .raycast import CameraRays, LidarRays
 from .scene import DriveScene, FrameScene, _seq
 from .shading import reflectance, shade_camera
@@ -238,13 +238,13 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
                         continue
                     img, depth = render_camera(scene, c, seed, k, f, with_image=f"img{c}" in missing)
                     if img is not None:
-                        write_atomic(paths[f"img{c}"], png_rgb8(img))
+                        write_png(paths[f"img{c}"], img)
                         written += 1
                     if f"dense{c}" in missing:
                         write_atomic(paths[f"dense{c}"], npy_bytes(depth))
                         written += 1
                     if f"gt{c}" in missing:
-                        write_atomic(paths[f"gt{c}"], png_gray16(annotated_gt(depth, seed, k, f, c)))
+                        write_png(paths[f"gt{c}"], annotated_gt(depth, seed, k, f, c))
                         written += 1
                 if "velo" in missing:
                     write_atomic(paths["velo"], render_lidar(scene, seed, k, f).tobytes())
