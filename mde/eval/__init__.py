@@ -1,6 +1,6 @@
 """Evaluation: KITTI Eigen protocols, metrics, tables, predictions and figures (SPEC §3).
 
-Cheap to import (numpy only); torch, pyarrow, PIL and matplotlib load when first needed.
+Cheap to import (numpy only); torch, pyarrow, matplotlib and the native module load when first needed.
 
 Main entry points::
 

@@ -101,7 +101,7 @@ def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
         return find_split_dir(data_dir, split)
 
 
-def _read_manifest(split_dir: Path) -> tuple[list[Path], list[int | None]]:
+def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None]]:
     with _as_eval_error():
         manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
@@ -132,7 +132,7 @@ def _check_schema(path: Path, reader: Any) -> None:
 def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     """Describe a prepared split without reading any rows."""
     split_dir = resolve_split_dir(data_dir, split)
-    shards, rows = _read_manifest(split_dir)
+    shards, rows = _listed_shards(split_dir)
     with _as_eval_error():
         reader = open_shard(shards[0])
     _check_schema(shards[0], reader)

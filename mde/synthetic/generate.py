@@ -16,7 +16,7 @@ from .scene import DriveScene, FrameScene, _seq
 from .shading import reflectance, shade_camera
 
 GENERATOR_VERSION = 1
-MANIFEST = "synthetic.json"
+WORLD_FILE = "synthetic.json"  # which generator version and seed made this world (not a shard manifest)
 FIRST_DRIVE = 1001
 CAMERAS = (2, 3)
 
@@ -149,8 +149,8 @@ def choose_splits(drives: list[str]) -> tuple[list[str], list[str], list[str]]:
     return train, test, train[:n_lab]
 
 
-def _check_manifest(out: Path, seed: int) -> None:
-    path = out / MANIFEST
+def _check_world_file(out: Path, seed: int) -> None:
+    path = out / WORLD_FILE
     want = {"format": "mde-synthetic-kitti", "version": GENERATOR_VERSION, "seed": int(seed)}
     if path.exists():
         have = json.loads(path.read_text())
@@ -174,7 +174,7 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _check_manifest(out, seed)
+    _check_world_file(out, seed)
     date_dir = out / calib.DATE
     written = skipped = rendered = 0
 
