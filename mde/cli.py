@@ -1,17 +1,31 @@
 """The ``mde`` command line. Each subcommand lives with the code it drives; this module only
-wires them together, maps errors to exit codes and keeps ``--help`` fast (imports are lazy)."""
+wires them together, sets up logging, maps mde's errors to exit codes and keeps ``--help`` fast
+(imports are lazy)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from mde import __version__
-from mde.errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_VERIFY_FAILED, MdeUserError
+from mde.errors import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_MISSING_INPUT,
+    EXIT_OK,
+    EXIT_VERIFY_FAILED,
+    MdeError,
+    RunInterrupted,
+)
+from mde.log import setup_logging
+
+log = logging.getLogger(__name__)
 
 # name -> (module, add_arguments function, run function, one-line help)
 _DELEGATED: dict[str, tuple[str, str, str, str]] = {
@@ -147,8 +161,8 @@ _LOCAL: dict[str, tuple[Callable, Callable, str, str]] = {
 
 def _missing_command(name: str, module: str) -> Callable[[argparse.Namespace], int]:
     def run(_: argparse.Namespace) -> int:
-        print(f"mde {name}: not available in this version of mde ({module} is not built yet)", file=sys.stderr)
-        return EXIT_FAILURE
+        log.error(f"mde {name}: not available in this version of mde ({module} is not built yet)")
+        return EXIT_INTERNAL
 
     return run
 
@@ -160,6 +174,11 @@ def build_parser() -> argparse.ArgumentParser:
         "pseudo-label, train noisy students, evaluate.",
     )
     parser.add_argument("--version", action="version", version=f"mde {__version__}")
+    # Own dests: `mde evaluate --quiet` (nothing on stdout) is a different flag on the sub-parser.
+    parser.add_argument("-v", "--verbose", dest="_verbose", action="count", default=0,
+                        help="more messages on stderr (debug)")
+    parser.add_argument("-q", "--quiet", dest="_quiet", action="count", default=0,
+                        help="fewer messages on stderr: -q warnings and errors, -qq errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     order = ["demo", "make-synthetic", "prepare-kitti", "inspect", "models", "train", "pseudo-label", "iterate", "evaluate", "predict", "plot"]
     for name in order:
@@ -184,28 +203,46 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _legacy_native_errors() -> tuple[tuple[type[BaseException], int], ...]:
+    # until the native module raises mde.errors classes: the exit codes its own classes (and the
+    # ValueError / FileNotFoundError it raises for bad arguments / missing files) have always had.
+    try:
+        from mde import _native
+    except ImportError:
+        return ()
+    if issubclass(_native.MdeError, MdeError):
+        return ()
+    return ((_native.MdeError, EXIT_BAD_INPUT), (FileNotFoundError, EXIT_MISSING_INPUT), (ValueError, EXIT_BAD_INPUT))
+
+
+def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argparse.Namespace) -> int:
+    """Run one command and map mde's own errors to their exit codes; anything else is a bug and
+    propagates with its traceback."""
+    legacy = _legacy_native_errors()
+    caught: tuple[type[BaseException], ...] = (MdeError, *(cls for cls, _ in legacy))
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        log.error("interrupted; rerun the same command to resume")
+        return EXIT_INTERRUPTED
+    except RunInterrupted as e:
+        log.error(f"{prog}: {e}")
+        return e.exit_code
+    except caught as e:
+        log.error(f"{prog}: error: {e}")
+        if isinstance(e, MdeError):
+            return e.exit_code
+        return next(code for cls, code in legacy if isinstance(e, cls))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    setup_logging(args._verbose - args._quiet)
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_BAD_INPUT
-    from mde.errors import native_errors
-
-    try:
-        return int(args._run(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted; rerun the same command to resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except MdeUserError as e:
-        print(f"mde {args.command}: error: {e}", file=sys.stderr)
-        return e.exit_code
-    except FileNotFoundError as e:
-        print(f"mde {args.command}: error: {e}", file=sys.stderr)
-        return 3
-    except (ValueError, *native_errors()) as e:
-        print(f"mde {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return run_command(f"mde {args.command}", args._run, args)
 
 
 if __name__ == "__main__":

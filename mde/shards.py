@@ -16,6 +16,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from mde.errors import MissingInputError, ShardError
+
 MANIFEST = "manifest.json"
 
 
@@ -60,9 +62,9 @@ def read_manifest(split_dir: Path) -> dict[str, Any]:
     try:
         return json.loads(p.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"{p}: no manifest (not a prepared split directory?)") from None
+        raise MissingInputError(f"{p}: no manifest (not a prepared split directory?)") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: corrupt manifest: {e}") from None
+        raise ShardError(f"{p}: corrupt manifest: {e}") from None
 
 
 @dataclass
@@ -156,7 +158,7 @@ def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
         return _inspect_split(path, deep=deep)
     subs = sorted(p for p in path.iterdir() if (p / MANIFEST).is_file()) if path.is_dir() else []
     if not subs:
-        raise FileNotFoundError(f"{path}: not a shard file, a split directory or a prepared dataset")
+        raise MissingInputError(f"{path}: not a shard file, a split directory or a prepared dataset")
     lines, ok = [], True
     prep = path / "prepare.json"
     if prep.is_file():

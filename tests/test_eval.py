@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 from mde.eval import crops, metrics
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("MDE_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -245,7 +246,7 @@ def test_crop_boxes_equal_spec_pixel_table(size):
 def test_crop_helpers_reject_bad_input():
     with pytest.raises(ValueError):
         crops.protocol_box("median", 375, 1242)
-    with pytest.raises(ValueError):
+    with pytest.raises(InputError):
         crops.kb_crop_box(300, 1242)
 
 
@@ -341,16 +342,16 @@ def test_reader_errors_name_the_file(tmp_path):
     from mde.eval.data import iter_test_rows
 
     data = write_test_shards(tmp_path / "a", synthetic_rows(2, size=(4, 4)), manifest_rows=7)
-    with pytest.raises(EvalInputError, match="part-00000.arrow.*7 rows"):
+    with pytest.raises(InputError, match="part-00000.arrow.*7 rows"):
         list(iter_test_rows(data))
     data = write_test_shards(tmp_path / "b", synthetic_rows(2, size=(4, 4)), format_version=9)
-    with pytest.raises(EvalInputError, match="part-00000.arrow.*format_version"):
+    with pytest.raises(InputError, match="part-00000.arrow.*format_version"):
         list(iter_test_rows(data))
-    with pytest.raises(EvalInputError, match="manifest.json"):
+    with pytest.raises(InputError, match="manifest.json"):
         list(iter_test_rows(tmp_path / "nope"))
     (tmp_path / "c" / "test").mkdir(parents=True)
     (tmp_path / "c" / "test" / "manifest.json").write_text('{"shards":[{"file":"x.arrow","rows":1}]}')
-    with pytest.raises(EvalInputError, match="x.arrow"):
+    with pytest.raises(InputError, match="x.arrow"):
         list(iter_test_rows(tmp_path / "c"))
 
 
@@ -384,7 +385,7 @@ def test_null_depth_frames_reported_and_excluded(tmp_path):
     assert evaluate(open_predictions(tmp_path / "q.npz"), data).excluded_null == [null_key]
     del preds[rows[0]["key"]]
     np.savez(tmp_path / "r.npz", **preds)
-    with pytest.raises(EvalInputError, match="r.npz.*1 test key"):
+    with pytest.raises(InputError, match="r.npz.*1 test key"):
         evaluate(open_predictions(tmp_path / "r.npz"), data)
 
 
@@ -491,7 +492,7 @@ def test_stereo2015_scoring_on_sample(tmp_path):
     assert_metrics_close(res.protocols["none"].metrics, ref_metrics(full, gt, (0, 375, 0, 1242)))
     assert_metrics_close(res.protocols["garg"].metrics, ref_metrics(full, gt, REF_BOX_375["garg"]))
     # no calibration ships with the sample: focal/baseline are required
-    with pytest.raises(EvalInputError, match="--focal"):
+    with pytest.raises(InputError, match="--focal"):
         evaluate_stereo2015(open_predictions(tmp_path / "p.npz"), root)
     # a calib_cam_to_cam file gives f and B (the raw sample's: B ~ 0.532 m)
     calib = sample("kitti_raw_sample", "2011_09_26", "calib_cam_to_cam.txt")
@@ -627,6 +628,7 @@ def test_cli_evaluate_checkpoints_side_by_side(stand_in_factory, real_shard, tmp
 
 def test_cli_exit_codes_and_messages(tmp_path, real_shard, capsys):
     need("torch")
+    from mde.cli import main
     from mde.eval.cli import add_evaluate_arguments, run_evaluate
 
     parser = add_evaluate_arguments(argparse.ArgumentParser())
@@ -643,9 +645,12 @@ def test_cli_exit_codes_and_messages(tmp_path, real_shard, capsys):
     cases.append((["--predictions", str(tmp_path / "ok.npz"), "--data", str(tmp_path / "nodata")],
                   "nodata"))
     for argv, needle in cases:
-        assert run_evaluate(parser.parse_args(argv)) == 2, argv
+        # run_evaluate raises the error; `mde evaluate` prints it and exits 2
+        with pytest.raises(InputError, match=re.escape(needle)):
+            run_evaluate(parser.parse_args(argv))
+        assert main(["evaluate", *argv]) == 2, argv
         err = capsys.readouterr().err
-        assert "error" in err and needle in err, (argv, err)
+        assert "mde evaluate: error:" in err and needle in err, (argv, err)
     with pytest.raises(SystemExit) as exc:
         parser.parse_args(["--protocol", "nope"])
     assert exc.value.code == 2
@@ -793,5 +798,5 @@ def test_plots_write_pngs(tmp_path):
         {"model": n, "metrics": {m: v for m in metrics.TABLE_METRICS}}
         for n, v in (("Teacher", 0.3), ("Student-1", 0.2), ("Student-2", 0.1))]}
     assert read_png(plot_metrics_per_generation(table, tmp_path / "c.png")).ndim == 3
-    with pytest.raises(EvalInputError, match="history"):
+    with pytest.raises(InputError, match="history"):
         load_training_history(tmp_path / "empty_run_does_not_exist")

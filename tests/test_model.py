@@ -12,6 +12,7 @@ import timm
 import torch
 
 import mde.model as M
+from mde.errors import InputError
 from mde.model import ModelConfig, WaspRateWarning, create, silog_loss
 
 B0 = "effnet-b0-wasp"
@@ -379,7 +380,7 @@ def test_encoder_checkpoint_loads_timm_full_model_state(tmp_path) -> None:
 def test_encoder_checkpoint_mismatch_is_a_clear_error(tmp_path) -> None:
     path = tmp_path / "b2.pth"
     torch.save(timm.create_model("efficientnet_b2", pretrained=False).state_dict(), path)
-    with pytest.raises(ValueError, match=r"does not match.*shape mismatch.*different EfficientNet"):
+    with pytest.raises(InputError, match=r"does not match.*shape mismatch.*different EfficientNet"):
         create(B0, checkpoint=path)
     with pytest.raises(FileNotFoundError):
         create(B0, checkpoint=tmp_path / "absent.pth")

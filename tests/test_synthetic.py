@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from mde.cli import main as mde_main
+from mde.errors import InputError
 from mde.synthetic import HELP, SyntheticInfo, add_arguments, make_synthetic, run
 
 DATE = "2011_09_26"
@@ -313,7 +315,7 @@ def test_resume_recreates_missing_files(world: SyntheticInfo, tmp_path: Path):
 def test_refuses_to_mix_seeds(world: SyntheticInfo, tmp_path: Path):
     root = tmp_path / "copy"
     shutil.copytree(world.root, root)
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(InputError, match="seed"):
         make_synthetic(root, drives=1, frames=1, seed=5, progress=False)
 
 
@@ -334,7 +336,8 @@ def test_cli(world: SyntheticInfo, tmp_path: Path, capsys):
     assert args.annotated and args.seed == 0
     assert run(args) == 0
     assert "0 frames rendered" in capsys.readouterr().out
-    args = parser.parse_args(["--out", str(root), "--seed", "3", "--no-progress"])
-    assert run(args) == 2  # a mismatched seed is a clean error, not a traceback
+    # A mismatched seed is a clean error (exit 2, one line on stderr), not a traceback.
+    assert mde_main(["make-synthetic", "--out", str(root), "--seed", "3", "--no-progress"]) == 2
+    assert "mde make-synthetic: error:" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         parser.parse_args([])  # --out is required

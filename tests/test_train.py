@@ -177,11 +177,11 @@ def test_train_checkpoint_contract_history_and_bitwise_resume(tiny_data, tmp_pat
 
     # Complete: rerunning is a no-op; another config is refused; no --resume refuses to overwrite.
     assert _train(cfg, tiny_data, tmp_path / "a").already_complete
-    from mde.errors import MdeUserError
+    from mde.errors import InputError
 
-    with pytest.raises(MdeUserError, match="different config .*train.seed"):
+    with pytest.raises(InputError, match="different config .*train.seed"):
         _train(tiny_cfg("train.checkpoint_every=2", "model.noise=true", "train.seed=5"), tiny_data, tmp_path / "a")
-    with pytest.raises(MdeUserError, match="--resume"):
+    with pytest.raises(InputError, match="--resume"):
         _train(cfg, tiny_data, tmp_path / "a", resume=False)
 
 
@@ -310,9 +310,9 @@ def test_pseudo_labels_read_back_equal_teacher_predictions(teacher, tiny_data, t
     again = _pseudo(teacher, tiny_data, out, confidence=True)
     assert again.already_complete and again.fingerprint == res.fingerprint
     # A different labelling config is a different generation: refused without --overwrite.
-    from mde.errors import MdeUserError
+    from mde.errors import InputError
 
-    with pytest.raises(MdeUserError, match="another teacher or labelling config"):
+    with pytest.raises(InputError, match="another teacher or labelling config"):
         _pseudo(teacher, tiny_data, out, confidence=False)
 
 

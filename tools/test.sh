@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The whole test suite: Rust core (no Python involved), native stubs, then pytest.
+# The whole test suite: Rust core (no Python involved), Python lint and types, native stubs, then pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
@@ -8,6 +8,9 @@ cargo fmt --all --check
 cargo clippy --locked --workspace --all-targets -q -- -D warnings
 echo "== cargo test (mde-core)"
 cargo test --locked -p mde-core
+echo "== ruff / mypy (mde/; settings in pyproject.toml)"
+.venv/bin/python -m ruff check mde
+.venv/bin/python -m mypy
 echo "== stubtest mde._native"
 .venv/bin/python -m mypy.stubtest mde._native
 echo "== pytest"

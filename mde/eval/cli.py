@@ -1,15 +1,8 @@
 """argparse glue for ``mde evaluate``, ``mde predict`` and ``mde plot``.
 
-The lead's ``mde/cli.py`` wires these in::
-
-    p = sub.add_parser("evaluate", help=..., description=EVALUATE_DESCRIPTION,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_evaluate_arguments(p)
-    p.set_defaults(func=run_evaluate)
-
-Exit codes of every ``run_*``: 0 ok · 1 internal error (propagated traceback) · 2 bad input
-(the message names the file) · 3 a needed optional dependency is missing (torch, matplotlib,
-``mde.model``).
+``mde/cli.py`` mounts them as sub-commands. Each ``run_*`` returns 0 or raises an
+:mod:`mde.errors` class, which the CLI maps to its exit code: 2 bad input (the message names the
+file), 3 a needed optional dependency is missing (torch, matplotlib, ``mde.model``).
 """
 
 from __future__ import annotations
@@ -20,20 +13,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from mde.errors import EXIT_OK, InputError
 from mde.eval.crops import PROTOCOL_DESCRIPTIONS, PROTOCOLS
-from mde.eval.errors import EvalDependencyError, EvalInputError
 
 __all__ = [
-    "EXIT_OK", "EXIT_BAD_INPUT", "EXIT_MISSING_DEPENDENCY",
     "EVALUATE_DESCRIPTION", "PREDICT_DESCRIPTION", "PLOT_DESCRIPTION",
     "add_evaluate_arguments", "run_evaluate",
     "add_predict_arguments", "run_predict",
     "add_plot_arguments", "run_plot",
 ]
-
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
-EXIT_MISSING_DEPENDENCY = 3
 
 EVALUATE_DESCRIPTION = """\
 Score checkpoints or precomputed predictions on a prepared test split (SPEC §3).
@@ -158,11 +146,6 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     return parser
 
 
-def _fail(cmd: str, msg: str, code: int) -> int:
-    print(f"mde {cmd}: error: {msg}", file=sys.stderr)
-    return code
-
-
 def _sources(args: argparse.Namespace) -> list[tuple[str, str]]:
     srcs = getattr(args, "sources", None)
     if srcs:
@@ -179,33 +162,24 @@ def _open_source(kind: str, value: str, args: argparse.Namespace) -> Any:
     from mde.eval.predictions import open_predictions
 
     if args.flip:
-        raise EvalInputError(f"{value}: --flip applies to checkpoints, not to --predictions")
+        raise InputError(f"{value}: --flip applies to checkpoints, not to --predictions")
     return open_predictions(value)
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    """Run ``mde evaluate``; returns the exit code."""
-    try:
-        return _run_evaluate(args)
-    except EvalInputError as exc:
-        return _fail("evaluate", str(exc), EXIT_BAD_INPUT)
-    except EvalDependencyError as exc:
-        return _fail("evaluate", str(exc), EXIT_MISSING_DEPENDENCY)
-
-
-def _run_evaluate(args: argparse.Namespace) -> int:
+    """Run ``mde evaluate``."""
     from mde.eval.evaluate import evaluate, expand_protocols
     from mde.eval.tables import build_tables, format_csv, format_markdown, write_outputs
 
     sources = _sources(args)
     if not sources:
-        raise EvalInputError("give at least one --checkpoint or --predictions")
+        raise InputError("give at least one --checkpoint or --predictions")
     if args.data is None and args.stereo2015 is None:
-        raise EvalInputError("give --data DIR (prepared test split) and/or --stereo2015 DIR")
+        raise InputError("give --data DIR (prepared test split) and/or --stereo2015 DIR")
     if len(args.name) > len(sources) or len(args.train_data) > len(sources):
-        raise EvalInputError("more --name/--train-data than --checkpoint/--predictions")
+        raise InputError("more --name/--train-data than --checkpoint/--predictions")
     if not args.max_depth > args.min_depth > 0:
-        raise EvalInputError(f"need 0 < --min-depth < --max-depth, got {args.min_depth}, {args.max_depth}")
+        raise InputError(f"need 0 < --min-depth < --max-depth, got {args.min_depth}, {args.max_depth}")
     protocols = expand_protocols(args.protocol or ["garg"])
     averaging = ("macro", "micro") if args.micro else ("macro",)
     results = []
@@ -297,30 +271,21 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
 
 
 def run_predict(args: argparse.Namespace) -> int:
-    """Run ``mde predict``; returns the exit code."""
-    try:
-        return _run_predict(args)
-    except EvalInputError as exc:
-        return _fail("predict", str(exc), EXIT_BAD_INPUT)
-    except EvalDependencyError as exc:
-        return _fail("predict", str(exc), EXIT_MISSING_DEPENDENCY)
-
-
-def _run_predict(args: argparse.Namespace) -> int:
+    """Run ``mde predict``."""
     from mde.eval.predict import predict
 
     for im in args.images:
         if not im.is_file():
-            raise EvalInputError(f"{im}: image not found")
+            raise InputError(f"{im}: image not found")
     if args.gt and args.gt_root:
-        raise EvalInputError("give --gt files or --gt-root, not both")
+        raise InputError("give --gt files or --gt-root, not both")
     gt: Any = args.gt_root
     if args.gt:
         if len(args.gt) != len(args.images):
-            raise EvalInputError(f"{len(args.gt)} --gt for {len(args.images)} images")
+            raise InputError(f"{len(args.gt)} --gt for {len(args.images)} images")
         for g in args.gt:
             if not g.is_file():
-                raise EvalInputError(f"{g}: GT file not found")
+                raise InputError(f"{g}: GT file not found")
         gt = args.gt
     gt_disp = None
     if args.gt_disparity:
@@ -331,7 +296,7 @@ def _run_predict(args: argparse.Namespace) -> int:
         elif args.focal is not None and args.baseline is not None:
             gt_disp = (args.focal, args.baseline)
         else:
-            raise EvalInputError("--gt-disparity needs --focal and --baseline or --stereo-calib")
+            raise InputError("--gt-disparity needs --focal and --baseline or --stereo-calib")
     outs = predict(args.checkpoint, args.images, args.out, error_map=args.error_map, gt=gt,
                    gt_disparity=gt_disp, error_kind=args.error_kind, error_vmax=args.error_max,
                    flip=args.flip, device=args.device, cmap=args.cmap, grid=args.grid)
@@ -355,32 +320,30 @@ def add_plot_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    """Run ``mde plot``; returns the exit code."""
-    try:
-        from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
+    """Run ``mde plot`` (a missing matplotlib raises DependencyError from the plotting code)."""
+    from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
 
-        if (args.training_curves is None) == (args.metrics is None):
-            raise EvalInputError("give exactly one of --training-curves or --metrics")
-        if args.training_curves is not None:
-            plot_training_curves(args.training_curves, args.out)
-        else:
-            try:
-                doc = json.loads(args.metrics.read_text())
-                table = doc["tables"][args.table]
-            except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
-                raise EvalInputError(f"{args.metrics}: no table {args.table} ({exc})") from exc
-            plot_metrics_per_generation(table, args.out)
-    except EvalInputError as exc:
-        return _fail("plot", str(exc), EXIT_BAD_INPUT)
-    except ImportError as exc:
-        return _fail("plot", f"plotting needs matplotlib ({exc})", EXIT_MISSING_DEPENDENCY)
+    if (args.training_curves is None) == (args.metrics is None):
+        raise InputError("give exactly one of --training-curves or --metrics")
+    if args.training_curves is not None:
+        plot_training_curves(args.training_curves, args.out)
+    else:
+        try:
+            doc = json.loads(args.metrics.read_text())
+            table = doc["tables"][args.table]
+        except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
+            raise InputError(f"{args.metrics}: no table {args.table} ({exc})") from exc
+        plot_metrics_per_generation(table, args.out)
     print(args.out)
     return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m mde.eval.cli evaluate|predict|plot ...``) until the lead
-    wires the commands into ``mde``."""
+    """Stand-alone entry (``python -m mde.eval.cli evaluate|predict|plot ...``), errors handled as
+    ``mde``'s own."""
+    from mde.cli import run_command
+    from mde.log import setup_logging
+
     parser = argparse.ArgumentParser(prog="python -m mde.eval.cli")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, desc, add, run in (
@@ -392,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
         add(p)
         p.set_defaults(func=run)
     args = parser.parse_args(argv)
-    return int(args.func(args))
+    setup_logging()
+    return run_command(f"mde {args.command}", args.func, args)
 
 
 if __name__ == "__main__":

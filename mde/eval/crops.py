@@ -20,6 +20,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mde.errors import InputError
+
 __all__ = [
     "Box",
     "PROTOCOLS",
@@ -109,7 +111,7 @@ def kb_crop_box(height: int, width: int) -> Box:
     """KITTI-benchmark crop: 352×1216 with ``top = H − 352`` and ``left = (W − 1216) // 2``."""
     _check_size(height, width)
     if height < KB_HEIGHT or width < KB_WIDTH:
-        raise ValueError(f"KB crop needs a frame of at least {KB_HEIGHT}x{KB_WIDTH}, got {height}x{width}")
+        raise InputError(f"KB crop needs a frame of at least {KB_HEIGHT}x{KB_WIDTH}, got {height}x{width}")
     top = height - KB_HEIGHT
     left = (width - KB_WIDTH) // 2
     return Box(top, top + KB_HEIGHT, left, left + KB_WIDTH)

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 
 __all__ = [
     "SUPPORTED_FORMAT_VERSIONS",
@@ -91,7 +91,7 @@ def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
     for cand in (data_dir / split, data_dir):
         if (cand / "manifest.json").is_file():
             return cand
-    raise EvalInputError(
+    raise InputError(
         f"{data_dir / split / 'manifest.json'}: not found (expected a prepared dataset directory "
         f"with {split}/manifest.json, as written by `mde prepare-kitti`)"
     )
@@ -105,12 +105,12 @@ def _read_manifest(split_dir: Path) -> tuple[list[Path], list[int | None]]:
         shards = [split_dir / e["file"] for e in entries]
         rows = [e.get("rows") for e in entries]
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise EvalInputError(f"{path}: unreadable manifest ({exc})") from exc
+        raise InputError(f"{path}: unreadable manifest ({exc})") from exc
     if not shards:
-        raise EvalInputError(f"{path}: lists no shards")
+        raise InputError(f"{path}: lists no shards")
     for s in shards:
         if not s.is_file():
-            raise EvalInputError(f"{s}: listed in {path} but missing")
+            raise InputError(f"{s}: listed in {path} but missing")
     return shards, [None if r is None else int(r) for r in rows]
 
 
@@ -121,19 +121,19 @@ def _open(path: Path) -> Any:
         # No context manager: numpy views returned to the caller keep the mapping alive.
         return pa.ipc.open_file(pa.memory_map(str(path), "r"))
     except (OSError, pa.ArrowInvalid) as exc:
-        raise EvalInputError(f"{path}: not an Arrow IPC file ({exc})") from exc
+        raise InputError(f"{path}: not an Arrow IPC file ({exc})") from exc
 
 
 def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
     raw = (reader.schema.metadata or {}).get(b"mde")
     if raw is None:
-        raise EvalInputError(f"{path}: schema metadata has no b'mde' entry")
+        raise InputError(f"{path}: schema metadata has no b'mde' entry")
     try:
         meta = json.loads(raw)
     except ValueError as exc:
-        raise EvalInputError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
+        raise InputError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
     if not isinstance(meta, dict):
-        raise EvalInputError(f"{path}: b'mde' schema metadata is not a JSON object")
+        raise InputError(f"{path}: b'mde' schema metadata is not a JSON object")
     return meta
 
 
@@ -141,7 +141,7 @@ def _check_schema(path: Path, reader: Any) -> None:
     names = set(reader.schema.names)
     missing = [c for c in _REQUIRED if c not in names]
     if missing:
-        raise EvalInputError(f"{path}: missing column(s) {missing}")
+        raise InputError(f"{path}: missing column(s) {missing}")
 
 
 def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
@@ -153,13 +153,13 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     meta = _schema_meta(shards[0], reader)
     version = meta.get("format_version")
     if version not in SUPPORTED_FORMAT_VERSIONS:
-        raise EvalInputError(
+        raise InputError(
             f"{shards[0]}: format_version {version!r} is not supported (supported: "
             f"{SUPPORTED_FORMAT_VERSIONS})"
         )
     depth_source = meta.get("depth_source")
     if not isinstance(depth_source, str):
-        raise EvalInputError(f"{shards[0]}: schema metadata lacks depth_source")
+        raise InputError(f"{shards[0]}: schema metadata lacks depth_source")
     return TestSetInfo(
         split_dir=split_dir,
         split=str(meta.get("split", split)),
@@ -175,7 +175,7 @@ def decode_image(buf: Any, height: int, width: int, *, where: str = "image") -> 
     """``H × W × 3`` uint8 view of an RGB buffer (read-only)."""
     a = np.frombuffer(buf, dtype=np.uint8)
     if a.size != height * width * 3:
-        raise EvalInputError(f"{where}: image has {a.size} bytes, expected {height}*{width}*3")
+        raise InputError(f"{where}: image has {a.size} bytes, expected {height}*{width}*3")
     return a.reshape(height, width, 3)
 
 
@@ -183,7 +183,7 @@ def decode_depth(buf: Any, height: int, width: int, *, where: str = "depth") -> 
     """``H × W`` float32 metres from little-endian uint16 depth·256 (0 stays 0 = invalid)."""
     a = np.frombuffer(buf, dtype="<u2")
     if a.size != height * width:
-        raise EvalInputError(f"{where}: depth has {a.size} values, expected {height}*{width}")
+        raise InputError(f"{where}: depth has {a.size} values, expected {height}*{width}")
     return a.reshape(height, width).astype(np.float32) / np.float32(256.0)
 
 
@@ -204,7 +204,7 @@ def iter_test_rows(
         _check_schema(path, reader)
         meta = _schema_meta(path, reader)
         if meta.get("depth_source") != info.depth_source:
-            raise EvalInputError(
+            raise InputError(
                 f"{path}: depth_source {meta.get('depth_source')!r} differs from "
                 f"{info.shards[0].name}'s {info.depth_source!r}"
             )
@@ -223,7 +223,7 @@ def iter_test_rows(
                 if with_images:
                     img = images[i]
                     if not img.is_valid:
-                        raise EvalInputError(f"{where}: image is NULL")
+                        raise InputError(f"{where}: image is NULL")
                     row["image"] = decode_image(img.as_buffer(), h, w, where=where)
                 else:
                     row["image"] = None
@@ -232,6 +232,6 @@ def iter_test_rows(
                 seen += 1
                 yield row
         if expected is not None and seen != expected:
-            raise EvalInputError(
+            raise InputError(
                 f"{path}: manifest.json lists {expected} rows but the shard holds {seen}"
             )

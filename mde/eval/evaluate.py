@@ -10,16 +10,16 @@ protocol's box are reported per protocol and excluded from that protocol. Nothin
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mde.errors import InputError
 from mde.eval import crops
 from mde.eval.data import TestSetInfo, iter_test_rows, read_test_info
-from mde.eval.errors import EvalInputError
 from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH, MetricAccumulator, image_pixel_sums
 from mde.eval.resize import resize_bilinear
 
@@ -139,7 +139,7 @@ class _Scorer:
         if pred.ndim == 3 and pred.shape[0] == 1:
             pred = pred[0]
         if pred.ndim != 2:
-            raise EvalInputError(f"prediction for {key!r} has shape {pred.shape}; expected H×W")
+            raise InputError(f"prediction for {key!r} has shape {pred.shape}; expected H×W")
         h, w = gt.shape
         full = resize_bilinear(pred, (h, w))
         for p in self.protocols:
@@ -157,7 +157,7 @@ class _Scorer:
         for p in self.protocols:
             acc = self.acc[p]
             if len(acc) == 0:
-                raise EvalInputError(f"protocol {p!r}: no frame has a valid GT pixel to score")
+                raise InputError(f"protocol {p!r}: no frame has a valid GT pixel to score")
             ratios = None
             if self.median_scaling and acc.median_ratios:
                 r = np.asarray(acc.median_ratios)
@@ -313,11 +313,11 @@ def evaluate(
     flush()
     if missing:
         shown = ", ".join(repr(k) for k in missing[:5])
-        raise EvalInputError(
+        raise InputError(
             f"{path}: no prediction for {len(missing)} test key(s) with GT, e.g. {shown}"
         )
     if n_scored == 0:
-        raise EvalInputError(f"{info.split_dir}: no row has GT depth ({len(excluded_null)} NULL)")
+        raise InputError(f"{info.split_dir}: no row has GT depth ({len(excluded_null)} NULL)")
     return EvalResult(
         model=name or label,
         train_data=tdata if train_data is None else train_data,

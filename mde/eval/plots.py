@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.eval.errors import EvalInputError
+from mde.errors import DependencyError, InputError
 from mde.eval.metrics import LOWER_IS_BETTER, TABLE_METRICS
 
 __all__ = [
@@ -42,8 +42,11 @@ HISTORY_FILES = ("history.json", "history.jsonl", "metrics.jsonl")
 
 
 def new_figure(figsize: tuple[float, float]) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as exc:
+        raise DependencyError(f"plotting needs matplotlib ({exc})") from exc
 
     fig = Figure(figsize=figsize)
     FigureCanvasAgg(fig)
@@ -75,7 +78,7 @@ def _records_to_curves(records: Sequence[Mapping[str, Any]], where: str,
         try:
             curves.setdefault(label, []).append((float(r["epoch"]), float(loss)))
         except (TypeError, ValueError) as exc:
-            raise EvalInputError(f"{where}: record {i} has a non-numeric epoch/loss") from exc
+            raise InputError(f"{where}: record {i} has a non-numeric epoch/loss") from exc
     out = {}
     for label, pts in curves.items():
         pts.sort()
@@ -91,7 +94,7 @@ def _read_history_file(path: Path, default_label: str | None = None) -> dict[str
         else:
             data = json.loads(text)
     except (OSError, ValueError) as exc:
-        raise EvalInputError(f"{path}: unreadable training history ({exc})") from exc
+        raise InputError(f"{path}: unreadable training history ({exc})") from exc
     return _history_from_obj(data, str(path), default_label)
 
 
@@ -106,12 +109,12 @@ def _history_from_obj(data: Any, where: str, default_label: str | None = None) -
                 losses = [float(x) for x in v]
                 epochs = [float(e) for e in range(len(losses))]
             if len(epochs) != len(losses):
-                raise EvalInputError(f"{where}: {label!r} has {len(epochs)} epochs, {len(losses)} losses")
+                raise InputError(f"{where}: {label!r} has {len(epochs)} epochs, {len(losses)} losses")
             out[str(label)] = (epochs, losses)
         return out
     if isinstance(data, Sequence) and not isinstance(data, (str, bytes)):
         return _records_to_curves(data, where, default_label)
-    raise EvalInputError(f"{where}: training history must be a dict or a list of records")
+    raise InputError(f"{where}: training history must be a dict or a list of records")
 
 
 def load_training_history(run: Any) -> dict[str, tuple[list[float], list[float]]]:
@@ -131,9 +134,9 @@ def load_training_history(run: Any) -> dict[str, tuple[list[float], list[float]]
                         out.update(_read_history_file(sub / name, default_label=sub.name))
                         break
             if not out:
-                raise EvalInputError(f"{p}: no {'/'.join(HISTORY_FILES)} found in it or its sub-directories")
+                raise InputError(f"{p}: no {'/'.join(HISTORY_FILES)} found in it or its sub-directories")
             return out
-        raise EvalInputError(f"{p}: no such run directory or history file")
+        raise InputError(f"{p}: no such run directory or history file")
     return _history_from_obj(run, "training history")
 
 
@@ -142,7 +145,7 @@ def plot_training_curves(run_dir_or_dict: Any, out_png: str | Path, *, title: st
     """Training loss vs. epoch, one line per generation; returns the PNG path."""
     curves = load_training_history(run_dir_or_dict)
     if not curves:
-        raise EvalInputError("training history holds no (epoch, loss) values")
+        raise InputError("training history holds no (epoch, loss) values")
     fig = new_figure((6.4, 4.0))
     ax = fig.add_subplot(1, 1, 1)
     for label, (epochs, losses) in curves.items():
@@ -174,7 +177,7 @@ def plot_metrics_per_generation(table: Any, out_png: str | Path,
 
     names, rows, caption = _table_rows(table)
     if not rows:
-        raise ValueError("table has no rows")
+        raise InputError("table has no rows")
     n = len(metrics)
     cols = min(4, n)
     nrows = int(np.ceil(n / cols))

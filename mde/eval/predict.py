@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from mde.errors import InputError
 from mde.eval import visualize as vis
-from mde.eval.errors import EvalInputError
 from mde.eval.predictions import key_to_stem, read_depth_png, write_depth_png
 from mde.eval.resize import resize_bilinear
 
@@ -86,7 +86,7 @@ def load_rgb(path: str | Path) -> np.ndarray:
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
     except (OSError, ValueError) as exc:
-        raise EvalInputError(f"{path}: cannot read image ({exc})") from exc
+        raise InputError(f"{path}: cannot read image ({exc})") from exc
 
 
 def _save_rgb(path: Path, rgb: np.ndarray) -> None:
@@ -173,7 +173,7 @@ def predict(
     out_dir = Path(out_dir)
     gts = _resolve_gt(paths, gt)
     if error_map and not any(gts):
-        raise EvalInputError("--error-map needs GT: none found for any of the images")
+        raise InputError("--error-map needs GT: none found for any of the images")
     stems = _stems(paths)
     names = [_safe(p.name) for p in predictors]
     if len(set(names)) != len(names):
@@ -188,7 +188,7 @@ def predict(
         h, w = rgb.shape[:2]
         gt_map = _load_gt(gt_path, gt_disparity) if gt_path is not None else None
         if gt_map is not None and gt_map.shape != (h, w):
-            raise EvalInputError(f"{gt_path}: GT is {gt_map.shape}, image {im_path} is {(h, w)}")
+            raise InputError(f"{gt_path}: GT is {gt_map.shape}, image {im_path} is {(h, w)}")
         gt_maps.append(gt_map)
         if error_map and gt_map is None:
             warnings.warn(f"{im_path}: no GT found, writing no error map for it", stacklevel=2)

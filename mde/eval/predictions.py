@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 
 __all__ = [
     "DEPTH_PNG_SCALE",
@@ -71,11 +71,11 @@ def read_depth_png(path: str | Path, scale: float = DEPTH_PNG_SCALE) -> np.ndarr
         with Image.open(path) as im:
             a = np.array(im)
     except (OSError, ValueError) as exc:
-        raise EvalInputError(f"{path}: cannot read PNG ({exc})") from exc
+        raise InputError(f"{path}: cannot read PNG ({exc})") from exc
     if a.ndim != 2 or a.dtype not in (np.uint16, np.int32, np.uint8):
-        raise EvalInputError(f"{path}: expected a single-channel 16-bit PNG, got {a.dtype} {a.shape}")
+        raise InputError(f"{path}: expected a single-channel 16-bit PNG, got {a.dtype} {a.shape}")
     if a.dtype == np.uint8:
-        raise EvalInputError(f"{path}: 8-bit PNG; depth PNGs must be 16-bit (depth·256)")
+        raise InputError(f"{path}: 8-bit PNG; depth PNGs must be 16-bit (depth·256)")
     return a.astype(np.float32) / np.float32(scale)
 
 
@@ -105,7 +105,7 @@ def _check_map(a: np.ndarray, where: str) -> np.ndarray:
     if a.ndim == 3 and a.shape[0] == 1:
         a = a[0]
     if a.ndim != 2 or a.size == 0 or not np.issubdtype(a.dtype, np.number):
-        raise EvalInputError(f"{where}: expected an H×W numeric depth map, got {a.dtype} {a.shape}")
+        raise InputError(f"{where}: expected an H×W numeric depth map, got {a.dtype} {a.shape}")
     return a
 
 
@@ -117,7 +117,7 @@ class NpzPredictions:
         try:
             self._npz = np.load(self.source, allow_pickle=False)
         except (OSError, ValueError) as exc:
-            raise EvalInputError(f"{self.source}: cannot read .npz ({exc})") from exc
+            raise InputError(f"{self.source}: cannot read .npz ({exc})") from exc
         self._names = set(self._npz.files)
 
     def _name(self, key: str) -> str | None:
@@ -162,8 +162,8 @@ def open_predictions(path: str | Path) -> NpzPredictions | PngPredictions:
     if path.is_dir():
         store = PngPredictions(path)
         if not store._files:
-            raise EvalInputError(f"{path}: folder holds no .png predictions")
+            raise InputError(f"{path}: folder holds no .png predictions")
         return store
     if path.is_file():
         return NpzPredictions(path)
-    raise EvalInputError(f"{path}: no such prediction file or folder")
+    raise InputError(f"{path}: no such prediction file or folder")

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.eval.errors import EvalDependencyError, EvalInputError
+from mde.errors import DependencyError, InputError
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -149,32 +149,32 @@ def _sha256(path: Path) -> str:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """``torch.load`` a checkpoint and check the keys of the contract (EvalInputError if not)."""
+    """``torch.load`` a checkpoint and check the keys of the contract (InputError if not)."""
     try:
         import torch
     except ImportError as exc:
-        raise EvalDependencyError(f"loading {path} needs torch (pip install 'mde[train]')") from exc
+        raise DependencyError(f"loading {path} needs torch (pip install 'mde[train]')") from exc
 
     path = Path(path)
     if not path.is_file():
-        raise EvalInputError(f"{path}: checkpoint not found")
+        raise InputError(f"{path}: checkpoint not found")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many kinds (pickle, zip, runtime)
-        raise EvalInputError(f"{path}: cannot load checkpoint ({type(exc).__name__}: {exc})") from exc
+        raise InputError(f"{path}: cannot load checkpoint ({type(exc).__name__}: {exc})") from exc
     _validate(ckpt, str(path))
     return ckpt
 
 
 def _validate(ckpt: Any, where: str) -> None:
     if not isinstance(ckpt, Mapping):
-        raise EvalInputError(f"{where}: checkpoint is a {type(ckpt).__name__}, expected a dict")
+        raise InputError(f"{where}: checkpoint is a {type(ckpt).__name__}, expected a dict")
     missing = [k for k in ("model_config", "model", "input_size") if k not in ckpt]
     if missing:
-        raise EvalInputError(f"{where}: checkpoint lacks {missing}")
+        raise InputError(f"{where}: checkpoint lacks {missing}")
     size = ckpt["input_size"]
     if not (isinstance(size, Sequence) and len(size) == 2 and all(int(s) > 0 for s in size)):
-        raise EvalInputError(f"{where}: input_size must be [H, W], got {size!r}")
+        raise InputError(f"{where}: input_size must be [H, W], got {size!r}")
 
 
 def load_predictor(
@@ -204,16 +204,16 @@ def load_predictor(
     try:
         model = factory(ckpt["model_config"])
     except ImportError as exc:
-        raise EvalDependencyError(f"{where}: cannot build the model, an import failed: {exc}") from exc
+        raise DependencyError(f"{where}: cannot build the model, an import failed: {exc}") from exc
     except (ValueError, TypeError, KeyError) as exc:
-        raise EvalInputError(f"{where}: bad model_config ({exc})") from exc
+        raise InputError(f"{where}: bad model_config ({exc})") from exc
     state = ckpt["model"]
     if isinstance(state, Mapping) and state and all(str(k).startswith("module.") for k in state):
         state = {str(k)[len("module."):]: v for k, v in state.items()}  # saved from a DDP wrapper
     try:
         model.load_state_dict(state)
     except (RuntimeError, KeyError, ValueError) as exc:
-        raise EvalInputError(f"{where}: state_dict does not fit model_config ({exc})") from exc
+        raise InputError(f"{where}: state_dict does not fit model_config ({exc})") from exc
     generation = ckpt.get("generation")
     label = name or ckpt.get("name") or (
         default_name(generation) if generation is not None else (path.stem if path else "model")

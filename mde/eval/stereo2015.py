@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 from mde.eval.evaluate import EvalResult, _describe, _Scorer, expand_protocols
 from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH
 
@@ -55,16 +55,16 @@ def read_disparity_png(path: str | Path) -> np.ndarray:
         with Image.open(path) as im:
             a = np.array(im)
     except (OSError, ValueError) as exc:
-        raise EvalInputError(f"{path}: cannot read disparity PNG ({exc})") from exc
+        raise InputError(f"{path}: cannot read disparity PNG ({exc})") from exc
     if a.ndim != 2 or a.dtype == np.uint8:
-        raise EvalInputError(f"{path}: expected a 16-bit single-channel disparity PNG")
+        raise InputError(f"{path}: expected a 16-bit single-channel disparity PNG")
     return a.astype(np.float32) / np.float32(256.0)
 
 
 def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> np.ndarray:
     """``focal·baseline / disparity`` (float64) where disparity > 0, else 0 (invalid)."""
     if not (focal > 0 and baseline > 0):
-        raise ValueError(f"focal and baseline must be positive, got {focal}, {baseline}")
+        raise InputError(f"focal and baseline must be positive, got {focal}, {baseline}")
     d = np.asarray(disparity, dtype=np.float64)
     out = np.zeros_like(d)
     ok = d > 0
@@ -77,7 +77,7 @@ def _parse_calib(path: Path) -> dict[str, np.ndarray]:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise EvalInputError(f"{path}: cannot read calibration ({exc})") from exc
+        raise InputError(f"{path}: cannot read calibration ({exc})") from exc
     for line in text.splitlines():
         k, sep, v = line.partition(":")
         if not sep:
@@ -98,11 +98,11 @@ def read_stereo_calibration(path: str | Path, left: int = 2, right: int = 3) -> 
         p_l = vals[f"P_rect_0{left}"].reshape(3, 4)
         p_r = vals[f"P_rect_0{right}"].reshape(3, 4)
     except (KeyError, ValueError) as exc:
-        raise EvalInputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)") from exc
+        raise InputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)") from exc
     focal = float(p_l[0, 0])
     baseline = float((p_l[0, 3] - p_r[0, 3]) / focal)
     if not (focal > 0 and baseline > 0):
-        raise EvalInputError(f"{path}: implausible focal {focal} / baseline {baseline}")
+        raise InputError(f"{path}: implausible focal {focal} / baseline {baseline}")
     return focal, baseline
 
 
@@ -115,15 +115,15 @@ def find_stereo2015_frames(stereo_dir: str | Path) -> list[StereoFrame]:
         root = root / "training"
     disp_dir = root / "disp_occ_0"
     if not disp_dir.is_dir():
-        raise EvalInputError(f"{disp_dir}: not found (expected a KITTI 2015 training folder)")
+        raise InputError(f"{disp_dir}: not found (expected a KITTI 2015 training folder)")
     frames = []
     for d in sorted(disp_dir.glob("*_10.png")):
         img = root / "image_2" / d.name
         if not img.is_file():
-            raise EvalInputError(f"{img}: missing left image for {d}")
+            raise InputError(f"{img}: missing left image for {d}")
         frames.append(StereoFrame(d.stem, img, d))
     if not frames:
-        raise EvalInputError(f"{disp_dir}: holds no *_10.png disparity maps")
+        raise InputError(f"{disp_dir}: holds no *_10.png disparity maps")
     return frames
 
 
@@ -134,7 +134,7 @@ def _frame_calib(
         path = calib / f"{frame.key.split('_')[0]}.txt" if calib.is_dir() else calib
         return read_stereo_calibration(path)
     if focal is None or baseline is None:
-        raise EvalInputError(
+        raise InputError(
             "KITTI 2015 scoring needs --focal and --baseline (or a calibration file): "
             f"{frame.disparity.parent} ships without calibration"
         )
@@ -178,7 +178,7 @@ def evaluate_stereo2015(
             pred = source.predict(rgb)
         scorer.add(fr.key, pred, gt)
     if missing:
-        raise EvalInputError(f"{path}: no prediction for {len(missing)} frame(s), e.g. {missing[:5]}")
+        raise InputError(f"{path}: no prediction for {len(missing)} frame(s), e.g. {missing[:5]}")
     return EvalResult(
         model=name or label, train_data=tdata, generation=generation, source=kind,
         source_path=path, checkpoint_sha256=sha, data_dir=str(frames[0].disparity.parent.parent),

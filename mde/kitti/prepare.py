@@ -9,6 +9,7 @@ atomically after every shard, so a killed run resumes at the first shard not in 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -17,9 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from mde import __version__
-from mde.errors import MdeUserError, MissingInputError
+from mde.errors import InputError, MissingInputError
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split
 from mde.shards import MANIFEST, check_shard, read_manifest, sha256_file, write_json_atomic, write_lines_atomic
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -71,10 +74,10 @@ def _depth_names(cfg: PrepareConfig) -> tuple[str, str]:
     if train_gt == "auto":
         train_gt = "annotated" if cfg.annotated else "raw"
     if "annotated" in (train_gt, cfg.test_gt) and cfg.annotated is None:
-        raise MdeUserError("annotated GT requested (--train-gt/--test-gt annotated) but no --annotated ROOT given")
+        raise InputError("annotated GT requested (--train-gt/--test-gt annotated) but no --annotated ROOT given")
     for name, v in (("--train-gt", train_gt), ("--test-gt", cfg.test_gt)):
         if v not in ("raw", "annotated"):
-            raise MdeUserError(f"{name} must be raw or annotated, got {v!r}")
+            raise InputError(f"{name} must be raw or annotated, got {v!r}")
     # Published practice: training GT uses camera z, the raw Eigen test GT lidar forward x.
     train = "annotated" if train_gt == "annotated" else "camera_z"
     test = "annotated" if cfg.test_gt == "annotated" else "velo_x"
@@ -89,7 +92,7 @@ def plan(cfg: PrepareConfig) -> tuple[list[SplitPlan], dict[str, Any]]:
     test_drives = {k.split(" ")[0] for k in test.keys}
     overlap = sorted({k.split(" ")[0] for k in train.keys} & test_drives)
     if overlap and not cfg.allow_overlap:
-        raise MdeUserError(
+        raise InputError(
             f"train split {train.name} and test split {test.name} share {len(overlap)} drives "
             f"(e.g. {overlap[0]}): test frames would leak into training. Use --allow-overlap to proceed anyway."
         )
@@ -185,9 +188,9 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     if cfg.annotated is not None and not Path(cfg.annotated).is_dir():
         raise MissingInputError(f"--annotated {cfg.annotated}: not a directory")
     if cfg.shard_rows < 1 or cfg.batch_rows < 1:
-        raise MdeUserError("--shard-rows and batch size must be positive")
+        raise InputError("--shard-rows and batch size must be positive")
     if cfg.compression_level is not None and (cfg.compression != "zstd" or not 1 <= cfg.compression_level <= 22):
-        raise MdeUserError(f"--compression-level {cfg.compression_level}: only zstd takes a level, from 1 to 22")
+        raise InputError(f"--compression-level {cfg.compression_level}: only zstd takes a level, from 1 to 22")
     plans, info = plan(cfg)
     _check_calibration(cfg, plans)
 
@@ -197,7 +200,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         old = json.loads(state_path.read_text())
         if old.get("options") != opts:
             changed = sorted(k for k in set(opts) | set(old.get("options", {})) if opts.get(k) != old.get("options", {}).get(k))
-            raise MdeUserError(
+            raise InputError(
                 f"{cfg.out} was prepared with different options ({', '.join(changed)}); "
                 "rerun with the same options to resume, or use a new --out"
             )
@@ -219,8 +222,8 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
                 skipped[p.name] = sorted(bad)
                 p.keys = [k for k in p.keys if k not in bad]
         plans = [p for p in plans if p.keys]
-        print(f"warning: skipping {sum(len(v) for v in skipped.values())} images with missing files "
-              f"(listed in {cfg.out / 'missing.txt'}); first: {'; '.join(first)}", file=sys.stderr)
+        log.warning(f"warning: skipping {sum(len(v) for v in skipped.values())} images with missing files "
+                    f"(listed in {cfg.out / 'missing.txt'}); first: {'; '.join(first)}")
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(state_path, {"mde_version": __version__, "options": opts, **info, "created": time.time()})

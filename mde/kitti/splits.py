@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mde.errors import InputError
+
 _HERE = Path(__file__).parent / "splits"
 
 #: Named lists shipped with mde (see splits/README.md for their sources).
@@ -18,8 +20,8 @@ NAMED_SPLITS: dict[str, Path] = {
 }
 
 
-class SplitError(ValueError):
-    """A split list that cannot be used (unknown name, malformed line)."""
+class SplitError(InputError):
+    """A split list that cannot be used (unknown name, malformed line, bad ratio)."""
 
 
 @dataclass(frozen=True)
@@ -43,9 +45,9 @@ def resolve_split(name_or_path: str | Path) -> SplitList:
             )
     try:
         keys = _native.read_split(p)
-    except ValueError as e:  # KittiFormatError subclasses MdeError; both name the file and line
-        raise SplitError(str(e)) from e
-    except _native.KittiFormatError as e:
+    # Both name the file and line. ValueError and _native.KittiFormatError: until the native
+    # module raises mde.errors classes (then InputError / KittiFormatError).
+    except (ValueError, InputError, _native.KittiFormatError) as e:
         raise SplitError(str(e)) from e
     if not keys:
         raise SplitError(f"{p}: split list is empty")

@@ -15,10 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import timm
-import torch
-from timm.models._efficientnet_builder import round_channels
+from timm.layers import make_divisible
+from timm.models import clean_state_dict, load_state_dict
 from torch import Tensor, nn
 
+from mde.errors import InputError, MissingInputError
 from mde.model.config import Variant
 
 __all__ = ["EfficientNetEncoder"]
@@ -26,7 +27,8 @@ __all__ = ["EfficientNetEncoder"]
 _OUT_INDICES = (0, 1, 2, 3, 4)  # timm stages 0, 1, 2, 4, 6 → strides 2, 4, 8, 16, 32
 _TIMM_BODY_PREFIXES = ("conv_stem.", "bn1.", "blocks.")
 _TIMM_DROPPED_PREFIXES = ("classifier.",)  # the ImageNet classifier has no place in mde
-_WRAPPER_KEYS = ("state_dict", "model", "state_dict_ema", "model_ema")
+# timm unwraps `state_dict` / `model`; EMA weights are the fallback when neither is there.
+_EMA_KEYS = ("state_dict_ema", "model_ema")
 
 
 class EfficientNetEncoder(nn.Module):
@@ -42,8 +44,8 @@ class EfficientNetEncoder(nn.Module):
         info: Any = self.body.feature_info
         self.skip_channels: tuple[int, ...] = tuple(info.channels())
         self.reductions: tuple[int, ...] = tuple(info.reduction())
-        # Same rounding rule timm uses for the full model's num_features.
-        self.head_channels: int = round_channels(1280, variant.width, 8)
+        # Same rounding rule timm uses for the full model's num_features (its round_channels).
+        self.head_channels: int = make_divisible(1280 * variant.width, 8)
         self.conv_head = nn.Conv2d(self.skip_channels[-1], self.head_channels, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(self.head_channels)
         self.act2 = nn.SiLU()
@@ -63,7 +65,8 @@ class EfficientNetEncoder(nn.Module):
         Accepts a timm full-model state dict for the same EfficientNet size (its classifier is
         dropped) or an ``EfficientNetEncoder.state_dict()``, optionally wrapped under
         ``state_dict``/``model`` and/or prefixed ``module.``. ``.safetensors`` or torch files.
-        Raises ``ValueError`` naming the mismatching keys/shapes instead of loading partially.
+        Raises ``InputError`` naming the mismatching keys/shapes instead of loading partially
+        (``MissingInputError`` when the file does not exist).
         """
         state = _normalise_keys(_read_state_dict(Path(path)))
         expected = self.state_dict()
@@ -86,29 +89,30 @@ class EfficientNetEncoder(nn.Module):
                     parts.append(f"{len(items)} {label}: {shown}")
             if wrong_shape:
                 parts.append("is it a checkpoint of a different EfficientNet size?")
-            raise ValueError("; ".join(parts))
+            raise InputError("; ".join(parts))
         self.load_state_dict(state, strict=True)
 
 
 def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
     if not path.is_file():
-        raise FileNotFoundError(f"encoder checkpoint not found: {path}")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        obj: object = load_file(str(path), device="cpu")
-    else:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(obj, Mapping):
-        for key in _WRAPPER_KEYS:
+        raise MissingInputError(f"encoder checkpoint not found: {path}")
+    not_a_state_dict = f"encoder checkpoint {str(path)!r} is not a state dict of tensors"
+    try:
+        # timm's loader: .safetensors or torch (weights only), `state_dict`/`model` unwrapped,
+        # DDP and torch.compile prefixes stripped.
+        obj: Any = load_state_dict(str(path), use_ema=False, device="cpu", weights_only=True)
+    except AttributeError as e:  # the payload (or its `state_dict`) is not a mapping
+        raise InputError(not_a_state_dict) from e
+    if isinstance(obj, Mapping) and not any(isinstance(v, Tensor) for v in obj.values()):
+        for key in _EMA_KEYS:
             inner = obj.get(key)
             if isinstance(inner, Mapping):
-                obj = inner
+                obj = clean_state_dict(dict(inner))
                 break
     if not isinstance(obj, Mapping) or not all(
         isinstance(k, str) and isinstance(v, Tensor) for k, v in obj.items()
     ):
-        raise ValueError(f"encoder checkpoint {str(path)!r} is not a state dict of tensors")
+        raise InputError(not_a_state_dict)
     return obj
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from .generate import make_synthetic
@@ -52,12 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        info = make_synthetic(args.out, drives=args.drives, frames=args.frames, seed=args.seed,
-                              annotated=args.annotated, progress=args.progress)
-    except ValueError as e:
-        print(f"make-synthetic: error: {e}", file=sys.stderr)
-        return 2
+    """Run ``mde make-synthetic``: the summary on stdout; errors raise mde.errors classes."""
+    info = make_synthetic(args.out, drives=args.drives, frames=args.frames, seed=args.seed,
+                          annotated=args.annotated, progress=args.progress)
     n_frames = sum(len(v) for v in info.frames.values())
     print(f"synthetic world at {info.root}: {len(info.drives)} drives x "
           f"{n_frames // max(1, len(info.drives))} frames "
@@ -70,6 +66,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mde.cli import run_command
+    from mde.log import setup_logging
+
     parser = argparse.ArgumentParser(prog="python -m mde.synthetic")
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    setup_logging()
+    return run_command("mde make-synthetic", run, args)

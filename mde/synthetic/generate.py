@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mde.errors import InputError
+
 from . import calib
 from .fileio import npy_bytes, png_gray16, png_rgb8, write_atomic, write_if_changed
 from .raycast import CameraRays, LidarRays
@@ -155,7 +157,7 @@ def _check_manifest(out: Path, seed: int) -> None:
     if path.exists():
         have = json.loads(path.read_text())
         if have.get("version") != want["version"] or have.get("seed") != want["seed"]:
-            raise ValueError(
+            raise InputError(
                 f"{out} already holds a synthetic world with seed {have.get('seed')} "
                 f"(generator v{have.get('version')}); refusing to mix it with seed {seed} "
                 f"(v{GENERATOR_VERSION}). Use another --out or delete it.")
@@ -170,7 +172,7 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
     atomically. See docs/synthetic.md for the layout.
     """
     if drives < 1 or frames < 1:
-        raise ValueError("drives and frames must be >= 1")
+        raise InputError("drives and frames must be >= 1")
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

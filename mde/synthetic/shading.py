@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scene import (CAR_BODY, CAR_CABIN, CROWN, FACADE, GROUND, LANE_W, POLE, ROOF_BOX,
-                    SIDEWALK, SKY, TRUNK, FrameScene)
+from .scene import CAR_BODY, CAR_CABIN, CROWN, FACADE, GROUND, LANE_W, POLE, ROOF_BOX, SIDEWALK, SKY, TRUNK, FrameScene
 
 _NORMALS = np.array([[-1, 0, 0], [0, -1, 0], [0, 0, -1], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
                     dtype=np.float64)

@@ -65,17 +65,17 @@ def save_atomic(obj: dict[str, Any], path: str | Path) -> str:
 def load(path: str | Path) -> dict[str, Any]:
     import torch
 
-    from mde.errors import MdeUserError
+    from mde.errors import InputError, MissingInputError
 
     path = Path(path)
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise
+    except FileNotFoundError as e:
+        raise MissingInputError(str(e)) from e
     except Exception as e:  # a truncated or foreign file
-        raise MdeUserError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from e
+        raise InputError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from e
     if not isinstance(ck, dict) or "model" not in ck or "model_config" not in ck:
-        raise MdeUserError(f"{path}: not an mde checkpoint (no model / model_config)")
+        raise InputError(f"{path}: not an mde checkpoint (no model / model_config)")
     return ck
 
 

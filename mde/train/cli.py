@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mde.errors import EXIT_OK, MissingInputError
+from mde.errors import EXIT_OK, InputError, MissingInputError
 
 __all__ = [
     "add_train_arguments", "run_train", "add_pseudo_arguments", "run_pseudo",
@@ -156,9 +156,7 @@ def run_pseudo(a: argparse.Namespace) -> int:
     from mde.train.pseudo import PseudoJob, pseudo_label
 
     if a.batch_size < 1 or a.shard_rows < 1:
-        from mde.errors import MdeUserError
-
-        raise MdeUserError("--batch-size and --shard-rows must be ≥ 1")
+        raise InputError("--batch-size and --shard-rows must be ≥ 1")
     res = pseudo_label(PseudoJob(
         teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
         batch_size=a.batch_size, shard_rows=a.shard_rows, confidence=a.confidence, compression=a.compression,
@@ -212,7 +210,8 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_demo(a: argparse.Namespace) -> int:
-    from mde.train.demo import DEMO_NOTE, run_demo as _run
+    from mde.train.demo import DEMO_NOTE
+    from mde.train.demo import run_demo as _run
 
     s = _run(a.out, seed=a.seed, preset=a.preset, device=a.device, progress=a.progress)
     print(s["markdown"])

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from mde.errors import MdeUserError
+from mde.errors import ConfigError
 
 __all__ = [
     "ConfigError",
@@ -49,10 +49,6 @@ __all__ = [
     "config_hash",
     "lr_factor",
 ]
-
-
-class ConfigError(MdeUserError):
-    """A config file or override that does not fit the schema (exit code 2)."""
 
 
 AUGMENT_CHOICES = ("auto", "none", "default", "student")
@@ -451,7 +447,12 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     text = p.read_text()
     try:
         if p.suffix == ".toml":
-            import tomllib
+            import sys
+
+            if sys.version_info >= (3, 11):
+                import tomllib
+            else:  # the same parser, before it joined the standard library
+                import tomli as tomllib
 
             data = tomllib.loads(text)
         elif p.suffix == ".json":

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import MissingInputError, MdeUserError
+from mde.errors import InputError, MissingInputError
 
 __all__ = ["SourceSpec", "make_loader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_images"]
 
@@ -41,7 +41,7 @@ def _manifest(split_dir: Path) -> dict[str, Any]:
         raise MissingInputError(f"{split_dir}: no manifest.json (not a prepared split or pseudo-label directory)")
     man = json.loads(p.read_text())
     if not man.get("complete", True):
-        raise MdeUserError(f"{split_dir}: incomplete (manifest says complete=false); rerun the command that writes it")
+        raise InputError(f"{split_dir}: incomplete (manifest says complete=false); rerun the command that writes it")
     return man
 
 

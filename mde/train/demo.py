@@ -15,13 +15,15 @@ seed-to-seed spread is as large as any teacher/student difference.
 
 from __future__ import annotations
 
-import sys
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mde.shards import write_lines_atomic
+
+log = logging.getLogger(__name__)
 
 __all__ = ["DEMO_PRESETS", "DemoPreset", "make_dataset", "run_demo", "DEMO_NOTE"]
 
@@ -88,20 +90,20 @@ def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny
     from mde.train.iterate import IterateJob, iterate
 
     if preset not in DEMO_PRESETS:
-        from mde.errors import MdeUserError
+        from mde.errors import InputError
 
-        raise MdeUserError(f"--preset must be one of {', '.join(DEMO_PRESETS)}, got {preset!r}")
+        raise InputError(f"--preset must be one of {', '.join(DEMO_PRESETS)}, got {preset!r}")
     p = DEMO_PRESETS[preset]
     out = Path(out)
     t0 = time.perf_counter()
-    print(f"[demo] 1/3 synthetic world + prepared shards in {out} ({p.drives} drives × {p.frames} frames, "
-          f"{p.image_size[0]}x{p.image_size[1]})", file=sys.stderr, flush=True)
+    log.info(f"[demo] 1/3 synthetic world + prepared shards in {out} ({p.drives} drives × {p.frames} frames, "
+             f"{p.image_size[0]}x{p.image_size[1]})")
     data = make_dataset(out, drives=p.drives, frames=p.frames, image_size=p.image_size, seed=seed,
                         progress=progress)
     t1 = time.perf_counter()
     cfg = load_config(p.config, [f"train.seed={seed}"])
-    print(f"[demo] 2/3 iterate: teacher + {generations} students ({cfg.model.name}, preset {p.config}) "
-          f"[data ready in {t1 - t0:.0f} s]", file=sys.stderr, flush=True)
+    log.info(f"[demo] 2/3 iterate: teacher + {generations} students ({cfg.model.name}, preset {p.config}) "
+             f"[data ready in {t1 - t0:.0f} s]")
     summary = iterate(IterateJob(config=cfg, data=data, out=out / "run", generations=generations,
                                  device=device, progress=progress, note=DEMO_NOTE))
     summary["seconds"] = time.perf_counter() - t0

@@ -27,20 +27,22 @@ pseudo-labelling from its last shard. A changed config is refused (use a new RUN
 from __future__ import annotations
 
 import json
-import sys
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mde import __version__
-from mde.errors import MdeUserError, MissingInputError
+from mde.errors import InputError, MissingInputError
 from mde.shards import sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, resolve_device, train
 from mde.train.pseudo import PseudoJob, pseudo_label, verify_generation
+
+log = logging.getLogger(__name__)
 
 __all__ = ["IterateJob", "iterate", "model_name", "load_eval_result", "RUN_FILE"]
 
@@ -68,7 +70,7 @@ def model_name(generation: int, teacher_noise: bool) -> str:
 
 def _say(msg: str) -> None:
     if ddp.is_main():
-        print(f"[iterate] {msg}", file=sys.stderr, flush=True)
+        log.info(f"[iterate] {msg}")
 
 
 def _read(p: Path) -> dict[str, Any]:
@@ -114,7 +116,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         cfg = cfg.replace(ov, where="iterate options")
     G = cfg.iterate.generations if job.generations is None else int(job.generations)
     if G < 0:
-        raise MdeUserError("--generations must be ≥ 0")
+        raise InputError("--generations must be ≥ 0")
     data, run = Path(job.data), Path(job.out)
     if not data.is_dir():
         raise MissingInputError(f"--data {data}: no such directory")
@@ -134,10 +136,10 @@ def iterate(job: IterateJob) -> dict[str, Any]:
 
         try:
             old = Config.from_dict(run_info.get("config", {})).hashed_dict()
-        except MdeUserError:
+        except InputError:
             old = run_info.get("config", {})
         changed = _changed_keys(old, cfg.hashed_dict())
-        raise MdeUserError(
+        raise InputError(
             f"{run} was started with a different config (changed: {', '.join(changed) or 'unknown'}); "
             "rerun with the same config to resume, or use a new --out"
         )

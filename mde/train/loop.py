@@ -23,6 +23,7 @@ import contextlib
 import csv
 import itertools
 import json
+import logging
 import math
 import os
 import signal
@@ -37,14 +38,16 @@ from typing import Any
 import numpy as np
 
 from mde import __version__
-from mde.errors import MdeUserError
+from mde.errors import InputError, RunInterrupted
 from mde.shards import write_json_atomic, write_lines_atomic
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, config_hash, lr_factor
 from mde.train.data import SourceSpec, make_loader, normalize_images, split_size
 
-__all__ = ["TrainJob", "TrainResult", "Interrupted", "train", "resolve_device", "data_fingerprint",
+log = logging.getLogger(__name__)
+
+__all__ = ["TrainJob", "TrainResult", "train", "resolve_device", "data_fingerprint",
            "CHECKPOINT", "HISTORY"]
 
 CHECKPOINT = "checkpoint.pt"
@@ -53,10 +56,6 @@ HISTORY = "history.jsonl"
 
 def _on_step(out: Path, step: int) -> None:
     """Hook called on rank 0 after every optimiser step (no-op; tests patch it to pace a run)."""
-
-
-class Interrupted(KeyboardInterrupt):
-    """Raised after SIGTERM/SIGINT once the state is checkpointed (the CLI exits 130)."""
 
 
 @dataclass
@@ -302,10 +301,7 @@ def _progress(total: int, initial: int, enabled: bool, desc: str) -> Any:
 
 
 def _log(bar: Any, msg: str) -> None:
-    if bar is not None:
-        bar.write(msg, file=sys.stderr)
-    else:
-        print(msg, file=sys.stderr, flush=True)
+    log.info(msg)  # mde.log's handler writes through tqdm.write, so a running bar stays intact
 
 
 # ---------------------------------------------------------------------------------------------
@@ -326,12 +322,12 @@ def train(job: TrainJob) -> TrainResult:
 
     for s in job.sources:
         if not (Path(s.path) / "manifest.json").is_file():
-            raise MdeUserError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
+            raise InputError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
     stored = split_size(job.sources[0].path)
     size: tuple[int, int] = (int(cfg.data.input_size[0]), int(cfg.data.input_size[1])) if cfg.data.input_size \
         else stored
     if size[0] % 32 or size[1] % 32:
-        raise MdeUserError(
+        raise InputError(
             f"the training size {size[0]}x{size[1]} (the stored size of {job.sources[0].path}) is not a multiple "
             "of 32; set data.input_size or prepare with such an --image-size (e.g. 256x512)"
         )
@@ -341,23 +337,22 @@ def train(job: TrainJob) -> TrainResult:
     resume_ck: dict[str, Any] | None = None
     if ck_path.is_file():
         if not job.resume:
-            raise MdeUserError(f"{out} already holds {CHECKPOINT}; pass --resume to continue it, or use a new --out")
+            raise InputError(f"{out} already holds {CHECKPOINT}; pass --resume to continue it, or use a new --out")
         resume_ck = ckpt_io.load(ck_path)
         stale = resume_ck.get("config_hash") != chash or resume_ck.get("data_fingerprint") != fingerprint
         if stale and job.restart_stale:
             if main:
-                print(f"{job.name}: {ck_path} belongs to another config or other data; starting afresh",
-                      file=sys.stderr)
+                log.warning(f"{job.name}: {ck_path} belongs to another config or other data; starting afresh")
             resume_ck = None
     if resume_ck is not None:
         if resume_ck.get("config_hash") != chash:
             changed = _changed_keys(resume_ck.get("config", {}), cfg.training_dict())
-            raise MdeUserError(
+            raise InputError(
                 f"{ck_path} was trained with a different config (changed: {', '.join(changed) or 'unknown'}); "
                 "rerun with the same config to resume, or use a new --out"
             )
         if resume_ck.get("data_fingerprint") != fingerprint:
-            raise MdeUserError(
+            raise InputError(
                 f"{ck_path} was trained on different data (fingerprint {str(resume_ck.get('data_fingerprint'))[:12]} "
                 f"!= {fingerprint[:12]}); use a new --out"
             )
@@ -371,7 +366,7 @@ def train(job: TrainJob) -> TrainResult:
 
     world = info.world_size
     if cfg.train.batch_size % world:
-        raise MdeUserError(f"train.batch_size {cfg.train.batch_size} (global) is not divisible by {world} ranks")
+        raise InputError(f"train.batch_size {cfg.train.batch_size} (global) is not divisible by {world} ranks")
     per_rank = cfg.train.batch_size // world
     noise = cfg.model.noise
     loader = make_loader(
@@ -383,7 +378,7 @@ def train(job: TrainJob) -> TrainResult:
     if cfg.train.steps_per_epoch:
         n_batches = min(n_batches, cfg.train.steps_per_epoch)
     if n_batches < 1:
-        raise MdeUserError(f"the training data is smaller than one batch of {per_rank} per rank")
+        raise InputError(f"the training data is smaller than one batch of {per_rank} per rank")
     epochs = cfg.train.epochs
     total_steps = epochs * n_batches
 
@@ -510,7 +505,7 @@ def train(job: TrainJob) -> TrainResult:
                     if use_cl:
                         x = x.contiguous(memory_format=torch.channels_last)
                     if tuple(x.shape[-2:]) != tuple(size):
-                        raise MdeUserError(f"loader produced {tuple(x.shape[-2:])} batches, expected {size}")
+                        raise InputError(f"loader produced {tuple(x.shape[-2:])} batches, expected {size}")
                     with torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=amp):
                         pred = net(x)
                     loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha,
@@ -539,7 +534,7 @@ def train(job: TrainJob) -> TrainResult:
                             bar.set_postfix_str(f"ep {epoch + 1}/{epochs} loss {lv:.3f}")
                     if flags[1] > 0:
                         save()
-                        raise Interrupted(f"stopped by signal at step {step}; rerun the same command to resume")
+                        raise RunInterrupted(f"stopped by signal at step {step}; rerun the same command to resume")
                     if every and step % every == 0 and batch < n_batches:
                         save()
                 if hasattr(it, "close"):

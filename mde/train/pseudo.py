@@ -38,12 +38,12 @@ from typing import Any
 import numpy as np
 
 from mde import __version__
-from mde.errors import MdeUserError, MissingInputError
+from mde.errors import InputError, MissingInputError, RunInterrupted
 from mde.shards import sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.config import canonical_json, config_hash
 from mde.train.data import normalize_images
-from mde.train.loop import Interrupted, resolve_device
+from mde.train.loop import resolve_device
 from mde.train.pseudo_io import open_writer
 
 __all__ = ["PseudoJob", "PseudoResult", "pseudo_label", "CONFIDENCE_FORMULA", "shard_name", "verify_generation"]
@@ -112,7 +112,7 @@ class _Rows:
         self.dir = split_dir
         man = json.loads((split_dir / MANIFEST).read_text())
         if not man.get("complete", True):
-            raise MdeUserError(f"{split_dir}: incomplete split (rerun prepare-kitti)")
+            raise InputError(f"{split_dir}: incomplete split (rerun prepare-kitti)")
         self.files = [split_dir / e["file"] for e in man["shards"]]
         self.manifest = man
         keys: list[str] = []
@@ -206,7 +206,7 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
     rows = _Rows(split_dir)
     n = len(rows)
     if n == 0:
-        raise MdeUserError(f"{split_dir}: holds no rows")
+        raise InputError(f"{split_dir}: holds no rows")
     stored = tuple(rows.manifest.get("stored_size") or rows.image(0).shape[:2])
     keys_hash = config_hash(rows.keys)
     label_cfg = {"split_keys_sha256": keys_hash, "input_size": list(in_size), "stored_size": list(stored),
@@ -221,7 +221,7 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
             return PseudoResult(out, int(man["rows"]), len(man["shards"]), fingerprint, generation,
                                 already_complete=True, seconds=time.perf_counter() - t0)
         if not job.overwrite:
-            raise MdeUserError(
+            raise InputError(
                 f"{out} holds a pseudo-label generation of another teacher or labelling config "
                 f"(fingerprint {str(man.get('fingerprint'))[:12]}, now {fingerprint[:12]}); use a new --out or --overwrite"
             )
@@ -331,7 +331,7 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
             try:
                 for i in range(0, len(idx), job.batch_size):
                     if stop["flag"]:
-                        raise Interrupted("pseudo-labelling stopped by signal; rerun the same command to resume")
+                        raise RunInterrupted("pseudo-labelling stopped by signal; rerun the same command to resume")
                     sel = idx[i : i + job.batch_size]
                     ta = time.perf_counter()
                     imgs = np.stack([rows.image(int(g)) for g in sel])
@@ -382,7 +382,7 @@ def pseudo_label(job: PseudoJob) -> PseudoResult:
             sp = prog / f"rank-{r:05d}-of-{world:05d}.json"
             s = json.loads(sp.read_text())
             if s.get("plan_id") != plan_id:
-                raise MdeUserError(f"{sp}: rank {r} labelled under another plan; rerun to finish the generation")
+                raise InputError(f"{sp}: rank {r} labelled under another plan; rerun to finish the generation")
             entries += s["shards"]
         entries.sort(key=lambda e: e["file"])
         _check_complete(out, entries, rows.keys)
@@ -417,10 +417,10 @@ def _check_complete(out: Path, entries: list[dict[str, Any]], keys: list[str]) -
             for i in range(r.num_record_batches):
                 seen += r.get_batch(i).column("key").to_pylist()
     if len(seen) != len(set(seen)):
-        raise MdeUserError(f"{out}: a key was written twice across the shards")
+        raise InputError(f"{out}: a key was written twice across the shards")
     if set(seen) != set(keys):
         missing = sorted(set(keys) - set(seen))
-        raise MdeUserError(f"{out}: {len(missing)} source rows have no pseudo-label (e.g. {missing[:1]}); rerun")
+        raise InputError(f"{out}: {len(missing)} source rows have no pseudo-label (e.g. {missing[:1]}); rerun")
 
 
 def ck_name(path: Path, model: Any) -> str:

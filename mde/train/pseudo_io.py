@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from mde.errors import ShardError
+
 __all__ = ["open_writer", "PyPseudoWriter", "quantize_depth", "quantize_confidence", "read_pseudo",
            "read_shard_metadata", "native_writer_available", "encode_depth", "decode_depth", "decode_confidence",
            "ENCODING", "PLANES", "VDELTA"]
@@ -59,7 +61,7 @@ def decode_depth(cell: bytes, height: int, width: int, encoding: str | None = EN
     if encoding in (None, "raw"):
         return np.frombuffer(cell, "<u2").reshape(height, width)
     if encoding not in (ENCODING, PLANES, VDELTA):
-        raise ValueError(f"unknown depth encoding {encoding!r} (written by a newer mde?)")
+        raise ShardError(f"unknown depth encoding {encoding!r} (written by a newer mde?)")
     if encoding == ENCODING:
         cell = pa.Codec("zstd").decompress(cell, decompressed_size=2 * height * width, asbytes=True)
     b = np.frombuffer(cell, np.uint8).reshape(2, height, width).astype(np.uint16)
@@ -77,7 +79,7 @@ def decode_confidence(cell: bytes, height: int, width: int, encoding: str | None
     if encoding == "zstd":
         cell = pa.Codec("zstd").decompress(cell, decompressed_size=height * width, asbytes=True)
     elif encoding is not None:
-        raise ValueError(f"unknown confidence encoding {encoding!r} (written by a newer mde?)")
+        raise ShardError(f"unknown confidence encoding {encoding!r} (written by a newer mde?)")
     return np.frombuffer(cell, np.uint8).reshape(height, width)
 
 
