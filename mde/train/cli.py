@@ -113,6 +113,8 @@ def run_train(a: argparse.Namespace) -> int:
     sources = [SourceSpec(data / a.split)]
     for pd in a.pseudo:
         _need_dir(pd, "--pseudo")
+        if not (Path(pd) / "manifest.json").is_file():
+            raise MissingInputError(f"--pseudo {pd}: no pseudo-label generation here (no manifest.json)")
         sources.append(SourceSpec(data / "unlabeled", depth_from=pd, weight=cfg.data.pseudo_weight))
     for s in sources:
         if not (s.path / "manifest.json").is_file():
