@@ -22,6 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mde.errors import InputError
+
 __all__ = [
     "Box",
     "PROTOCOLS",
@@ -77,7 +79,10 @@ def _native_box(name: str, height: int, width: int) -> Box:
     from mde import _native
 
     _check_size(height, width)
-    return Box(*_native.crop_box(name, int(height), int(width)))
+    try:
+        return Box(*_native.crop_box(name, int(height), int(width)))
+    except ValueError as exc:  # a frame too small for this crop is the user's input, not a bug
+        raise InputError(str(exc)) from exc
 
 
 def garg_box(height: int, width: int) -> Box:
@@ -92,7 +97,7 @@ def eigen_box(height: int, width: int) -> Box:
 
 def kb_crop_box(height: int, width: int) -> Box:
     """KITTI-benchmark crop: 352×1216 with ``top = H − 352`` and ``left = (W − 1216) // 2``
-    (ValueError on a smaller frame)."""
+    (InputError on a smaller frame)."""
     return _native_box("kb", height, width)
 
 

@@ -26,13 +26,11 @@ Schema metadata ``b"mde"`` is JSON with at least ``format_version`` (1), ``split
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.errors import MdeUserError
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 from mde.format import Manifest, find_split_dir
 from mde.format.rows import decode_depth, decode_image, iter_shard_rows, open_shard, shard_metadata
 
@@ -86,39 +84,27 @@ class TestSetInfo:
         return DEPTH_SOURCES.get(self.depth_source, self.depth_source)
 
 
-@contextmanager
-def _as_eval_error() -> Iterator[None]:
-    """``mde.format`` raises mde's own errors; ``mde.eval`` reports bad input as EvalInputError."""
-    try:
-        yield
-    except MdeUserError as exc:
-        raise EvalInputError(str(exc)) from exc
-
-
 def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
     """``DATA/<split>`` if it has a manifest, else ``DATA`` itself if *it* has one."""
-    with _as_eval_error():
-        return find_split_dir(data_dir, split)
+    return find_split_dir(data_dir, split)
 
 
 def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None]]:
-    with _as_eval_error():
-        manifest = Manifest.read(split_dir)
+    manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
     shards = [split_dir / e.file for e in manifest.shards]
     if not shards:
-        raise EvalInputError(f"{path}: lists no shards")
+        raise InputError(f"{path}: lists no shards")
     for s in shards:
         if not s.is_file():
-            raise EvalInputError(f"{s}: listed in {path} but missing")
+            raise InputError(f"{s}: listed in {path} but missing")
     return shards, [None if e.rows is None else int(e.rows) for e in manifest.shards]
 
 
 def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
-    with _as_eval_error():
-        meta = shard_metadata(reader, path)
+    meta = shard_metadata(reader, path)
     if meta is None:
-        raise EvalInputError(f"{path}: schema metadata has no b'mde' entry")
+        raise InputError(f"{path}: schema metadata has no b'mde' entry")
     return meta
 
 
@@ -126,26 +112,25 @@ def _check_schema(path: Path, reader: Any) -> None:
     names = set(reader.schema.names)
     missing = [c for c in _REQUIRED if c not in names]
     if missing:
-        raise EvalInputError(f"{path}: missing column(s) {missing}")
+        raise InputError(f"{path}: missing column(s) {missing}")
 
 
 def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     """Describe a prepared split without reading any rows."""
     split_dir = resolve_split_dir(data_dir, split)
     shards, rows = _listed_shards(split_dir)
-    with _as_eval_error():
-        reader = open_shard(shards[0])
+    reader = open_shard(shards[0])
     _check_schema(shards[0], reader)
     meta = _schema_meta(shards[0], reader)
     version = meta.get("format_version")
     if version not in SUPPORTED_FORMAT_VERSIONS:
-        raise EvalInputError(
+        raise InputError(
             f"{shards[0]}: format_version {version!r} is not supported (supported: "
             f"{SUPPORTED_FORMAT_VERSIONS})"
         )
     depth_source = meta.get("depth_source")
     if not isinstance(depth_source, str):
-        raise EvalInputError(f"{shards[0]}: schema metadata lacks depth_source")
+        raise InputError(f"{shards[0]}: schema metadata lacks depth_source")
     return TestSetInfo(
         split_dir=split_dir,
         split=str(meta.get("split", split)),
@@ -169,27 +154,25 @@ def iter_test_rows(
     """
     info = read_test_info(data_dir, split)
     for path, expected in zip(info.shards, info.shard_rows):
-        with _as_eval_error():
-            reader = open_shard(path)
+        reader = open_shard(path)
         _check_schema(path, reader)
         meta = _schema_meta(path, reader)
         if meta.get("depth_source") != info.depth_source:
-            raise EvalInputError(
+            raise InputError(
                 f"{path}: depth_source {meta.get('depth_source')!r} differs from "
                 f"{info.shards[0].name}'s {info.depth_source!r}"
             )
         names = reader.schema.names
         columns = [c for c in _SCALAR_COLUMNS if c in names] + (["image"] if with_images else []) + ["depth"]
         seen = 0
-        with _as_eval_error():
-            for row in iter_shard_rows(path, columns):
-                if with_images and row["image"] is None:
-                    raise EvalInputError(f"{path} (key {row['key']!r}): image is NULL")
-                row.setdefault("image", None)
-                row["shard"] = path
-                seen += 1
-                yield row
+        for row in iter_shard_rows(path, columns):
+            if with_images and row["image"] is None:
+                raise InputError(f"{path} (key {row['key']!r}): image is NULL")
+            row.setdefault("image", None)
+            row["shard"] = path
+            seen += 1
+            yield row
         if expected is not None and seen != expected:
-            raise EvalInputError(
+            raise InputError(
                 f"{path}: manifest.json lists {expected} rows but the shard holds {seen}"
             )

@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 
 __all__ = [
     "DEPTH_PNG_SCALE",
@@ -70,7 +70,7 @@ def read_depth_png(path: str | Path, scale: float = DEPTH_PNG_SCALE) -> np.ndarr
     try:
         a = _native.read_depth_png(path)
     except (OSError, _native.MdeError) as exc:
-        raise EvalInputError(f"{path}: cannot read PNG; depth PNGs must be single-channel 16-bit "
+        raise InputError(f"{path}: cannot read PNG; depth PNGs must be single-channel 16-bit "
                              f"(depth·256) ({exc})") from exc
     return a.astype(np.float32) / np.float32(scale)
 
@@ -101,7 +101,7 @@ def _check_map(a: np.ndarray, where: str) -> np.ndarray:
     if a.ndim == 3 and a.shape[0] == 1:
         a = a[0]
     if a.ndim != 2 or a.size == 0 or not np.issubdtype(a.dtype, np.number):
-        raise EvalInputError(f"{where}: expected an H×W numeric depth map, got {a.dtype} {a.shape}")
+        raise InputError(f"{where}: expected an H×W numeric depth map, got {a.dtype} {a.shape}")
     return a
 
 
@@ -113,7 +113,7 @@ class NpzPredictions:
         try:
             self._npz = np.load(self.source, allow_pickle=False)
         except (OSError, ValueError) as exc:
-            raise EvalInputError(f"{self.source}: cannot read .npz ({exc})") from exc
+            raise InputError(f"{self.source}: cannot read .npz ({exc})") from exc
         self._names = set(self._npz.files)
 
     def _name(self, key: str) -> str | None:
@@ -158,8 +158,8 @@ def open_predictions(path: str | Path) -> NpzPredictions | PngPredictions:
     if path.is_dir():
         store = PngPredictions(path)
         if not store._files:
-            raise EvalInputError(f"{path}: folder holds no .png predictions")
+            raise InputError(f"{path}: folder holds no .png predictions")
         return store
     if path.is_file():
         return NpzPredictions(path)
-    raise EvalInputError(f"{path}: no such prediction file or folder")
+    raise InputError(f"{path}: no such prediction file or folder")

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.eval.errors import EvalInputError
+from mde.errors import InputError
 from mde.eval.evaluate import EvalResult, _describe, _Scorer, expand_protocols
 from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH
 
@@ -54,7 +54,7 @@ def read_disparity_png(path: str | Path) -> np.ndarray:
     try:
         a = _native.read_depth_png(path)  # KITTI's 16-bit grey PNG, whatever the quantity
     except (OSError, _native.MdeError) as exc:
-        raise EvalInputError(f"{path}: cannot read disparity PNG; expected a 16-bit single-channel "
+        raise InputError(f"{path}: cannot read disparity PNG; expected a 16-bit single-channel "
                              f"disparity PNG ({exc})") from exc
     return a.astype(np.float32) / np.float32(256.0)
 
@@ -62,7 +62,7 @@ def read_disparity_png(path: str | Path) -> np.ndarray:
 def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> np.ndarray:
     """``focal·baseline / disparity`` (float64) where disparity > 0, else 0 (invalid)."""
     if not (focal > 0 and baseline > 0):
-        raise ValueError(f"focal and baseline must be positive, got {focal}, {baseline}")
+        raise InputError(f"focal and baseline must be positive, got {focal}, {baseline}")
     d = np.asarray(disparity, dtype=np.float64)
     out = np.zeros_like(d)
     ok = d > 0
@@ -79,15 +79,15 @@ def read_stereo_calibration(path: str | Path, left: int = 2, right: int = 3) -> 
     try:
         vals = _native.read_calib(path)  # the KITTI calibration parser of the data pipeline
     except (OSError, _native.MdeError) as exc:
-        raise EvalInputError(f"{path}: cannot read calibration ({exc})") from exc
+        raise InputError(f"{path}: cannot read calibration ({exc})") from exc
     p_l, p_r = vals.get(f"P_rect_0{left}"), vals.get(f"P_rect_0{right}")
     if not (isinstance(p_l, list) and len(p_l) == 12 and isinstance(p_r, list) and len(p_r) == 12):
-        raise EvalInputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)")
-    p_l, p_r = np.array(p_l, np.float64).reshape(3, 4), np.array(p_r, np.float64).reshape(3, 4)
-    focal = float(p_l[0, 0])
-    baseline = float((p_l[0, 3] - p_r[0, 3]) / focal)
+        raise InputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)")
+    m_l, m_r = np.array(p_l, np.float64).reshape(3, 4), np.array(p_r, np.float64).reshape(3, 4)
+    focal = float(m_l[0, 0])
+    baseline = float((m_l[0, 3] - m_r[0, 3]) / focal)
     if not (focal > 0 and baseline > 0):
-        raise EvalInputError(f"{path}: implausible focal {focal} / baseline {baseline}")
+        raise InputError(f"{path}: implausible focal {focal} / baseline {baseline}")
     return focal, baseline
 
 
@@ -100,15 +100,15 @@ def find_stereo2015_frames(stereo_dir: str | Path) -> list[StereoFrame]:
         root = root / "training"
     disp_dir = root / "disp_occ_0"
     if not disp_dir.is_dir():
-        raise EvalInputError(f"{disp_dir}: not found (expected a KITTI 2015 training folder)")
+        raise InputError(f"{disp_dir}: not found (expected a KITTI 2015 training folder)")
     frames = []
     for d in sorted(disp_dir.glob("*_10.png")):
         img = root / "image_2" / d.name
         if not img.is_file():
-            raise EvalInputError(f"{img}: missing left image for {d}")
+            raise InputError(f"{img}: missing left image for {d}")
         frames.append(StereoFrame(d.stem, img, d))
     if not frames:
-        raise EvalInputError(f"{disp_dir}: holds no *_10.png disparity maps")
+        raise InputError(f"{disp_dir}: holds no *_10.png disparity maps")
     return frames
 
 
@@ -119,7 +119,7 @@ def _frame_calib(
         path = calib / f"{frame.key.split('_')[0]}.txt" if calib.is_dir() else calib
         return read_stereo_calibration(path)
     if focal is None or baseline is None:
-        raise EvalInputError(
+        raise InputError(
             "KITTI 2015 scoring needs --focal and --baseline (or a calibration file): "
             f"{frame.disparity.parent} ships without calibration"
         )
@@ -161,11 +161,11 @@ def evaluate_stereo2015(
             try:
                 rgb = _native.read_rgb_png(fr.image)
             except (OSError, _native.MdeError) as exc:
-                raise EvalInputError(f"{fr.image}: cannot read image ({exc})") from exc
+                raise InputError(f"{fr.image}: cannot read image ({exc})") from exc
             pred = source.predict(rgb)
         scorer.add(fr.key, pred, gt)
     if missing:
-        raise EvalInputError(f"{path}: no prediction for {len(missing)} frame(s), e.g. {missing[:5]}")
+        raise InputError(f"{path}: no prediction for {len(missing)} frame(s), e.g. {missing[:5]}")
     return EvalResult(
         model=name or label, train_data=tdata, generation=generation, source=kind,
         source_path=path, checkpoint_sha256=sha, data_dir=str(frames[0].disparity.parent.parent),

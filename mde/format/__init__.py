@@ -7,11 +7,24 @@ names, split lookup), :mod:`~mde.format.manifest` (``manifest.json``), :mod:`~md
 (decoding and iterating rows), :mod:`~mde.format.inspect` (``mde inspect``).
 """
 
-from mde.format.atomic import (json_text, sha256_file, write_bytes_atomic, write_json_atomic, write_lines_atomic,
-                               write_text_atomic)
+from mde.format.atomic import (
+                               json_text,
+                               sha256_file,
+                               write_bytes_atomic,
+                               write_json_atomic,
+                               write_lines_atomic,
+                               write_text_atomic,
+)
 from mde.format.manifest import Manifest, ShardCheck, ShardEntry, manifest_path
-from mde.format.naming import (MANIFEST, PREPARE_STATE, find_split_dir, part_name, pseudo_name, pseudo_prefix,
-                               pseudo_world_tag)
+from mde.format.naming import (
+                               MANIFEST,
+                               PREPARE_STATE,
+                               find_split_dir,
+                               part_name,
+                               pseudo_name,
+                               pseudo_prefix,
+                               pseudo_world_tag,
+)
 from mde.format.rows import SplitRows, decode_row, iter_rows
 
 __all__ = [

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.errors import MdeUserError, MissingInputError
+from mde.errors import MissingInputError, ShardError
 from mde.format.atomic import sha256_file, write_json_atomic
 from mde.format.naming import MANIFEST
 
@@ -103,7 +103,7 @@ class Manifest:
     @classmethod
     def read(cls, directory: str | Path) -> Manifest:
         """The manifest of a split or generation directory: :class:`MissingInputError` when there
-        is none, :class:`MdeUserError` when it cannot be parsed."""
+        is none, :class:`ShardError` when it cannot be parsed."""
         p = manifest_path(directory)
         try:
             text = p.read_text()
@@ -112,16 +112,16 @@ class Manifest:
         try:
             return cls.from_dict(json.loads(text), where=p)
         except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-            raise MdeUserError(f"{p}: corrupt manifest: {e}") from None
+            raise ShardError(f"{p}: corrupt manifest: {e}") from None
 
     @classmethod
     def from_dict(cls, d: Any, *, where: str | Path = MANIFEST) -> Manifest:
         if not isinstance(d, dict):
-            raise MdeUserError(f"{where}: corrupt manifest: not a JSON object")
+            raise ShardError(f"{where}: corrupt manifest: not a JSON object")
         shards = d.get("shards")
         if not isinstance(shards, list) or not all(isinstance(e, dict) and isinstance(e.get("file"), str)
                                                    for e in shards):
-            raise MdeUserError(f"{where}: corrupt manifest: 'shards' is not a list of entries with a 'file'")
+            raise ShardError(f"{where}: corrupt manifest: 'shards' is not a list of entries with a 'file'")
         return cls(
             shards=[ShardEntry.from_dict(e) for e in shards],
             rows=d.get("rows"),
@@ -149,7 +149,7 @@ class Manifest:
         """Refuse a directory whose writer has not finished (a manifest without ``complete`` is an
         older or hand-written one and counts as finished)."""
         if self.complete is False:
-            raise MdeUserError(f"{directory}: incomplete (manifest says complete=false); rerun the command that writes it")
+            raise ShardError(f"{directory}: incomplete (manifest says complete=false); rerun the command that writes it")
         return self
 
     def verify(self, directory: str | Path, *, deep: bool = True) -> list[ShardCheck]:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import MdeUserError
+from mde.errors import ShardError
 from mde.format.manifest import Manifest
 
 __all__ = ["decode_image", "decode_depth", "decode_row", "open_shard", "shard_metadata", "shard_keys",
@@ -26,7 +26,7 @@ def decode_image(buf: Any, height: int, width: int, *, where: str = "image") -> 
     """``H × W × 3`` uint8 view of an RGB buffer (read-only)."""
     a = np.frombuffer(buf, dtype=np.uint8)
     if a.size != height * width * 3:
-        raise MdeUserError(f"{where}: image has {a.size} bytes, expected {height}*{width}*3")
+        raise ShardError(f"{where}: image has {a.size} bytes, expected {height}*{width}*3")
     return a.reshape(height, width, 3)
 
 
@@ -34,7 +34,7 @@ def decode_depth(buf: Any, height: int, width: int, *, where: str = "depth") -> 
     """``H × W`` float32 metres from little-endian uint16 depth·256 (0 stays 0 = invalid)."""
     a = np.frombuffer(buf, dtype="<u2")
     if a.size != height * width:
-        raise MdeUserError(f"{where}: depth has {a.size} values, expected {height}*{width}")
+        raise ShardError(f"{where}: depth has {a.size} values, expected {height}*{width}")
     return a.reshape(height, width).astype(np.float32) / np.float32(256.0)
 
 
@@ -59,7 +59,7 @@ def open_shard(path: str | Path) -> Any:
         # No context manager: numpy views handed out keep the mapping alive.
         return pa.ipc.open_file(pa.memory_map(str(path), "r"))
     except (OSError, pa.ArrowInvalid) as exc:
-        raise MdeUserError(f"{path}: not an Arrow IPC file ({exc})") from exc
+        raise ShardError(f"{path}: not an Arrow IPC file ({exc})") from exc
 
 
 def shard_metadata(reader: Any, path: str | Path) -> dict[str, Any] | None:
@@ -70,9 +70,9 @@ def shard_metadata(reader: Any, path: str | Path) -> dict[str, Any] | None:
     try:
         meta = json.loads(raw)
     except ValueError as exc:
-        raise MdeUserError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
+        raise ShardError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
     if not isinstance(meta, dict):
-        raise MdeUserError(f"{path}: b'mde' schema metadata is not a JSON object")
+        raise ShardError(f"{path}: b'mde' schema metadata is not a JSON object")
     return meta
 
 
