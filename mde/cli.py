@@ -8,10 +8,13 @@ import importlib
 import os
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from mde import __version__
 from mde.errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_VERIFY_FAILED, MdeUserError
+
+if TYPE_CHECKING:
+    from mde.train.runtime import Callbacks
 
 # name -> (module, add_arguments function, run function, one-line help)
 _DELEGATED: dict[str, tuple[str, str, str, str]] = {
@@ -184,9 +187,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, callbacks: Callbacks | None = None) -> int:
+    """Run one command; ``callbacks`` reach the train, pseudo-label and iterate jobs (for a
+    program that runs the CLI in process and observes or paces the run)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.callbacks = callbacks
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_BAD_INPUT

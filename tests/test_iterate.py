@@ -3,7 +3,7 @@ recovery (SIGKILL mid-training and mid-pseudo-labelling, then rerun), and 2-proc
 (torchrun, gloo on CPU) for pseudo-labelling and training.
 
 The runs are subprocesses of the real CLI. A wrapper paces them (a sleep per step / per shard,
-patched into the no-op hooks) so the kill lands mid-step reliably on a slow machine.
+passed as ``mde.cli.main(argv, callbacks=...)``) so the kill lands mid-step reliably on a slow machine.
 """
 
 from __future__ import annotations
@@ -33,11 +33,11 @@ SETS = ["data.input_size=null", "train.epochs=2", "train.steps_per_epoch=3", "da
 
 PACED = """\
 import sys, time
-import mde.train.loop as L, mde.train.pseudo as P
-L._on_step = lambda out, step: time.sleep(float(sys.argv[1]))
-P._on_shard_written = lambda path, rank: time.sleep(float(sys.argv[2]))
 from mde.cli import main
-sys.exit(main(sys.argv[3:]))
+from mde.train.runtime import Callbacks
+step_s, shard_s = float(sys.argv[1]), float(sys.argv[2])
+sys.exit(main(sys.argv[3:], callbacks=Callbacks(on_step=lambda step, loss: time.sleep(step_s),
+                                                on_shard_written=lambda path, rank: time.sleep(shard_s))))
 """
 
 

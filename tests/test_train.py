@@ -194,14 +194,15 @@ def _env(**extra: str) -> dict[str, str]:
     return env
 
 
-# A wrapper that paces training (a sleep per step) so a test can signal it mid-run.
+# A wrapper that paces training (a sleep per step, through the CLI's callbacks) so a test can
+# signal it mid-run.
 PACED = """\
 import sys, time
-import mde.train.loop as L, mde.train.pseudo as P
-L._on_step = lambda out, step: time.sleep(float(sys.argv[1]))
-P._on_shard_written = lambda path, rank: time.sleep(float(sys.argv[2]))
 from mde.cli import main
-sys.exit(main(sys.argv[3:]))
+from mde.train.runtime import Callbacks
+step_s, shard_s = float(sys.argv[1]), float(sys.argv[2])
+sys.exit(main(sys.argv[3:], callbacks=Callbacks(on_step=lambda step, loss: time.sleep(step_s),
+                                                on_shard_written=lambda path, rank: time.sleep(shard_s))))
 """
 
 
@@ -317,8 +318,6 @@ def test_pseudo_labels_read_back_equal_teacher_predictions(teacher, tiny_data, t
 
 
 def test_pseudo_resumes_per_shard(teacher, tiny_data, tmp_path, monkeypatch):
-    import mde.train.pseudo as P
-
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     _pseudo(teacher, tiny_data, tmp_path / "ref")
     ref_man = json.loads((tmp_path / "ref" / "manifest.json").read_text())
@@ -329,9 +328,8 @@ def test_pseudo_resumes_per_shard(teacher, tiny_data, tmp_path, monkeypatch):
         if len(written) == 2:
             raise SystemExit("killed")
 
-    monkeypatch.setattr(P, "_on_shard_written", die_after_two)
     with pytest.raises(SystemExit):
-        _pseudo(teacher, tiny_data, tmp_path / "g")
+        _pseudo(teacher, tiny_data, tmp_path / "g", on_shard_written=die_after_two)
     assert not (tmp_path / "g" / "manifest.json").exists()
     # Leftovers of a kill: a stray temp file, and a corrupted finished shard, both handled.
     (tmp_path / "g" / ".pseudo-00000-of-00001-00002.arrow.tmp").write_bytes(b"partial")
@@ -339,8 +337,7 @@ def test_pseudo_resumes_per_shard(teacher, tiny_data, tmp_path, monkeypatch):
     with open(written[1], "r+b") as f:
         f.write(b"XX")
     seen = []
-    monkeypatch.setattr(P, "_on_shard_written", lambda path, rank: seen.append(path.name))
-    res = _pseudo(teacher, tiny_data, tmp_path / "g")
+    res = _pseudo(teacher, tiny_data, tmp_path / "g", on_shard_written=lambda path, rank: seen.append(path.name))
     assert not res.already_complete and res.labeled_here == 16  # shards 2 (corrupt) and 3 redone
     assert seen == [written[1].name, "pseudo-00000-of-00001-00002.arrow"]
     assert (tmp_path / "g" / written[0].name).stat().st_ino == inode0  # kept, not rewritten

@@ -75,6 +75,12 @@ def _load(a: argparse.Namespace):  # -> Config
     return load_config(a.config, ov)
 
 
+def _callbacks(a: argparse.Namespace):  # -> Callbacks
+    from mde.train.runtime import Callbacks
+
+    return getattr(a, "callbacks", None) or Callbacks()
+
+
 def _need_dir(p: Path, what: str) -> Path:
     if not Path(p).is_dir():
         raise MissingInputError(f"{what} {p}: no such directory")
@@ -120,7 +126,8 @@ def run_train(a: argparse.Namespace) -> int:
     gen = a.generation if a.generation is not None else (1 if a.pseudo else 0)
     name = a.name or default_name(gen)
     res = train(TrainJob(config=cfg, sources=sources, out=a.out, val_data=data, name=name, generation=gen,
-                         train_data="GT" if not a.pseudo else "unl. + GT", resume=a.resume))
+                         train_data="GT" if not a.pseudo else "unl. + GT", resume=a.resume,
+                         on_step=_callbacks(a).on_step))
     state = "already complete" if res.already_complete else f"{res.steps} steps, {res.epochs} epochs"
     print(f"{name}: {state}; checkpoint {res.checkpoint} (sha256 {res.sha256[:12]})")
     if res.history:
@@ -163,6 +170,7 @@ def run_pseudo(a: argparse.Namespace) -> int:
         teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
         batch_size=a.batch_size, shard_rows=a.shard_rows, confidence=a.confidence, compression=a.compression,
         device=a.device, amp=a.bf16, threads=a.threads, progress=a.progress, overwrite=a.overwrite,
+        on_shard_written=_callbacks(a).on_shard_written,
     ))
     from mde.train import ddp
 
@@ -190,7 +198,8 @@ def run_iterate(a: argparse.Namespace) -> int:
 
     cfg = _load(a)
     _need_dir(a.data, "--data")
-    summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out, generations=a.generations))
+    summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out, generations=a.generations,
+                                 callbacks=_callbacks(a)))
     if summary:
         print(summary["markdown"])
         print(f"results: {summary['results_md']}; plots: {', '.join(summary['plots'])}")

@@ -39,8 +39,9 @@ from mde.shards import sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
-from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, resolve_device, train
+from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, train
 from mde.train.pseudo import PseudoJob, pseudo_label, verify_generation
+from mde.train.runtime import Callbacks, resolve_device
 
 __all__ = ["IterateJob", "iterate", "model_name", "load_eval_result", "RUN_FILE"]
 
@@ -58,6 +59,7 @@ class IterateJob:
     device: str | None = None  # overrides config.train.device
     progress: bool | None = None  # overrides config.train.progress
     note: str | None = None  # extra paragraph for results.md (the demo's caveat)
+    callbacks: Callbacks = Callbacks()  # passed to every training and pseudo-labelling step
 
 
 def model_name(generation: int, teacher_noise: bool) -> str:
@@ -187,7 +189,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
                     batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence,
                     compression=p.compression, device=cfg.train.device, threads=gcfg.train.threads,
                     progress=cfg.train.progress,
-                    overwrite=True,
+                    overwrite=True, on_shard_written=job.callbacks.on_shard_written,
                 ))
                 if info.main:
                     write_json_atomic(pdir / DONE, {
@@ -214,7 +216,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
             t = time.perf_counter()
             tr = train(TrainJob(config=gcfg, sources=sources, out=gdir, val_data=data, name=name, generation=g,
                                 train_data="GT" if g == 0 else "unl. + GT", resume=True,
-                                restart_stale=True))
+                                restart_stale=True, on_step=job.callbacks.on_step))
             if info.main:
                 write_json_atomic(gdir / DONE, {
                     "step": "train", "generation": g, "name": name, "config_hash": gcfg.hash(),

@@ -19,40 +19,35 @@ CPU run reproduces the uninterrupted one bit for bit.
 
 from __future__ import annotations
 
-import contextlib
-import csv
 import itertools
 import json
 import math
-import os
-import signal
+import shutil
 import sys
 import time
 import warnings
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mde import __version__
 from mde.errors import MdeUserError
 from mde.shards import write_json_atomic, write_lines_atomic
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, config_hash, lr_factor
 from mde.train.data import SourceSpec, make_loader, normalize_images, split_size
+from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
+from mde.train.scalars import Scalars
+from mde.train.state import RunFacts, RunSpec, TrainState
 
-__all__ = ["TrainJob", "TrainResult", "Interrupted", "train", "resolve_device", "data_fingerprint",
-           "CHECKPOINT", "HISTORY"]
+__all__ = ["TrainJob", "TrainResult", "TrainState", "Trainer", "Interrupted", "train", "resolve_device",
+           "data_fingerprint", "CHECKPOINT", "HISTORY"]
 
 CHECKPOINT = "checkpoint.pt"
 HISTORY = "history.jsonl"
-
-
-def _on_step(out: Path, step: int) -> None:
-    """Hook called on rank 0 after every optimiser step (no-op; tests patch it to pace a run)."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -72,7 +67,7 @@ class TrainJob:
     # A checkpoint of another config or other data is discarded (iterate, after an upstream
     # step was redone) instead of refused.
     restart_stale: bool = False
-    # Called on rank 0 after every optimiser step with (step, loss); tests use it.
+    # Called on rank 0 after every optimiser step with (step, loss); see mde.train.runtime.Callbacks.
     on_step: Callable[[int, float], None] | None = None
 
 
@@ -88,14 +83,9 @@ class TrainResult:
     already_complete: bool = False
 
 
-def resolve_device(device: str, local_rank: int = 0) -> str:
-    import torch
-
-    if device == "auto":
-        return f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"
-    if device == "cuda":
-        return f"cuda:{local_rank}"
-    return device
+def train(job: TrainJob) -> TrainResult:
+    """Train (or resume, or find complete) the model of ``job``; see the module docstring."""
+    return Trainer(job).run()
 
 
 def data_fingerprint(sources: list[SourceSpec]) -> str:
@@ -116,77 +106,6 @@ def data_fingerprint(sources: list[SourceSpec]) -> str:
     return config_hash(parts)
 
 
-# ---------------------------------------------------------------------------------------------
-
-
-class _StopFlag:
-    """SIGTERM/SIGINT set a flag; the loop checkpoints at the next step boundary and stops.
-    A second signal restores the previous handler's behaviour (e.g. Ctrl-C twice kills)."""
-
-    def __init__(self) -> None:
-        self.set = False
-        self.signum: int | None = None
-        self._old: dict[int, Any] = {}
-
-    def _handler(self, signum: int, frame: Any) -> None:
-        if self.set:
-            old = self._old.get(signum)
-            if callable(old):
-                old(signum, frame)
-            else:
-                raise KeyboardInterrupt
-            return
-        self.set = True
-        self.signum = signum
-
-    @contextlib.contextmanager
-    def installed(self) -> Iterator[_StopFlag]:
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            self._old[sig] = signal.signal(sig, self._handler)
-        try:
-            yield self
-        finally:
-            for num, h in self._old.items():
-                signal.signal(num, h)
-
-
-def _setup_torch(cfg: Config, device: str) -> None:
-    import torch
-
-    t = cfg.train
-    if t.threads:
-        torch.set_num_threads(int(t.threads))
-    if device == "cpu":
-        # Tiny feature maps of a randomly initialised net produce denormals; on x86 CPUs they
-        # make convolutions 10-60x slower. Flushing them changes nothing measurable.
-        torch.set_flush_denormal(True)
-    det = t.deterministic if t.deterministic != "auto" else device == "cpu"
-    if det:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        torch.backends.cudnn.benchmark = False
-    elif device.startswith("cuda"):
-        torch.backends.cudnn.benchmark = True
-    if device.startswith("cuda"):
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-
-
-def _seed_all(seed: int) -> None:
-    import random
-
-    import torch
-
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
 def _changed_keys(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
     out = []
     for k in sorted(set(a) | set(b)):
@@ -196,6 +115,349 @@ def _changed_keys(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> lis
         elif va != vb:
             out.append(f"{prefix}{k}")
     return out
+
+
+# --- the run ------------------------------------------------------------------------------------
+
+
+class Trainer:
+    """One training run: :meth:`build` sets it up (or finds it complete), :meth:`run_epoch`
+    and :meth:`step` advance :attr:`state`, :meth:`save` checkpoints it. Only rank 0 writes."""
+
+    state: TrainState
+    spec: RunSpec
+
+    def __init__(self, job: TrainJob) -> None:
+        self.job, self.cfg = job, job.config
+        self.t0 = time.perf_counter()
+        self.out = Path(job.out)
+        self.ck_path = self.out / CHECKPOINT
+        self.stop = StopFlag()
+
+    def run(self) -> TrainResult:
+        done = self.build()
+        if done is not None:
+            return done
+        try:
+            with self.stop:
+                while self.state.epoch < self.cfg.train.epochs:
+                    self.run_epoch()
+        finally:
+            self.progress.close()
+            self.scalars.close()
+        ddp.barrier()
+        s = self.state
+        return TrainResult(self.ck_path, ckpt_io.sha256_file(self.ck_path), s.step, s.epoch, s.history,
+                           self.facts.resumed_from, time.perf_counter() - self.t0)
+
+    # --- setup --------------------------------------------------------------------------------
+
+    def build(self) -> TrainResult | None:
+        """Everything before the first step; the result instead when the run is already complete.
+        The order matters for the RNG streams: seed, then init the model, then restore."""
+        t = self.cfg.train
+        self.dist = ddp.setup(t.device)
+        self.main = self.dist.main
+        self.device = resolve_device(t.device, self.dist.local_rank)
+        setup_torch(self.device, threads=t.threads, deterministic=t.deterministic)
+        self.size = self._input_size()
+        self.fingerprint, self.chash = data_fingerprint(self.job.sources), self.cfg.hash()
+        resume = self._resume_checkpoint()
+        if resume is not None and resume.get("complete"):
+            return self._already_complete(resume)
+        self._build_loader()
+        self.state = self._build_model(resume)
+        self.net = self._wrap_ddp()
+        self.val = self._load_val()
+        self._write_config()
+        self.facts = self._run_facts(resume is not None)
+        self.scalars = Scalars(self.out, self.state.step, self.main)
+        self.progress = Progress(self.total_steps, initial=self.state.step, enabled=self.main and t.progress,
+                                 desc=self.job.name, unit="step", smoothing=0.1)
+        if self.main and resume is not None:
+            s = self.state
+            self.progress.write(f"{self.job.name}: resuming from step {s.step} (epoch {s.epoch + 1}, "
+                                f"batch {s.batch}) of {self.total_steps}")
+        return None
+
+    def _input_size(self) -> tuple[int, int]:
+        job, d = self.job, self.cfg.data
+        for s in job.sources:
+            if not (Path(s.path) / "manifest.json").is_file():
+                raise MdeUserError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
+        size = (int(d.input_size[0]), int(d.input_size[1])) if d.input_size else split_size(job.sources[0].path)
+        if size[0] % 32 or size[1] % 32:
+            raise MdeUserError(
+                f"the training size {size[0]}x{size[1]} (the stored size of {job.sources[0].path}) is not a multiple "
+                "of 32; set data.input_size or prepare with such an --image-size (e.g. 256x512)"
+            )
+        return size
+
+    def _resume_checkpoint(self) -> dict[str, Any] | None:
+        """The checkpoint to continue, if any; refuses one of another config or other data
+        (unless the job restarts stale ones)."""
+        ck_path, job = self.ck_path, self.job
+        if not ck_path.is_file():
+            return None
+        if not job.resume:
+            raise MdeUserError(f"{self.out} already holds {CHECKPOINT}; pass --resume to continue it, or use a new --out")
+        ck = ckpt_io.load(ck_path)
+        stale = ck.get("config_hash") != self.chash or ck.get("data_fingerprint") != self.fingerprint
+        if stale and job.restart_stale:
+            if self.main:
+                print(f"{job.name}: {ck_path} belongs to another config or other data; starting afresh",
+                      file=sys.stderr)
+            return None
+        if ck.get("config_hash") != self.chash:
+            changed = _changed_keys(ck.get("config", {}), self.cfg.training_dict())
+            raise MdeUserError(
+                f"{ck_path} was trained with a different config (changed: {', '.join(changed) or 'unknown'}); "
+                "rerun with the same config to resume, or use a new --out"
+            )
+        if ck.get("data_fingerprint") != self.fingerprint:
+            raise MdeUserError(
+                f"{ck_path} was trained on different data (fingerprint {str(ck.get('data_fingerprint'))[:12]} "
+                f"!= {self.fingerprint[:12]}); use a new --out"
+            )
+        return ck
+
+    def _already_complete(self, ck: dict[str, Any]) -> TrainResult:
+        if self.main:  # a run killed between the final checkpoint and the history file
+            self._write_history(ck.get("history", []))
+        ddp.barrier()
+        return TrainResult(self.ck_path, ckpt_io.sha256_file(self.ck_path), int(ck["step"]), int(ck["epoch"]),
+                           list(ck.get("history", [])), already_complete=True)
+
+    def _build_loader(self) -> None:
+        cfg, world = self.cfg, self.dist.world_size
+        if cfg.train.batch_size % world:
+            raise MdeUserError(f"train.batch_size {cfg.train.batch_size} (global) is not divisible by {world} ranks")
+        per_rank = cfg.train.batch_size // world
+        self.loader = make_loader(
+            self.job.sources, per_rank, augment=cfg.data.resolved_augment(cfg.model.noise), seed=cfg.train.seed,
+            rank=self.dist.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
+            prefetch=cfg.data.prefetch, output_size=self.size if cfg.data.input_size else None,
+        )
+        n = len(self.loader)
+        self.n_batches = min(n, cfg.train.steps_per_epoch) if cfg.train.steps_per_epoch else n
+        if self.n_batches < 1:
+            raise MdeUserError(f"the training data is smaller than one batch of {per_rank} per rank")
+        self.total_steps = cfg.train.epochs * self.n_batches
+
+    def _build_model(self, resume: dict[str, Any] | None) -> TrainState:
+        import torch
+
+        from mde.model import create_from_config
+
+        cfg, o, t = self.cfg, self.cfg.optim, self.cfg.train
+        model_cfg = cfg.model.model_config()
+        seed_all(t.seed)
+        model = create_from_config(model_cfg)
+        self.cuda = self.device.startswith("cuda")
+        self.channels_last = t.channels_last if t.channels_last != "auto" else self.cuda
+        model.to(self.device)
+        if self.channels_last:
+            model.to(memory_format=torch.channels_last)
+        opt = torch.optim.Adam(model.parameters(), lr=o.lr, betas=(o.betas[0], o.betas[1]), eps=o.eps,
+                               weight_decay=o.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda e: lr_factor(e, o.lr_decay_start, o.lr_decay_every, o.lr_decay_factor))
+        self.amp = t.amp == "bf16" or (t.amp == "auto" and self.cuda)
+        j = self.job
+        self.spec = RunSpec(model_cfg.to_dict(), self.size, j.name, j.generation, j.train_data, cfg.training_dict(),
+                            self.chash, self.fingerprint, self.n_batches, self.dist.world_size)
+        if resume is not None:
+            return TrainState.from_checkpoint(resume, model, opt, sched, self.dist.rank)
+        if self.dist.rank:
+            torch.manual_seed(t.seed + 1000 * self.dist.rank)  # own noise streams per rank
+        return TrainState(model, opt, sched)
+
+    def _wrap_ddp(self) -> Any:
+        """The module the steps call: the model, or its DDP wrapper (with SyncBN if asked)."""
+        import torch
+
+        net: Any = self.state.model
+        if self.dist.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            sync_bn = self.cfg.train.sync_bn if self.cfg.train.sync_bn != "auto" else self.cuda
+            if sync_bn:
+                net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
+            net = DDP(net, device_ids=[self.dist.local_rank] if self.cuda else None)
+            self.state.model = net.module
+        self.state.model.train()
+        return net
+
+    def _load_val(self) -> _ValSet | None:
+        d = self.cfg.data
+        if self.main and self.job.val_data is not None and d.val_split:
+            if (Path(self.job.val_data) / d.val_split / "manifest.json").is_file():
+                return _ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
+        return None
+
+    def _write_config(self) -> None:
+        job = self.job
+        if self.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.out / "config.json", {
+                "config": self.cfg.to_dict(), "config_hash": self.chash, "data_fingerprint": self.fingerprint,
+                "sources": [{"path": str(s.path), "depth_from": str(s.depth_from) if s.depth_from else None,
+                             "weight": s.weight} for s in job.sources],
+                "name": job.name, "generation": job.generation, "input_size": list(self.size),
+            })
+        ddp.barrier()
+
+    def _run_facts(self, resumed: bool) -> RunFacts:
+        import torch
+
+        prev = _read_json(self.out / "train.json") if resumed else {}
+        return RunFacts(
+            device=self.device, world_size=self.dist.world_size, amp_bf16=self.amp,
+            channels_last=bool(self.channels_last), loader="mde.data.ShardLoader",
+            torch_threads=torch.get_num_threads(),
+            resumed_from=list(prev.get("resumed_from", [])) + [self.state.step] if resumed else [],
+            epoch_seconds=prev.get("epoch_seconds", []) if resumed else [],
+            seconds_before=float(prev.get("seconds", 0.0)),
+        )
+
+    # --- training -----------------------------------------------------------------------------
+
+    def run_epoch(self) -> None:
+        """The rest of the current epoch (all of it unless resumed mid-epoch), then its record."""
+        s, te = self.state, time.perf_counter()
+        lr = s.optimizer.param_groups[0]["lr"]
+        it = self.loader.epoch(s.epoch, s.batch) if s.batch < self.n_batches else iter(())
+        for b in itertools.islice(it, max(0, self.n_batches - s.batch)):
+            self.step(b, lr)
+        if hasattr(it, "close"):
+            it.close()
+        self._end_epoch(lr, te)
+
+    def step(self, batch: dict[str, Any], lr: float) -> None:
+        """One optimiser step (skipped on every rank if any rank's loss is not finite), then the
+        step's logging and checkpoints. A stop signal on any rank ends the run here."""
+        s = self.state
+        lv = self._forward_backward(batch)
+        flags = ddp.all_reduce_sum([0.0 if math.isfinite(lv) else 1.0, 1.0 if self.stop.set else 0.0])
+        if flags[0] == 0:
+            s.optimizer.step()
+            s.loss_sum += lv
+            s.loss_n += 1
+        else:
+            s.skipped += 1
+        s.batch += 1
+        s.step += 1
+        if self.main:
+            self._log_step(lv, lr)
+        if flags[1] > 0:
+            self.save()
+            raise Interrupted(f"stopped by signal at step {s.step}; rerun the same command to resume")
+        every = self.cfg.train.checkpoint_every
+        if every and s.step % every == 0 and s.batch < self.n_batches:
+            self.save()
+
+    def _forward_backward(self, b: dict[str, Any]) -> float:
+        import torch
+
+        from mde.model import silog_loss
+
+        dev, lo = self.device, self.cfg.loss
+        x = torch.from_numpy(np.asarray(b["image"])).to(dev, non_blocking=True)
+        y = torch.from_numpy(np.asarray(b["depth"])).to(dev, non_blocking=True)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        if tuple(x.shape[-2:]) != tuple(self.size):
+            raise MdeUserError(f"loader produced {tuple(x.shape[-2:])} batches, expected {self.size}")
+        with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
+            pred = self.net(x)
+        loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
+        self.state.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        return float(loss.detach())
+
+    def _log_step(self, loss: float, lr: float) -> None:
+        s, t = self.state, self.cfg.train
+        if self.job.on_step is not None:
+            self.job.on_step(s.step, loss)
+        if s.step % t.log_every == 0:
+            self.scalars.add(s.step, s.epoch + 1, loss, lr, time.perf_counter() - self.t0)
+        self.progress.update(1, postfix=f"ep {s.epoch + 1}/{t.epochs} loss {loss:.3f}")
+
+    def _end_epoch(self, lr: float, started: float) -> None:
+        s, job = self.state, self.job
+        tot = ddp.all_reduce_sum([s.loss_sum, float(s.loss_n)])
+        rec: dict[str, Any] = {
+            "generation": job.generation, "name": job.name, "epoch": s.epoch + 1,
+            "loss": tot[0] / tot[1] if tot[1] else float("nan"), "lr": lr, "steps": s.step, "skipped": s.skipped,
+        }
+        if self.val is not None and len(self.val):
+            rec.update({f"val_{k}": v for k, v in self.validate().items()})
+        self.facts.epoch_seconds.append(round(time.perf_counter() - started, 3))
+        s.finish_epoch(rec)
+        with warnings.catch_warnings():  # an epoch resumed at its end has no optimiser step
+            warnings.filterwarnings("ignore", message=".*lr_scheduler.step.*")
+            s.scheduler.step()
+        self.save(complete=s.epoch >= self.cfg.train.epochs)
+        if self.main:
+            self._epoch_outputs(rec, lr)
+
+    def _epoch_outputs(self, rec: dict[str, Any], lr: float) -> None:
+        epoch, epochs = self.state.epoch, self.cfg.train.epochs
+        self._write_history(self.state.history)
+        self.scalars.add_epoch(self.state.step, rec)
+        if epoch in self.cfg.train.keep_epochs:
+            shutil.copyfile(self.ck_path, self.out / f"epoch-{epoch:03d}.pt")
+        msg = f"{self.job.name}: epoch {epoch}/{epochs} loss {rec['loss']:.4f} lr {lr:.3g}"
+        if "val_abs_rel" in rec:
+            msg += (f" | val AbsRel {rec['val_abs_rel']:.3f} RMSE {rec['val_rmse']:.3f} "
+                    f"δ1 {rec['val_a1']:.3f} ({rec['val_n']} img)")
+        self.progress.write(msg + f" [{self.facts.epoch_seconds[-1]:.1f} s]")
+
+    def validate(self) -> dict[str, float]:
+        """Scores on the in-memory val rows (rank 0): no crop, no median scaling."""
+        import torch
+        import torch.nn.functional as F
+
+        from mde.eval.evaluate import score_frames
+
+        model, val, dev = self.state.model, self.val, self.device
+        assert val is not None
+        batch = max(1, self.cfg.pseudo.batch_size)
+        was_training = model.training
+        model.eval()
+        frames = []
+        with torch.inference_mode():
+            for i in range(0, len(val), batch):
+                x = torch.from_numpy(normalize_images(np.stack(val.images[i : i + batch]))).to(dev)
+                if tuple(x.shape[-2:]) != self.size:
+                    x = F.interpolate(x, size=self.size, mode="bilinear", align_corners=False, antialias=True)
+                with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
+                    y = model(x).float()[:, 0].cpu().numpy()
+                frames += list(zip(val.keys[i : i + batch], y, val.depths[i : i + batch]))
+        model.train(was_training)
+        res = score_frames(frames, protocols=("none",))["none"]
+        return {"abs_rel": res.metrics["abs_rel"], "rmse": res.metrics["rmse"], "a1": res.metrics["a1"],
+                "n": res.n_images}
+
+    # --- outputs ------------------------------------------------------------------------------
+
+    def save(self, complete: bool = False) -> None:
+        """Checkpoint, progress.json and train.json (rank 0, after gathering every rank's RNGs)."""
+        rngs = ddp.all_gather_object(ckpt_io.rng_state())
+        if self.main:
+            s = self.state
+            sha = ckpt_io.save_atomic(s.to_checkpoint(self.spec, complete=complete, rng=rngs), self.ck_path)
+            write_json_atomic(self.out / "progress.json", {
+                "step": s.step, "epoch": s.epoch, "batch": s.batch, "total_steps": self.total_steps,
+                "complete": complete, "sha256": sha})
+            self.facts.seconds = self.facts.seconds_before + time.perf_counter() - self.t0
+            write_json_atomic(self.out / "train.json", asdict(self.facts))
+        ddp.barrier()
+
+    def _write_history(self, history: list[dict[str, Any]]) -> None:
+        write_lines_atomic(self.out / HISTORY, [json.dumps(r, sort_keys=True) for r in history])
+
+# --- helpers ------------------------------------------------------------------------------------
 
 
 class _ValSet:
@@ -219,370 +481,6 @@ class _ValSet:
     def __len__(self) -> int:
         return len(self.keys)
 
-
-def _validate(model: Any, val: _ValSet, size: tuple[int, int], device: str, amp: bool, batch: int) -> dict[str, float]:
-    import torch
-    import torch.nn.functional as F
-
-    from mde.eval.evaluate import score_frames
-
-    was_training = model.training
-    model.eval()
-    frames = []
-    with torch.inference_mode():
-        for i in range(0, len(val), batch):
-            imgs = np.stack(val.images[i : i + batch])
-            x = torch.from_numpy(normalize_images(imgs)).to(device)
-            if tuple(x.shape[-2:]) != size:
-                x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
-            with torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=amp):
-                y = model(x).float()[:, 0].cpu().numpy()
-            frames += list(zip(val.keys[i : i + batch], y, val.depths[i : i + batch]))
-    model.train(was_training)
-    res = score_frames(frames, protocols=("none",))["none"]
-    return {"abs_rel": res.metrics["abs_rel"], "rmse": res.metrics["rmse"], "a1": res.metrics["a1"],
-            "n": res.n_images}
-
-
-class _Scalars:
-    """scalars.csv (+ TensorBoard if installed) on rank 0; truncated to the resume step."""
-
-    FIELDS = ("step", "epoch", "loss", "lr", "elapsed_s")
-
-    def __init__(self, out: Path, resume_step: int, enabled: bool) -> None:
-        self.enabled = enabled
-        self.path = out / "scalars.csv"
-        self.tb = None
-        if not enabled:
-            return
-        rows: list[list[str]] = []
-        if self.path.is_file() and resume_step > 0:
-            with self.path.open() as f:
-                r = csv.reader(f)
-                next(r, None)
-                rows = [row for row in r if row and int(row[0]) <= resume_step]
-        write_lines_atomic(self.path, [",".join(self.FIELDS)] + [",".join(r) for r in rows])
-        self.f = self.path.open("a")
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(out / "tb"), purge_step=resume_step + 1 if resume_step else None)
-        except Exception:  # tensorboard not installed
-            self.tb = None
-
-    def add(self, step: int, epoch: int, loss: float, lr: float, elapsed: float) -> None:
-        if not self.enabled:
-            return
-        self.f.write(f"{step},{epoch},{loss:.6g},{lr:.6g},{elapsed:.2f}\n")
-        self.f.flush()
-        if self.tb is not None:
-            self.tb.add_scalar("train/loss", loss, step)
-            self.tb.add_scalar("train/lr", lr, step)
-
-    def add_epoch(self, step: int, rec: dict[str, Any]) -> None:
-        if self.tb is not None:
-            for k, v in rec.items():
-                if k.startswith("val_") or k == "loss":
-                    self.tb.add_scalar(f"epoch/{k}", v, step)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.f.close()
-            if self.tb is not None:
-                self.tb.close()
-
-
-def _progress(total: int, initial: int, enabled: bool, desc: str) -> Any:
-    if enabled:
-        from tqdm import tqdm
-
-        return tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True, file=sys.stderr,
-                    smoothing=0.1)
-    return None
-
-
-def _log(bar: Any, msg: str) -> None:
-    if bar is not None:
-        bar.write(msg, file=sys.stderr)
-    else:
-        print(msg, file=sys.stderr, flush=True)
-
-
-# ---------------------------------------------------------------------------------------------
-
-
-def train(job: TrainJob) -> TrainResult:
-    """Train (or resume, or find complete) the model of ``job``; see the module docstring."""
-    import torch
-
-    cfg = job.config
-    t0 = time.perf_counter()
-    info = ddp.setup(cfg.train.device)
-    device = resolve_device(cfg.train.device, info.local_rank)
-    _setup_torch(cfg, device)
-    out = Path(job.out)
-    ck_path = out / CHECKPOINT
-    main = info.main
-
-    for s in job.sources:
-        if not (Path(s.path) / "manifest.json").is_file():
-            raise MdeUserError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
-    stored = split_size(job.sources[0].path)
-    size: tuple[int, int] = (int(cfg.data.input_size[0]), int(cfg.data.input_size[1])) if cfg.data.input_size \
-        else stored
-    if size[0] % 32 or size[1] % 32:
-        raise MdeUserError(
-            f"the training size {size[0]}x{size[1]} (the stored size of {job.sources[0].path}) is not a multiple "
-            "of 32; set data.input_size or prepare with such an --image-size (e.g. 256x512)"
-        )
-    fingerprint = data_fingerprint(job.sources)
-    chash = cfg.hash()
-
-    resume_ck: dict[str, Any] | None = None
-    if ck_path.is_file():
-        if not job.resume:
-            raise MdeUserError(f"{out} already holds {CHECKPOINT}; pass --resume to continue it, or use a new --out")
-        resume_ck = ckpt_io.load(ck_path)
-        stale = resume_ck.get("config_hash") != chash or resume_ck.get("data_fingerprint") != fingerprint
-        if stale and job.restart_stale:
-            if main:
-                print(f"{job.name}: {ck_path} belongs to another config or other data; starting afresh",
-                      file=sys.stderr)
-            resume_ck = None
-    if resume_ck is not None:
-        if resume_ck.get("config_hash") != chash:
-            changed = _changed_keys(resume_ck.get("config", {}), cfg.training_dict())
-            raise MdeUserError(
-                f"{ck_path} was trained with a different config (changed: {', '.join(changed) or 'unknown'}); "
-                "rerun with the same config to resume, or use a new --out"
-            )
-        if resume_ck.get("data_fingerprint") != fingerprint:
-            raise MdeUserError(
-                f"{ck_path} was trained on different data (fingerprint {str(resume_ck.get('data_fingerprint'))[:12]} "
-                f"!= {fingerprint[:12]}); use a new --out"
-            )
-        if resume_ck.get("complete"):
-            if main:  # a run killed between the final checkpoint and the history file
-                write_lines_atomic(out / HISTORY, [json.dumps(r, sort_keys=True) for r in resume_ck.get("history", [])])
-            ddp.barrier()
-            return TrainResult(ck_path, ckpt_io.sha256_file(ck_path), int(resume_ck["step"]),
-                               int(resume_ck["epoch"]), list(resume_ck.get("history", [])),
-                               already_complete=True)
-
-    world = info.world_size
-    if cfg.train.batch_size % world:
-        raise MdeUserError(f"train.batch_size {cfg.train.batch_size} (global) is not divisible by {world} ranks")
-    per_rank = cfg.train.batch_size // world
-    noise = cfg.model.noise
-    loader = make_loader(
-        job.sources, per_rank, augment=cfg.data.resolved_augment(noise), seed=cfg.train.seed,
-        rank=info.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
-        prefetch=cfg.data.prefetch, output_size=size if cfg.data.input_size else None,
-    )
-    n_batches = len(loader)
-    if cfg.train.steps_per_epoch:
-        n_batches = min(n_batches, cfg.train.steps_per_epoch)
-    if n_batches < 1:
-        raise MdeUserError(f"the training data is smaller than one batch of {per_rank} per rank")
-    epochs = cfg.train.epochs
-    total_steps = epochs * n_batches
-
-    # --- model, optimiser, schedule --------------------------------------------------------
-    from mde.model import create_from_config
-
-    model_cfg = cfg.model.model_config()
-    _seed_all(cfg.train.seed)
-    model = create_from_config(model_cfg)
-    cuda = device.startswith("cuda")
-    use_cl = cfg.train.channels_last if cfg.train.channels_last != "auto" else cuda
-    model.to(device)
-    if use_cl:
-        model.to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.betas[0], cfg.optim.betas[1]), eps=cfg.optim.eps,
-                           weight_decay=cfg.optim.weight_decay)
-    o = cfg.optim
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda e: lr_factor(e, o.lr_decay_start, o.lr_decay_every, o.lr_decay_factor))
-    amp = cfg.train.amp == "bf16" or (cfg.train.amp == "auto" and cuda)
-
-    epoch, batch, step = 0, 0, 0
-    loss_sum, loss_n, skipped = 0.0, 0, 0
-    history: list[dict[str, Any]] = []
-    resumed_from: list[int] = []
-    if resume_ck is not None:
-        model.load_state_dict(resume_ck["model"])
-        opt.load_state_dict(resume_ck["optimizer"])
-        sched.load_state_dict(resume_ck["scheduler"])
-        epoch, batch, step = int(resume_ck["epoch"]), int(resume_ck["batch"]), int(resume_ck["step"])
-        loss_sum, loss_n, skipped = resume_ck["epoch_loss"]
-        history = list(resume_ck.get("history", []))
-        rngs = resume_ck["rng"]
-        if len(rngs) == world:
-            ckpt_io.set_rng_state(rngs[info.rank])
-        else:  # resumed on another world size: ranks beyond the saved ones reseed
-            ckpt_io.set_rng_state(rngs[info.rank % len(rngs)])
-        train_info = _read_json(out / "train.json")
-        resumed_from = list(train_info.get("resumed_from", [])) + [step]
-    elif info.rank:
-        torch.manual_seed(cfg.train.seed + 1000 * info.rank)  # own noise streams per rank
-
-    net: Any = model
-    if info.distributed:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        sync_bn = cfg.train.sync_bn if cfg.train.sync_bn != "auto" else cuda
-        if sync_bn:
-            net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-        net = DDP(net, device_ids=[info.local_rank] if cuda else None)
-        model = net.module
-    model.train()
-
-    val = None
-    if main and job.val_data is not None and cfg.data.val_split:
-        vdir = Path(job.val_data) / cfg.data.val_split
-        if (vdir / "manifest.json").is_file():
-            val = _ValSet(Path(job.val_data), cfg.data.val_split, cfg.data.val_limit)
-
-    if main:
-        out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "config.json", {
-            "config": cfg.to_dict(), "config_hash": chash, "data_fingerprint": fingerprint,
-            "sources": [{"path": str(s.path), "depth_from": str(s.depth_from) if s.depth_from else None,
-                         "weight": s.weight} for s in job.sources],
-            "name": job.name, "generation": job.generation, "input_size": list(size),
-        })
-    ddp.barrier()
-
-    def state(complete: bool) -> dict[str, Any]:
-        return {
-            "format": ckpt_io.FORMAT, "version": ckpt_io.VERSION, "mde_version": __version__,
-            "model_config": model_cfg.to_dict(), "model": model.state_dict(), "input_size": list(size),
-            "name": job.name, "generation": job.generation, "train_data": job.train_data,
-            "config": cfg.training_dict(), "config_hash": chash, "data_fingerprint": fingerprint,
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "epoch": epoch, "batch": batch, "step": step, "epoch_loss": [loss_sum, loss_n, skipped],
-            "steps_per_epoch": n_batches, "world_size": world,
-            "history": history, "complete": complete,
-        }
-
-    run_info: dict[str, Any] = {
-        "device": device, "world_size": world, "amp_bf16": amp, "channels_last": bool(use_cl),
-        "loader": "mde.data.ShardLoader", "torch_threads": torch.get_num_threads(),
-        "resumed_from": resumed_from, "epoch_seconds": _read_json(out / "train.json").get("epoch_seconds", [])
-        if resume_ck is not None else [],
-    }
-
-    def save(complete: bool = False) -> str | None:
-        rngs = ddp.all_gather_object(ckpt_io.rng_state())
-        sha = None
-        if main:
-            st = state(complete)
-            st["rng"] = rngs
-            sha = ckpt_io.save_atomic(st, ck_path)
-            write_json_atomic(out / "progress.json", {"step": step, "epoch": epoch, "batch": batch,
-                                                      "total_steps": total_steps, "complete": complete,
-                                                      "sha256": sha})
-            run_info["seconds"] = run_info.get("seconds_before", 0.0) + time.perf_counter() - t0
-            write_json_atomic(out / "train.json", run_info)
-        ddp.barrier()
-        return sha
-
-    prev = _read_json(out / "train.json") if resume_ck is not None else {}
-    run_info["seconds_before"] = float(prev.get("seconds", 0.0))
-    scalars = _Scalars(out, step, main)
-    bar = _progress(total_steps, step, main and cfg.train.progress, job.name)
-    if main and resume_ck is not None:
-        _log(bar, f"{job.name}: resuming from step {step} (epoch {epoch + 1}, batch {batch}) of {total_steps}")
-    stop = _StopFlag()
-    every = cfg.train.checkpoint_every
-    lo = cfg.loss
-    from mde.model import silog_loss
-
-    try:
-        with stop.installed():
-            while epoch < epochs:
-                te = time.perf_counter()
-                lr = opt.param_groups[0]["lr"]
-                it = loader.epoch(epoch, batch) if batch < n_batches else iter(())
-                for b in itertools.islice(it, max(0, n_batches - batch)):
-                    x = torch.from_numpy(np.asarray(b["image"])).to(device, non_blocking=True)
-                    y = torch.from_numpy(np.asarray(b["depth"])).to(device, non_blocking=True)
-                    if use_cl:
-                        x = x.contiguous(memory_format=torch.channels_last)
-                    if tuple(x.shape[-2:]) != tuple(size):
-                        raise MdeUserError(f"loader produced {tuple(x.shape[-2:])} batches, expected {size}")
-                    with torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=amp):
-                        pred = net(x)
-                    loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha,
-                                      min_depth=lo.min_depth)
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    lv = float(loss.detach())
-                    finite = math.isfinite(lv)
-                    flags = ddp.all_reduce_sum([0.0 if finite else 1.0, 1.0 if stop.set else 0.0])
-                    if flags[0] == 0:
-                        opt.step()
-                        loss_sum += lv
-                        loss_n += 1
-                    else:
-                        skipped += 1
-                    batch += 1
-                    step += 1
-                    if main:
-                        if job.on_step is not None:
-                            job.on_step(step, lv)
-                        _on_step(out, step)
-                        if step % cfg.train.log_every == 0:
-                            scalars.add(step, epoch + 1, lv, lr, time.perf_counter() - t0)
-                        if bar is not None:
-                            bar.update(1)
-                            bar.set_postfix_str(f"ep {epoch + 1}/{epochs} loss {lv:.3f}")
-                    if flags[1] > 0:
-                        save()
-                        raise Interrupted(f"stopped by signal at step {step}; rerun the same command to resume")
-                    if every and step % every == 0 and batch < n_batches:
-                        save()
-                if hasattr(it, "close"):
-                    it.close()
-                # --- end of epoch ---------------------------------------------------------
-                tot = ddp.all_reduce_sum([loss_sum, float(loss_n)])
-                rec: dict[str, Any] = {
-                    "generation": job.generation, "name": job.name, "epoch": epoch + 1,
-                    "loss": tot[0] / tot[1] if tot[1] else float("nan"), "lr": lr, "steps": step,
-                    "skipped": skipped,
-                }
-                if val is not None and len(val):
-                    vm = _validate(model, val, size, device, amp, max(1, cfg.pseudo.batch_size))
-                    rec.update({f"val_{k}": v for k, v in vm.items()})
-                history.append(rec)
-                run_info["epoch_seconds"].append(round(time.perf_counter() - te, 3))
-                epoch += 1
-                batch = 0
-                loss_sum, loss_n, skipped = 0.0, 0, 0
-                with warnings.catch_warnings():  # an epoch resumed at its end has no optimiser step
-                    warnings.filterwarnings("ignore", message=".*lr_scheduler.step.*")
-                    sched.step()
-                done = epoch >= epochs
-                save(complete=done)
-                if main:
-                    write_lines_atomic(out / HISTORY, [json.dumps(r, sort_keys=True) for r in history])
-                    scalars.add_epoch(step, rec)
-                    if epoch in cfg.train.keep_epochs:
-                        import shutil
-
-                        shutil.copyfile(ck_path, out / f"epoch-{epoch:03d}.pt")
-                    msg = f"{job.name}: epoch {epoch}/{epochs} loss {rec['loss']:.4f} lr {lr:.3g}"
-                    if "val_abs_rel" in rec:
-                        msg += (f" | val AbsRel {rec['val_abs_rel']:.3f} RMSE {rec['val_rmse']:.3f} "
-                                f"δ1 {rec['val_a1']:.3f} ({rec['val_n']} img)")
-                    _log(bar, msg + f" [{run_info['epoch_seconds'][-1]:.1f} s]")
-    finally:
-        if bar is not None:
-            bar.close()
-        scalars.close()
-    ddp.barrier()
-    sha = ckpt_io.sha256_file(ck_path)
-    return TrainResult(ck_path, sha, step, epoch, history, resumed_from, time.perf_counter() - t0)
 
 
 def _read_json(p: Path) -> dict[str, Any]:

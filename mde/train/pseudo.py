@@ -28,9 +28,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,19 +42,16 @@ from mde.shards import sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.config import canonical_json, config_hash
 from mde.train.data import normalize_images
-from mde.train.loop import Interrupted, resolve_device
+from mde.train.loop import Interrupted
 from mde.train.pseudo_io import open_writer
+from mde.train.runtime import Progress, StopFlag, resolve_device, setup_torch
 
-__all__ = ["PseudoJob", "PseudoResult", "pseudo_label", "CONFIDENCE_FORMULA", "shard_name", "verify_generation"]
+__all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFIDENCE_FORMULA", "shard_name", "verify_generation"]
 
 MANIFEST = "manifest.json"
 PROGRESS = ".progress"
 DEPTH_SCALE = 256
 CONFIDENCE_FORMULA = "clip(1 - 4*|d - flip(f(flip(x)))| / d, 0, 1)"
-
-
-def _on_shard_written(path: Path, rank: int) -> None:
-    """Hook called after each finished shard (no-op; tests patch it to pace or kill a run)."""
 
 
 @dataclass
@@ -74,6 +70,9 @@ class PseudoJob:
     threads: int | None = None  # torch intra-op threads (labels' last bits depend on it on CPU)
     progress: bool = True
     overwrite: bool = False
+    # Called on every rank after each finished shard with (shard path, rank); see
+    # mde.train.runtime.Callbacks.
+    on_shard_written: Callable[[Path, int], None] | None = None
 
 
 @dataclass
@@ -177,233 +176,275 @@ def verify_generation(out: Path, *, deep: bool = False) -> dict[str, Any] | None
 
 
 def pseudo_label(job: PseudoJob) -> PseudoResult:
-    import torch
-    import torch.nn.functional as F
+    """Label (or resume, or find complete) the generation of ``job``; see the module docstring."""
+    return PseudoLabeler(job).run()
 
-    from mde.eval.predictor import load_checkpoint
-    from mde.model import create_from_config
-    from mde.train import checkpoint as ckpt_io
 
-    t0 = time.perf_counter()
-    info = ddp.setup(job.device)
-    rank, world = info.rank, info.world_size
-    device = resolve_device(job.device, info.local_rank)
-    if device == "cpu":  # the same numerics settings as training (mde.train.loop._setup_torch)
-        torch.set_flush_denormal(True)
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    if job.threads:
-        torch.set_num_threads(int(job.threads))
-    if not Path(job.teacher).is_file():
-        raise MissingInputError(f"--teacher {job.teacher}: no such checkpoint")
-    split_dir = _split_dir(job.data, job.split)
-    out = Path(job.out)
+class PseudoLabeler:
+    """One pseudo-labelling run: :meth:`build` loads the teacher and plans this rank's shards
+    (or finds the generation complete), :meth:`label_shard` writes one shard, :meth:`finish`
+    writes the manifest (rank 0)."""
 
-    ck = load_checkpoint(job.teacher)
-    ck_sha = ckpt_io.sha256_file(job.teacher)
-    teacher_gen = int(ck.get("generation") or 0)
-    generation = teacher_gen + 1 if job.generation is None else int(job.generation)
-    in_size = tuple(int(s) for s in ck["input_size"])
-    rows = _Rows(split_dir)
-    n = len(rows)
-    if n == 0:
-        raise MdeUserError(f"{split_dir}: holds no rows")
-    stored = tuple(rows.manifest.get("stored_size") or rows.image(0).shape[:2])
-    keys_hash = config_hash(rows.keys)
-    label_cfg = {"split_keys_sha256": keys_hash, "input_size": list(in_size), "stored_size": list(stored),
-                 "confidence": job.confidence, "depth_scale": DEPTH_SCALE, "precision": "bf16" if job.amp else "fp32"}
-    fingerprint = config_hash([ck.get("data_fingerprint", ""), ck_sha, canonical_json(label_cfg)])
+    def __init__(self, job: PseudoJob) -> None:
+        self.job = job
+        self.t0 = time.perf_counter()
+        self.out = Path(job.out)
+        self.stop = StopFlag()
+        self.timings = {"read": 0.0, "model": 0.0, "write": 0.0}
 
-    # --- already done? ----------------------------------------------------------------------
-    man = verify_generation(out)
-    if man is not None:
-        if man.get("fingerprint") == fingerprint:
-            ddp.barrier()
-            return PseudoResult(out, int(man["rows"]), len(man["shards"]), fingerprint, generation,
-                                already_complete=True, seconds=time.perf_counter() - t0)
-        if not job.overwrite:
-            raise MdeUserError(
-                f"{out} holds a pseudo-label generation of another teacher or labelling config "
-                f"(fingerprint {str(man.get('fingerprint'))[:12]}, now {fingerprint[:12]}); use a new --out or --overwrite"
-            )
-    ddp.barrier()
-    plan = {"fingerprint": fingerprint, "world_size": world, "shard_rows": job.shard_rows,
-            "batch_size": job.batch_size, "compression": job.compression, "rows": n}
-    plan_id = config_hash(plan)
-    prog = out / PROGRESS
-    state_path = prog / f"rank-{rank:05d}-of-{world:05d}.json"
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        prog.mkdir(exist_ok=True)
-        if (out / MANIFEST).is_file():
-            (out / MANIFEST).unlink()  # a stale generation (overwrite) or an unreadable manifest
-        suffix = f"-of-{world:05d}-"
+    def run(self) -> PseudoResult:
+        done = self.build()
+        if done is not None:
+            return done
+        with Progress(self.total_here, desc=f"pseudo-label gen {self.generation}", unit="img",
+                      enabled=self.job.progress and self.rank == 0) as bar, self.stop:
+            for p in self.todo:
+                self.label_shard(p, bar)
+        return self.finish()
+
+    # --- setup --------------------------------------------------------------------------------
+
+    def build(self) -> PseudoResult | None:
+        job = self.job
+        info = ddp.setup(job.device)
+        self.rank, self.world = info.rank, info.world_size
+        self.device = resolve_device(job.device, info.local_rank)
+        # The training numerics on CPU; on CUDA none of training's speed-ups (TF32, autotuning).
+        setup_torch(self.device, threads=job.threads, cuda_speedups=False)
+        if not Path(job.teacher).is_file():
+            raise MissingInputError(f"--teacher {job.teacher}: no such checkpoint")
+        self.split_dir = _split_dir(job.data, job.split)
+        ck = self._read_teacher()
+        self._read_source(ck)
+        done = self._existing_generation()
+        if done is not None:
+            return done
+        self._prepare_out()
+        self._plan()
+        self._load_model(ck)
+        return None
+
+    def _read_teacher(self) -> dict[str, Any]:
+        from mde.eval.predictor import load_checkpoint
+        from mde.train import checkpoint as ckpt_io
+
+        job = self.job
+        ck = load_checkpoint(job.teacher)
+        self.ck_sha = ckpt_io.sha256_file(job.teacher)
+        self.teacher_gen = int(ck.get("generation") or 0)
+        self.generation = self.teacher_gen + 1 if job.generation is None else int(job.generation)
+        self.in_size = tuple(int(s) for s in ck["input_size"])
+        return ck
+
+    def _read_source(self, ck: dict[str, Any]) -> None:
+        """The rows to label, and the fingerprint of labelling them with this teacher."""
+        job = self.job
+        self.rows = rows = _Rows(self.split_dir)
+        if len(rows) == 0:
+            raise MdeUserError(f"{self.split_dir}: holds no rows")
+        self.stored = tuple(rows.manifest.get("stored_size") or rows.image(0).shape[:2])
+        self.keys_hash = config_hash(rows.keys)
+        self.label_cfg = {"split_keys_sha256": self.keys_hash, "input_size": list(self.in_size),
+                          "stored_size": list(self.stored), "confidence": job.confidence, "depth_scale": DEPTH_SCALE,
+                          "precision": "bf16" if job.amp else "fp32"}
+        self.fingerprint = config_hash([ck.get("data_fingerprint", ""), self.ck_sha, canonical_json(self.label_cfg)])
+
+    def _existing_generation(self) -> PseudoResult | None:
+        man = verify_generation(self.out)
+        if man is not None:
+            if man.get("fingerprint") == self.fingerprint:
+                ddp.barrier()
+                return PseudoResult(self.out, int(man["rows"]), len(man["shards"]), self.fingerprint, self.generation,
+                                    already_complete=True, seconds=time.perf_counter() - self.t0)
+            if not self.job.overwrite:
+                raise MdeUserError(
+                    f"{self.out} holds a pseudo-label generation of another teacher or labelling config "
+                    f"(fingerprint {str(man.get('fingerprint'))[:12]}, now {self.fingerprint[:12]}); "
+                    "use a new --out or --overwrite"
+                )
+        ddp.barrier()
+        return None
+
+    def _prepare_out(self) -> None:
+        """Rank 0 removes a stale manifest, temp files and the shards of another world size."""
+        out, world, job = self.out, self.world, self.job
+        self.plan = {"fingerprint": self.fingerprint, "world_size": world, "shard_rows": job.shard_rows,
+                     "batch_size": job.batch_size, "compression": job.compression, "rows": len(self.rows)}
+        self.plan_id = config_hash(self.plan)
+        self.prog = out / PROGRESS
+        if self.rank == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            self.prog.mkdir(exist_ok=True)
+            if (out / MANIFEST).is_file():
+                (out / MANIFEST).unlink()  # a stale generation (overwrite) or an unreadable manifest
+            suffix = f"-of-{world:05d}-"
+            for f in out.iterdir():
+                if f.is_file() and (".tmp" in f.name or (f.name.startswith("pseudo-") and suffix not in f.name)):
+                    f.unlink()
+            for f in self.prog.iterdir():
+                if not f.name.endswith(f"-of-{world:05d}.json"):
+                    f.unlink()
+        ddp.barrier()
+
+    def _plan(self) -> None:
+        """This rank's shards, and which of them a previous run finished (kept if intact)."""
+        # Rank r takes every W-th *batch* of the global order (batches[r::W]): each frame is in the
+        # same batch whatever the world size, so 1 and W processes give bit-identical labels.
+        B, n, rank, world, out = self.job.batch_size, len(self.rows), self.rank, self.world, self.out
+        mine = np.concatenate([np.arange(b, min(b + B, n)) for b in range(rank * B, n, world * B)] or
+                              [np.zeros(0, np.int64)]).astype(np.int64)
+        rows_per_shard = max(B, (self.job.shard_rows // B) * B)  # whole batches per shard
+        self.parts = [mine[i : i + rows_per_shard] for i in range(0, len(mine), rows_per_shard)]
+        self.state_path = self.prog / f"rank-{rank:05d}-of-{world:05d}.json"
+        done: dict[int, dict[str, Any]] = {}
+        try:
+            st = json.loads(self.state_path.read_text())
+        except (OSError, ValueError):
+            st = {}
+        if st.get("plan_id") == self.plan_id:
+            for e in st.get("shards", []):
+                f = out / e["file"]
+                if f.is_file() and f.stat().st_size == e["bytes"] and sha256_file(f) == e["sha256"]:
+                    done[int(e["part"])] = e
+        prefix = f"pseudo-{rank:05d}-of-{world:05d}-"
+        keep = {e["file"] for e in done.values()}
         for f in out.iterdir():
-            if f.is_file() and (".tmp" in f.name or (f.name.startswith("pseudo-") and suffix not in f.name)):
+            if f.name.startswith(prefix) and f.name not in keep:
                 f.unlink()
-        for f in prog.iterdir():
-            if not f.name.endswith(f"-of-{world:05d}.json"):
-                f.unlink()
-    ddp.barrier()
+        self.state: dict[str, Any] = {"plan_id": self.plan_id, "plan": self.plan,
+                                      "shards": [done[p] for p in sorted(done)]}
+        write_json_atomic(self.state_path, self.state)
+        self.todo = [p for p in range(len(self.parts)) if p not in done]
+        self.total_here = int(sum(len(self.parts[p]) for p in self.todo))
 
-    # --- this rank's plan and what is already done -------------------------------------------
-    # Rank r takes every W-th *batch* of the global order (batches[r::W]): each frame is in the
-    # same batch whatever the world size, so 1 and W processes give bit-identical labels.
-    B = job.batch_size
-    mine = np.concatenate([np.arange(b, min(b + B, n)) for b in range(rank * B, n, world * B)] or
-                          [np.zeros(0, np.int64)]).astype(np.int64)
-    rows_per_shard = max(B, (job.shard_rows // B) * B)  # whole batches per shard
-    parts = [mine[i : i + rows_per_shard] for i in range(0, len(mine), rows_per_shard)]
-    done: dict[int, dict[str, Any]] = {}
-    try:
-        st = json.loads(state_path.read_text())
-    except (OSError, ValueError):
-        st = {}
-    if st.get("plan_id") == plan_id:
-        for e in st.get("shards", []):
-            f = out / e["file"]
-            if f.is_file() and f.stat().st_size == e["bytes"] and sha256_file(f) == e["sha256"]:
-                done[int(e["part"])] = e
-    prefix = f"pseudo-{rank:05d}-of-{world:05d}-"
-    keep = {e["file"] for e in done.values()}
-    for f in out.iterdir():
-        if f.name.startswith(prefix) and f.name not in keep:
-            f.unlink()
-    state: dict[str, Any] = {"plan_id": plan_id, "plan": plan, "shards": [done[p] for p in sorted(done)]}
-    write_json_atomic(state_path, state)
+    def _load_model(self, ck: dict[str, Any]) -> None:
+        from mde.model import create_from_config
 
-    # --- teacher --------------------------------------------------------------------------
-    model = create_from_config(ck["model_config"])
-    sd = ck["model"]
-    if sd and all(str(k).startswith("module.") for k in sd):
-        sd = {k[len("module."):]: v for k, v in sd.items()}
-    model.load_state_dict(sd)
-    model.to(device).eval()
-    teacher_chash = str(ck.get("config_hash", ""))
-    del ck, sd
+        job = self.job
+        model = create_from_config(ck["model_config"])
+        sd = ck["model"]
+        if sd and all(str(k).startswith("module.") for k in sd):
+            sd = {k[len("module."):]: v for k, v in sd.items()}
+        model.load_state_dict(sd)
+        self.model = model.to(self.device).eval()
+        self.meta_base = {
+            "format_version": 1, "kind": "pseudo-labels", "split": "pseudo", "source_split": job.split,
+            "depth_source": "pseudo", "compression": job.compression,
+            "generation": self.generation, "model": ck_name(job.teacher, model), "teacher_generation": self.teacher_gen,
+            "checkpoint_sha256": self.ck_sha, "config_hash": str(ck.get("config_hash", "")),
+            "fingerprint": self.fingerprint, "time": _source_epoch(), "rank": self.rank, "world_size": self.world,
+            "depth_scale": DEPTH_SCALE, "height": int(self.stored[0]), "width": int(self.stored[1]),
+            "mde_version": __version__, "confidence": CONFIDENCE_FORMULA if job.confidence else None,
+        }
 
-    meta_base = {
-        "format_version": 1, "kind": "pseudo-labels", "split": "pseudo", "source_split": job.split,
-        "depth_source": "pseudo", "compression": job.compression,
-        "generation": generation, "model": ck_name(job.teacher, model), "teacher_generation": teacher_gen,
-        "checkpoint_sha256": ck_sha, "config_hash": teacher_chash, "fingerprint": fingerprint,
-        "time": _source_epoch(), "rank": rank, "world_size": world, "depth_scale": DEPTH_SCALE,
-        "height": int(stored[0]), "width": int(stored[1]), "mde_version": __version__,
-        "confidence": CONFIDENCE_FORMULA if job.confidence else None,
-    }
-    todo = [p for p in range(len(parts)) if p not in done]
-    total_here = int(sum(len(parts[p]) for p in todo))
-    bar = None
-    if job.progress and rank == 0:
-        from tqdm import tqdm
+    # --- labelling ----------------------------------------------------------------------------
 
-        bar = tqdm(total=total_here, desc=f"pseudo-label gen {generation}", unit="img", dynamic_ncols=True,
-                   file=sys.stderr)
-    timings = {"read": 0.0, "model": 0.0, "write": 0.0}
-    stop = {"flag": False}
+    def label_shard(self, part: int, bar: Progress) -> None:
+        """Write shard ``part`` of this rank and record it as finished; a stop signal ends the
+        run between batches (the shard in flight is dropped)."""
+        job, idx = self.job, self.parts[part]
+        name = shard_name(self.rank, self.world, part)
+        w = open_writer(self.out / name, int(self.stored[0]), int(self.stored[1]), compression=job.compression,
+                        metadata={"mde": json.dumps(dict(self.meta_base, part=part), sort_keys=True)})
+        try:
+            for i in range(0, len(idx), job.batch_size):
+                if self.stop.set:
+                    raise Interrupted("pseudo-labelling stopped by signal; rerun the same command to resume")
+                self._label_batch(w, idx[i : i + job.batch_size])
+                bar.update(len(idx[i : i + job.batch_size]))
+            tw = time.perf_counter()
+            nrows = w.finish()
+            self.timings["write"] += time.perf_counter() - tw
+        except BaseException:
+            w.abort()
+            raise
+        self._record_shard(part, name, int(nrows))
 
-    def handler(signum: int, frame: Any) -> None:
-        stop["flag"] = True
+    def _label_batch(self, w: Any, sel: np.ndarray) -> None:
+        import torch
 
-    old = {}
-    import threading
+        rows, timings = self.rows, self.timings
+        ta = time.perf_counter()
+        x = torch.from_numpy(normalize_images(np.stack([rows.image(int(g)) for g in sel]))).to(self.device)
+        tb = time.perf_counter()
+        with torch.inference_mode():
+            d = self._predict(x)
+            conf = None
+            if self.job.confidence:
+                d2 = torch.flip(self._predict(torch.flip(x, dims=[3])), dims=[2])
+                conf = (1.0 - 4.0 * (d - d2).abs() / d.clamp_min(1e-3)).clamp(0.0, 1.0)
+            d_np = d.cpu().numpy()
+            c_np = None if conf is None else conf.cpu().numpy()
+        tc = time.perf_counter()
+        w.write([rows.keys[int(g)] for g in sel], np.ascontiguousarray(d_np, np.float32),
+                None if c_np is None else np.ascontiguousarray(c_np, np.float32))
+        td = time.perf_counter()
+        timings["read"] += tb - ta
+        timings["model"] += tc - tb
+        timings["write"] += td - tc
 
-    if threading.current_thread() is threading.main_thread():
-        for s in (signal.SIGTERM, signal.SIGINT):
-            old[s] = signal.signal(s, handler)
-    cuda = device.startswith("cuda")
+    def _predict(self, x: Any) -> Any:
+        """Depth at the stored size: the teacher runs at its training size."""
+        import torch
+        import torch.nn.functional as F
 
-    def predict(x: Any) -> Any:
-        if tuple(x.shape[-2:]) != in_size:
-            x = F.interpolate(x, size=in_size, mode="bilinear", align_corners=False, antialias=True)
-        with torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=job.amp and cuda):
-            y = model(x).float()
-        if tuple(y.shape[-2:]) != stored:
-            y = F.interpolate(y, size=stored, mode="bilinear", align_corners=False)
+        if tuple(x.shape[-2:]) != self.in_size:
+            x = F.interpolate(x, size=self.in_size, mode="bilinear", align_corners=False, antialias=True)
+        amp = self.job.amp and self.device.startswith("cuda")
+        with torch.autocast(device_type=self.device.split(":")[0], dtype=torch.bfloat16, enabled=amp):
+            y = self.model(x).float()
+        if tuple(y.shape[-2:]) != self.stored:
+            y = F.interpolate(y, size=self.stored, mode="bilinear", align_corners=False)
         return y[:, 0]
 
-    try:
-        for p in todo:
-            idx = parts[p]
-            name = shard_name(rank, world, p)
-            meta = dict(meta_base, part=p)
-            w = open_writer(out / name, int(stored[0]), int(stored[1]), compression=job.compression,
-                            metadata={"mde": json.dumps(meta, sort_keys=True)})
-            try:
-                for i in range(0, len(idx), job.batch_size):
-                    if stop["flag"]:
-                        raise Interrupted("pseudo-labelling stopped by signal; rerun the same command to resume")
-                    sel = idx[i : i + job.batch_size]
-                    ta = time.perf_counter()
-                    imgs = np.stack([rows.image(int(g)) for g in sel])
-                    x = torch.from_numpy(normalize_images(imgs)).to(device)
-                    tb = time.perf_counter()
-                    with torch.inference_mode():
-                        d = predict(x)
-                        conf = None
-                        if job.confidence:
-                            d2 = torch.flip(predict(torch.flip(x, dims=[3])), dims=[2])
-                            conf = (1.0 - 4.0 * (d - d2).abs() / d.clamp_min(1e-3)).clamp(0.0, 1.0)
-                        d_np = d.cpu().numpy()
-                        c_np = None if conf is None else conf.cpu().numpy()
-                    tc = time.perf_counter()
-                    w.write([rows.keys[int(g)] for g in sel], np.ascontiguousarray(d_np, np.float32),
-                            None if c_np is None else np.ascontiguousarray(c_np, np.float32))
-                    td = time.perf_counter()
-                    timings["read"] += tb - ta
-                    timings["model"] += tc - tb
-                    timings["write"] += td - tc
-                    if bar is not None:
-                        bar.update(len(sel))
-                tw = time.perf_counter()
-                nrows = w.finish()
-                timings["write"] += time.perf_counter() - tw
-            except BaseException:
-                w.abort()
-                raise
-            f = out / name
-            entry = {"file": name, "rank": rank, "part": p, "rows": int(nrows), "bytes": f.stat().st_size,
-                     "sha256": sha256_file(f), "keys_sha256": config_hash([rows.keys[int(g)] for g in idx]),
-                     "first_key": rows.keys[int(idx[0])]}
-            state["shards"].append(entry)
-            write_json_atomic(state_path, state)
-            _on_shard_written(f, rank)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if bar is not None:
-            bar.close()
+    def _record_shard(self, part: int, name: str, nrows: int) -> None:
+        f, idx, keys = self.out / name, self.parts[part], self.rows.keys
+        entry = {"file": name, "rank": self.rank, "part": part, "rows": nrows, "bytes": f.stat().st_size,
+                 "sha256": sha256_file(f), "keys_sha256": config_hash([keys[int(g)] for g in idx]),
+                 "first_key": keys[int(idx[0])]}
+        self.state["shards"].append(entry)
+        write_json_atomic(self.state_path, self.state)
+        if self.job.on_shard_written is not None:
+            self.job.on_shard_written(f, self.rank)
 
-    # --- assemble the manifest (rank 0) -----------------------------------------------------
-    ddp.barrier()
-    result_rows = n
-    if rank == 0:
+    # --- the manifest ---------------------------------------------------------------------------
+
+    def finish(self) -> PseudoResult:
+        """After every rank is done, rank 0 checks the shards and writes the manifest."""
+        ddp.barrier()
+        if self.rank == 0:
+            self._write_manifest()
+        ddp.barrier()
+        return PseudoResult(self.out, len(self.rows), -1, self.fingerprint, self.generation,
+                            labeled_here=self.total_here, seconds=time.perf_counter() - self.t0,
+                            timings=self.timings)
+
+    def _write_manifest(self) -> None:
+        job, out, world = self.job, self.out, self.world
         entries = []
         for r in range(world):
-            sp = prog / f"rank-{r:05d}-of-{world:05d}.json"
+            sp = self.prog / f"rank-{r:05d}-of-{world:05d}.json"
             s = json.loads(sp.read_text())
-            if s.get("plan_id") != plan_id:
+            if s.get("plan_id") != self.plan_id:
                 raise MdeUserError(f"{sp}: rank {r} labelled under another plan; rerun to finish the generation")
             entries += s["shards"]
         entries.sort(key=lambda e: e["file"])
-        _check_complete(out, entries, rows.keys)
+        _check_complete(out, entries, self.rows.keys)
         manifest = {
             "schema_version": 1, "mde_version": __version__, "split": "pseudo", "kind": "pseudo-labels",
-            "generation": generation, "source_split": job.split, "source_dir": str(split_dir),
-            "source_manifest_sha256": sha256_file(split_dir / MANIFEST),
-            "teacher": str(job.teacher), "checkpoint_sha256": ck_sha, "teacher_generation": teacher_gen,
-            "config_hash": meta_base["config_hash"], "fingerprint": fingerprint, "labeling": label_cfg,
-            "depth_source": "pseudo", "depth_scale": DEPTH_SCALE, "stored_size": list(stored),
+            "generation": self.generation, "source_split": job.split, "source_dir": str(self.split_dir),
+            "source_manifest_sha256": sha256_file(self.split_dir / MANIFEST),
+            "teacher": str(job.teacher), "checkpoint_sha256": self.ck_sha, "teacher_generation": self.teacher_gen,
+            "config_hash": self.meta_base["config_hash"], "fingerprint": self.fingerprint, "labeling": self.label_cfg,
+            "depth_source": "pseudo", "depth_scale": DEPTH_SCALE, "stored_size": list(self.stored),
             "options": {"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
             "confidence": CONFIDENCE_FORMULA if job.confidence else None,
-            "plan": {"rows": n, "n_shards": len(entries), "keys_sha256": keys_hash},
+            "plan": {"rows": len(self.rows), "n_shards": len(entries), "keys_sha256": self.keys_hash},
             "rows": sum(e["rows"] for e in entries), "complete": True, "shards": entries,
             "null_depth_keys": [],
         }
         write_json_atomic(out / MANIFEST, manifest)
-        shutil.rmtree(prog, ignore_errors=True)
-    ddp.barrier()
-    return PseudoResult(out, result_rows, -1, fingerprint, generation, labeled_here=total_here,
-                        seconds=time.perf_counter() - t0, timings=timings)
+        shutil.rmtree(self.prog, ignore_errors=True)
 
 
 def _check_complete(out: Path, entries: list[dict[str, Any]], keys: list[str]) -> None:

@@ -1,0 +1,100 @@
+"""The state of a training run: what it trains (:class:`RunSpec`), where it stands
+(:class:`TrainState`, which checkpoints and restores itself) and the facts of the run that stay
+out of the checkpoint (:class:`RunFacts`, OUT/train.json).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from mde import __version__
+from mde.train import checkpoint as ckpt_io
+
+__all__ = ["RunSpec", "TrainState", "RunFacts"]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a run trains; fixed for the run. A checkpoint records it, and resuming requires
+    the same config hash and data fingerprint."""
+
+    model_config: dict[str, Any]
+    input_size: tuple[int, int]
+    name: str
+    generation: int
+    train_data: str
+    config: dict[str, Any]  # Config.training_dict()
+    config_hash: str
+    data_fingerprint: str
+    steps_per_epoch: int
+    world_size: int
+
+
+@dataclass
+class TrainState:
+    """Everything that changes while training and that a resume restores."""
+
+    model: Any  # the bare module (not the DDP wrapper): its state_dict has no "module." prefix
+    optimizer: Any
+    scheduler: Any
+    epoch: int = 0  # epochs finished
+    batch: int = 0  # loader position within the current epoch
+    step: int = 0
+    loss_sum: float = 0.0  # this epoch, this rank: summed finite losses, their count, skipped steps
+    loss_n: int = 0
+    skipped: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_checkpoint(self, spec: RunSpec, *, complete: bool, rng: list[dict[str, Any]]) -> dict[str, Any]:
+        """The checkpoint dict; ``rng`` holds every rank's RNG states. The key order is part of
+        the file's bytes, which pseudo-label provenance records by sha256: keep it."""
+        return {
+            "format": ckpt_io.FORMAT, "version": ckpt_io.VERSION, "mde_version": __version__,
+            "model_config": spec.model_config, "model": self.model.state_dict(), "input_size": list(spec.input_size),
+            "name": spec.name, "generation": spec.generation, "train_data": spec.train_data,
+            "config": spec.config, "config_hash": spec.config_hash, "data_fingerprint": spec.data_fingerprint,
+            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "epoch": self.epoch, "batch": self.batch, "step": self.step,
+            "epoch_loss": [self.loss_sum, self.loss_n, self.skipped],
+            "steps_per_epoch": spec.steps_per_epoch, "world_size": spec.world_size,
+            "history": self.history, "complete": complete, "rng": rng,
+        }
+
+    @classmethod
+    def from_checkpoint(cls, ck: dict[str, Any], model: Any, optimizer: Any, scheduler: Any,
+                        rank: int) -> TrainState:
+        """Load ``ck`` into the fresh objects and this process's RNGs. On another world size,
+        ranks beyond the saved ones take a saved rank's streams."""
+        model.load_state_dict(ck["model"])
+        optimizer.load_state_dict(ck["optimizer"])
+        scheduler.load_state_dict(ck["scheduler"])
+        loss_sum, loss_n, skipped = ck["epoch_loss"]
+        rngs = ck["rng"]
+        ckpt_io.set_rng_state(rngs[rank % len(rngs)])
+        return cls(model, optimizer, scheduler, epoch=int(ck["epoch"]), batch=int(ck["batch"]),
+                   step=int(ck["step"]), loss_sum=loss_sum, loss_n=loss_n, skipped=skipped,
+                   history=list(ck.get("history", [])))
+
+    def finish_epoch(self, record: dict[str, Any]) -> None:
+        self.history.append(record)
+        self.epoch += 1
+        self.batch = 0
+        self.loss_sum, self.loss_n, self.skipped = 0.0, 0, 0
+
+
+@dataclass
+class RunFacts:
+    """OUT/train.json: facts of the run that are no part of the model (so not in the checkpoint,
+    which must not depend on wall-clock time)."""
+
+    device: str
+    world_size: int
+    amp_bf16: bool
+    channels_last: bool
+    loader: str
+    torch_threads: int
+    resumed_from: list[int]
+    epoch_seconds: list[float]
+    seconds_before: float  # of the runs this one resumes
+    seconds: float = 0.0
