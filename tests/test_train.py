@@ -248,8 +248,12 @@ def test_sigterm_finishes_the_step_checkpoints_and_resumes(tiny_data, tmp_path):
     ck = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert ck["step"] == prog["step"] and not ck["complete"]
     # Resume (in process) and finish: the run continues from the saved step.
-    rc = mde_main(args + ["--resume"])
+    from mde.train.runtime import Callbacks
+
+    steps: list[int] = []
+    rc = mde_main(args + ["--resume"], callbacks=Callbacks(on_step=lambda step, loss: steps.append(step)))
     assert rc == 0
+    assert steps == list(range(prog["step"] + 1, 10))  # the CLI hands its callbacks to the job
     info = read_json(out / "train.json")
     assert info["resumed_from"] == [prog["step"]]
     assert read_json(out / "progress.json")["step"] == 9
