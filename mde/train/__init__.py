@@ -4,9 +4,10 @@
     cfg = load_config("tiny", ["train.epochs=3"])
 
 Modules: ``config`` (typed configs, presets, hashes), ``data`` (loader adapter), ``loop``
-(``train``), ``checkpoint``, ``ddp``, ``pseudo`` / ``pseudo_io`` (pseudo-label generations),
-``iterate``, ``demo``, ``cli``. Importing this package does not import torch. See
-docs/training.md.
+(``train``: the ``Trainer``), ``state`` (``TrainState``, what a checkpoint holds), ``scalars``,
+``checkpoint``, ``ddp``, ``runtime`` (device, seeding, stop signal, progress, ``Callbacks``),
+``pseudo`` / ``pseudo_io`` (pseudo-label generations), ``iterate``, ``demo``, ``cli``.
+Importing this package does not import torch. See docs/training.md.
 """
 
 from __future__ import annotations
