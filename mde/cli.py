@@ -10,7 +10,7 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from mde import __version__
 from mde.errors import (
@@ -26,6 +26,9 @@ from mde.errors import (
 from mde.log import setup_logging
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from mde.train.runtime import Callbacks
 
 # name -> (module, add_arguments function, run function, one-line help)
 _DELEGATED: dict[str, tuple[str, str, str, str]] = {
@@ -235,10 +238,13 @@ def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argpa
         return next(code for cls, code in legacy if isinstance(e, cls))
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, callbacks: Callbacks | None = None) -> int:
+    """Run one command; ``callbacks`` reach the train, pseudo-label and iterate jobs (for a
+    program that runs the CLI in process and observes or paces the run)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args._verbose - args._quiet)
+    args.callbacks = callbacks
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_BAD_INPUT
