@@ -22,6 +22,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+# The one Python list of preset names (``data.augment`` in the training config adds "auto" to
+# it). The presets themselves live in Rust (``AugmentConfig::PRESETS``), which the bindings do
+# not export as a list: tests/test_config.py checks this tuple against the native module.
 PRESETS = ("none", "default", "student")
 
 AugmentSpec = str | Mapping[str, Any] | None

@@ -2,20 +2,45 @@
 
 Everything that changes what a model computes lives here, so a checkpoint that stores
 ``config.to_dict()`` can rebuild the exact network with ``create_from_config``.
+
+``ModelConfig`` is a pydantic dataclass so that the training config (``mde.train.config``) can
+embed it as its ``model`` section and validate it with the same typed, strict rules as every
+other section; it still behaves as a dataclass (``dataclasses.fields``/``asdict``, frozen).
+The strict scalar types below are shared with ``mde.train.config``: they live in the lowest
+layer that has a config.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import BeforeValidator, ConfigDict, Strict, StrictBool, StrictInt, StrictStr
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from mde.model.wasp import resolve_rates
 
-__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE"]
+__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "Number", "STRICT"]
 
 
-@dataclass(frozen=True)
+def _yaml_number(value: Any) -> Any:
+    # YAML 1.1 (PyYAML) reads 1e-4, without a dot, as a string.
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+# A finite float; ints are accepted (stored as floats), bools and other strings are not. Strict
+# ints/bools/strs keep `3.0`, `1` or "yes" from silently becoming an epoch count or a switch.
+Number = Annotated[float, Strict(), BeforeValidator(_yaml_number)]
+# Unknown keys are errors; lists and tuples stay interchangeable (lax containers).
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+@dataclasses.dataclass(frozen=True)
 class Variant:
     """Per-size constants of EfficientNet (Tan & Le, Table 2.1 of the thesis).
 
@@ -63,7 +88,7 @@ def _check_rate(value: float | None, field: str) -> None:
         raise ValueError(f"{field} must be in [0, 1), got {value!r}")
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=STRICT)
 class ModelConfig:
     """What to build.
 
@@ -73,32 +98,31 @@ class ModelConfig:
     silently ignored, so a "plain teacher" config cannot carry hidden noise.
     """
 
-    name: str = "effnet-b7-wasp"
-    noise: bool = False
-    max_depth: float = 80.0
-    dropout: float | None = None
-    drop_path_rate: float | None = None
-    wasp_rates: str | tuple[int, ...] = "auto"
-    activation: str = "elu"
+    name: StrictStr = "effnet-b7-wasp"
+    noise: StrictBool = False
+    max_depth: Number = 80.0
+    dropout: Number | None = None
+    drop_path_rate: Number | None = None
+    # Lists (JSON/YAML) become tuples, so the frozen config stays hashable.
+    wasp_rates: StrictStr | tuple[StrictInt, ...] = "auto"
+    activation: StrictStr = "elu"
 
     def __post_init__(self) -> None:
-        if self.name not in VARIANTS:
-            raise ValueError(f"unknown model {self.name!r}; choose one of {sorted(VARIANTS)}")
-        if not isinstance(self.noise, bool):
-            raise TypeError(f"noise must be a bool, got {type(self.noise).__name__}")
-        if not self.max_depth > 0:
-            raise ValueError(f"max_depth must be > 0, got {self.max_depth!r}")
-        _check_rate(self.dropout, "dropout")
-        _check_rate(self.drop_path_rate, "drop_path_rate")
+        self._check_values()
         if not self.noise and (self.dropout or self.drop_path_rate):
             raise ValueError(
                 "dropout/drop_path_rate were given but noise=False; set noise=True to use them"
             )
+
+    def _check_values(self) -> None:
+        if self.name not in VARIANTS:
+            raise ValueError(f"unknown model {self.name!r}; choose one of {sorted(VARIANTS)}")
+        if not self.max_depth > 0:
+            raise ValueError(f"max_depth must be > 0, got {self.max_depth!r}")
+        _check_rate(self.dropout, "dropout")
+        _check_rate(self.drop_path_rate, "drop_path_rate")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
-        if not isinstance(self.wasp_rates, str):
-            # Lists come back from JSON/YAML; store a tuple so the frozen config stays hashable.
-            object.__setattr__(self, "wasp_rates", tuple(self.wasp_rates))
         resolve_rates(self.wasp_rates)  # validate now, not at the first forward
 
     @property

@@ -56,23 +56,40 @@ loop runs and the numbers are sane; at this size it is no evidence for or agains
 """
 
 
+# A command's own flags are sugar for --set: each names the config key it sets (argparse dest →
+# key), so the config, and its hash, is the one record of what a run was asked to do.
+RUN_FLAGS = {"device": "train.device", "progress": "train.progress"}
+PSEUDO_FLAGS = {**RUN_FLAGS, "threads": "train.threads", "batch_size": "pseudo.batch_size",
+                "shard_rows": "pseudo.shard_rows", "confidence": "pseudo.confidence",
+                "compression": "pseudo.compression"}
+ITERATE_FLAGS = {**RUN_FLAGS, "generations": "iterate.generations"}
+
+
 def _add_config(p: argparse.ArgumentParser, default: str | None = None) -> None:
     p.add_argument("--config", default=default, help=CONFIG_HELP + (f" (default {default})" if default else ""))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set train.epochs=3 (repeatable)")
-    p.add_argument("--device", default=None, help="auto (default), cpu, cuda, cuda:1 ...")
-    p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bars")
+    p.add_argument("--device", default=None, help="= --set train.device=...: auto (default), cpu, cuda, cuda:1 ...")
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None,
+                   help="no progress bars (= --set train.progress=false)")
 
 
-def _load(a: argparse.Namespace):  # -> Config
-    from mde.train.config import load_config
+def flag_overrides(a: argparse.Namespace, flags: dict[str, str]) -> dict[str, dict[str, object]]:
+    """The flags given on the command line as the config overlay they stand for."""
+    out: dict[str, dict[str, object]] = {}
+    for dest, key in flags.items():
+        value = getattr(a, dest, None)
+        if value is not None:
+            section, name = key.split(".")
+            out.setdefault(section, {})[name] = value
+    return out
 
-    ov = list(a.overrides)
-    if a.device is not None:
-        ov.append(f"train.device={a.device}")
-    if a.progress is False:
-        ov.append("train.progress=false")
-    return load_config(a.config, ov)
+
+def build_config(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS):  # -> Config
+    """--config ⊕ --set ⊕ the command's flags (a flag wins over a --set of the same key)."""
+    from mde.train.config import deep_merge, load_config, parse_overrides
+
+    return load_config(a.config, deep_merge(parse_overrides(a.overrides), flag_overrides(a, flags)))
 
 
 def _need_dir(p: Path, what: str) -> Path:
@@ -105,7 +122,7 @@ def run_train(a: argparse.Namespace) -> int:
     from mde.train.data import SourceSpec
     from mde.train.loop import TrainJob, train
 
-    cfg = _load(a)
+    cfg = build_config(a)
     if a.print_config:
         print(dump_yaml(cfg), end="")
         return EXIT_OK
@@ -141,29 +158,24 @@ def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="output generation directory")
     p.add_argument("--split", default="unlabeled", help="split to label (default unlabeled)")
     p.add_argument("--generation", type=int, default=None, help="generation number (default teacher's + 1)")
-    p.add_argument("--confidence", action="store_true", help="also store per-pixel flip-consistency confidence")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
-    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    _add_config(p, "thesis")
+    p.add_argument("--confidence", action="store_true", default=None,
+                   help="also store per-pixel flip-consistency confidence (= --set pseudo.confidence=true)")
+    p.add_argument("--batch-size", type=int, default=None, help="= --set pseudo.batch_size=N (default 8)")
+    p.add_argument("--shard-rows", type=int, default=None,
+                   help="rows per shard file (= --set pseudo.shard_rows=N, default 512)")
+    # No argparse choices: the config owns them (importing it here would slow `mde --help`).
+    p.add_argument("--compression", default=None, help="zstd (default), lz4 or none (= --set pseudo.compression=...)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (= --set train.threads=N; default: torch's choice)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast on CUDA (coarser than the 1/256 m labels)")
     p.add_argument("--overwrite", action="store_true", help="replace a generation of another teacher in --out")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
 
 
 def run_pseudo(a: argparse.Namespace) -> int:
-    from mde.train.pseudo import PseudoJob, pseudo_label
+    from mde.train.pseudo import pseudo_label
 
-    if a.batch_size < 1 or a.shard_rows < 1:
-        from mde.errors import MdeUserError
-
-        raise MdeUserError("--batch-size and --shard-rows must be ≥ 1")
-    res = pseudo_label(PseudoJob(
-        teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
-        batch_size=a.batch_size, shard_rows=a.shard_rows, confidence=a.confidence, compression=a.compression,
-        device=a.device, amp=a.bf16, threads=a.threads, progress=a.progress, overwrite=a.overwrite,
-    ))
+    res = pseudo_label(pseudo_job(a, build_config(a, PSEUDO_FLAGS)))
     from mde.train import ddp
 
     if ddp.is_main():
@@ -174,6 +186,19 @@ def run_pseudo(a: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def pseudo_job(a: argparse.Namespace, cfg):  # (Namespace, Config) -> PseudoJob
+    """The labelling job: its options from the config, its paths (and --bf16, which no config
+    key holds) from the command line."""
+    from mde.train.pseudo import PseudoJob
+
+    p, t = cfg.pseudo, cfg.train
+    return PseudoJob(
+        teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
+        batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, compression=p.compression,
+        device=t.device, amp=a.bf16, threads=t.threads, progress=t.progress, overwrite=a.overwrite,
+    )
+
+
 # --- iterate ------------------------------------------------------------------------------------
 
 
@@ -182,15 +207,16 @@ def add_iterate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, type=Path, help="prepared dataset (labeled/, unlabeled/, val/, test/)")
     p.add_argument("--out", required=True, type=Path, help="run directory")
     _add_config(p, "thesis")
-    p.add_argument("--generations", type=int, default=None, help="student generations (default iterate.generations = 2)")
+    p.add_argument("--generations", type=int, default=None,
+                   help="student generations (= --set iterate.generations=N, default 2)")
 
 
 def run_iterate(a: argparse.Namespace) -> int:
     from mde.train.iterate import IterateJob, iterate
 
-    cfg = _load(a)
+    cfg = build_config(a, ITERATE_FLAGS)
     _need_dir(a.data, "--data")
-    summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out, generations=a.generations))
+    summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out))
     if summary:
         print(summary["markdown"])
         print(f"results: {summary['results_md']}; plots: {', '.join(summary['plots'])}")

@@ -1,11 +1,12 @@
-"""Training configuration: typed dataclasses → canonical JSON → config hash.
+"""Training configuration: typed sections → canonical JSON → config hash.
 
 A config is a YAML or TOML file (or a preset name) with the sections below, plus ``--set
 section.key=value`` overrides. Unknown keys are an error that lists the valid ones, so a typo can
 never silently train with a default. Paths are *not* part of a config (they are run arguments),
 so the same config trained in two directories hashes, and checkpoints, identically.
 
-    model:  name, noise, max_depth, dropout, drop_path_rate, wasp_rates, activation
+    model:  the ``mde.model.ModelConfig`` fields (name, noise, max_depth, dropout, drop_path_rate,
+            wasp_rates, activation)
     data:   input_size, augment, threads, prefetch, val_split, val_limit, pseudo_weight
     optim:  lr, betas, eps, weight_decay, lr_decay_start, lr_decay_every, lr_decay_factor
     loss:   form, lam, alpha, min_depth
@@ -16,21 +17,40 @@ so the same config trained in two directories hashes, and checkpoints, identical
 
 The defaults are the thesis schedule (SPEC §1.5): Adam (0.9, 0.999), ε 1e-8, no weight decay,
 lr 1e-4 halved every 10 epochs from epoch 30 (0-based), 50 epochs, global batch 4.
+
+The sections are pydantic v2 dataclasses. pydantic rather than OmegaConf because what mde needs
+from a config library is validation, not composition: typed fields with strict scalars (``3.0``
+is no epoch count, ``1`` no switch), every error with its location (``train.epochs``), unknown
+keys refused, frozen sections, a JSON schema for free (``config_schema()``), and plain
+dataclasses whose ``asdict`` is the dict that is hashed. OmegaConf's strengths (interpolation,
+merging of YAML layers) are what mde does not want in a hashed config, and it coerces
+``"3"`` into an int field where mde wants an error. pydantic is not pulled in by torch or timm;
+it is declared in the ``train`` extra.
+
+What stays mde's own, here: the presets, canonical JSON and the hash (``OPERATIONAL`` keys left
+out), the per-generation configs, the cross-field checks (``Config.validate``), the
+did-you-mean message for unknown keys, YAML/TOML reading and ``--set`` parsing.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import hashlib
 import json
-import math
 import os
-from dataclasses import dataclass, field, fields
+import re
+from dataclasses import field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, Literal
 
+from pydantic import StrictBool, StrictInt, StrictStr, TypeAdapter, ValidationError, field_validator
+from pydantic.dataclasses import dataclass
+
+from mde.data.augment import PRESETS as AUGMENT_PRESETS
 from mde.errors import MdeUserError
+from mde.model.config import STRICT, ModelConfig, Number
 
 __all__ = [
     "ConfigError",
@@ -47,6 +67,7 @@ __all__ = [
     "parse_overrides",
     "canonical_json",
     "config_hash",
+    "config_schema",
     "lr_factor",
 ]
 
@@ -55,42 +76,38 @@ class ConfigError(MdeUserError):
     """A config file or override that does not fit the schema (exit code 2)."""
 
 
-AUGMENT_CHOICES = ("auto", "none", "default", "student")
-AMP_CHOICES = ("auto", "bf16", "off")
-AUTO_BOOL = ("auto", True, False)
+AUGMENT_CHOICES = ("auto", *AUGMENT_PRESETS)
+AutoBool = Literal["auto"] | StrictBool
+Compression = Literal["zstd", "lz4", "none"]
 
 
-@dataclass
-class ModelSection:
-    name: str = "effnet-b7-wasp"
-    noise: bool = False  # dropout after WASP + stochastic depth (SPEC §1.6)
-    max_depth: float = 80.0
-    dropout: float | None = None  # None = the Noisy Student rate of the size
-    drop_path_rate: float | None = None  # None = 0.2
-    wasp_rates: str | list[int] = "auto"
-    activation: str = "elu"
+@dataclass(frozen=True, config=STRICT)
+class ModelSection(ModelConfig):
+    """The model's own config, as given: it may carry noise rates while ``noise`` is off (a
+    student overlay or ``for_generation`` turns noise on); ``model_config()`` drops them."""
 
-    def model_config(self) -> Any:
-        """The ``mde.model.ModelConfig`` this section describes (validates it too)."""
-        from mde.model import ModelConfig
+    def __post_init__(self) -> None:
+        self._check_values()
 
+    def model_config(self) -> ModelConfig:
+        """The ``mde.model.ModelConfig`` this section describes."""
         d = dataclasses.asdict(self)
         if not self.noise:
             # A plain model carries no noise rates; keep configs that set them for students valid.
             d["dropout"] = None
             d["drop_path_rate"] = None
-        return ModelConfig.from_dict(d)
+        return ModelConfig(**d)
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class DataSection:
-    input_size: list[int] | None = None  # [H, W]; None = the stored size of the training split
-    augment: str = "auto"  # auto = "default" when model.noise (input noise), else "none"
-    threads: int | None = None  # loader threads (None = available cores, at most 8)
-    prefetch: int = 2
-    val_split: str = "val"  # "" = no validation
-    val_limit: int | None = 200  # validate on the first N val rows (None = all)
-    pseudo_weight: float = 1.0  # sampling weight of the pseudo-labeled source
+    input_size: list[StrictInt] | None = None  # [H, W]; None = the stored size of the training split
+    augment: StrictStr = "auto"  # auto = "default" when model.noise (input noise), else "none"
+    threads: StrictInt | None = None  # loader threads (None = available cores, at most 8)
+    prefetch: StrictInt = 2
+    val_split: StrictStr = "val"  # "" = no validation
+    val_limit: StrictInt | None = 200  # validate on the first N val rows (None = all)
+    pseudo_weight: Number = 1.0  # sampling weight of the pseudo-labeled source
 
     def resolved_augment(self, noise: bool) -> str:
         if self.augment == "auto":
@@ -98,70 +115,65 @@ class DataSection:
         return self.augment
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class OptimSection:
-    lr: float = 1e-4
-    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    eps: float = 1e-8
-    weight_decay: float = 0.0
-    lr_decay_start: int = 30  # first (0-based) epoch at the reduced rate
-    lr_decay_every: int = 10
-    lr_decay_factor: float = 0.5
+    lr: Number = 1e-4
+    betas: list[Number] = field(default_factory=lambda: [0.9, 0.999])
+    eps: Number = 1e-8
+    weight_decay: Number = 0.0
+    lr_decay_start: StrictInt = 30  # first (0-based) epoch at the reduced rate
+    lr_decay_every: StrictInt = 10
+    lr_decay_factor: Number = 0.5
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class LossSection:
-    form: str = "bts"  # "bts" (α·√(…), BTS code) | "thesis" (eq. 3.4)
-    lam: float = 0.85
-    alpha: float = 10.0
-    min_depth: float = 0.0  # GT > min_depth is valid (BTS uses 1.0 on KITTI)
+    form: Literal["bts", "thesis"] = "bts"  # "bts" (α·√(…), BTS code) | "thesis" (eq. 3.4)
+    lam: Number = 0.85
+    alpha: Number = 10.0
+    min_depth: Number = 0.0  # GT > min_depth is valid (BTS uses 1.0 on KITTI)
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class TrainSection:
-    epochs: int = 50
-    batch_size: int = 4  # global: split over DDP ranks
-    steps_per_epoch: int | None = None  # cap batches per epoch (smoke runs, demo); None = all
-    seed: int = 0
-    checkpoint_every: int = 0  # also checkpoint every N steps (0 = per epoch and on SIGTERM only)
-    keep_epochs: list[int] = field(default_factory=list)  # keep epoch-NNN.pt after these epochs
-    device: str = "auto"  # auto = cuda:LOCAL_RANK if available, else cpu
-    amp: str = "auto"  # auto = bf16 autocast on CUDA, off on CPU
-    channels_last: str | bool = "auto"  # auto = on CUDA
-    deterministic: str | bool = "auto"  # deterministic kernels; auto = on CPU yes, on CUDA no (speed)
-    threads: int | None = None  # torch intra-op threads (None = torch default)
-    sync_bn: str | bool = "auto"  # auto = SyncBatchNorm under DDP on CUDA
-    log_every: int = 10  # steps between scalars.csv rows
-    progress: bool = True
+    epochs: StrictInt = 50
+    batch_size: StrictInt = 4  # global: split over DDP ranks
+    steps_per_epoch: StrictInt | None = None  # cap batches per epoch (smoke runs, demo); None = all
+    seed: StrictInt = 0
+    checkpoint_every: StrictInt = 0  # also checkpoint every N steps (0 = per epoch and on SIGTERM only)
+    keep_epochs: list[StrictInt] = field(default_factory=list)  # keep epoch-NNN.pt after these epochs
+    device: StrictStr = "auto"  # auto = cuda:LOCAL_RANK if available, else cpu
+    amp: Literal["auto", "bf16", "off"] = "auto"  # auto = bf16 autocast on CUDA, off on CPU
+    channels_last: AutoBool = "auto"  # auto = on CUDA
+    deterministic: AutoBool = "auto"  # deterministic kernels; auto = on CPU yes, on CUDA no (speed)
+    threads: StrictInt | None = None  # torch intra-op threads (None = torch default)
+    sync_bn: AutoBool = "auto"  # auto = SyncBatchNorm under DDP on CUDA
+    log_every: StrictInt = 10  # steps between scalars.csv rows
+    progress: StrictBool = True
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class PseudoSection:
-    batch_size: int = 8
-    shard_rows: int = 512
-    confidence: bool = False  # per-pixel flip-consistency confidence column
-    compression: str = "zstd"
+    batch_size: StrictInt = 8
+    shard_rows: StrictInt = 512
+    confidence: StrictBool = False  # per-pixel flip-consistency confidence column
+    compression: Compression = "zstd"
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class IterateSection:
-    generations: int = 2
-    teacher_noise: bool = True  # the thesis's best run used a noisy teacher (Table 4.12)
-    student_noise: bool = True
-    eval_split: str = "test"
-    eval_protocols: list[str] = field(default_factory=lambda: ["garg", "eigen"])
+    generations: StrictInt = 2
+    teacher_noise: StrictBool = True  # the thesis's best run used a noisy teacher (Table 4.12)
+    student_noise: StrictBool = True
+    eval_split: StrictStr = "test"
+    eval_protocols: list[StrictStr] = field(default_factory=lambda: ["garg", "eigen"])
     student: dict[str, Any] = field(default_factory=dict)  # partial config overlay for students
 
+    @field_validator("student")
+    @classmethod
+    def _own_copy(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return copy.deepcopy(v)  # the overlay is nested: share nothing with the caller's dict
 
-SECTIONS: dict[str, type] = {
-    "model": ModelSection,
-    "data": DataSection,
-    "optim": OptimSection,
-    "loss": LossSection,
-    "train": TrainSection,
-    "pseudo": PseudoSection,
-    "iterate": IterateSection,
-}
 
 # Keys that change how a run is executed, not what it computes: left out of the hash, so they
 # may differ between a run and its resume.
@@ -177,7 +189,7 @@ OPERATIONAL = {
 }
 
 
-@dataclass
+@dataclass(frozen=True, config=STRICT)
 class Config:
     model: ModelSection = field(default_factory=ModelSection)
     data: DataSection = field(default_factory=DataSection)
@@ -231,13 +243,11 @@ class Config:
 
     # -- checks ----------------------------------------------------------------------------
     def validate(self, where: str = "config") -> None:
+        """The checks a field's type cannot express (ranges, shapes, choices known at runtime)."""
+
         def bad(msg: str) -> ConfigError:
             return ConfigError(f"{where}: {msg}")
 
-        try:
-            self.model.model_config()
-        except (ValueError, TypeError) as e:
-            raise bad(f"model: {e}") from None
         d, o, lo, t, p, it = self.data, self.optim, self.loss, self.train, self.pseudo, self.iterate
         if d.input_size is not None:
             if len(d.input_size) != 2 or any(int(s) < 32 or int(s) % 32 for s in d.input_size):
@@ -254,23 +264,14 @@ class Config:
             raise bad(f"optim.betas must be two numbers in [0, 1), got {o.betas}")
         if o.lr_decay_every < 1 or not (0 < o.lr_decay_factor <= 1):
             raise bad("optim.lr_decay_every must be ≥ 1 and optim.lr_decay_factor in (0, 1]")
-        if lo.form not in ("bts", "thesis"):
-            raise bad(f"loss.form must be 'bts' or 'thesis', got {lo.form!r}")
         if t.epochs < 1 or t.batch_size < 1:
             raise bad("train.epochs and train.batch_size must be ≥ 1")
         if t.steps_per_epoch is not None and t.steps_per_epoch < 1:
             raise bad("train.steps_per_epoch must be ≥ 1 or null")
         if t.checkpoint_every < 0 or t.log_every < 1:
             raise bad("train.checkpoint_every must be ≥ 0 and train.log_every ≥ 1")
-        if t.amp not in AMP_CHOICES:
-            raise bad(f"train.amp must be one of {AMP_CHOICES}, got {t.amp!r}")
-        for k in ("channels_last", "sync_bn", "deterministic"):
-            if getattr(t, k) not in AUTO_BOOL:
-                raise bad(f"train.{k} must be auto, true or false, got {getattr(t, k)!r}")
         if p.batch_size < 1 or p.shard_rows < 1:
             raise bad("pseudo.batch_size and pseudo.shard_rows must be ≥ 1")
-        if p.compression not in ("zstd", "lz4", "none"):
-            raise bad(f"pseudo.compression must be zstd, lz4 or none, got {p.compression!r}")
         if it.generations < 0:
             raise bad("iterate.generations must be ≥ 0")
         from mde.eval.crops import PROTOCOLS
@@ -281,8 +282,18 @@ class Config:
         if it.student:
             # Validate the overlay now (a typo in it should fail before the teacher trains).
             student = build(deep_merge(self.to_dict(), it.student), where=f"{where}: iterate.student")
-            student.iterate.student = {}
+            student = dataclasses.replace(student, iterate=dataclasses.replace(student.iterate, student={}))
             student.validate(f"{where}: iterate.student")
+
+
+# Each section's default factory is its class.
+SECTIONS: dict[str, Any] = {f.name: f.default_factory for f in dataclasses.fields(Config)}
+_CONFIG = TypeAdapter(Config)
+
+
+def config_schema() -> dict[str, Any]:
+    """The JSON schema of a config file (for docs and editors)."""
+    return _CONFIG.json_schema()
 
 
 def lr_factor(epoch: int, start: int = 30, every: int = 10, factor: float = 0.5) -> float:
@@ -294,108 +305,71 @@ def lr_factor(epoch: int, start: int = 30, every: int = 10, factor: float = 0.5)
 
 
 # --------------------------------------------------------------------------------------------
-# Building dataclasses from dicts, with errors that list the valid keys.
-
-
-def _valid_keys(cls: type) -> list[str]:
-    return [f.name for f in fields(cls)]
-
-
-def _coerce(value: Any, tp: Any, where: str) -> Any:
-    """Check ``value`` against the annotation ``tp`` (a small subset of typing)."""
-    import types
-    import typing
-
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, where)
-            except ConfigError as e:
-                errors.append(str(e))
-        raise ConfigError(f"{where}: {value!r} fits none of {' | '.join(_tname(a) for a in args)}")
-    if origin is list:
-        if isinstance(value, tuple):
-            value = list(value)
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        (item,) = args or (Any,)
-        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
-        return copy.deepcopy(value)
-    if tp is Any:
-        return value
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}: expected an integer, got {value!r}")
-    if tp is float:
-        if isinstance(value, str):  # YAML 1.1 reads 1e-4 (no dot) as a string
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-            return float(value)
-        raise ConfigError(f"{where}: expected a number, got {value!r}")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ConfigError(f"{where}: expected a string, got {value!r}")
-    raise ConfigError(f"{where}: unsupported type {tp!r}")
-
-
-def _tname(tp: Any) -> str:
-    return getattr(tp, "__name__", str(tp))
-
-
-def _build_section(cls: type, d: Any, where: str) -> Any:
-    if d is None:
-        d = {}
-    if not isinstance(d, dict):
-        raise ConfigError(f"{where}: expected a mapping of keys, got {d!r}")
-    valid = _valid_keys(cls)
-    unknown = [k for k in d if k not in valid]
-    if unknown:
-        hint = _suggest(unknown[0], valid)
-        raise ConfigError(
-            f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
-            f"{hint}; valid keys are: {', '.join(valid)}"
-        )
-    hints = get_type_hints(cls)
-    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in d.items()}
-    return cls(**kwargs)
-
-
-def _suggest(key: str, valid: list[str]) -> str:
-    import difflib
-
-    close = difflib.get_close_matches(key, valid, n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+# Building a Config from a dict, with errors that name the key and list the valid ones.
 
 
 def build(d: dict[str, Any], *, where: str = "config") -> Config:
     if not isinstance(d, dict):
         raise ConfigError(f"{where}: the top level must be a mapping of sections")
-    unknown = [k for k in d if k not in SECTIONS]
+    # An empty YAML section (``train:``) reads as None: it means "all defaults".
+    d = {k: ({} if v is None else v) for k, v in d.items()}
+    try:
+        return _CONFIG.validate_python(d)
+    except ValidationError as e:
+        raise _config_error(e, where) from None
+
+
+_EXPECTED = {
+    "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
+    "float_type": "a number", "finite_number": "a number", "list_type": "a list",
+    "tuple_type": "a list", "dict_type": "a mapping", "dataclass_type": "a mapping of keys",
+}
+
+
+def _config_error(err: ValidationError, where: str) -> ConfigError:
+    """One readable message for pydantic's errors: unknown keys first (with a did-you-mean),
+    then type errors, then a section's own checks; the location as ``section.key[index]``."""
+    errors = err.errors()
+    unknown = [e for e in errors if e["type"] == "unexpected_keyword_argument"]
     if unknown:
-        raise ConfigError(
-            f"{where}: unknown section{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
-            f"{_suggest(unknown[0], list(SECTIONS))}; valid sections are: {', '.join(SECTIONS)}"
-        )
-    return Config(**{name: _build_section(cls, d.get(name), f"{where}: {name}") for name, cls in SECTIONS.items()})
+        parent = unknown[0]["loc"][:-1]
+        keys = [str(e["loc"][-1]) for e in unknown if e["loc"][:-1] == parent]
+        return ConfigError(_unknown_message(where, tuple(map(str, parent)), keys))
+    e = min(errors, key=lambda e: e["type"] == "value_error")
+    loc = e["loc"]
+    # Sections are flat: loc is (section, key, then union members' names and list indices).
+    path = ".".join(str(p) for p in loc[:2]) + "".join(f"[{p}]" for p in loc[2:] if isinstance(p, int))
+    members = [_member_name(str(x["loc"][2])) for x in errors if x["loc"][:2] == loc[:2]
+               and len(x["loc"]) > 2 and isinstance(x["loc"][2], str)]
+    if members:
+        value = next(x["input"] for x in errors if x["loc"][:2] == loc[:2])
+        return ConfigError(f"{where}: {path}: {value!r} fits none of {' | '.join(dict.fromkeys(members))}")
+    if e["type"] == "value_error":  # a section's own check (ModelConfig's)
+        return ConfigError(f"{where}: {path}: {e['msg'].removeprefix('Value error, ')}")
+    if e["type"] == "literal_error":
+        expected = e["msg"].removeprefix("Input should be ")
+    else:
+        expected = _EXPECTED.get(e["type"], e["msg"])
+    return ConfigError(f"{where}: {path}: expected {expected}, got {e['input']!r}")
+
+
+def _member_name(name: str) -> str:
+    """pydantic's name of a union member, as a config user writes it: ``'auto' | bool``,
+    ``str | list[int]`` (a tuple is a list in YAML)."""
+    name = re.sub(r"^literal\[(.*)\]$", r"\1", name)
+    return re.sub(r"tuple\[(.*), \.\.\.\]", r"list[\1]", name)
+
+
+def _unknown_message(where: str, parent: tuple[str, ...], keys: list[str]) -> str:
+    if parent:
+        what, valid = "key", [f.name for f in dataclasses.fields(SECTIONS[parent[0]])]
+        where = f"{where}: {'.'.join(parent)}"
+    else:
+        what, valid = "section", list(SECTIONS)
+    close = difflib.get_close_matches(keys[0], valid, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return (f"{where}: unknown {what}{'s' if len(keys) > 1 else ''} {', '.join(map(repr, keys))}"
+            f"{hint}; valid {what}s are: {', '.join(valid)}")
 
 
 def deep_merge(base: dict[str, Any], overlay: dict[str, Any]) -> dict[str, Any]:
