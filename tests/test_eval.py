@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from mde.eval import crops, metrics
-from mde.errors import InputError
+from mde.errors import InputError, MissingInputError
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("MDE_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -645,10 +645,12 @@ def test_cli_exit_codes_and_messages(tmp_path, real_shard, capsys):
     cases.append((["--predictions", str(tmp_path / "ok.npz"), "--data", str(tmp_path / "nodata")],
                   "nodata"))
     for argv, needle in cases:
-        # run_evaluate raises the error; `mde evaluate` prints it and exits 2
-        with pytest.raises(InputError, match=re.escape(needle)):
+        # run_evaluate raises the error; `mde evaluate` prints it and exits 2 (bad input), or 3
+        # when the prepared data is missing altogether (as train and pseudo-label do)
+        missing = needle == "nodata"
+        with pytest.raises(MissingInputError if missing else InputError, match=re.escape(needle)):
             run_evaluate(parser.parse_args(argv))
-        assert main(["evaluate", *argv]) == 2, argv
+        assert main(["evaluate", *argv]) == (3 if missing else 2), argv
         err = capsys.readouterr().err
         assert "mde evaluate: error:" in err and needle in err, (argv, err)
     with pytest.raises(SystemExit) as exc:
