@@ -1,5 +1,7 @@
 """Shared fixtures. The real KITTI sample lives in ../shared/data (never committed: CC BY-NC-SA);
-tests that need it skip when it is absent, except under CI=true, where absence is a failure."""
+tests that need it skip when it is absent, except under CI=true (which `.ci/run` sets), where
+absence is a failure. Under CI=true *every* skip fails, a module-level `importorskip` included:
+a test that cannot run in CI is a test that cannot fail."""
 
 from __future__ import annotations
 
@@ -44,3 +46,21 @@ def synthetic_world(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic")
     make_synthetic(root, drives=4, frames=3, seed=3, annotated=True, progress=False)
     return root
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    if IN_CI and rep.skipped and not hasattr(rep, "wasxfail"):
+        rep.outcome = "failed"
+        rep.longrepr = f"CI=true forbids skipped tests: {rep.longrepr}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    rep = outcome.get_result()
+    if IN_CI and rep.skipped:  # a module-level importorskip / skip(allow_module_level=True)
+        rep.outcome = "failed"
+        rep.longrepr = f"CI=true forbids skipped test modules: {rep.longrepr}"
