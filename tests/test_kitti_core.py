@@ -105,7 +105,7 @@ def test_png_decoding_matches_pil(kitti_raw, kitti_annotated):
         assert d.dtype == np.uint16 and d.shape == (375, 1242)
         np.testing.assert_array_equal(d, np.asarray(Image.open(gt / cam / "0000000005.png")).astype(np.uint16))
         assert int((d > 0).sum()) == valid
-        assert d.max() / 256 == pytest.approx(84.9, abs=0.1) or cam == "image_03"
+        assert d.max() / 256 == pytest.approx(84.9, abs=0.1)  # both cameras: 84.89 m
 
 
 def np_sparse_nearest(src: np.ndarray, h: int, w: int) -> np.ndarray:
