@@ -1,0 +1,146 @@
+//! One sample's stored image and depth, read through the per-process caches into per-thread
+//! scratch buffers: the row of the source, the depth of its pseudo-label row when the source
+//! takes depth from a generation (resized to the image when the sizes differ).
+
+use std::sync::Arc;
+
+use super::cache::Runtime;
+use super::dataset::{Dataset, locate_in};
+use super::ipc_rows::{CellBuf, Col, VarCol, read_var_row, sherr};
+use crate::error::Result;
+use crate::pseudo::DepthEncoding;
+use crate::resize::{SparseResize, resize_sparse};
+
+/// Per-thread buffers reused from sample to sample (no large allocation, no page faults).
+#[derive(Default)]
+pub(super) struct Scratch {
+    pub image: Vec<u8>,
+    pub depth: Vec<u16>,
+    /// An encoded pseudo-label cell before decoding.
+    encoded: Vec<u8>,
+    /// Its byte planes, when the cell is a zstd frame.
+    planes: Vec<u8>,
+    pub geo: Vec<u8>,
+    pub dgeo: Vec<u16>,
+}
+
+thread_local! {
+    pub(super) static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+impl Dataset {
+    /// Bytes of a variable-width cell into `buf` (false = null).
+    fn read_var(
+        &self,
+        rt: &Runtime,
+        file: usize,
+        batch: usize,
+        row: usize,
+        col: Col,
+        buf: &mut impl CellBuf,
+    ) -> Result<bool> {
+        let sf = &self.files[file];
+        let b = &sf.batches[batch];
+        let c = b.col(&sf.path, col)?;
+        let f = rt.files.get(file, &sf.path)?;
+        match b.codec {
+            None => read_var_row(&f, &sf.path, c, row, buf),
+            Some(_) => {
+                let key = (file, batch, col as usize);
+                let vc = match rt.cols.get(&key) {
+                    Some(v) => v,
+                    None => {
+                        let v = Arc::new(VarCol::read(&f, &sf.path, c, b.codec)?);
+                        rt.cols.insert(key, v.clone());
+                        v
+                    }
+                };
+                match vc.get(&sf.path, row)? {
+                    None => Ok(false),
+                    Some(v) => {
+                        buf.bytes_mut(v.len(), &sf.path)?.copy_from_slice(v);
+                        buf.finish();
+                        Ok(true)
+                    }
+                }
+            }
+        }
+    }
+
+    /// The depth cell at (file, batch, row) as H·W KITTI units into `s.depth`, decoding it when
+    /// the file stores an encoded layout. Returns false for a null.
+    fn read_depth(
+        &self,
+        rt: &Runtime,
+        (file, batch, row): (usize, usize, usize),
+        (h, w): (usize, usize),
+        s: &mut Scratch,
+        key: &str,
+    ) -> Result<bool> {
+        let enc = self.files[file].depth_encoding;
+        if enc == DepthEncoding::Raw {
+            return self.read_var(rt, file, batch, row, Col::Depth, &mut s.depth);
+        }
+        if !self.read_var(rt, file, batch, row, Col::Depth, &mut s.encoded)? {
+            return Ok(false);
+        }
+        enc.decode(&s.encoded, h, w, &mut s.depth, &mut s.planes)
+            .map_err(|e| sherr(&self.files[file].path, format!("{key}: {e}")))?;
+        Ok(true)
+    }
+
+    /// The stored image (H·W·3) and depth (H·W KITTI units) of a global row, into the scratch
+    /// buffers. Returns whether the row has depth.
+    pub(super) fn read_row(&self, rt: &Runtime, row: u64, s: &mut Scratch) -> Result<bool> {
+        let loc = self.locate(row);
+        let (h, w) = self.size(row);
+        let sf = &self.files[loc.file];
+        let key = || self.key(row);
+        if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Image, &mut s.image)? {
+            return Err(sherr(&sf.path, format!("{}: image is null", key())));
+        }
+        if s.image.len() != h * w * 3 {
+            return Err(sherr(
+                &sf.path,
+                format!("{}: image has {} bytes, expected {h}x{w}x3", key(), s.image.len()),
+            ));
+        }
+        let src = &self.sources[loc.source];
+        match &src.depth_from {
+            Some(j) => {
+                let prow = j.rows_for[loc.local as usize];
+                let (pf, pb, pr) = locate_in(&self.files, &j.files, &j.starts, prow);
+                let [ph, pw] = j.sizes[prow as usize];
+                let (ph, pw) = (ph as usize, pw as usize);
+                let ppath = &self.files[pf].path;
+                let present = self.read_depth(rt, (pf, pb, pr), (ph, pw), s, key())?;
+                if !present {
+                    return Err(sherr(ppath, format!("{}: pseudo-label depth is null", key())));
+                }
+                if s.depth.len() != ph * pw {
+                    return Err(sherr(
+                        ppath,
+                        format!("{}: depth has {} values for {ph}x{pw}", key(), s.depth.len()),
+                    ));
+                }
+                if (ph, pw) != (h, w) {
+                    s.depth = resize_sparse(&s.depth, pw, ph, w, h, SparseResize::Nearest)?;
+                }
+                Ok(true)
+            }
+            None if sf.has[Col::Depth as usize] => {
+                if !self.read_depth(rt, (loc.file, loc.batch, loc.row), (h, w), s, key())? {
+                    return Ok(false);
+                }
+                if s.depth.len() != h * w {
+                    return Err(sherr(
+                        &sf.path,
+                        format!("{}: depth has {} values, expected {h}x{w}", key(), s.depth.len()),
+                    ));
+                }
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+}

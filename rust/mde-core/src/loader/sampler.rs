@@ -1,0 +1,186 @@
+//! Which rows an epoch visits, in what order, on which rank: a pure function of the dataset,
+//! the options, the seed and the epoch.
+
+use super::dataset::Dataset;
+use super::pipeline::LoaderOptions;
+use crate::augment::keyed_rng;
+use crate::error::{CoreError, Result};
+
+/// One sample of an epoch: the global row and the index that seeds its augmentation
+/// (`row + repeat·num_rows` for the `repeat`-th draw of an oversampled row, else `row`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Draw {
+    pub row: u64,
+    pub seed_index: u64,
+}
+
+const STREAM_EPOCH: u64 = 1;
+const STREAM_SOURCE: u64 = 2;
+
+fn permute<T>(v: &mut [T], seed: u64, epoch: u64, index: u64, stream: u64) {
+    let mut rng = keyed_rng(seed, epoch, index, stream);
+    for i in (1..v.len()).rev() {
+        let j = crate::augment::below(&mut rng, i as u64 + 1) as usize;
+        v.swap(i, j);
+    }
+}
+
+/// Split `total` among masses by largest remainder (ties → the earlier source).
+fn apportion(total: u64, masses: &[f64]) -> Vec<u64> {
+    let m: f64 = masses.iter().sum();
+    let exact: Vec<f64> = masses.iter().map(|x| total as f64 * x / m).collect();
+    let mut out: Vec<u64> = exact.iter().map(|x| x.floor() as u64).collect();
+    let mut left = total - out.iter().sum::<u64>().min(total);
+    let mut order: Vec<usize> = (0..masses.len()).collect();
+    order.sort_by(|&a, &b| {
+        (exact[b] - exact[b].floor())
+            .total_cmp(&(exact[a] - exact[a].floor()))
+            .then(a.cmp(&b))
+    });
+    for &i in order.iter().cycle() {
+        if left == 0 {
+            break;
+        }
+        if masses[i] > 0.0 {
+            out[i] += 1;
+            left -= 1;
+        }
+    }
+    out
+}
+
+/// Samples each source contributes per epoch: its rows when every source has the same weight
+/// and no shares are given, else the epoch's length apportioned by share (or rows × weight).
+pub(super) fn epoch_counts(ds: &Dataset, opts: &LoaderOptions) -> Result<Vec<u64>> {
+    let inv = |m: String| Err(CoreError::Invalid(m));
+    let total = ds.num_rows();
+    let masses: Vec<f64> = match &opts.shares {
+        Some(sh) => {
+            if sh.len() != ds.num_sources() {
+                return inv(format!("{} weights for {} sources", sh.len(), ds.num_sources()));
+            }
+            if sh.iter().any(|w| !(w.is_finite() && *w >= 0.0)) || sh.iter().sum::<f64>() <= 0.0 {
+                return inv(format!("weights must be finite, >= 0 and not all 0, got {sh:?}"));
+            }
+            sh.clone()
+        }
+        None => ds.sources.iter().map(|s| s.weight * s.rows as f64).collect(),
+    };
+    let counts = if masses.iter().sum::<f64>() > 0.0 {
+        let same = ds.sources.iter().all(|s| s.weight == ds.sources[0].weight) && opts.shares.is_none();
+        if same {
+            ds.sources.iter().map(|s| s.rows).collect()
+        } else {
+            apportion(total, &masses)
+        }
+    } else {
+        return inv("every source has weight 0".into());
+    };
+    for (i, s) in ds.sources.iter().enumerate() {
+        if counts[i] > 0 && s.rows == 0 {
+            return inv(format!("{} has no rows but a non-zero weight", s.path.display()));
+        }
+    }
+    Ok(counts)
+}
+
+/// The epoch's order over all ranks: each source's rows (permuted and cycled when it is over-
+/// or undersampled), then the whole list permuted.
+pub(super) fn global_order(ds: &Dataset, counts: &[u64], opts: &LoaderOptions, epoch: u64) -> Vec<Draw> {
+    let total = ds.num_rows();
+    let mut out = Vec::with_capacity(counts.iter().sum::<u64>() as usize);
+    for (si, s) in ds.sources.iter().enumerate() {
+        let c = counts[si];
+        if c == s.rows {
+            out.extend((s.first..s.first + s.rows).map(|row| Draw { row, seed_index: row }));
+        } else if c > 0 {
+            let mut perm: Vec<u64> = (0..s.rows).collect();
+            if opts.shuffle {
+                permute(&mut perm, opts.seed, epoch, si as u64, STREAM_SOURCE);
+            }
+            for k in 0..c {
+                let row = s.first + perm[(k % s.rows) as usize];
+                out.push(Draw {
+                    row,
+                    seed_index: row + (k / s.rows) * total,
+                });
+            }
+        }
+    }
+    if opts.shuffle {
+        permute(&mut out, opts.seed, epoch, 0, STREAM_EPOCH);
+    }
+    out
+}
+
+/// One rank's share of an epoch's order: `order[rank::world_size]`, truncated to `samples`
+/// so that every rank runs the same number of steps.
+pub(super) fn rank_draws(order: &[Draw], opts: &LoaderOptions, samples: usize) -> Vec<Draw> {
+    (0..samples)
+        .map(|i| order[opts.rank + i * opts.world_size])
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::loader::Loader;
+    use crate::loader::test_support::{opts, source, write_split};
+    use crate::shard::Compression;
+
+    #[test]
+    fn ranks_are_disjoint_and_deterministic() {
+        let dir = tempfile::tempdir().unwrap();
+        write_split(dir.path(), 31, 8, 3, Compression::None, false);
+        let src = [source(dir.path())];
+        let mut all = Vec::new();
+        for rank in 0..3 {
+            let l = Loader::new(
+                &src,
+                LoaderOptions {
+                    rank,
+                    world_size: 3,
+                    ..opts()
+                },
+            )
+            .unwrap();
+            assert_eq!(l.num_samples(), 10);
+            let d = l.epoch_draws(5);
+            assert_eq!(d, l.epoch_draws(5));
+            assert_ne!(d, l.epoch_draws(6));
+            all.extend(d.iter().map(|x| x.row));
+        }
+        let mut u = all.clone();
+        u.sort();
+        u.dedup();
+        assert_eq!(u.len(), 30);
+    }
+
+    #[test]
+    fn weights_apportion_epochs() {
+        assert_eq!(apportion(10, &[1.0, 1.0, 1.0]), vec![4, 3, 3]);
+        assert_eq!(apportion(7, &[1.0, 6.0]), vec![1, 6]);
+        assert_eq!(apportion(5, &[0.0, 1.0]), vec![0, 5]);
+        let dir = tempfile::tempdir().unwrap();
+        write_split(&dir.path().join("a"), 4, 4, 4, Compression::None, false);
+        write_split(&dir.path().join("b"), 20, 10, 4, Compression::None, false);
+        let src = [source(&dir.path().join("a")), source(&dir.path().join("b"))];
+        let l = Loader::new(
+            &src,
+            LoaderOptions {
+                shares: Some(vec![1.0, 1.0]),
+                ..opts()
+            },
+        )
+        .unwrap();
+        assert_eq!(l.source_counts(), &[12, 12]);
+        let d = l.global_order(0);
+        let from_a: Vec<_> = d.iter().filter(|x| x.row < 4).collect();
+        assert_eq!(from_a.len(), 12);
+        // Each of the 4 rows three times, with distinct augmentation seeds.
+        let mut seeds: Vec<u64> = from_a.iter().map(|x| x.seed_index).collect();
+        seeds.sort();
+        seeds.dedup();
+        assert_eq!(seeds.len(), 12);
+    }
+}

@@ -1,0 +1,79 @@
+//! Small splits written with the crate's own writers, for the loader's tests.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use super::{LoaderOptions, SourceSpec};
+use crate::shard::{Compression, Sample, ShardWriter, sample_schema};
+
+/// `n` rows of 6x8 images in shards of `per_shard` rows and batches of `per_batch`, with a
+/// manifest. Row i's image bytes are `i % 256`; its depth `i + 1`, null for every fifth row.
+pub(crate) fn write_split(
+    dir: &Path,
+    n: usize,
+    per_shard: usize,
+    per_batch: usize,
+    c: Compression,
+    depth: bool,
+) {
+    std::fs::create_dir_all(dir).unwrap();
+    let (h, w) = (6, 8);
+    let mut entries = Vec::new();
+    for (si, chunk) in (0..n).collect::<Vec<_>>().chunks(per_shard).enumerate() {
+        let name = format!("part-{si:05}.arrow");
+        let p = dir.join(&name);
+        let mut wr = ShardWriter::create(&p, sample_schema(depth, HashMap::new()), c).unwrap();
+        for b in chunk.chunks(per_batch) {
+            let rows: Vec<Sample> = b
+                .iter()
+                .map(|&i| Sample {
+                    key: format!("d {i:010} l"),
+                    drive: "d".into(),
+                    frame: i as i32,
+                    side: "l".into(),
+                    height: h,
+                    width: w,
+                    native_height: h,
+                    native_width: w,
+                    fx: 1.0,
+                    fy: 1.0,
+                    cx: 1.0,
+                    cy: 1.0,
+                    image: vec![(i % 256) as u8; (h * w * 3) as usize],
+                    depth: if !depth || i % 5 == 4 {
+                        None
+                    } else {
+                        Some(vec![(i + 1) as u16; (h * w) as usize])
+                    },
+                })
+                .collect();
+            wr.write_samples(&rows).unwrap();
+        }
+        let rows = wr.finish().unwrap();
+        let bytes = std::fs::metadata(&p).unwrap().len();
+        entries.push(serde_json::json!({"file": name, "rows": rows, "bytes": bytes}));
+    }
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::json!({"shards": entries}).to_string(),
+    )
+    .unwrap();
+}
+
+pub(crate) fn opts() -> LoaderOptions {
+    LoaderOptions {
+        batch_size: 3,
+        threads: 2,
+        normalize: None,
+        ..Default::default()
+    }
+}
+
+/// A source of weight 1 without a pseudo-label generation.
+pub(crate) fn source(path: &Path) -> SourceSpec {
+    SourceSpec {
+        path: path.to_path_buf(),
+        depth_from: None,
+        weight: 1.0,
+    }
+}
