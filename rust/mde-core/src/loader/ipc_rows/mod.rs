@@ -5,8 +5,15 @@
 //! reader preads exactly the cell's bytes (its validity byte, two offsets, the values); from a
 //! compressed one it decompresses the batch's column once for a cache. The price is coupling to
 //! the IPC layout, so it is kept here, alone, and checked against arrow-rs's `FileReader` on
-//! every shard kind mde writes (see `tests.rs`; `examples/ipc_reader_timing.rs` measures it
-//! against arrow-rs's `FileDecoder`).
+//! every shard kind mde writes (see `tests.rs`).
+//!
+//! Kept because it wins where it can (`examples/ipc_reader_timing.rs`: 256x512 rows, 16 per
+//! batch, files in the page cache, medians of interleaved rounds). One row of an uncompressed
+//! prepared shard: 0.06-0.07 ms, against 0.94-1.04 ms for arrow-rs's `FileDecoder` with
+//! projection over the pread block (14-15x) and 1.4-1.6 ms for `FileReader` (22x). A
+//! pseudo-label cell of a zstd shard (per-cell frames, uncompressed Arrow): 4x and 6x. In a
+//! zstd-compressed batch both must decompress the batch's columns: a tie (uncached, 3.9-4.1
+//! ms a row here against 3.5-3.6 ms for `FileDecoder`).
 //!
 //! Everything read from the file is untrusted: offsets and lengths are checked (with checked
 //! arithmetic) before they address anything, and every failure is an error naming the file.
