@@ -13,6 +13,7 @@ pub mod prepare;
 pub mod project;
 pub mod pseudo;
 pub mod resize;
+pub mod rng;
 pub mod shard;
 
 pub use error::{CoreError, Result};
