@@ -346,7 +346,7 @@ mod tests {
 
     /// Uniform in [−1, 1), from the crate's seeded generator.
     fn sym(rng: &mut rand_pcg::Pcg64) -> f32 {
-        (crate::augment::unit(rng) * 2.0 - 1.0) as f32
+        (crate::rng::unit(rng) * 2.0 - 1.0) as f32
     }
 
     type Kernel = fn(&[[f32; 4]], &[f64; 12], u32, u32, DepthMode, &mut DepthMap);
@@ -369,7 +369,7 @@ mod tests {
         m[3] += 11.0;
         m[9] += 0.01;
         m[11] += 0.2;
-        let mut st = crate::augment::sample_rng(7, 0, 0);
+        let mut st = crate::rng::sample_rng(7, 0, 0);
         let mut pts = Vec::new();
         for i in 0..20_001 {
             let x = 40.0 * sym(&mut st);

@@ -14,9 +14,10 @@ use super::epoch_iter::EpochIter;
 use super::read::SCRATCH;
 use super::sampler::{self, Draw};
 use crate::augment::{
-    AugmentConfig, AugmentParams, Normalize, augment_depth_metres_with, augment_image_with, sample_rng,
+    AugmentConfig, AugmentParams, Normalize, augment_depth_metres_with, augment_image_with,
 };
 use crate::error::{CoreError, Result};
+use crate::rng::sample_rng;
 
 #[derive(Debug, Clone)]
 pub struct LoaderOptions {

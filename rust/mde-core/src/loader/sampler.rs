@@ -3,8 +3,8 @@
 
 use super::dataset::Dataset;
 use super::pipeline::LoaderOptions;
-use crate::augment::keyed_rng;
 use crate::error::{CoreError, Result};
+use crate::rng::{STREAM_EPOCH, STREAM_SOURCE, below, keyed_rng};
 
 /// One sample of an epoch: the global row and the index that seeds its augmentation
 /// (`row + repeat·num_rows` for the `repeat`-th draw of an oversampled row, else `row`).
@@ -14,13 +14,10 @@ pub struct Draw {
     pub seed_index: u64,
 }
 
-const STREAM_EPOCH: u64 = 1;
-const STREAM_SOURCE: u64 = 2;
-
 fn permute<T>(v: &mut [T], seed: u64, epoch: u64, index: u64, stream: u64) {
     let mut rng = keyed_rng(seed, epoch, index, stream);
     for i in (1..v.len()).rev() {
-        let j = crate::augment::below(&mut rng, i as u64 + 1) as usize;
+        let j = below(&mut rng, i as u64 + 1) as usize;
         v.swap(i, j);
     }
 }
