@@ -39,6 +39,8 @@ _DELEGATED: dict[str, tuple[str, str, str, str]] = {
     "train": ("mde.train.cli", "add_train_arguments", "run_train", "supervised training on prepared shards"),
     "pseudo-label": ("mde.train.cli", "add_pseudo_arguments", "run_pseudo", "teacher predictions → a pseudo-label generation"),
     "iterate": ("mde.train.cli", "add_iterate_arguments", "run_iterate", "teacher → pseudo-labels → noisy students, N generations"),
+    "convert-checkpoint": ("mde.train.convert", "add_arguments", "run",
+                           "convert a pickled checkpoint of an earlier mde to safetensors + JSON"),
     "demo": ("mde.train.cli", "add_demo_arguments", "run_demo", "synthetic world → prepare → iterate 2 generations (minutes on CPU)"),
 }
 
@@ -183,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", dest="_quiet", action="count", default=0,
                         help="fewer messages on stderr: -q warnings and errors, -qq errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    order = ["demo", "make-synthetic", "prepare-kitti", "inspect", "models", "train", "pseudo-label", "iterate", "evaluate", "predict", "plot"]
+    order = ["demo", "make-synthetic", "prepare-kitti", "inspect", "models", "train", "pseudo-label", "iterate", "evaluate", "predict", "plot",
+             "convert-checkpoint"]
     for name in order:
         if name in _LOCAL:
             add, run, help_, desc = _LOCAL[name]

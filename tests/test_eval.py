@@ -537,7 +537,9 @@ def make_stand_in_checkpoint(path: Path, generation: int, name=None, input_size=
             "input_size": list(input_size), "generation": generation}
     if name:
         ckpt["name"] = name
-    torch.save(ckpt, path)
+    from mde.train.checkpoint import save_atomic
+
+    save_atomic(ckpt, path)
     return path
 
 
@@ -564,13 +566,15 @@ def test_predictor_resizes_normalises_and_flips(stand_in_factory, tmp_path):
 
     from mde.eval.predictor import load_predictor
 
-    ck = make_stand_in_checkpoint(tmp_path / "t.pt", 0)
+    ck = make_stand_in_checkpoint(tmp_path / "t.safetensors", 0)
     pred = load_predictor(ck)
     assert pred.name == "Teacher" and pred.train_data == "GT" and pred.input_size == (64, 128)
     rgb = np.random.default_rng(0).integers(0, 256, (75, 250, 3), dtype=np.uint8)
     # reference pipeline, written out by hand
     model = _stand_in_module()(4)
-    model.load_state_dict(torch.load(ck, weights_only=False)["model"])
+    from mde.train.checkpoint import load as load_checkpoint
+
+    model.load_state_dict(load_checkpoint(ck)["model"])
     model.eval()
     x = torch.tensor(rgb).permute(2, 0, 1)[None].float() / 255
     x = F.interpolate(x, size=(64, 128), mode="bilinear", align_corners=False, antialias=True)
@@ -590,8 +594,8 @@ def test_predictor_resizes_normalises_and_flips(stand_in_factory, tmp_path):
 def test_cli_evaluate_checkpoints_side_by_side(stand_in_factory, real_shard, tmp_path, capsys):
     from mde.eval.cli import add_evaluate_arguments, run_evaluate
 
-    t = make_stand_in_checkpoint(tmp_path / "teacher.pt", 0)
-    s = make_stand_in_checkpoint(tmp_path / "student.pt", 1)
+    t = make_stand_in_checkpoint(tmp_path / "teacher.safetensors", 0)
+    s = make_stand_in_checkpoint(tmp_path / "student.safetensors", 1)
     parser = add_evaluate_arguments(argparse.ArgumentParser())
     args = parser.parse_args([
         "--checkpoint", str(t), "--checkpoint", str(s), "--data", str(real_shard),
@@ -667,8 +671,8 @@ def test_predict_writes_viewable_pngs(stand_in_factory, tmp_path):
     image = sample(RAW, "image_02", "data", "0000000005.png")
     stereo = sample("kitti_stereo2015_sample", "training", "image_2", "000046_10.png")
     gt_root = sample("kitti_depth_annotated_sample", "data_depth_annotated")
-    t = make_stand_in_checkpoint(tmp_path / "teacher.pt", 0)
-    s = make_stand_in_checkpoint(tmp_path / "student.pt", 1)
+    t = make_stand_in_checkpoint(tmp_path / "teacher.safetensors", 0)
+    s = make_stand_in_checkpoint(tmp_path / "student.safetensors", 1)
     parser = add_predict_arguments(argparse.ArgumentParser())
     out = tmp_path / "out"
     args = parser.parse_args([str(image), "--checkpoint", str(t), "--out", str(out),
@@ -717,7 +721,7 @@ def test_predict_with_disparity_gt(stand_in_factory, tmp_path):
 
     stereo = sample("kitti_stereo2015_sample", "training", "image_2", "000046_10.png")
     disp = sample("kitti_stereo2015_sample", "training", "disp_occ_0", "000046_10.png")
-    t = make_stand_in_checkpoint(tmp_path / "t.pt", 0)
+    t = make_stand_in_checkpoint(tmp_path / "t.safetensors", 0)
     outs = predict(t, [stereo], tmp_path / "o", error_map=True, gt=[disp],
                    gt_disparity=(721.5377, 0.54))
     assert outs[0].error_map and outs[0].size == (375, 1242)
@@ -733,15 +737,16 @@ def test_predict_and_evaluate_with_real_model(real_shard, tmp_path):
     from mde.eval.evaluate import evaluate
     from mde.eval.predict import predict
     from mde.eval.predictor import load_predictor
+    from mde.train.checkpoint import save_atomic
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # WASP rate warnings at this tiny input size
         torch.manual_seed(0)
         cfg = model_mod.ModelConfig(name="effnet-b0-wasp").to_dict()
         model = model_mod.create_from_config(cfg)
-        ck = tmp_path / "b0.pt"
-        torch.save({"model_config": cfg, "model": model.state_dict(), "input_size": [64, 128],
-                    "name": "B0-test", "generation": 0}, ck)
+        ck = tmp_path / "b0.safetensors"
+        save_atomic({"model_config": cfg, "model": model.state_dict(), "input_size": [64, 128],
+                     "name": "B0-test", "generation": 0}, ck)
         pred = load_predictor(ck)
         image = sample(RAW, "image_02", "data", "0000000005.png")
         outs = predict(pred, [image], tmp_path / "o")

@@ -107,7 +107,7 @@ def test_two_generations_complete(reference_run):
     run = reference_run
     for g in (0, 1, 2):
         gd = run / f"gen{g}"
-        for f in ("checkpoint.pt", "history.jsonl", "metrics.json", "config.json", "done.json", "scalars.csv"):
+        for f in ("checkpoint.safetensors", "history.jsonl", "metrics.json", "config.json", "done.json", "scalars.csv"):
             assert (gd / f).is_file(), gd / f
     for g in (1, 2):
         man = read_json(run / f"gen{g}" / "pseudo" / "manifest.json")
@@ -119,7 +119,7 @@ def test_two_generations_complete(reference_run):
     assert read_json(run / "gen2" / "config.json")["sources"][1]["depth_from"] == str(run / "gen2" / "pseudo")
     # Students from scratch, with noise; gen 2's labels come from student 1.
     assert read_json(run / "gen1" / "config.json")["config"]["model"]["noise"] is True
-    assert read_json(run / "gen2" / "pseudo" / "done.json")["teacher"] == str(run / "gen1" / "checkpoint.pt")
+    assert read_json(run / "gen2" / "pseudo" / "done.json")["teacher"] == str(run / "gen1" / "checkpoint.safetensors")
     # Results: the Table 4.12 layout with protocol captions, JSON, plots.
     md = (run / "results.md").read_text()
     assert "| model | train data | AbsRel | SqRel | RMSE | RMSElog | δ1 | δ2 | δ3 |" in md
@@ -139,7 +139,7 @@ def test_two_generations_complete(reference_run):
 
 def test_rerun_recomputes_nothing_and_refuses_a_changed_config(reference_run, tiny_data, tmp_path):
     run = reference_run
-    files = [run / "gen0" / "checkpoint.pt", run / "gen1" / "pseudo" / "manifest.json", run / "gen2" / "metrics.json"]
+    files = [run / "gen0" / "checkpoint.safetensors", run / "gen1" / "pseudo" / "manifest.json", run / "gen2" / "metrics.json"]
     before = [f.stat().st_mtime_ns for f in files]
     p = subprocess.run(iterate_cmd(tmp_path, tiny_data, run), env=env(), capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -204,7 +204,7 @@ def torchrun(nproc: int, args: list[str], **env_extra: str) -> subprocess.Comple
 def test_ddp_two_processes_pseudo_labels_equal_one_process(reference_run, tiny_data, tmp_path):
     from mde.train.pseudo_io import read_pseudo
 
-    teacher = reference_run / "gen0" / "checkpoint.pt"
+    teacher = reference_run / "gen0" / "checkpoint.safetensors"
     args = ["pseudo-label", "--teacher", str(teacher), "--data", str(tiny_data), "--batch-size", "4",
             "--shard-rows", "8", "--no-progress", "--confidence"]
     p2 = torchrun(2, args + ["--out", str(tmp_path / "w2")])
@@ -239,5 +239,5 @@ def test_ddp_training_two_processes(tiny_data, tmp_path):
     assert len(hist) == 1 and hist[0]["steps"] == 2 and np.isfinite(hist[0]["loss"])
     from mde.eval.predictor import load_predictor
 
-    assert load_predictor(out / "checkpoint.pt").input_size == (32, 64)
+    assert load_predictor(out / "checkpoint.safetensors").input_size == (32, 64)
     shutil.rmtree(out)

@@ -155,16 +155,18 @@ def test_train_checkpoint_contract_history_and_bitwise_resume(tiny_data, tmp_pat
     assert (tmp_path / "a" / "history.jsonl").read_text() == (tmp_path / "b" / "history.jsonl").read_text()
 
     # The checkpoint is a model file for mde.eval (predictor contract) and keeps the resume state.
-    ck = torch.load(tmp_path / "a" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    from mde.train.checkpoint import load as load_checkpoint
+
+    ck = load_checkpoint(tmp_path / "a" / "checkpoint.safetensors")
     for k in ("model_config", "model", "input_size", "name", "generation", "optimizer", "scheduler", "rng",
               "step", "epoch", "batch", "config_hash", "data_fingerprint", "history"):
         assert k in ck, k
     assert ck["input_size"] == [32, 64] and ck["name"] == "Noisy-Teacher" and ck["complete"]
-    p = load_predictor(tmp_path / "a" / "checkpoint.pt")
+    p = load_predictor(tmp_path / "a" / "checkpoint.safetensors")
     assert p.name == "Noisy-Teacher" and p.generation == 0 and p.input_size == (32, 64)
     d = p.predict(np.zeros((375, 1242, 3), np.uint8))
     assert d.shape == (32, 64) and np.all((d > 0) & (d < 80))
-    assert (tmp_path / "a" / "epoch-001.pt").is_file()
+    assert (tmp_path / "a" / "epoch-001.safetensors").is_file()
 
     hist = load_training_history(tmp_path / "a")
     assert list(hist) == ["Noisy-Teacher"] and hist["Noisy-Teacher"][0] == [1.0, 2.0]
@@ -245,7 +247,9 @@ def test_sigterm_finishes_the_step_checkpoints_and_resumes(tiny_data, tmp_path):
     assert "rerun the same command to resume" in err
     prog = read_json(out / "progress.json")
     assert 2 <= prog["step"] < 9 and not prog["complete"]
-    ck = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    from mde.train.checkpoint import load as load_checkpoint
+
+    ck = load_checkpoint(out / "checkpoint.safetensors")
     assert ck["step"] == prog["step"] and not ck["complete"]
     # Resume (in process) and finish: the run continues from the saved step.
     from mde.train.runtime import Callbacks

@@ -69,7 +69,7 @@ def bench_pseudo(tmp: Path, frames: int, model: str, size: tuple[int, int], batc
     h, w = size
     data = tmp / "data"
     write_split(data / "unlabeled", frames, h, w, depth=False, shard_rows=64, compression="zstd")
-    teacher = save_random_teacher(model, size, tmp / "teacher.pt")
+    teacher = save_random_teacher(model, size, tmp / "teacher.safetensors")
     # Warm-up (first-call allocations), then the measured run.
     pseudo_label(PseudoJob(teacher=teacher, data=data, out=tmp / "warm", batch_size=batch, progress=False,
                            shard_rows=512))

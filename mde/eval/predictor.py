@@ -1,7 +1,8 @@
 """Run a trained checkpoint on native RGB frames.
 
-Checkpoint contract (written by the training code; read with
-``torch.load(path, map_location="cpu", weights_only=False)``)::
+Checkpoint contract (written by the training code, or by anyone with
+``mde.train.checkpoint.save_atomic(dict, path)``; read with :func:`load_checkpoint`, which parses
+safetensors and JSON only and so never runs anything in the file)::
 
     {
       "model_config": {...},          # for mde.model.create_from_config(cfg)
@@ -149,19 +150,20 @@ def _sha256(path: Path) -> str:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """``torch.load`` a checkpoint and check the keys of the contract (InputError if not)."""
+    """Read a checkpoint's model part (no optimiser or RNG tensors) and check the keys of the
+    contract. InputError if malformed, or if it is a pickle (with the ``mde convert-checkpoint``
+    command that converts one)."""
     try:
-        import torch
+        import safetensors  # noqa: F401
+        import torch  # noqa: F401
     except ImportError as exc:
-        raise DependencyError(f"loading {path} needs torch (pip install 'mde[train]')") from exc
+        raise DependencyError(f"loading {path} needs torch and safetensors (pip install 'mde[train]')") from exc
+    from mde.train import checkpoint as ckpt_io
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many kinds (pickle, zip, runtime)
-        raise InputError(f"{path}: cannot load checkpoint ({type(exc).__name__}: {exc})") from exc
+    ckpt = ckpt_io.load(path, resume_state=False)
     _validate(ckpt, str(path))
     return ckpt
 

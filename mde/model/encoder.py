@@ -16,7 +16,7 @@ from typing import Any
 
 import timm
 from timm.layers import make_divisible
-from timm.models import clean_state_dict, load_state_dict
+from timm.models import clean_state_dict
 from torch import Tensor, nn
 
 from mde.errors import InputError, MissingInputError
@@ -27,8 +27,8 @@ __all__ = ["EfficientNetEncoder"]
 _OUT_INDICES = (0, 1, 2, 3, 4)  # timm stages 0, 1, 2, 4, 6 → strides 2, 4, 8, 16, 32
 _TIMM_BODY_PREFIXES = ("conv_stem.", "bn1.", "blocks.")
 _TIMM_DROPPED_PREFIXES = ("classifier.",)  # the ImageNet classifier has no place in mde
-# timm unwraps `state_dict` / `model`; EMA weights are the fallback when neither is there.
-_EMA_KEYS = ("state_dict_ema", "model_ema")
+# `state_dict` / `model` as timm unwraps them; EMA weights are the fallback when neither is there.
+_WRAPPER_KEYS = ("state_dict", "model", "state_dict_ema", "model_ema")
 
 
 class EfficientNetEncoder(nn.Module):
@@ -97,23 +97,52 @@ def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
     if not path.is_file():
         raise MissingInputError(f"encoder checkpoint not found: {path}")
     not_a_state_dict = f"encoder checkpoint {str(path)!r} is not a state dict of tensors"
-    try:
-        # timm's loader: .safetensors or torch (weights only), `state_dict`/`model` unwrapped,
-        # DDP and torch.compile prefixes stripped.
-        obj: Any = load_state_dict(str(path), use_ema=False, device="cpu", weights_only=True)
-    except AttributeError as e:  # the payload (or its `state_dict`) is not a mapping
-        raise InputError(not_a_state_dict) from e
+    obj = _read_tensor_file(path)
     if isinstance(obj, Mapping) and not any(isinstance(v, Tensor) for v in obj.values()):
-        for key in _EMA_KEYS:
+        # the wrappers timm's loader unwraps: training checkpoints keep weights under these keys
+        for key in _WRAPPER_KEYS:
             inner = obj.get(key)
             if isinstance(inner, Mapping):
-                obj = clean_state_dict(dict(inner))
+                obj = inner
                 break
     if not isinstance(obj, Mapping) or not all(
         isinstance(k, str) and isinstance(v, Tensor) for k, v in obj.items()
     ):
         raise InputError(not_a_state_dict)
-    return obj
+    return clean_state_dict(dict(obj))  # DDP `module.` and torch.compile `_orig_mod.` prefixes
+
+
+def _read_tensor_file(path: Path) -> Any:
+    """safetensors, or a torch file through the weights-only unpickler (tensors and plain
+    containers; any other global is refused, so a crafted pickle runs nothing). Chosen by content,
+    not name. timm's own loader is not used: it picks by file name, and on a TypeError from the
+    weights-only load of older timm versions falls back to a full unpickle."""
+    import pickle
+
+    import torch
+
+    with path.open("rb") as f:
+        head = f.read(16)
+    if not (head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"):
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path), device="cpu")
+        except (SafetensorError, OSError, ValueError) as e:
+            raise InputError(f"encoder checkpoint {str(path)!r}: neither safetensors nor a torch file ({e})") from e
+    major, minor = (int(x) for x in torch.__version__.split(".")[:2])
+    if (major, minor) < (2, 6):  # weights_only could be escaped before 2.6 (CVE-2025-32434)
+        raise InputError(f"encoder checkpoint {str(path)!r}: reading a pickled torch file safely needs torch>=2.6 "
+                         f"(found {torch.__version__}); use a .safetensors file")
+    try:
+        with path.open("rb") as f:  # a file object: newer torch picks a loader by file name otherwise
+            return torch.load(f, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise InputError(f"encoder checkpoint {str(path)!r} holds more than tensors and plain data; refused, "
+                         "nothing in it was run") from e
+    except Exception as e:  # zip/storage errors of a truncated or foreign file
+        raise InputError(f"encoder checkpoint {str(path)!r}: cannot read it ({type(e).__name__}: {e})") from e
 
 
 def _normalise_keys(state: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -1,89 +1,211 @@
-"""Checkpoints: atomic, deterministic ``torch.save`` files that double as model files.
+"""Checkpoints as data: one safetensors file, tensors in its table, everything else JSON.
 
-Every checkpoint satisfies the predictor contract (``mde.eval.predictor``: ``model_config``,
-``model``, ``input_size``, ``name``, ``generation``, ``train_data``), so ``mde evaluate
---checkpoint`` reads a training checkpoint directly, and adds the resume state: optimiser,
-scheduler, RNG states (python, numpy, torch, CUDA; one set per DDP rank), loader position,
-step, per-epoch history and the config. Wall-clock times are kept out of it, so two runs of
-the same config on the same data produce byte-identical checkpoints (pseudo-label metadata
-records the checkpoint's sha256).
+A checkpoint is a file users share, so reading one must never run anything in it. Pickles
+(``torch.save``) can; safetensors plus JSON cannot: the reader only parses a JSON header and
+copies raw tensor bytes. Layout of ``checkpoint.safetensors``::
 
-Files are serialised in memory (``torch.save`` to a buffer: the zip's internal name no longer
-depends on the file name), written to a temporary file in the same directory, fsynced and
-renamed: a reader, or a run killed mid-write, sees the old or the new file, never a mix.
+    tensors   model/<state_dict key>                 the weights (the predictor contract's "model")
+              optimizer/state/<param id>/<name>      Adam's moments and step counts
+              rng/<rank>/torch, rng/<rank>/cuda/<i>  the torch (and CUDA) generator states
+    __metadata__ {"mde": "<canonical JSON>"}         every other key of the checkpoint dict:
+              format, version, model_config, input_size, name, generation, train_data, config,
+              config_hash, data_fingerprint, step, epoch, batch, history, scheduler, the
+              optimizer's param_groups and non-tensor state, the python/numpy RNG states, ...
+
+One metadata entry, not one per key: safetensors writes ``__metadata__`` from a hash map whose
+order differs between processes, and the file's bytes must not (pseudo-label provenance and the
+resume test compare sha256). The JSON is written with sorted keys and the tensor table is sorted by
+safetensors, so equal content gives equal bytes whatever order the dicts were built in.
+
+Every checkpoint satisfies the predictor contract (``mde.eval.predictor``), so ``mde evaluate
+--checkpoint`` reads a training checkpoint directly; the resume state rides in the same file.
+Wall-clock times are kept out of it. Writes are atomic (``mde.format.atomic``: temp file in the
+same directory, fsync, rename). Pickled checkpoints of earlier versions are recognised and refused
+with a pointer to ``mde convert-checkpoint`` (``mde.train.convert``), which reads them without
+unpickling anything but tensors and plain data.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
+import json
 import random
-import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mde.errors import InputError, MissingInputError
 from mde.format.atomic import write_bytes_atomic
 
-__all__ = ["FORMAT", "VERSION", "save_atomic", "load", "rng_state", "set_rng_state"]
+__all__ = ["FORMAT", "VERSION", "FILE_NAME", "LEGACY_FILE_NAME", "LegacyCheckpointError", "encode", "save_atomic",
+           "load", "is_pickle", "rng_state", "set_rng_state"]
 
 FORMAT = "mde-train-checkpoint"
-VERSION = 1
+VERSION = 2  # 1 was the torch.save pickle
+FILE_NAME = "checkpoint.safetensors"
+LEGACY_FILE_NAME = "checkpoint.pt"
+_META_KEY = "mde"
+_TENSOR_KEYS = ("model", "optimizer", "rng")  # the keys whose tensors go to the table
 
 
-def canonical(obj: Any) -> Any:
-    """A copy of the container structure with every string interned.
-
-    Pickle memoises by object identity, so equal content can pickle to different bytes when
-    one run's strings are shared objects and a resumed run's were loaded separately; interning
-    makes equal strings one object in both. Tensors and arrays are not copied.
-    """
-    if isinstance(obj, str):
-        return sys.intern(obj)
-    if isinstance(obj, dict):
-        return {canonical(k): canonical(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [canonical(v) for v in obj]
-    if isinstance(obj, tuple) and type(obj) is tuple:
-        return tuple(canonical(v) for v in obj)
-    return obj
+class LegacyCheckpointError(InputError):
+    """A torch pickle where an mde checkpoint was expected (an earlier mde's, or a foreign file)."""
 
 
-def save_atomic(obj: dict[str, Any], path: str | Path) -> str:
-    """Write ``obj`` with torch.save, atomically; returns the file's sha256."""
+def legacy_message(path: Path) -> str:
+    return (f"{path} is a torch pickle (a checkpoint of an earlier mde, or not written by mde); mde does not "
+            "unpickle checkpoints, as loading a pickle can run code. Convert it once with "
+            f"`mde convert-checkpoint {path} {path.with_suffix('.safetensors')}` (reads tensors and plain data only, "
+            "refuses anything else)")
+
+
+def is_pickle(head: bytes) -> bool:
+    """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``)."""
+    return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
+
+
+# --- writing ------------------------------------------------------------------------------------
+
+
+def _table_tensor(t: Any) -> Any:
+    # safetensors stores dense row-major CPU data; channels_last or CUDA weights are copied.
+    return t.detach().to("cpu").contiguous()
+
+
+def _split(ck: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(tensor table, JSON metadata) of a checkpoint dict."""
     import torch
 
-    buf = io.BytesIO()
-    torch.save(canonical(obj), buf)
-    data = buf.getvalue()
+    table: dict[str, Any] = {}
+    meta = {k: v for k, v in ck.items() if k not in _TENSOR_KEYS}
+    for k, v in ck["model"].items():
+        if not isinstance(v, torch.Tensor):
+            raise TypeError(f"model state {k!r} is a {type(v).__name__}, not a tensor")
+        table[f"model/{k}"] = _table_tensor(v)
+    if "optimizer" in ck:
+        opt = ck["optimizer"]
+        state: dict[str, dict[str, Any]] = {}
+        for pid, entries in opt["state"].items():
+            state[str(pid)] = {}
+            for name, v in entries.items():
+                if isinstance(v, torch.Tensor):
+                    table[f"optimizer/state/{pid}/{name}"] = _table_tensor(v)
+                else:
+                    state[str(pid)][name] = v
+        meta["optimizer"] = {**{k: v for k, v in opt.items() if k != "state"}, "state": state}
+    if "rng" in ck:
+        rngs = []
+        for rank, st in enumerate(ck["rng"]):
+            table[f"rng/{rank}/torch"] = _table_tensor(st["torch"])
+            cuda = st.get("cuda", [])
+            for i, t in enumerate(cuda):
+                table[f"rng/{rank}/cuda/{i}"] = _table_tensor(t)
+            rngs.append({"python": st["python"], "numpy": st["numpy"], "cuda_devices": len(cuda)})
+        meta["rng"] = rngs
+    meta["format"], meta["version"] = FORMAT, VERSION
+    return table, meta
+
+
+def encode(ck: Mapping[str, Any]) -> bytes:
+    """The file's bytes: ``ck`` needs ``model`` (a state dict); ``optimizer`` (a torch optimiser
+    state dict) and ``rng`` (a list of :func:`rng_state`) are optional; all other values must be
+    JSON data (a TypeError names what is not)."""
+    from safetensors.torch import save
+
+    table, meta = _split(ck)
+    text = json.dumps(meta, sort_keys=True, separators=(",", ":"))
+    return save(table, metadata={_META_KEY: text})
+
+
+def save_atomic(ck: Mapping[str, Any], path: str | Path) -> str:
+    """Write ``ck`` atomically (see :func:`encode`); returns the file's sha256."""
+    data = encode(ck)
     write_bytes_atomic(path, data)
     return hashlib.sha256(data).hexdigest()
 
 
-def load(path: str | Path) -> dict[str, Any]:
-    import torch
+# --- reading ------------------------------------------------------------------------------------
 
-    from mde.errors import InputError, MissingInputError
+
+def load(path: str | Path, *, resume_state: bool = True) -> dict[str, Any]:
+    """Read a checkpoint (safetensors + JSON only, nothing is executed). ``resume_state=False``
+    skips the optimiser and RNG tensors (a model file is all the predictor needs).
+
+    MissingInputError when absent; LegacyCheckpointError for a pickle; InputError otherwise."""
+    from safetensors import SafetensorError, safe_open
 
     path = Path(path)
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        with path.open("rb") as f:
+            head = f.read(16)
     except FileNotFoundError as e:
-        raise MissingInputError(str(e)) from e
-    except Exception as e:  # a truncated or foreign file
-        raise InputError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from e
-    if not isinstance(ck, dict) or "model" not in ck or "model_config" not in ck:
-        raise InputError(f"{path}: not an mde checkpoint (no model / model_config)")
+        raise MissingInputError(f"{path}: checkpoint not found") from e
+    except IsADirectoryError as e:
+        raise InputError(f"{path}: is a directory, not a checkpoint") from e
+    if is_pickle(head):
+        raise LegacyCheckpointError(legacy_message(path))
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            text = (f.metadata() or {}).get(_META_KEY)
+            if text is None:
+                raise InputError(f"{path}: a safetensors file without mde metadata, not an mde checkpoint "
+                                 "(encoder weights go to model.create(..., checkpoint=...))")
+            meta = json.loads(text)
+            names = [n for n in f.keys() if resume_state or n.startswith("model/")]
+            table = {n: f.get_tensor(n) for n in names}
+    except (SafetensorError, OSError, ValueError) as e:  # ValueError: bad JSON in the header
+        raise InputError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from e
+    try:
+        return _join(meta, table, resume_state)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise InputError(f"{path}: malformed mde checkpoint ({type(e).__name__}: {e})") from e
+
+
+def _join(meta: Any, table: dict[str, Any], resume_state: bool) -> dict[str, Any]:
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"format is {meta.get('format') if isinstance(meta, dict) else meta!r}, not {FORMAT}")
+    if not isinstance(meta.get("version"), int) or meta["version"] > VERSION:
+        raise ValueError(f"format version {meta.get('version')!r} is newer than this mde reads ({VERSION})")
+    if "model_config" not in meta:
+        raise ValueError("no model_config")
+    ck = dict(meta)
+    ck["model"] = {n[len("model/"):]: t for n, t in table.items() if n.startswith("model/")}
+    if not resume_state:
+        ck.pop("optimizer", None)
+        ck.pop("rng", None)
+        return ck
+    if "optimizer" in ck:
+        opt = dict(ck["optimizer"])
+        state: dict[int, dict[str, Any]] = {int(pid): dict(v) for pid, v in opt["state"].items()}
+        prefix = "optimizer/state/"
+        for n, t in table.items():
+            if n.startswith(prefix):
+                pid, name = n[len(prefix):].split("/", 1)
+                state.setdefault(int(pid), {})[name] = t
+        opt["state"] = state
+        ck["optimizer"] = opt
+    if "rng" in ck:
+        ck["rng"] = [{"python": st["python"], "numpy": st["numpy"], "torch": table[f"rng/{r}/torch"],
+                      **({"cuda": [table[f"rng/{r}/cuda/{i}"] for i in range(int(st["cuda_devices"]))]}
+                         if st.get("cuda_devices") else {})}
+                     for r, st in enumerate(ck["rng"])]
     return ck
 
 
+# --- RNG states ---------------------------------------------------------------------------------
+
+
 def rng_state() -> dict[str, Any]:
+    """This process's generators, as JSON data (python, numpy) and uint8 tensors (torch, CUDA)."""
     import torch
 
+    version, internal, gauss = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # type: ignore[misc]
     st: dict[str, Any] = {
-        "python": random.getstate(),
-        "numpy": np.random.get_state(),
+        "python": [version, list(internal), gauss],
+        "numpy": [kind, [int(k) for k in keys], int(pos), int(has_gauss), float(cached)],
         "torch": torch.get_rng_state(),
     }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
@@ -91,11 +213,13 @@ def rng_state() -> dict[str, Any]:
     return st
 
 
-def set_rng_state(st: dict[str, Any]) -> None:
+def set_rng_state(st: Mapping[str, Any]) -> None:
     import torch
 
-    random.setstate(st["python"])
-    np.random.set_state(st["numpy"])
+    version, internal, gauss = st["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, cached = st["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), int(pos), int(has_gauss), float(cached)))
     torch.set_rng_state(st["torch"])
     if "cuda" in st and torch.cuda.is_available():
         try:

@@ -9,7 +9,7 @@ teacher. Generation g's labels replace g−1's: student g trains on ``gen{g}/pse
 The run directory keeps everything::
 
     RUN/run.json                     config, hash, data, steps done and their times
-    RUN/gen0/                        checkpoint.pt, history.jsonl, scalars.csv, config.json,
+    RUN/gen0/                        checkpoint.safetensors, history.jsonl, scalars.csv, config.json,
                                      done.json (train done marker), metrics.json (test scores)
     RUN/gen1/pseudo/                 pseudo-label shards + manifest.json + done.json
     RUN/gen1/ …                      the student, as gen0

@@ -3,8 +3,8 @@
 One call of :func:`train` trains one model into an output directory::
 
     OUT/config.json     the resolved config (+ hash, sources, fingerprint)
-    OUT/checkpoint.pt   latest state; the final model once training is complete
-    OUT/epoch-NNN.pt    copies kept after the epochs in ``train.keep_epochs``
+    OUT/checkpoint.safetensors  latest state; the final model once training is complete
+    OUT/epoch-NNN.safetensors   copies kept after the epochs in ``train.keep_epochs``
     OUT/history.jsonl   one record per epoch: generation, name, epoch, loss, lr, steps, val_*
     OUT/scalars.csv     step, epoch, loss, lr, elapsed seconds (every ``train.log_every`` steps)
     OUT/progress.json   where the last checkpoint stands (step, epoch, batch, complete)
@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 __all__ = ["TrainJob", "TrainResult", "TrainState", "Trainer", "train", "resolve_device",
            "data_fingerprint", "CHECKPOINT", "HISTORY"]
 
-CHECKPOINT = "checkpoint.pt"
+CHECKPOINT = ckpt_io.FILE_NAME
 HISTORY = "history.jsonl"
 
 
@@ -196,6 +196,8 @@ class Trainer:
         (unless the job restarts stale ones)."""
         ck_path, job = self.ck_path, self.job
         if not ck_path.is_file():
+            if (self.out / ckpt_io.LEGACY_FILE_NAME).is_file():  # never start afresh beside it unasked
+                raise ckpt_io.LegacyCheckpointError(ckpt_io.legacy_message(self.out / ckpt_io.LEGACY_FILE_NAME))
             return None
         if not job.resume:
             raise InputError(f"{self.out} already holds {CHECKPOINT}; pass --resume to continue it, or use a new --out")
@@ -403,7 +405,7 @@ class Trainer:
         self._write_history(self.state.history)
         self.scalars.add_epoch(self.state.step, rec)
         if epoch in self.cfg.train.keep_epochs:
-            shutil.copyfile(self.ck_path, self.out / f"epoch-{epoch:03d}.pt")
+            shutil.copyfile(self.ck_path, self.out / f"epoch-{epoch:03d}.safetensors")
         msg = f"{self.job.name}: epoch {epoch}/{epochs} loss {rec['loss']:.4f} lr {lr:.3g}"
         if "val_abs_rel" in rec:
             msg += (f" | val AbsRel {rec['val_abs_rel']:.3f} RMSE {rec['val_rmse']:.3f} "

@@ -47,8 +47,8 @@ class TrainState:
     history: list[dict[str, Any]] = field(default_factory=list)
 
     def to_checkpoint(self, spec: RunSpec, *, complete: bool, rng: list[dict[str, Any]]) -> dict[str, Any]:
-        """The checkpoint dict; ``rng`` holds every rank's RNG states. The key order is part of
-        the file's bytes, which pseudo-label provenance records by sha256: keep it."""
+        """The checkpoint dict (``mde.train.checkpoint`` stores it as safetensors + JSON); ``rng``
+        holds every rank's RNG states (``checkpoint.rng_state``)."""
         return {
             "format": ckpt_io.FORMAT, "version": ckpt_io.VERSION, "mde_version": __version__,
             "model_config": spec.model_config, "model": self.model.state_dict(), "input_size": list(spec.input_size),
