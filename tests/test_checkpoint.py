@@ -17,7 +17,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-pytestmark = pytest.mark.filterwarnings("ignore::mde.model.wasp.WaspRateWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore::mde.model.wasp.WaspRateWarning"),
+              # torch's note on reading a protocol-4 pickle (the crafted bare-pickle case)
+              pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")]
 
 from mde.cli import main as mde_main  # noqa: E402
 from mde.errors import EXIT_BAD_INPUT, InputError  # noqa: E402
@@ -153,6 +155,15 @@ def test_round_trip_layout_and_bytes_independent_of_dict_order(tmp_path):
     rev["model"] = {k: v for k, v in reversed(list(ck["model"].items()))}
     assert C.save_atomic(rev, tmp_path / "b.safetensors") == sha
     assert (tmp_path / "a.safetensors").read_bytes() == (tmp_path / "b.safetensors").read_bytes()
+
+
+def test_channels_last_weights_are_stored_dense(tmp_path):
+    """A channels_last model (train.channels_last on GPU) hands out non-contiguous weights."""
+    conv = torch.nn.Conv2d(3, 4, 3).to(memory_format=torch.channels_last)
+    assert not conv.weight.is_contiguous()
+    C.save_atomic({"model_config": {}, "model": conv.state_dict()}, tmp_path / "cl.safetensors")
+    back = C.load(tmp_path / "cl.safetensors")["model"]
+    assert torch.equal(back["weight"], conv.weight) and back["weight"].is_contiguous()
 
 
 def test_malformed_files_are_input_errors(tmp_path):

@@ -48,7 +48,7 @@ CASES = {
 # Computed with the hand-written config (main 7a92f74) before the move to pydantic. ``hash`` is
 # what checkpoints store, ``run_hash`` what iterate's run.json stores (resume depends on both);
 # ``bundle_sha256`` covers to_dict()/training_dict()/model_config().to_dict() of the config and its
-# generations 0-2 *with key order* (torch.save writes the dicts in that order).
+# generations 0-2 *with key order* (key order was part of the pickled checkpoints of format 1).
 EXPECTED = {
     'thesis': {
         "hash": 'b11f4112d0b50b0e357c1d5f08672baea867611b7061bc69c0dfd14ea7422a96',

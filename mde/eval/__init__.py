@@ -5,7 +5,7 @@ Cheap to import (numpy only); torch, pyarrow, matplotlib and the native module l
 Main entry points::
 
     from mde.eval import evaluate, load_predictor, open_predictions, build_tables, format_markdown
-    pred = load_predictor("runs/x/student-1.pt")
+    pred = load_predictor("runs/x/student-1.safetensors")
     res = evaluate(pred, "data/prepared", protocols=["garg", "eigen"])
     print(format_markdown(build_tables([res])))
 """

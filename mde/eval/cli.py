@@ -80,7 +80,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     """Add the ``mde evaluate`` flags to ``parser`` (and return it)."""
     src = parser.add_argument_group("what to score (repeat for a side-by-side table)")
     src.add_argument("--checkpoint", action=_AppendSource, metavar="CKPT", default=[],
-                     help="a training checkpoint (.pt); repeatable, one table row each, in order")
+                     help="a training checkpoint (checkpoint.safetensors); repeatable, one table row each, in order")
     src.add_argument("--predictions", action=_AppendSource, metavar="PATH", default=[],
                      help="precomputed depth in metres instead of a checkpoint: an .npz keyed by "
                           "test key, or a folder of 16-bit PNGs (depth*256) named by key with "

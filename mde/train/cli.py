@@ -23,7 +23,7 @@ Supervised training on prepared shards (thesis schedule by default: Adam, lr 1e-
 10 epochs from epoch 30, 50 epochs, batch 4). Trains on DATA/labeled, plus DATA/unlabeled with
 depth from --pseudo GEN_DIR when given. Validates on DATA/val each epoch.
 
-Writes OUT/checkpoint.pt (a model file `mde evaluate --checkpoint` reads, and the resume
+Writes OUT/checkpoint.safetensors (a model file `mde evaluate --checkpoint` reads, and the resume
 state), OUT/history.jsonl, OUT/scalars.csv, OUT/config.json. Checkpoints are written every
 epoch, every train.checkpoint_every steps and on SIGTERM/SIGINT; --resume continues from the
 saved step. DDP: torchrun --standalone --nproc-per-node=G -m mde.cli train ...
@@ -115,7 +115,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pseudo", type=Path, action="append", default=[], metavar="GEN_DIR",
                    help="also train on DATA/unlabeled with depth from this pseudo-label generation")
     p.add_argument("--split", default="labeled", help="labeled split name (default labeled)")
-    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt (a complete one is left as is)")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.safetensors (a complete one is left as is)")
     p.add_argument("--name", default=None, help="row label for tables (default Teacher / Student-g)")
     p.add_argument("--generation", type=int, default=None, help="generation number stored in the checkpoint "
                    "(default 0, or 1 with --pseudo)")
@@ -162,7 +162,7 @@ def run_train(a: argparse.Namespace) -> int:
 
 def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
     p.description = PSEUDO_DESCRIPTION
-    p.add_argument("--teacher", required=True, type=Path, help="teacher checkpoint (checkpoint.pt of mde train)")
+    p.add_argument("--teacher", required=True, type=Path, help="teacher checkpoint (checkpoint.safetensors of mde train)")
     p.add_argument("--data", required=True, type=Path, help="prepared dataset (or the split directory itself)")
     p.add_argument("--out", required=True, type=Path, help="output generation directory")
     p.add_argument("--split", default="unlabeled", help="split to label (default unlabeled)")
