@@ -6,6 +6,11 @@ from typing import Any, final
 import numpy as np
 import numpy.typing as npt
 
+# The native module raises mde's own exception classes; these are the same objects.
+from mde.errors import KittiFormatError as KittiFormatError
+from mde.errors import MdeError as MdeError
+from mde.errors import ShardError as ShardError
+
 __all__ = [
     "KittiFormatError",
     "Loader",
@@ -42,10 +47,6 @@ build_profile: str
 shard_format_version: int
 
 _Path = str | PathLike[str]
-
-class MdeError(Exception): ...
-class KittiFormatError(MdeError): ...
-class ShardError(MdeError): ...
 
 def read_calib(path: _Path) -> dict[str, list[float] | str]: ...
 def load_stereo_calib(date_dir: _Path, camera: int) -> dict[str, Any]: ...

@@ -19,6 +19,7 @@ import pytest
 from mde import _native
 from mde.data import ShardLoader, Source, augment_sample, preset
 from mde.data.synth import key_of, synth_frame, write_pseudo_split, write_split
+from mde.errors import InputError
 
 H, W = 32, 64
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -287,7 +288,7 @@ def test_parameters_stay_in_range():
     b = augment_sample(img, None, "student", 1, 2, 3)
     c = augment_sample(img, None, "student", 1, 3, 3)
     assert np.array_equal(a[0], b[0]) and a[2] == b[2] and a[2] != c[2]
-    with pytest.raises(ValueError, match="unknown key"):
+    with pytest.raises(InputError, match="unknown key"):
         augment_sample(img, None, {"hflip": 1.0}, 0, 0, 0)
     with pytest.raises(ValueError, match="augment must be one of"):
         ShardLoader("x", 1, augment="wild")
@@ -401,7 +402,7 @@ def test_mixing_weights(tmp_path):
     seeds = np.concatenate([x["seed_index"] for x in batches])[src == 0]
     assert len(set(seeds.tolist())) == 24  # ... each time with a different augmentation
     assert ShardLoader([Source(a, weight=6.0), Source(b)], 4).source_counts == [26, 22]
-    with pytest.raises(ValueError, match="weights"):
+    with pytest.raises(InputError, match="weights"):
         ShardLoader([a, b], 4, weights=[1])
 
 
@@ -450,7 +451,7 @@ def test_fill_into_caller_buffers(split):
     assert len(got) == len(ref) and got[-1][1].shape[0] == 2  # the partial last batch
     for (k, im, de), r in zip(got, ref):
         assert k == r["keys"] and np.array_equal(im, r["image"]) and np.array_equal(de, r["depth"])
-    with pytest.raises(ValueError, match="buffers"):
+    with pytest.raises(InputError, match="buffers"):
         next(l.iter(buffers=[(np.zeros((4, 3, H, W + 1), np.float32), np.zeros((4, 1, H, W), np.float32))]))
 
 

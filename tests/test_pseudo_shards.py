@@ -11,6 +11,7 @@ import pyarrow as pa
 import pytest
 
 from mde import _native
+from mde.errors import InputError
 
 H, W = 24, 40
 
@@ -116,7 +117,7 @@ def test_confidence_column(tmp_path):
     w = _native.PseudoWriter(str(p), H, W, compression="zstd", metadata={"mde": "{}"})
     conf = np.linspace(0, 1, 3 * H * W, dtype=np.float32).reshape(3, H, W)
     w.write(["a", "b", "c"], depth_maps(3), conf)
-    with pytest.raises(ValueError, match="confidence"):
+    with pytest.raises(InputError, match="confidence"):
         w.write(["d"], depth_maps(1))  # the first write fixed the schema
     w.write(["d"], depth_maps(1), np.full((1, H, W), 200, np.uint8))
     assert w.finish() == 4
@@ -135,7 +136,7 @@ def test_abort_and_drop_leave_no_file(tmp_path):
     w.write(["a"], depth_maps(1))
     w.abort()
     w.abort()  # idempotent
-    with pytest.raises(ValueError, match="finished or aborted"):
+    with pytest.raises(InputError, match="finished or aborted"):
         w.write(["b"], depth_maps(1))
     q = tmp_path / "dropped.arrow"
     w2 = _native.PseudoWriter(str(q), H, W)
@@ -187,11 +188,11 @@ def test_writer_works_in_a_forked_child(tmp_path):
 
 def test_bad_arguments(tmp_path):
     w = _native.PseudoWriter(str(tmp_path / "x.arrow"), H, W)
-    with pytest.raises(ValueError, match="one map per key"):
+    with pytest.raises(InputError, match="one map per key"):
         w.write(["a", "b"], depth_maps(1))
     with pytest.raises(TypeError):
         w.write(["a"], depth_maps(1).astype(np.float64))
-    with pytest.raises(ValueError, match="compression"):
+    with pytest.raises(InputError, match="compression"):
         _native.PseudoWriter(str(tmp_path / "y.arrow"), H, W, compression="gzip")
     with pytest.raises(FileNotFoundError):
         _native.PseudoWriter(str(tmp_path / "no" / "dir.arrow"), H, W)

@@ -20,6 +20,10 @@ pub enum CoreError {
     /// Bad arguments from the caller (sizes, modes).
     #[error("{0}")]
     Invalid(String),
+    /// A failure that is no fault of the caller's input: a worker thread that panicked or
+    /// stopped, a codec that refused its own output. Surfaces as a bug, with a traceback.
+    #[error("{0}")]
+    Internal(String),
 }
 
 pub type Result<T> = std::result::Result<T, CoreError>;
@@ -41,6 +45,15 @@ impl CoreError {
         CoreError::Format {
             path: path.to_path_buf(),
             msg: msg.into(),
+        }
+    }
+    /// The kind of the underlying OS error (`NotFound` for [`CoreError::NotFound`]), so
+    /// callers can tell a missing file from a full disk or a permission problem.
+    pub fn io_kind(&self) -> Option<std::io::ErrorKind> {
+        match self {
+            CoreError::NotFound { .. } => Some(std::io::ErrorKind::NotFound),
+            CoreError::Io { source, .. } => Some(source.kind()),
+            _ => None,
         }
     }
     pub fn shard(path: &Path, msg: impl Into<String>) -> Self {
