@@ -9,6 +9,7 @@ pub mod error;
 pub mod image;
 pub mod kitti;
 pub mod loader;
+pub mod parallel;
 pub mod prepare;
 pub mod project;
 pub mod pseudo;
