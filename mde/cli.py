@@ -239,6 +239,16 @@ def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argpa
         if isinstance(e, MdeError):
             return e.exit_code
         return next(code for cls, code in legacy if isinstance(e, cls))
+    except OSError as e:
+        # A full disk or a refused permission is the machine's state, not a bug: exit 5 without
+        # a traceback, whichever writer met it. Any other OSError still is one.
+        from mde.format.atomic import storage_error
+
+        mapped = storage_error(e)
+        if mapped is None:
+            raise
+        log.error(f"{prog}: error: {mapped}")
+        return mapped.exit_code
 
 
 def main(argv: list[str] | None = None, *, callbacks: Callbacks | None = None) -> int:

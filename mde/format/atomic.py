@@ -3,10 +3,15 @@
 A reader, or a run killed mid-write, must see the old file or the new one, never a mix: data goes
 to a temp name in the target's directory (same filesystem, so the rename is atomic), is fsynced,
 then renamed over the target.
+
+A write that fails for want of space or permission raises :class:`~mde.errors.StorageError`
+(exit 5) naming the file, with the temp file removed and the previous file untouched, so a rerun
+after freeing space finds the last complete artefact and resumes from it.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -14,8 +19,37 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from mde.errors import StorageError, StoragePermissionError
+
 __all__ = ["sha256_file", "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic",
-           "json_text"]
+           "json_text", "storage_error", "STORAGE_ERRNOS"]
+
+# errnos that say "the storage refused", not "mde has a bug": no space, over quota, read-only
+# file system, file too large; and the two permission ones.
+_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
+_PERMISSION = {errno.EACCES, errno.EPERM}
+STORAGE_ERRNOS = frozenset(_SPACE | _PERMISSION)
+
+
+def storage_error(e: BaseException, path: str | Path | None = None) -> StorageError | None:
+    """The :class:`StorageError` (or :class:`StoragePermissionError`) an OSError with a storage
+    errno stands for, naming ``path`` (the file being written; else the error's own file name);
+    None for anything else."""
+    if isinstance(e, StorageError):
+        return e
+    if not isinstance(e, OSError) or e.errno not in STORAGE_ERRNOS:
+        return None
+    reason = e.strerror or os.strerror(e.errno)
+    # without a path the caller does not know whether it was a read or a write
+    head = f"{path}: cannot write" if path is not None else f"{e.filename or 'I/O'}: failed"
+    if e.errno in _PERMISSION:
+        err: StorageError = StoragePermissionError(f"{head} ({reason})")
+    else:
+        err = StorageError(f"{head} ({reason}); the previous file, if any, is left as it was; "
+                           "free space and rerun the same command to resume")
+    # errno only: with strerror or filename set too, OSError.__str__ would replace the message
+    err.errno = e.errno
+    return err
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -27,18 +61,25 @@ def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Temp file in the same directory, fsync, rename: readers see the old or the new file."""
+    """Temp file in the same directory, fsync, rename: readers see the old or the new file.
+
+    StorageError (exit 5) on a full disk or a permission failure; the temp file is removed."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp: str | None = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as e:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        mapped = storage_error(e, path)
+        if mapped is not None and mapped is not e:
+            raise mapped from e
         raise
 
 

@@ -31,6 +31,7 @@ from mde.format import (
     write_lines_atomic,
 )
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split
+from mde.runlock import hold
 
 log = logging.getLogger(__name__)
 
@@ -188,7 +189,13 @@ def _progress(total: int, enabled: bool):
 
 
 def prepare(cfg: PrepareConfig) -> dict[str, Any]:
-    """Run (or resume) the whole preparation; returns a summary dict."""
+    """Run (or resume) the whole preparation; returns a summary dict. Holds ``OUT/.mde.lock``
+    throughout (mde.runlock): a second prepare of the same OUT is refused while this one runs."""
+    with hold(cfg.out, "mde prepare-kitti"):
+        return _prepare(cfg)
+
+
+def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     from mde import _native
 
     cfg.raw = Path(cfg.raw)

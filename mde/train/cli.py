@@ -9,6 +9,7 @@ import argparse
 from pathlib import Path
 
 from mde.errors import EXIT_OK, MissingInputError
+from mde.runlock import hold
 
 __all__ = [
     "add_train_arguments", "run_train", "add_pseudo_arguments", "run_pseudo",
@@ -144,9 +145,10 @@ def run_train(a: argparse.Namespace) -> int:
             raise MissingInputError(f"{s.path}: no prepared split here (no manifest.json)")
     gen = a.generation if a.generation is not None else (1 if a.pseudo else 0)
     name = a.name or default_name(gen)
-    res = train(TrainJob(config=cfg, sources=sources, out=a.out, val_data=data, name=name, generation=gen,
-                         train_data="GT" if not a.pseudo else "unl. + GT", resume=a.resume,
-                         on_step=_callbacks(a).on_step))
+    with hold(a.out, "mde train"):
+        res = train(TrainJob(config=cfg, sources=sources, out=a.out, val_data=data, name=name, generation=gen,
+                             train_data="GT" if not a.pseudo else "unl. + GT", resume=a.resume,
+                             on_step=_callbacks(a).on_step))
     state = "already complete" if res.already_complete else f"{res.steps} steps, {res.epochs} epochs"
     print(f"{name}: {state}; checkpoint {res.checkpoint} (sha256 {res.sha256[:12]})")
     if res.history:
@@ -184,7 +186,9 @@ def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
 def run_pseudo(a: argparse.Namespace) -> int:
     from mde.train.pseudo import pseudo_label
 
-    res = pseudo_label(pseudo_job(a, build_config(a, PSEUDO_FLAGS)))
+    job = pseudo_job(a, build_config(a, PSEUDO_FLAGS))
+    with hold(a.out, "mde pseudo-label"):
+        res = pseudo_label(job)
     from mde.train import ddp
 
     if ddp.is_main():
@@ -226,7 +230,8 @@ def run_iterate(a: argparse.Namespace) -> int:
 
     cfg = build_config(a, ITERATE_FLAGS)
     _need_dir(a.data, "--data")
-    summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out, callbacks=_callbacks(a)))
+    with hold(a.out, "mde iterate"):
+        summary = iterate(IterateJob(config=cfg, data=a.data, out=a.out, callbacks=_callbacks(a)))
     if summary:
         print(summary["markdown"])
         print(f"results: {summary['results_md']}; plots: {', '.join(summary['plots'])}")
@@ -251,7 +256,8 @@ def run_demo(a: argparse.Namespace) -> int:
     from mde.train.demo import DEMO_NOTE
     from mde.train.demo import run_demo as _run
 
-    s = _run(a.out, seed=a.seed, preset=a.preset, device=a.device, progress=a.progress)
+    with hold(a.out, "mde demo"):
+        s = _run(a.out, seed=a.seed, preset=a.preset, device=a.device, progress=a.progress)
     print(s["markdown"])
     print(DEMO_NOTE)
     print(f"\nresults: {s['results_md']}\nplots: {', '.join(s['plots'])}\n"

@@ -50,6 +50,7 @@ from mde.format import (
     sha256_file,
     write_json_atomic,
 )
+from mde.format.atomic import storage_error
 from mde.format.rows import shard_keys
 from mde.train import ddp
 from mde.train.config import canonical_json, config_hash
@@ -304,8 +305,11 @@ class PseudoLabeler:
             tw = time.perf_counter()
             nrows = w.finish()
             self.timings["write"] += time.perf_counter() - tw
-        except BaseException:
+        except BaseException as e:
             w.abort()
+            full = storage_error(e, self.out / name)  # a full disk names the shard, exit 5
+            if full is not None and full is not e:
+                raise full from e
             raise
         self._record_shard(part, name, int(nrows))
 
