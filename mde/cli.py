@@ -17,7 +17,6 @@ from mde.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
-    EXIT_MISSING_INPUT,
     EXIT_OK,
     EXIT_VERIFY_FAILED,
     MdeError,
@@ -58,7 +57,8 @@ images and GT stay at native resolution, as evaluation needs.
 Rerunning the same command resumes: finished shards are verified against the manifest (size
 and sha256) and kept, missing or corrupt ones are rebuilt.
 
-Exit codes: 0 done, 2 bad input or options, 3 missing input files, 130 interrupted.
+Exit codes: 0 done, 2 bad input or options, 3 missing input files, 4 a finished shard differs from
+the manifest, 5 disk full or permission denied, 130 interrupted (rerun to resume). See the README.
 """
 
 
@@ -209,23 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _legacy_native_errors() -> tuple[tuple[type[BaseException], int], ...]:
-    # until the native module raises mde.errors classes: the exit codes its own classes (and the
-    # ValueError / FileNotFoundError it raises for bad arguments / missing files) have always had.
-    try:
-        from mde import _native
-    except ImportError:
-        return ()
-    if issubclass(_native.MdeError, MdeError):
-        return ()
-    return ((_native.MdeError, EXIT_BAD_INPUT), (FileNotFoundError, EXIT_MISSING_INPUT), (ValueError, EXIT_BAD_INPUT))
-
-
 def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argparse.Namespace) -> int:
     """Run one command and map mde's own errors to their exit codes; anything else is a bug and
     propagates with its traceback."""
-    legacy = _legacy_native_errors()
-    caught: tuple[type[BaseException], ...] = (MdeError, *(cls for cls, _ in legacy))
     try:
         return int(run(args) or 0)
     except KeyboardInterrupt:
@@ -234,11 +220,9 @@ def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argpa
     except RunInterrupted as e:
         log.error(f"{prog}: {e}")
         return e.exit_code
-    except caught as e:
+    except MdeError as e:
         log.error(f"{prog}: error: {e}")
-        if isinstance(e, MdeError):
-            return e.exit_code
-        return next(code for cls, code in legacy if isinstance(e, cls))
+        return e.exit_code
     except OSError as e:
         # A full disk or a refused permission is the machine's state, not a bug: exit 5 without
         # a traceback, whichever writer met it. Any other OSError still is one.

@@ -14,6 +14,7 @@ import pytest
 
 pytest.importorskip("torch")
 
+from mde.errors import InputError  # noqa: E402
 from mde.train.config import (  # noqa: E402
     AUGMENT_CHOICES,
     Config,
@@ -305,9 +306,9 @@ def test_augment_presets_are_named_once():
     for name in PRESETS:
         assert isinstance(_native.augment_preset(name), dict)
     # The native module's own list, as its error names it, is the same tuple.
-    with pytest.raises(ValueError) as e:
+    with pytest.raises(InputError) as e:
         _native.augment_preset("no-such-preset")
     listed = re.search(r"expected one of \[(.*)\]", str(e.value))
     assert listed and tuple(json.loads(f"[{listed.group(1)}]")) == PRESETS
-    with pytest.raises(ValueError, match="augment must be one of"):
+    with pytest.raises(InputError, match="augment must be one of"):
         _native.augment_sample(np.zeros((4, 4, 3), np.uint8), None, "no-such-preset", 0, 0, 0)

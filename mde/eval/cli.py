@@ -36,7 +36,7 @@ protocols:
 """ + "\n".join(f"  {k:<8} {v}" for k, v in PROTOCOL_DESCRIPTIONS.items()) + """
   all      every protocol above
 
-exit codes: 0 ok, 2 bad input (the message names the file), 3 missing optional dependency.
+exit codes: 0 ok, 2 bad input (the message names the file), 3 missing input or optional dependency.
 """
 
 PREDICT_DESCRIPTION = """\

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from mde.errors import MissingInputError
 from mde.format.manifest import Manifest
 from mde.format.naming import MANIFEST, PREPARE_STATE
 
@@ -57,7 +58,7 @@ def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
         return _inspect_split(path, deep=deep)
     subs = sorted(p for p in path.iterdir() if (p / MANIFEST).is_file()) if path.is_dir() else []
     if not subs:
-        raise FileNotFoundError(f"{path}: not a shard file, a split directory or a prepared dataset")
+        raise MissingInputError(f"{path}: not a shard file, a split directory or a prepared dataset")
     lines, ok = [], True
     prep = path / PREPARE_STATE
     if prep.is_file():
