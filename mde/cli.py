@@ -57,8 +57,8 @@ images and GT stay at native resolution, as evaluation needs.
 Rerunning the same command resumes: finished shards are verified against the manifest (size
 and sha256) and kept, missing or corrupt ones are rebuilt.
 
-Exit codes: 0 done, 2 bad input or options, 3 missing input files, 4 a finished shard differs from
-the manifest, 5 disk full or permission denied, 130 interrupted (rerun to resume). See the README.
+Exit codes: 0 done, 2 bad input or options, 3 missing input files, 5 disk full or permission
+denied, 130 interrupted (rerun to resume). See the README.
 """
 
 

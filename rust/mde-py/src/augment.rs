@@ -109,7 +109,7 @@ pub fn augment_sample<'py>(
     };
     let (oi, od, p) = py
         .detach(|| -> Result<_, CoreError> {
-            let p = AugmentParams::draw(&cfg, &mut augment::sample_rng(seed, epoch, index), h, w);
+            let p = AugmentParams::draw(&cfg, &mut mde_core::rng::sample_rng(seed, epoch, index), h, w);
             let mut oi = vec![0f32; 3 * oh * ow];
             augment::augment_image(&img, h, w, oh, ow, &p, None, &mut oi)?;
             let mut od = vec![0f32; oh * ow];

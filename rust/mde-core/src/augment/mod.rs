@@ -45,9 +45,6 @@ pub use pipeline::{
     augment_image_with,
 };
 
-// compatibility re-export: callers move to crate::rng
-pub use crate::rng::{below, keyed_rng, sample_rng, unit};
-
 #[cfg(test)]
 mod testing {
     /// A smooth test image and a depth map with a third of its pixels valid, all distinct.

@@ -37,10 +37,10 @@ fn quantisation() {
 fn quantisation_matches_f64_rounding() {
     // The reference: floor(d·256 + 0.5) in f64, clamped (numpy's form in pseudo_io.py).
     use rand_core::Rng;
-    let mut st = crate::augment::sample_rng(3, 0, 0);
+    let mut st = crate::rng::sample_rng(3, 0, 0);
     for i in 0..300_000u32 {
         let d = match i % 3 {
-            0 => crate::augment::unit(&mut st) as f32 * 300.0,
+            0 => crate::rng::unit(&mut st) as f32 * 300.0,
             1 => (i / 3) as f32 / 512.0, // every half-unit tie up to ~195 m
             _ => f32::from_bits(st.next_u32()),
         };
@@ -137,12 +137,12 @@ fn dxdy_zigzag_matches_reference_and_roundtrips() {
 #[test]
 fn fused_quantize_encode_equals_two_steps() {
     let (h, w) = (37, 53);
-    let mut st = crate::augment::sample_rng(5, 0, 0);
+    let mut st = crate::rng::sample_rng(5, 0, 0);
     let d: Vec<f32> = (0..h * w)
         .map(|i| match i % 7 {
             0 => 0.0,
             1 => f32::NAN,
-            _ => crate::augment::unit(&mut st) as f32 * 90.0,
+            _ => crate::rng::unit(&mut st) as f32 * 90.0,
         })
         .collect();
     let q: Vec<u16> = d.iter().map(|&x| quantize_depth(x)).collect();
