@@ -1,5 +1,6 @@
 //! One stored sample per camera image: decode, project or read GT, resize, package as a
-//! `Sample`. Frames are processed in parallel on a caller-owned rayon pool.
+//! `Sample`. Frames are processed in parallel on a rayon pool; [`PrepareWriter`] writes a whole
+//! prepared shard with them.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -9,9 +10,18 @@ use rayon::prelude::*;
 use crate::error::{CoreError, Result};
 use crate::image::{read_gray16, read_rgb8};
 use crate::kitti::{FrameRef, StereoCalib, read_velodyne};
+use crate::parallel::ProcessPool;
 use crate::project::{DepthMode, project, to_u16};
 use crate::resize::{ImageFilter, SparseResize, resize_rgb8, resize_sparse};
-use crate::shard::Sample;
+use crate::shard::background::{BackgroundWriter, SampleBatcher};
+use crate::shard::{Compression, Sample, ShardWriter, sample_schema};
+
+/// zstd level of prepared shards unless the caller picks one. Camera frames are noise-rich:
+/// zstd 1 stores them ~3% larger than zstd 3 at ~3x the speed.
+pub const PREPARE_ZSTD_LEVEL: i32 = 1;
+
+/// Hand-overs waiting for the shard writer thread: one, so memory stays at about two groups.
+const PREPARE_WRITER_QUEUE: usize = 1;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DepthSource {
@@ -164,4 +174,99 @@ pub fn prepare_frames(
             })
             .collect()
     })
+}
+
+/// Writes one prepared shard: frames go in by key, are decoded, projected and resized in
+/// parallel on `workers` threads, and are stored in record batches of `batch_rows` by a writer
+/// thread; they land under `path` only when `finish` succeeds.
+pub struct PrepareWriter {
+    writer: Option<BackgroundWriter<SampleBatcher>>,
+    options: PrepareOptions,
+    pool: ProcessPool,
+}
+
+impl PrepareWriter {
+    /// `level` `None` means [`PREPARE_ZSTD_LEVEL`] for zstd (other codecs take no level).
+    pub fn create(
+        path: &Path,
+        options: PrepareOptions,
+        compression: Compression,
+        level: Option<i32>,
+        metadata: HashMap<String, String>,
+        workers: usize,
+        batch_rows: usize,
+    ) -> Result<Self> {
+        if batch_rows == 0 {
+            return Err(CoreError::Invalid("batch_rows must be positive".into()));
+        }
+        if let Some((h, w)) = options.size
+            && (h == 0 || w == 0)
+        {
+            return Err(CoreError::Invalid(format!("size must be positive, got {h}x{w}")));
+        }
+        let level = match (compression, level) {
+            (Compression::Zstd, None) => Some(PREPARE_ZSTD_LEVEL),
+            (_, l) => l,
+        };
+        let schema = sample_schema(options.depth != DepthSource::None, metadata);
+        let w = ShardWriter::create_with_level(path, schema, compression, level)?;
+        let sink = SampleBatcher::new(w, batch_rows);
+        Ok(Self {
+            writer: Some(BackgroundWriter::spawn(
+                sink,
+                "mde-shard-writer",
+                PREPARE_WRITER_QUEUE,
+            )?),
+            options,
+            pool: ProcessPool::new("mde-worker", workers.max(1)),
+        })
+    }
+
+    /// Prepare and append these frames. Returns the keys whose depth came out null (missing
+    /// annotated GT).
+    pub fn add(&mut self, frames: &[FrameRef]) -> Result<Vec<String>> {
+        let w = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?;
+        let calibs = load_calibs(&self.options.raw_root, frames)?;
+        let pool = self.pool.get()?;
+        // Small groups keep the writer thread (encoding, compression) busy alongside the pool
+        // instead of idle until the end; the file's batches do not depend on this.
+        let group = 2 * pool.current_num_threads();
+        let mut nulls = Vec::new();
+        for chunk in frames.chunks(group) {
+            let samples = prepare_frames(chunk, &calibs, &self.options, &pool)?;
+            if self.options.depth != DepthSource::None {
+                nulls.extend(
+                    samples
+                        .iter()
+                        .filter(|s| s.depth.is_none())
+                        .map(|s| s.key.clone()),
+                );
+            }
+            w.write(samples)?;
+        }
+        Ok(nulls)
+    }
+
+    /// Finish the file (footer, fsync, rename). Returns the number of rows.
+    pub fn finish(&mut self) -> Result<usize> {
+        self.writer
+            .take()
+            .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?
+            .finish()
+    }
+
+    /// Drop the temporary file without writing anything under the final name.
+    pub fn abort(&mut self) {
+        if let Some(w) = self.writer.take() {
+            w.abort();
+        }
+    }
+
+    /// Rows handed over so far; 0 once finished or aborted.
+    pub fn rows(&self) -> usize {
+        self.writer.as_ref().map_or(0, |w| w.rows())
+    }
 }

@@ -1,7 +1,8 @@
 //! Pseudo-label shards: one row per image, keyed like the source rows. The layout (columns,
 //! metadata keys, cell codecs) belongs to [`crate::shard`]; this module writes and reads whole
 //! shards of it. Files are written through [`ShardWriter`]: temporary name, footer, fsync,
-//! rename.
+//! rename. [`BackgroundPseudoWriter`] is what labelling uses: maps are encoded on the caller's
+//! thread (in parallel) and appended on a writer thread, overlapping the model's next batch.
 
 use std::borrow::Cow;
 use std::collections::HashMap;
@@ -14,6 +15,9 @@ use arrow_schema::SchemaRef;
 use crate::error::{CoreError, Result};
 use crate::shard::codec::confidence_is_zstd;
 use crate::shard::{Compression, ShardWriter};
+
+mod background;
+pub use background::{BackgroundPseudoWriter, Cells, Confidence};
 
 // compatibility re-export: the codec and schema moved to `crate::shard`; the old paths stay.
 pub use crate::shard::codec::{

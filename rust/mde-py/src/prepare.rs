@@ -1,37 +1,27 @@
-//! The prepared-shard writer: frames go in by key and are decoded, projected and resized in
-//! Rust on a pool of the caller's size.
+//! The prepared-shard writer ([`mde_core::prepare::PrepareWriter`]): strings become options,
+//! keys become frames; the work runs with the GIL released.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use mde_core::error::CoreError;
 use mde_core::kitti::FrameRef;
 use mde_core::prepare::{self, DepthSource, PrepareOptions};
-use mde_core::shard::{self, BackgroundWriter, Compression, ShardWriter};
+use mde_core::shard::Compression;
 use pyo3::prelude::*;
 
 use crate::errors::{bad, err};
 use crate::resize::{parse_filter, parse_sparse};
 
-/// zstd level of `prepare-kitti` shards unless the caller picks one.
-const PREPARE_ZSTD_LEVEL: i32 = 1;
-
-fn pool(workers: usize) -> PyResult<rayon::ThreadPool> {
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(workers.max(1))
-        .thread_name(|i| format!("mde-worker-{i}"))
-        .build()
-        .map_err(|e| bad(format!("cannot start {workers} worker threads: {e}")))
+pub fn parse_compression(s: &str) -> PyResult<Compression> {
+    Compression::parse(s).ok_or_else(|| bad(format!("compression must be zstd, lz4 or none, got {s:?}")))
 }
 
 /// Writes one prepared shard: frames go in by key, are decoded/projected/resized in parallel
 /// in Rust, and land in `path` only when `finish()` succeeds.
 #[pyclass(module = "mde._native")]
 pub struct PrepareWriter {
-    writer: Mutex<Option<BackgroundWriter>>,
-    options: PrepareOptions,
-    pool: rayon::ThreadPool,
+    inner: Mutex<prepare::PrepareWriter>,
 }
 
 #[pymethods]
@@ -57,22 +47,9 @@ impl PrepareWriter {
         workers: usize,
         batch_rows: usize,
     ) -> PyResult<Self> {
-        if batch_rows == 0 {
-            return Err(bad("batch_rows must be positive"));
-        }
         let depth = DepthSource::parse(depth).ok_or_else(|| {
             bad(format!(
                 "depth must be none, annotated, camera_z or velo_x, got {depth:?}"
-            ))
-        })?;
-        if let Some((h, w)) = size
-            && (h == 0 || w == 0)
-        {
-            return Err(bad(format!("size must be positive, got {h}x{w}")));
-        }
-        let compression = Compression::parse(compression).ok_or_else(|| {
-            bad(format!(
-                "compression must be zstd, lz4 or none, got {compression:?}"
             ))
         })?;
         let options = PrepareOptions {
@@ -84,18 +61,17 @@ impl PrepareWriter {
             depth_resize: parse_sparse(depth_resize)?,
             missing_depth_is_null,
         };
-        let schema = shard::sample_schema(depth != DepthSource::None, metadata.unwrap_or_default());
-        // Camera frames are noise-rich: zstd 1 stores them ~3% larger than zstd 3 at ~3x the speed.
-        let level = match (compression, compression_level) {
-            (Compression::Zstd, None) => Some(PREPARE_ZSTD_LEVEL),
-            (_, l) => l,
-        };
-        let w = ShardWriter::create_with_level(&path, schema, compression, level).map_err(err)?;
-        Ok(Self {
-            writer: Mutex::new(Some(BackgroundWriter::new(w, batch_rows))),
+        let w = prepare::PrepareWriter::create(
+            &path,
             options,
-            pool: pool(workers)?,
-        })
+            parse_compression(compression)?,
+            compression_level,
+            metadata.unwrap_or_default(),
+            workers,
+            batch_rows,
+        )
+        .map_err(err)?;
+        Ok(Self { inner: Mutex::new(w) })
     }
 
     /// Prepare and append these frames (canonical keys); rows are stored in record batches of
@@ -105,51 +81,21 @@ impl PrepareWriter {
             .iter()
             .map(|k| FrameRef::parse_line(k).map_err(bad))
             .collect::<PyResult<Vec<_>>>()?;
-        py.detach(|| -> Result<Vec<String>, CoreError> {
-            let mut guard = self.writer.lock().unwrap();
-            let w = guard
-                .as_mut()
-                .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?;
-            let calibs = prepare::load_calibs(&self.options.raw_root, &frames)?;
-            // Small groups keep the writer thread (encoding, compression) busy alongside the
-            // pool instead of idle until the end; the file's batches do not depend on this.
-            let group = 2 * self.pool.current_num_threads();
-            let mut nulls = Vec::new();
-            for chunk in frames.chunks(group) {
-                let samples = prepare::prepare_frames(chunk, &calibs, &self.options, &self.pool)?;
-                if self.options.depth != DepthSource::None {
-                    nulls.extend(
-                        samples
-                            .iter()
-                            .filter(|s| s.depth.is_none())
-                            .map(|s| s.key.clone()),
-                    );
-                }
-                w.write(samples)?;
-            }
-            Ok(nulls)
-        })
-        .map_err(err)
+        py.detach(|| self.inner.lock().unwrap().add(&frames)).map_err(err)
     }
 
     /// Finish the file (footer, fsync, rename). Returns the number of rows.
     fn finish(&self, py: Python<'_>) -> PyResult<usize> {
-        let w = self
-            .writer
-            .lock()
-            .unwrap()
-            .take()
-            .ok_or_else(|| bad("writer already finished"))?;
-        py.detach(|| w.finish()).map_err(err)
+        py.detach(|| self.inner.lock().unwrap().finish()).map_err(err)
     }
 
     /// Drop the temporary file without writing anything under the final name.
-    fn abort(&self) {
-        self.writer.lock().unwrap().take();
+    fn abort(&self, py: Python<'_>) {
+        py.detach(|| self.inner.lock().unwrap().abort())
     }
 
     #[getter]
-    fn rows(&self) -> usize {
-        self.writer.lock().unwrap().as_ref().map_or(0, |w| w.rows())
+    fn rows(&self, py: Python<'_>) -> usize {
+        py.detach(|| self.inner.lock().unwrap().rows())
     }
 }

@@ -7,8 +7,8 @@
 //! * [`codec`]: the depth / confidence cell codecs of pseudo-label shards.
 //! * [`naming`]: file names inside a split directory.
 //! * [`manifest`]: `manifest.json`, typed and validated.
-//! * [`writer`]: one shard under a temporary name, fsynced and renamed; [`BackgroundWriter`]
-//!   runs one on its own thread.
+//! * [`writer`]: one shard under a temporary name, fsynced and renamed.
+//! * [`background`]: the one writer thread of every shard kind (prepared rows, pseudo-labels).
 //! * [`reader`]: verification, metadata, prepared rows.
 
 pub mod background;
@@ -19,7 +19,7 @@ pub mod reader;
 pub mod schema;
 pub mod writer;
 
-pub use background::BackgroundWriter;
+pub use background::{BackgroundWriter, SampleBatcher, Sink};
 pub use manifest::Manifest;
 pub use reader::{batch_to_samples, read_metadata, read_samples, verify};
 pub use schema::{FORMAT_VERSION, Sample, pseudo_schema, sample_schema};

@@ -65,16 +65,21 @@ fn background_writer_matches_and_cleans_up() {
     }
     w.finish().unwrap();
     let bg = dir.path().join("bg.arrow");
-    let mut b = BackgroundWriter::new(
-        ShardWriter::create_with_level(
-            &bg,
-            sample_schema(true, HashMap::new()),
-            Compression::Zstd,
-            Some(1),
-        )
-        .unwrap(),
-        3,
-    );
+    let mut b = BackgroundWriter::spawn(
+        SampleBatcher::new(
+            ShardWriter::create_with_level(
+                &bg,
+                sample_schema(true, HashMap::new()),
+                Compression::Zstd,
+                Some(1),
+            )
+            .unwrap(),
+            3,
+        ),
+        "test-writer",
+        1,
+    )
+    .unwrap();
     // Handed over in other groupings, stored as the same batches of 3 (3 + 3 + 1).
     for ch in [&rows[..1], &rows[1..5], &rows[5..5], &rows[5..]] {
         b.write(ch.to_vec()).unwrap();
@@ -103,7 +108,8 @@ fn background_writer_matches_and_cleans_up() {
     // A write error (batch that does not fit the schema) surfaces, and nothing is left behind.
     let bad = dir.path().join("bad.arrow");
     let wrong = Schema::new(vec![Field::new("key", DataType::Int32, false)]);
-    let mut b = BackgroundWriter::new(ShardWriter::create(&bad, wrong, Compression::None).unwrap(), 1);
+    let sink = SampleBatcher::new(ShardWriter::create(&bad, wrong, Compression::None).unwrap(), 1);
+    let mut b = BackgroundWriter::spawn(sink, "test-writer", 1).unwrap();
     let mut first = Ok(());
     for _ in 0..3 {
         first = first.and(b.write(vec![sample(1, Some(vec![1; 6]))]));
@@ -118,6 +124,19 @@ fn background_writer_matches_and_cleans_up() {
         .map(|e| e.unwrap().file_name())
         .collect();
     assert_eq!(left.len(), 2, "{left:?}");
+    // Aborted or dropped with rows still queued: nothing is left behind either.
+    for abort in [true, false] {
+        let p = dir.path().join(format!("abandoned-{abort}.arrow"));
+        let w = ShardWriter::create(&p, sample_schema(true, HashMap::new()), Compression::None).unwrap();
+        let mut b = BackgroundWriter::spawn(SampleBatcher::new(w, 2), "test-writer", 1).unwrap();
+        for r in &rows {
+            b.write(vec![r.clone()]).unwrap();
+        }
+        if abort {
+            b.abort();
+        }
+    }
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
 }
 
 #[test]

@@ -124,6 +124,11 @@ impl ShardWriter {
         })
     }
 
+    /// The final path (the file appears there at `finish`).
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     pub fn schema(&self) -> &SchemaRef {
         &self.schema
     }
