@@ -8,8 +8,9 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
-use mde_core::pseudo::{Maps, PseudoWriter, encode_cells, read_pseudo};
+use mde_core::pseudo::{PseudoWriter, read_pseudo};
 use mde_core::shard::Compression;
+use mde_core::shard::codec::{Maps, encode_cells};
 
 fn best(f: &mut dyn FnMut()) -> f64 {
     (0..5)

@@ -13,20 +13,15 @@ use arrow_array::{Array, ArrayRef, BinaryArray, Int32Array, RecordBatch, StringA
 use arrow_schema::SchemaRef;
 
 use crate::error::{CoreError, Result};
-use crate::shard::codec::confidence_is_zstd;
+use crate::shard::codec::{
+    DepthEncoding, Maps, ZSTD, confidence_is_zstd, encode_cells, encode_confidence_cells,
+    quantize_confidence, unzstd,
+};
+use crate::shard::schema::{CONFIDENCE_ENCODING_KEY, DEPTH_ENCODING_KEY, pseudo_schema};
 use crate::shard::{Compression, ShardWriter};
 
 mod background;
 pub use background::{BackgroundPseudoWriter, Cells, Confidence};
-
-// compatibility re-export: the codec and schema moved to `crate::shard`; the old paths stay.
-pub use crate::shard::codec::{
-    DXDY_ZIGZAG_BYTEPLANES, DXDY_ZIGZAG_BYTEPLANES_ZSTD, DepthEncoding, Maps, PSEUDO_ZSTD_LEVEL, RAW,
-    VDELTA_BYTEPLANES, ZSTD, encode_cells, encode_confidence_cells, encode_dxdy_planes, encode_dxdy_rows,
-    quantize_confidence, quantize_depth, quantize_encode, unzstd,
-};
-// compatibility re-export
-pub use crate::shard::schema::{CONFIDENCE_ENCODING_KEY, DEPTH_ENCODING_KEY, pseudo_schema};
 
 /// Writes one pseudo-label shard. The file (under a temporary name) is created by the first
 /// `write`, whose confidence argument fixes the schema; nothing appears under `path` until
@@ -323,6 +318,7 @@ pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::shard::codec::quantize_depth;
 
     fn read_metadata_key(p: &Path) -> Option<String> {
         crate::shard::read_metadata(p)

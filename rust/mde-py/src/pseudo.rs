@@ -5,7 +5,8 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use mde_core::pseudo::{self, BackgroundPseudoWriter, Confidence, Maps};
+use mde_core::pseudo::{self, BackgroundPseudoWriter, Confidence};
+use mde_core::shard::codec::Maps;
 use numpy::IntoPyArray;
 use numpy::ndarray::{Array2, ArrayView3};
 use numpy::{PyArray3, PyArrayMethods, PyReadonlyArray3, PyUntypedArray, PyUntypedArrayMethods};

@@ -114,7 +114,7 @@ impl ColCache {
 
 pub(super) struct Runtime {
     pub pid: u32,
-    pub pool: rayon::ThreadPool,
+    pub pool: Arc<rayon::ThreadPool>,
     pub files: FileCache,
     pub cols: ColCache,
 }
@@ -122,11 +122,8 @@ pub(super) struct Runtime {
 impl Runtime {
     /// A fresh runtime for process `pid`.
     pub(super) fn new(pid: u32, threads: usize, cache_bytes: usize) -> Result<Self> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("mde-loader-{i}"))
-            .build()
-            .map_err(|e| CoreError::Invalid(format!("cannot start {threads} loader threads: {e}")))?;
+        // A pool of this process only (this runtime is rebuilt after a fork; see the pipeline).
+        let pool = crate::parallel::ProcessPool::new("mde-loader", threads.max(1)).get()?;
         Ok(Self {
             pid,
             pool,

@@ -5,10 +5,10 @@ use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
-
 use super::ipc_rows::{COL_NAMES, Col, ShardFile, VarCol, parse_shard, read_i32_col, sherr};
 use crate::error::{CoreError, Result};
+use crate::shard::Manifest;
+use crate::shard::naming::MANIFEST;
 
 /// One source of rows: a split directory (manifest.json + shards), optionally taking its depth
 /// from a pseudo-label generation (`depth_from`, joined by key).
@@ -18,38 +18,6 @@ pub struct SourceSpec {
     pub depth_from: Option<PathBuf>,
     /// Relative sampling rate of this source's rows (1 = as often as any other row).
     pub weight: f64,
-}
-
-// moves to crate::shard::manifest
-/// What the loader reads of a split's `manifest.json`; other fields are ignored. The lists and
-/// names are optional here so that their absence gets the loader's own message.
-#[derive(Debug, Deserialize)]
-pub(crate) struct Manifest {
-    /// False while a prepare or labelling run is unfinished; absent in older manifests.
-    #[serde(default)]
-    pub complete: Option<bool>,
-    #[serde(default)]
-    pub shards: Option<Vec<ManifestShard>>,
-}
-
-// moves to crate::shard::manifest
-#[derive(Debug, Deserialize)]
-pub(crate) struct ManifestShard {
-    /// Relative to the split directory.
-    #[serde(default)]
-    pub file: Option<String>,
-    /// What the shard must hold; unchecked when absent.
-    #[serde(default)]
-    pub rows: Option<u64>,
-    #[serde(default)]
-    pub bytes: Option<u64>,
-}
-
-impl Manifest {
-    pub(crate) fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| CoreError::io(path, e))?;
-        serde_json::from_str(&text).map_err(|e| CoreError::shard(path, format!("corrupt manifest: {e}")))
-    }
 }
 
 /// A shard file with the row count and byte size its manifest entry promises.
@@ -66,26 +34,14 @@ fn split_files(dir: &Path) -> Result<Vec<ShardEntry>> {
             path: dir.to_path_buf(),
         });
     }
-    let man = dir.join("manifest.json");
+    let man = dir.join(MANIFEST);
     if man.is_file() {
-        let m = Manifest::read(&man)?;
-        if m.complete == Some(false) {
-            return Err(CoreError::shard(
-                &man,
-                "split is incomplete (an interrupted prepare or labelling run?)",
-            ));
-        }
-        let shards = m
+        let m = Manifest::read(dir)?;
+        return Ok(m
             .shards
-            .ok_or_else(|| CoreError::shard(&man, "manifest has no \"shards\" list"))?;
-        let mut out = Vec::with_capacity(shards.len());
-        for (i, e) in shards.into_iter().enumerate() {
-            let file = e
-                .file
-                .ok_or_else(|| CoreError::shard(&man, format!("shard entry {i} has no \"file\"")))?;
-            out.push((dir.join(file), e.rows, e.bytes));
-        }
-        return Ok(out);
+            .into_iter()
+            .map(|e| (dir.join(e.file), e.rows, e.bytes))
+            .collect());
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| CoreError::io(dir, e))?

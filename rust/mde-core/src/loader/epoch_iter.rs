@@ -83,7 +83,7 @@ impl EpochIter {
             Err(RecvTimeoutError::Timeout) => Next::Pending,
             Err(RecvTimeoutError::Disconnected) => {
                 self.failed = true;
-                Next::Batch(Err(CoreError::Invalid(format!(
+                Next::Batch(Err(CoreError::Internal(format!(
                     "the loader thread stopped after {} of {} batches",
                     self.received, self.expected
                 ))))

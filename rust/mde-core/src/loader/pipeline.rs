@@ -256,7 +256,7 @@ impl Loader {
                     sh.produce(&rt, epoch, &draws, start, nb, &tx, &st)
                 }));
                 if let Err(p) = r {
-                    let _ = txp.send(Err(CoreError::Invalid(format!(
+                    let _ = txp.send(Err(CoreError::Internal(format!(
                         "loader thread panicked: {}",
                         panic_text(&p)
                     ))));
@@ -296,7 +296,7 @@ impl Shared {
                         sh.make_batch(&rt2, epoch, i, d)
                     }))
                     .unwrap_or_else(|p| {
-                        Err(CoreError::Invalid(format!(
+                        Err(CoreError::Internal(format!(
                             "loader worker panicked: {}",
                             panic_text(&p)
                         )))

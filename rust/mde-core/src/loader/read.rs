@@ -8,8 +8,8 @@ use super::cache::Runtime;
 use super::dataset::{Dataset, locate_in};
 use super::ipc_rows::{CellBuf, Col, VarCol, read_var_row, sherr};
 use crate::error::Result;
-use crate::pseudo::DepthEncoding;
 use crate::resize::{SparseResize, resize_sparse};
+use crate::shard::codec::DepthEncoding;
 
 /// Per-thread buffers reused from sample to sample (no large allocation, no page faults).
 #[derive(Default)]

@@ -5,10 +5,11 @@ use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use super::{DepthEncoding, Maps, PseudoWriter, encode_cells, encode_confidence_cells, quantize_confidence};
+use super::PseudoWriter;
 use crate::error::{CoreError, Result};
 use crate::shard::Compression;
 use crate::shard::background::{BackgroundWriter, Sink};
+use crate::shard::codec::{DepthEncoding, Maps, encode_cells, encode_confidence_cells, quantize_confidence};
 
 /// Rows whose cells are encoded: what [`BackgroundPseudoWriter`] hands its writer thread.
 pub struct Cells {

@@ -155,10 +155,10 @@ pub(crate) fn parse_shard(path: &Path) -> Result<ShardFile> {
             arrow_ipc::convert::try_fb_to_schema(s).map_err(|e| sherr(path, format!("corrupt schema: {e}")))
         })?;
     let plan = column_plan(&schema, path)?;
-    let depth_encoding = crate::pseudo::DepthEncoding::from_metadata(
+    let depth_encoding = crate::shard::codec::DepthEncoding::from_metadata(
         schema
             .metadata()
-            .get(crate::pseudo::DEPTH_ENCODING_KEY)
+            .get(crate::shard::schema::DEPTH_ENCODING_KEY)
             .map(String::as_str),
     )
     .map_err(|e| sherr(path, e))?;

@@ -34,7 +34,7 @@ pub(crate) use cells::{CellBuf, VarCol, read_i32_col, read_var_row};
 pub(crate) use index::parse_shard;
 
 use crate::error::{CoreError, Result};
-use crate::pseudo::DepthEncoding;
+use crate::shard::codec::DepthEncoding;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Codec {

@@ -172,7 +172,7 @@ fn rows_match_arrow_rs_on_every_shard_kind() {
         for conf in [false, true] {
             let p = dir.path().join(format!("pseudo-{c:?}-{conf}.arrow"));
             pseudo(&p, c, 10, conf);
-            let want = crate::pseudo::DepthEncoding::written(c);
+            let want = crate::shard::codec::DepthEncoding::written(c);
             assert_eq!(parse_shard(&p).unwrap().depth_encoding, want);
             same_as_arrow(&p);
         }
