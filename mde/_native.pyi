@@ -1,6 +1,7 @@
 """Type stubs for mde._native, the pyo3 bindings of the Rust core (checked by mypy.stubtest)."""
 
 from os import PathLike
+from pathlib import Path
 from typing import Any, final
 
 import numpy as np
@@ -182,5 +183,5 @@ class PseudoWriter:
     @property
     def rows(self) -> int: ...
     @property
-    def path(self) -> str: ...
+    def path(self) -> Path: ...
 def read_pseudo(path: _Path) -> list[tuple[str, npt.NDArray[np.uint16]]]: ...
