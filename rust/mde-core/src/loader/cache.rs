@@ -120,15 +120,13 @@ pub(super) struct Runtime {
 }
 
 impl Runtime {
-    /// A fresh runtime for process `pid`.
-    pub(super) fn new(pid: u32, threads: usize, cache_bytes: usize) -> Result<Self> {
-        // A pool of this process only (this runtime is rebuilt after a fork; see the pipeline).
-        let pool = crate::parallel::ProcessPool::new("mde-loader", threads.max(1)).get()?;
-        Ok(Self {
+    /// A fresh runtime for process `pid`, decoding on `pool` (that process's own).
+    pub(super) fn new(pid: u32, pool: Arc<rayon::ThreadPool>, cache_bytes: usize) -> Self {
+        Self {
             pid,
             pool,
             files: FileCache::new(64),
             cols: ColCache::new(cache_bytes),
-        })
+        }
     }
 }

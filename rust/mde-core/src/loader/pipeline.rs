@@ -17,6 +17,7 @@ use crate::augment::{
     AugmentConfig, AugmentParams, Normalize, augment_depth_metres_with, augment_image_with,
 };
 use crate::error::{CoreError, Result};
+use crate::parallel::ProcessPool;
 use crate::rng::sample_rng;
 
 #[derive(Debug, Clone)]
@@ -87,6 +88,8 @@ struct Shared {
 
 pub struct Loader {
     shared: Arc<Shared>,
+    /// The decode threads: one rayon pool per process (a forked child builds its own).
+    pool: ProcessPool,
     runtime: Mutex<Option<Arc<Runtime>>>,
 }
 
@@ -147,7 +150,9 @@ impl Loader {
             }
         };
         let counts = sampler::epoch_counts(&ds, &opts)?;
+        let pool = ProcessPool::new("mde-loader", opts.threads);
         Ok(Self {
+            pool,
             shared: Arc::new(Shared {
                 ds,
                 // Image and depth buffers of every batch that can be in flight at once.
@@ -226,7 +231,7 @@ impl Loader {
             std::mem::forget(old);
         }
         let o = &self.shared.opts;
-        let rt = Arc::new(Runtime::new(pid, o.threads, o.cache_bytes)?);
+        let rt = Arc::new(Runtime::new(pid, self.pool.get()?, o.cache_bytes));
         *g = Some(rt.clone());
         Ok(rt)
     }
