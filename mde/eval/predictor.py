@@ -24,7 +24,6 @@ off by default, as the protocol (SPEC §3) has no flip post-processing.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import DependencyError, InputError
+from mde.format.atomic import sha256_file
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -141,14 +141,6 @@ class Predictor:
         return self.predict_batch([image], flip=flip)[0]
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a checkpoint's model part (no optimiser or RNG tensors) and check the keys of the
     contract. InputError if malformed, or if it is a pickle (with the ``mde convert-checkpoint``
@@ -198,7 +190,7 @@ def load_predictor(
     if isinstance(ckpt, (str, Path)):
         path = Path(ckpt)
         ckpt = load_checkpoint(path)
-        sha = _sha256(path)
+        sha = sha256_file(path)
     else:
         _validate(ckpt, "checkpoint")
     where = str(path) if path else "checkpoint"

@@ -121,9 +121,11 @@ def _read_tensor_file(path: Path) -> Any:
 
     import torch
 
+    from mde.train import checkpoint as ckpt_io
+
     with path.open("rb") as f:
         head = f.read(16)
-    if not (head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"):
+    if not ckpt_io.is_pickle(head):
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
@@ -131,13 +133,11 @@ def _read_tensor_file(path: Path) -> Any:
             return load_file(str(path), device="cpu")
         except (SafetensorError, OSError, ValueError) as e:
             raise InputError(f"encoder checkpoint {str(path)!r}: neither safetensors nor a torch file ({e})") from e
-    major, minor = (int(x) for x in torch.__version__.split(".")[:2])
-    if (major, minor) < (2, 6):  # weights_only could be escaped before 2.6 (CVE-2025-32434)
+    if not ckpt_io.safe_torch_pickles():
         raise InputError(f"encoder checkpoint {str(path)!r}: reading a pickled torch file safely needs torch>=2.6 "
                          f"(found {torch.__version__}); use a .safetensors file")
     try:
-        with path.open("rb") as f:  # a file object: newer torch picks a loader by file name otherwise
-            return torch.load(f, map_location="cpu", weights_only=True)
+        return ckpt_io.load_torch_pickle(path)
     except pickle.UnpicklingError as e:
         raise InputError(f"encoder checkpoint {str(path)!r} holds more than tensors and plain data; refused, "
                          "nothing in it was run") from e

@@ -30,7 +30,7 @@ from __future__ import annotations
 import hashlib
 import json
 import random
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +64,26 @@ def legacy_message(path: Path) -> str:
 def is_pickle(head: bytes) -> bool:
     """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``)."""
     return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
+
+
+def safe_torch_pickles() -> bool:
+    """Whether this torch's weights-only unpickler holds (it could be escaped before 2.6,
+    CVE-2025-32434)."""
+    import torch
+
+    major, minor = (int(x) for x in torch.__version__.split(".")[:2])
+    return (major, minor) >= (2, 6)
+
+
+def load_torch_pickle(path: Path, allowed: Sequence[Any] = ()) -> Any:
+    """``torch.load`` through torch's weights-only unpickler: tensors, plain containers and the
+    ``allowed`` globals; any other global raises ``pickle.UnpicklingError`` and nothing runs.
+    Callers check :func:`safe_torch_pickles` first."""
+    import torch
+
+    with torch.serialization.safe_globals(list(allowed)):
+        with path.open("rb") as f:  # a file object: newer torch picks a loader by file name otherwise
+            return torch.load(f, map_location="cpu", weights_only=True)
 
 
 # --- writing ------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ name of what it wanted, and nothing in it runs.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import pickle
 from collections.abc import Mapping
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import DependencyError, InputError, MissingInputError
+from mde.format.atomic import sha256_file
 from mde.train import checkpoint as ckpt_io
 
 __all__ = ["convert_checkpoint", "add_arguments", "run"]
@@ -56,13 +56,10 @@ _NUMPY_GLOBALS: list[Any] = [
 def _torch_load_safely(path: Path) -> Any:
     import torch
 
-    major, minor = (int(x) for x in torch.__version__.split(".")[:2])
-    if (major, minor) < (2, 6):  # weights_only could be escaped before 2.6 (CVE-2025-32434)
+    if not ckpt_io.safe_torch_pickles():
         raise DependencyError(f"converting {path} safely needs torch>=2.6 (found {torch.__version__})")
     try:
-        with torch.serialization.safe_globals(_NUMPY_GLOBALS):
-            with path.open("rb") as f:  # a file object: newer torch picks a loader by file name otherwise
-                return torch.load(f, map_location="cpu", weights_only=True)
+        return ckpt_io.load_torch_pickle(path, _NUMPY_GLOBALS)
     except pickle.UnpicklingError as e:
         lines = [line.strip() for line in str(e).splitlines() if line.strip()] or [type(e).__name__]
         detail = next((line for line in lines if "Unsupported global" in line or "but got" in line), lines[0])
@@ -139,7 +136,7 @@ def convert_checkpoint(old: str | Path, new: str | Path) -> dict[str, Any]:
             out[k] = [_rng(st, f"{where}[{i}]") for i, st in enumerate(v)]
         else:
             out[k] = _plain(v, where)
-    out["converted_from_sha256"] = hashlib.sha256(old.read_bytes()).hexdigest()
+    out["converted_from_sha256"] = sha256_file(old)
     sha = ckpt_io.save_atomic(out, new)
     return {"from": str(old), "to": str(new), "sha256": sha, "tensors": len(out["model"]),
             "resume_state": "optimizer" in out and "rng" in out}
