@@ -22,8 +22,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mde.errors import InputError
-
 __all__ = [
     "Box",
     "PROTOCOLS",
@@ -79,10 +77,7 @@ def _native_box(name: str, height: int, width: int) -> Box:
     from mde import _native
 
     _check_size(height, width)
-    try:
-        return Box(*_native.crop_box(name, int(height), int(width)))
-    except ValueError as exc:  # a frame too small for this crop is the user's input, not a bug
-        raise InputError(str(exc)) from exc
+    return Box(*_native.crop_box(name, int(height), int(width)))  # InputError on a smaller frame
 
 
 def garg_box(height: int, width: int) -> Box:

@@ -58,7 +58,7 @@ from mde.train.data import normalize_images
 from mde.train.pseudo_io import open_writer
 from mde.train.runtime import Progress, StopFlag, resolve_device, setup_torch
 
-__all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFIDENCE_FORMULA", "shard_name", "verify_generation"]
+__all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFIDENCE_FORMULA", "verify_generation"]
 
 PROGRESS = ".progress"
 DEPTH_SCALE = 256
@@ -97,9 +97,6 @@ class PseudoResult:
     labeled_here: int = 0
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)  # read, model, write seconds (this rank)
-
-
-shard_name = pseudo_name
 
 
 def _split_dir(data: Path, split: str) -> Path:
@@ -293,7 +290,7 @@ class PseudoLabeler:
         """Write shard ``part`` of this rank and record it as finished; a stop signal ends the
         run between batches (the shard in flight is dropped)."""
         job, idx = self.job, self.parts[part]
-        name = shard_name(self.rank, self.world, part)
+        name = pseudo_name(self.rank, self.world, part)
         w = open_writer(self.out / name, int(self.stored[0]), int(self.stored[1]), compression=job.compression,
                         metadata={"mde": json.dumps(dict(self.meta_base, part=part), sort_keys=True)})
         try:
