@@ -146,6 +146,10 @@ class TrainSection:
     sync_bn: AutoBool = "auto"  # auto = SyncBatchNorm under DDP on CUDA
     log_every: StrictInt = 10  # steps between scalars.csv rows
     progress: StrictBool = True
+    # The budget rule across generations (issue 12): "epochs" = every model trains train.epochs
+    # over its own training set (the thesis: a student over 7× the frames takes ~7× the steps);
+    # "steps" = every student takes the teacher's number of steps.
+    budget: Literal["epochs", "steps"] = "epochs"
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -164,6 +168,9 @@ class IterateSection:
     eval_split: StrictStr = "test"
     eval_protocols: list[StrictStr] = field(default_factory=lambda: ["garg", "eigen"])
     student: dict[str, Any] = field(default_factory=dict)  # partial config overlay for students
+    # "student": the teacher trains as many steps as generation 1's student takes, on the labeled
+    # frames only (the equal-budget control); its epochs and lr schedule stretch by the same factor.
+    teacher_budget: Literal["own", "student"] = "own"
 
     @field_validator("student")
     @classmethod
@@ -185,6 +192,15 @@ OPERATIONAL = {
 }
 
 
+# Keys added after configs were first hashed: left out of ``to_dict`` (and so of every hash,
+# checkpoint and run.json) while they hold their default, so configs that predate them keep
+# their hashes and resume.
+OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
+    ("train", "budget"): "epochs",
+    ("iterate", "teacher_budget"): "own",
+}
+
+
 @dataclass(frozen=True, config=STRICT)
 class Config:
     model: ModelSection = field(default_factory=ModelSection)
@@ -197,7 +213,11 @@ class Config:
 
     # -- conversion ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        d = json.loads(json.dumps(dataclasses.asdict(self)))
+        for (sec, key), default in OMIT_AT_DEFAULT.items():
+            if d[sec].get(key, default) == default:
+                d[sec].pop(key, None)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "config") -> Config:
@@ -399,6 +419,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pseudo": {"batch_size": 16, "shard_rows": 64},
         "iterate": {"student": {"train": {"epochs": 12, "steps_per_epoch": 10},
                                 "optim": {"lr_decay_start": 8, "lr_decay_every": 3}}},
+    },
+    # The demo (issue 12): B0 at 64×128 on a world laid out as the thesis's data (1 : 6), every
+    # model the same epochs over its own set (the thesis's budget rule: a student takes ~7× the
+    # teacher's steps). The /32 feature map is 2×4, where every dilation above 1 reaches into the
+    # zero padding, so the WASP cascade uses rate 1 throughout.
+    "demo": {
+        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
+        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
+        "optim": {"lr": 1e-3, "lr_decay_start": 6, "lr_decay_every": 2},
+        "train": {"epochs": 10, "batch_size": 4, "log_every": 8, "threads": 1},
+        "pseudo": {"batch_size": 16, "shard_rows": 64},
+    },
+    # The CPU study (``mde study --config cpu-study``): the demo's model, longer schedule.
+    "cpu-study": {
+        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
+        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
+        "optim": {"lr": 1e-3, "lr_decay_start": 8, "lr_decay_every": 2},
+        "train": {"epochs": 12, "batch_size": 4, "log_every": 16, "threads": 1},
+        "pseudo": {"batch_size": 16, "shard_rows": 64},
     },
     "small": {
         "model": {"name": "effnet-b0-wasp"},

@@ -34,30 +34,40 @@ class DemoPreset:
     frames: int
     image_size: tuple[int, int]
     config: str  # a mde.train.config preset name
+    labeled_drives: int | None = None  # None = the synthetic world's own choice (~1/3 of train)
 
 
+# The default is laid out as the thesis's data (issue 12): 2 labeled drives (16 frames with GT),
+# 1 val drive, 10 unlabeled drives (100 frames, 1 : 6.25), 4 unseen test drives; the thesis's
+# budget rule (every model 10 epochs over its own set).
 DEMO_PRESETS = {
-    "tiny": DemoPreset(drives=10, frames=10, image_size=(64, 128), config="tiny"),
-    "small": DemoPreset(drives=14, frames=14, image_size=(128, 256), config="small"),
+    "tiny": DemoPreset(drives=17, frames=10, image_size=(64, 128), config="demo", labeled_drives=2),
+    "small": DemoPreset(drives=17, frames=10, image_size=(128, 256), config="small", labeled_drives=2),
 }
 
 DEMO_NOTE = (
     "**Read this table as a smoke test, not as evidence.** It shows that the loop runs end to end "
     "(teacher → pseudo-labels → students from scratch → evaluation) and that the numbers are sane "
-    "(errors well below a constant guess, δ1 far above 0). A B0 at low resolution trained for a few "
-    "hundred CPU steps on a tiny synthetic world varies from seed to seed about as much as the "
-    "teacher/student differences shown here; the thesis's effect needs its full setup (B7, 256×512, "
-    "50 epochs, 40k images)."
+    "(errors well below a constant guess, δ1 far above 0). It is one seed of a B0 at 64×128 trained "
+    "for a few hundred CPU steps on a tiny synthetic world: the seed-to-seed spread is as large as "
+    "the differences shown, and the students take ~7× the teacher's steps (the thesis's budget rule), "
+    "so a better student here need not be the pseudo-labels' doing. `mde study --config cpu-study` "
+    "runs the seeded comparison with the equal-budget control."
 )
 
 
 def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
-                 progress: bool = False, shard_rows: int = 64) -> Path:
+                 progress: bool = False, shard_rows: int = 64, labeled_drives: int | None = None,
+                 val_drives: int = 1) -> Path:
     """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
 
-    Labeled and val drives keep only frames with annotated GT (the first and last frame of a
-    synthetic drive have none, as in KITTI); one unlabeled drive is held out as val.
+    The world's last quarter of drives is the test split (seen by no model). Of the train drives
+    the first ``labeled_drives`` are labeled (default: the world's choice, ~1/3), the last
+    ``val_drives`` of the others val, the rest unlabeled, so unlabeled frames never come from a
+    labeled drive. Labeled and val drives keep only frames with annotated GT (the first and last
+    frame of a synthetic drive have none, as in KITTI).
     """
+    from mde.errors import InputError
     from mde.kitti.prepare import PrepareConfig, prepare
     from mde.synthetic import make_synthetic
 
@@ -65,9 +75,13 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     world = out / "world"
     info = make_synthetic(world, drives=drives, frames=frames, seed=seed, annotated=True, progress=progress)
     date = info.date
-    labeled = [f"{date}/{d}" for d in info.labeled_drives]
-    others = [f"{date}/{d}" for d in info.train_drives if d not in info.labeled_drives]
-    val = others[-1:] if len(others) >= 2 else []
+    n_lab = len(info.labeled_drives) if labeled_drives is None else int(labeled_drives)
+    if not 1 <= n_lab <= len(info.train_drives) - 1:
+        raise InputError(f"labeled_drives {n_lab}: the world has {len(info.train_drives)} train drives "
+                         "(at least one must stay unlabeled)")
+    labeled = [f"{date}/{d}" for d in info.train_drives[:n_lab]]
+    others = [f"{date}/{d}" for d in info.train_drives[n_lab:]]
+    val = others[-val_drives:] if val_drives > 0 and len(others) > val_drives else []
     lines = []
     for d in info.train_drives:
         dd = f"{date}/{d}"
@@ -99,7 +113,7 @@ def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny
     log.info(f"[demo] 1/3 synthetic world + prepared shards in {out} ({p.drives} drives × {p.frames} frames, "
              f"{p.image_size[0]}x{p.image_size[1]})")
     data = make_dataset(out, drives=p.drives, frames=p.frames, image_size=p.image_size, seed=seed,
-                        progress=progress)
+                        progress=progress, labeled_drives=p.labeled_drives)
     t1 = time.perf_counter()
     cfg = load_config(p.config, [f"train.seed={seed}"])
     log.info(f"[demo] 2/3 iterate: teacher + {generations} students ({cfg.model.name}, preset {p.config}) "

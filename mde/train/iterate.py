@@ -37,6 +37,7 @@ from mde import __version__
 from mde.errors import InputError, MissingInputError
 from mde.format import MANIFEST, manifest_path, sha256_file, write_json_atomic
 from mde.train import ddp
+from mde.train.budget import describe_rule, generation_config, split_rows
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, train
@@ -64,9 +65,10 @@ class IterateJob:
     callbacks: Callbacks = Callbacks()  # passed to every training and pseudo-labelling step
 
 
-def model_name(generation: int, teacher_noise: bool) -> str:
+def model_name(generation: int, teacher_noise: bool, teacher_budget: str = "own") -> str:
     if generation == 0:
-        return "Noisy-Teacher" if teacher_noise else "Teacher"
+        name = "Noisy-Teacher" if teacher_noise else "Teacher"
+        return name + " (equal budget)" if teacher_budget == "student" else name
     return f"Student-{generation}"
 
 
@@ -122,7 +124,9 @@ def iterate(job: IterateJob) -> dict[str, Any]:
     data, run = Path(job.data), Path(job.out)
     if not data.is_dir():
         raise MissingInputError(f"--data {data}: no such directory")
-    need = ["labeled", cfg.iterate.eval_split] + (["unlabeled"] if G >= 1 else [])
+    need = ["labeled", cfg.iterate.eval_split]
+    if G >= 1 or cfg.iterate.teacher_budget == "student":
+        need.append("unlabeled")
     for s in need:
         if not manifest_path(data / s).is_file():
             raise MissingInputError(f"{data / s}: missing (no {s}/{MANIFEST}); prepare the dataset with "
@@ -162,11 +166,12 @@ def iterate(job: IterateJob) -> dict[str, Any]:
 
     labeled = SourceSpec(data / "labeled")
     device = resolve_device(cfg.train.device, info.local_rank)
+    rows = split_rows(data)
     results = []
     for g in range(G + 1):
-        gcfg = cfg.for_generation(g)
+        gcfg, budget = generation_config(cfg, g, rows)
         gdir = run / f"gen{g}"
-        name = model_name(g, cfg.iterate.teacher_noise)
+        name = model_name(g, cfg.iterate.teacher_noise, cfg.iterate.teacher_budget)
         sources = [labeled]
         # --- pseudo-labels of generation g (by the model of g−1) ---------------------------
         if g >= 1:
@@ -214,7 +219,8 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         if _decide(train_done):
             _say(f"gen {g}: {name} trained, kept ({gdir / CHECKPOINT})")
         else:
-            _say(f"gen {g}: training {name} from scratch on {' + '.join(_describe(s) for s in sources)}")
+            _say(f"gen {g}: training {name} from scratch on {' + '.join(_describe(s) for s in sources)} "
+                 f"({budget.epochs} epochs × {budget.batches_per_epoch} batches = {budget.steps} steps)")
             t = time.perf_counter()
             tr = train(TrainJob(config=gcfg, sources=sources, out=gdir, val_data=data, name=name, generation=g,
                                 train_data="GT" if g == 0 else "unl. + GT", resume=True,
@@ -285,7 +291,8 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     lines = [
         "# mde iterate: results", "",
         f"Teacher {'with' if cfg.iterate.teacher_noise else 'without'} noise, {G} student generation(s); "
-        f"every model `{cfg.model.name}` trained from scratch. Test split `{cfg.iterate.eval_split}`, "
+        f"every model `{cfg.model.name}` trained from scratch; {describe_rule(cfg)}. "
+        f"One seed (`train.seed` {cfg.train.seed}). Test split `{cfg.iterate.eval_split}`, "
         "scored with mde.eval: prediction at the input size, bilinear resize to the GT grid, no median "
         "scaling, no flip, cap 80 m, mean over images; each caption states the crop and the GT.", "",
     ]

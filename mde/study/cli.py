@@ -1,0 +1,70 @@
+"""``mde study``: a grid of iterate variants × seeds, with paired differences and intervals."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mde.errors import EXIT_OK, InputError
+from mde.runlock import hold
+
+__all__ = ["add_study_arguments", "run_study_command"]
+
+DESCRIPTION = """\
+Run every variant of a study for every seed, each as an `mde iterate` run, and report what
+the seeds say: per-seed tables, mean ± sd per model, and paired differences (A − B of the same
+seed) with 95 % intervals: Noisy-Teacher − Teacher, Student-g − its teacher, Student-1 − the
+equal-budget teacher (a teacher trained for the student's number of steps on the labeled frames
+only), Student-2 − Student-1.
+
+Models are shared: a teacher two variants configure identically is trained once per seed.
+Resumable: rerun the same command; finished models are never recomputed, a changed variant is
+a new run. Output: OUT/summary.md, OUT/study.json, OUT/plots/.
+
+Presets: cpu-study (B0 64x128 on a synthetic world laid out 1 : 6, about an hour for 3 seeds on
+2 CPU cores), thesis-study (B7 at 256x512, the thesis's schedule; needs --data and a GPU).
+
+examples:
+  mde study --config cpu-study --seeds 0,1,2 --out studies/cpu
+  mde study --config thesis-study --data data/ --seeds 0,1,2 --out studies/thesis
+"""
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"--seeds {text!r}: expected comma-separated integers, e.g. 0,1,2") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise InputError(f"--seeds {text!r}: give at least one seed, each once")
+    return seeds
+
+
+def add_study_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = DESCRIPTION
+    p.add_argument("--config", required=True,
+                   help="study file (YAML/TOML/JSON) or preset: cpu-study, thesis-study")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (default 0,1,2)")
+    p.add_argument("--out", required=True, type=Path, help="study directory")
+    p.add_argument("--data", type=Path, default=None,
+                   help="prepared dataset (replaces the study's data section)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override on the base config of every variant (repeatable)")
+    p.add_argument("--device", default=None)
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None)
+
+
+def run_study_command(a: argparse.Namespace) -> int:
+    from mde.study.runner import StudyJob, run_study
+    from mde.study.spec import load_study
+    from mde.train.runtime import Callbacks
+
+    spec = load_study(a.config, data=a.data, overrides=a.set or None)
+    seeds = _seeds(a.seeds)
+    with hold(a.out, "mde study"):
+        s = run_study(StudyJob(spec=spec, seeds=seeds, out=a.out, device=a.device, progress=a.progress,
+                               callbacks=getattr(a, "callbacks", None) or Callbacks()))
+    print(s["markdown"])
+    print(f"summary: {s['summary_md']}; study.json: {s['study_json']}; plots: {', '.join(s['plots'])}\n"
+          f"study finished in {s['seconds']:.0f} s ({s['trained_now']} model(s) trained by this call)")
+    return EXIT_OK

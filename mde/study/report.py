@@ -1,0 +1,154 @@
+"""The study's report: per-seed tables, mean ± sd per model, paired differences with 95 %
+intervals, a plot per metric across generations with the seed spread, and ``study.json``.
+
+Every table is one (GT variant × protocol) of the runs' evaluation; its caption names the seed
+count, the budget rule, the GT and the protocol.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from mde.format import write_json_atomic, write_text_atomic
+from mde.study.spec import StudySpec, split_model
+from mde.study.stats import paired_difference, summarize
+from mde.train.budget import describe_rule
+
+if TYPE_CHECKING:
+    from mde.study.runner import StudyRun
+
+__all__ = ["collect", "write_report", "SHOWN", "LOWER_IS_BETTER"]
+
+SHOWN = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+HEAD = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
+        "a1": "δ1", "a2": "δ2", "a3": "δ3"}
+LOWER_IS_BETTER = {"abs_rel", "sq_rel", "rmse", "rmse_log"}
+DIFF_SHOWN = ("abs_rel", "rmse", "a1")
+
+
+def collect(runs: list[StudyRun]) -> dict[str, dict[str, Any]]:
+    """{table id: {"caption", "protocol", "gt_variant", "models": {model: {seed: {metric: value}}}}}
+    from every run's results.json."""
+    tables: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        doc = json.loads((r.run_dir / "results.json").read_text())
+        for t in doc["tables"]:
+            tid = f"{t['gt_variant']}|{t['protocol']}|{t['averaging']}"
+            entry = tables.setdefault(tid, {"protocol": t["protocol"], "gt_variant": t["gt_variant"],
+                                            "averaging": t["averaging"], "caption": t["caption"], "models": {},
+                                            "n_images": t.get("n_images")})
+            for g, row in enumerate(t["rows"]):
+                entry["models"].setdefault(f"{r.variant}/gen{g}", {})[r.seed] = dict(row["metrics"])
+    return tables
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _caption(spec: StudySpec, seeds: list[int], t: dict[str, Any]) -> str:
+    eval_caption = t["caption"].split(" · ", 2)
+    gt_protocol = " · ".join(eval_caption[:2])
+    rest = eval_caption[2] if len(eval_caption) > 2 else ""
+    rest = rest.split(" · ", 1)[1] if rest.split(" · ", 1)[0].endswith(("image", "images")) else rest
+    return (f"{len(seeds)} seed{'s' if len(seeds) != 1 else ''} ({', '.join(map(str, seeds))}) · "
+            f"{describe_rule(spec.base)} · {gt_protocol} · {rest}")
+
+
+def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: Path, data: Path) -> dict[str, Any]:
+    from mde.study.plots import plot_study
+
+    tables = collect(runs)
+    comps = spec.resolved_comparisons()
+    models = spec.models()
+    lines = ["# mde study", "",
+             f"Variants: {', '.join(f'`{v.name}` ({v.generations} student generation(s))' for v in spec.variants)}; "
+             f"seeds {', '.join(map(str, seeds))}; base model `{spec.base.model.name}`; data `{data}`. "
+             "Differences are paired by seed (A − B of the same seed); the interval is the 95 % t interval of "
+             "their mean over seeds. For AbsRel, SqRel, RMSE and RMSElog a negative difference means A is better; "
+             "for δ1-δ3 a positive one.", ""]
+    doc_tables = []
+    for tid, t in tables.items():
+        cap = _caption(spec, seeds, t)
+        lines += [f"## GT `{t['gt_variant']}`, protocol `{t['protocol']}` ({t['averaging']})", "", f"*{cap}*", "",
+                  "Mean ± standard deviation over seeds:", "",
+                  "| model | n | " + " | ".join(HEAD[m] for m in SHOWN) + " |",
+                  "|---|---:|" + "---:|" * len(SHOWN)]
+        summ: dict[str, dict[str, Any]] = {}
+        for m in models:
+            per_seed = t["models"].get(m, {})
+            if not per_seed:
+                continue
+            s = {k: summarize([per_seed[sd][k] for sd in sorted(per_seed)]) for k in SHOWN}
+            summ[m] = {k: v.to_dict() for k, v in s.items()}
+            lines.append(f"| {spec.row_name(m)} | {len(per_seed)} | "
+                         + " | ".join(f"{s[k].mean:.3f} ± {s[k].std:.3f}" for k in SHOWN) + " |")
+        lines += ["", "Per seed (AbsRel / RMSE / δ1):", "",
+                  "| model | " + " | ".join(f"seed {sd}" for sd in seeds) + " |", "|---|" + "---:|" * len(seeds)]
+        for m in models:
+            per_seed = t["models"].get(m, {})
+            if per_seed:
+                cells = [" / ".join(_fmt(per_seed[sd].get(k)) for k in ("abs_rel", "rmse", "a1")) if sd in per_seed
+                         else "-" for sd in seeds]
+                lines.append(f"| {spec.row_name(m)} | " + " | ".join(cells) + " |")
+        diffs = []
+        if comps:
+            lines += ["", "Paired differences (A − B), mean [95 % interval]; * = the interval excludes 0:", "",
+                      "| comparison | " + " | ".join(HEAD[m] for m in DIFF_SHOWN) + " | per-seed AbsRel |",
+                      "|---|" + "---:|" * len(DIFF_SHOWN) + "---|"]
+            for c in comps:
+                a, b = t["models"].get(c.a, {}), t["models"].get(c.b, {})
+                if not (set(a) & set(b)):
+                    continue
+                per_metric = {k: paired_difference({s: v[k] for s, v in a.items()}, {s: v[k] for s, v in b.items()})
+                              for k in SHOWN}
+                diffs.append({"a": c.a, "b": c.b, "label": c.label,
+                              "metrics": {k: d.to_dict() for k, d in per_metric.items()}})
+                cells = []
+                for k in DIFF_SHOWN:
+                    d = per_metric[k]
+                    ci = f" [{d.low:+.3f}, {d.high:+.3f}]" if d.low is not None and d.high is not None else ""
+                    cells.append(f"{d.mean:+.3f}{ci}{' *' if d.excludes_zero else ''}")
+                seeds_txt = ", ".join(f"{x:+.3f}" for x in per_metric["abs_rel"].diffs)
+                lines.append(f"| {c.label} | " + " | ".join(cells) + f" | {seeds_txt} |")
+        doc_tables.append({"id": tid, "gt_variant": t["gt_variant"], "protocol": t["protocol"],
+                           "averaging": t["averaging"], "caption": cap, "eval_caption": t["caption"],
+                           "per_seed": {m: {str(s): v for s, v in t["models"].get(m, {}).items()} for m in models},
+                           "summary": summ, "differences": diffs})
+        lines.append("")
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    plot_paths = []
+    if doc_tables:
+        first = tables[doc_tables[0]["id"]]
+        plot_paths.append(str(plot_study(spec, first, plots / "metrics_per_generation.png",
+                                         title=f"{doc_tables[0]['gt_variant']} · {doc_tables[0]['protocol']} · "
+                                               f"{len(seeds)} seeds")))
+        lines += [f"Plot: `{plot_paths[0]}` (mean per generation, error bar = ±1 sd over seeds, dots = seeds).", ""]
+    md = "\n".join(lines) + "\n"
+    write_text_atomic(out / "summary.md", md)
+    doc = {
+        "format": "mde-study", "version": 1, "spec": spec.source, "base_config": spec.base.to_dict(),
+        "seeds": seeds, "budget_rule": describe_rule(spec.base), "data": str(data),
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "cpus": len(__import__("os").sched_getaffinity(0))},
+        "runs": [{"variant": r.variant, "seed": r.seed, "run_dir": str(r.run_dir), "models": r.keys,
+                  "trained": r.trained} for r in runs],
+        "rows": {m: spec.row_name(m) for m in models},
+        "tables": doc_tables, "plots": plot_paths,
+    }
+    write_json_atomic(out / "study.json", doc)
+    return {"markdown": md, "summary_md": str(out / "summary.md"), "study_json": str(out / "study.json"),
+            "tables": doc_tables, "plots": plot_paths}
+
+
+def chains(spec: StudySpec) -> dict[str, list[str]]:
+    """Models grouped by variant, in generation order (for the per-generation plot)."""
+    out: dict[str, list[str]] = {}
+    for m in spec.models():
+        v, _ = split_model(m)
+        out.setdefault(v, []).append(m)
+    return out

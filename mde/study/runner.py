@@ -1,0 +1,166 @@
+"""Run a study: every variant × seed as an ``iterate`` run, models shared where identical.
+
+Layout under the study directory::
+
+    STUDY/study.json                the spec, the seeds, every run and model, the summary figures
+    STUDY/summary.md, plots/        the report (mde.study.report)
+    STUDY/world/, data/             the synthetic world and its prepared shards (data.world only)
+    STUDY/models/<key>/             one trained generation: checkpoint, history, metrics, and for a
+                                    student its pseudo-labels (pseudo/); <key> hashes everything
+                                    that decides its content
+    STUDY/runs/<variant>/seed<S>-<hash>/   the variant's iterate run; its gen<G> entries are
+                                    links to models/<key>
+
+A generation's key chains the keys of the generations before it (a student depends on its
+teacher), so two variants whose teachers are configured identically link the same teacher and
+it is trained once per seed. Resuming is iterate's: a finished model (its done marker and
+checkpoint agree) is kept, an unfinished one resumes from its last checkpoint, and a changed
+variant config hashes to a new run and new models.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mde.format import write_json_atomic
+from mde.study.spec import StudySpec
+from mde.train.budget import generation_config, split_rows
+from mde.train.config import Config, config_hash
+from mde.train.data import SourceSpec
+from mde.train.loop import CHECKPOINT, data_fingerprint
+from mde.train.runtime import Callbacks
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StudyJob", "StudyRun", "run_study", "model_keys", "STUDY_FILE"]
+
+STUDY_FILE = "study.json"
+
+
+@dataclass
+class StudyJob:
+    spec: StudySpec
+    seeds: list[int]
+    out: Path
+    device: str | None = None
+    progress: bool | None = None
+    callbacks: Callbacks = field(default_factory=Callbacks)
+
+
+@dataclass
+class StudyRun:
+    variant: str
+    seed: int
+    run_dir: Path
+    keys: list[str]  # one per generation
+    trained: list[bool] = field(default_factory=list)  # per generation: trained by this call
+
+
+def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:
+    if spec.data_path is not None:
+        return spec.data_path
+    from mde.train.demo import make_dataset
+
+    w = spec.world
+    assert w is not None
+    return make_dataset(out, drives=w.drives, frames=w.frames, image_size=w.image_size, seed=w.seed,
+                        progress=progress, labeled_drives=w.labeled_drives, val_drives=w.val_drives)
+
+
+def model_keys(cfg: Config, data: Path) -> list[str]:
+    """The content key of each generation of an iterate run of ``cfg`` on ``data``."""
+    rows = split_rows(data)
+    from mde.train.iterate import model_name
+
+    it = cfg.iterate
+    evals = {k: v for k, v in cfg.to_dict()["iterate"].items() if k.startswith("eval")}
+    fp_lab = data_fingerprint([SourceSpec(data / "labeled")])
+    fp_unl = data_fingerprint([SourceSpec(data / "unlabeled")]) if rows.unlabeled else None
+    keys: list[str] = []
+    for g in range(it.generations + 1):
+        gcfg, _ = generation_config(cfg, g, rows)
+        item: dict[str, Any] = {"generation": g, "train": gcfg.hash(), "labeled": fp_lab, "eval": evals,
+                                "name": model_name(g, it.teacher_noise, it.teacher_budget)}
+        if g >= 1:
+            item.update(parent=keys[-1], unlabeled=fp_unl, pseudo=cfg.hashed_dict(("pseudo",))["pseudo"],
+                        pseudo_weight=gcfg.data.pseudo_weight)
+        keys.append(config_hash(item)[:16])
+    return keys
+
+
+def read_json(p: Path) -> dict[str, Any]:
+    import json
+
+    try:
+        return json.loads(Path(p).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _link(link: Path, target: Path) -> None:
+    rel = os.path.relpath(target, link.parent)
+    if link.is_symlink():
+        if os.readlink(link) == rel:
+            return
+        link.unlink()
+    elif link.exists():
+        raise FileExistsError(f"{link}: expected a link to {target}, found a real file or directory")
+    tmp = link.with_name(f".{link.name}.tmp{os.getpid()}")
+    if tmp.is_symlink():
+        tmp.unlink()
+    os.symlink(rel, tmp)
+    os.replace(tmp, link)  # atomic: a kill leaves either no link or the whole link
+
+
+def _is_done(gdir: Path) -> bool:
+    d = read_json(gdir / "done.json")
+    return bool(d) and (gdir / CHECKPOINT).is_file() and (gdir / "metrics.json").is_file()
+
+
+def run_study(job: StudyJob) -> dict[str, Any]:
+    from mde.study.report import write_report
+    from mde.train.iterate import IterateJob, iterate
+
+    spec, out = job.spec, Path(job.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    progress = True if job.progress is None else job.progress
+    data = prepare_data(spec, out, progress)
+    runs: list[StudyRun] = []
+    plan = [(v, s) for s in job.seeds for v in spec.variants]
+    for i, (v, seed) in enumerate(plan, 1):
+        cfg = v.config(spec.base, seed)
+        keys = model_keys(cfg, data)
+        run_dir = out / "runs" / v.name / f"seed{seed}-{config_hash(cfg.hashed_dict())[:8]}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        done_before = []
+        for g, k in enumerate(keys):
+            target = out / "models" / k
+            target.mkdir(parents=True, exist_ok=True)
+            _link(run_dir / f"gen{g}", target)
+            done_before.append(_is_done(target))
+        r = StudyRun(v.name, seed, run_dir, keys)
+        if all(done_before) and (run_dir / "results.json").is_file():
+            log.info(f"[study] {i}/{len(plan)} {v.name} seed {seed}: done, kept")
+            r.trained = [False] * len(keys)
+        else:
+            shared = [g for g, d in enumerate(done_before) if d]
+            log.info(f"[study] {i}/{len(plan)} {v.name} seed {seed}: iterate, {v.generations} generation(s)"
+                     + (f" (generations {shared} already trained, shared or resumed)" if shared else ""))
+            iterate(IterateJob(config=cfg, data=data, out=run_dir, device=job.device, progress=job.progress,
+                               callbacks=job.callbacks))
+            r.trained = [not d for d in done_before]
+        runs.append(r)
+    summary = write_report(spec, job.seeds, runs, out, data)
+    summary["seconds"] = time.perf_counter() - t0
+    summary["trained_now"] = sum(sum(r.trained) for r in runs)
+    doc = read_json(out / STUDY_FILE)
+    doc["seconds_last_call"] = round(summary["seconds"], 1)
+    doc["trained_by_last_call"] = summary["trained_now"]
+    write_json_atomic(out / STUDY_FILE, doc)
+    return summary

@@ -1,0 +1,229 @@
+"""What a study is: a base config, named variants (each an ``iterate`` configuration), seeds,
+where the data comes from, and the paired comparisons to report.
+
+A study file (YAML, TOML or JSON) or a preset name::
+
+    base: cpu-study            # a config preset or file, or a mapping (the base of every variant)
+    set: {train: {threads: 1}} # overlay on the base (optional)
+    generations: 2             # default student generations of a variant
+    data:                      # either a prepared dataset ...
+      path: /data/kitti-prepared
+    # ... or a synthetic world the study builds once (shared by every run):
+    #  world: {drives: 21, frames: 10, labeled_drives: 3, val_drives: 1, image_size: [64, 128], seed: 0}
+    variants:
+      plain: {generations: 0, set: {iterate: {teacher_noise: false}}}
+      noisy: {}
+      equal-budget: {generations: 0, set: {iterate: {teacher_budget: student}}}
+    rows: {plain/gen0: Teacher, noisy/gen0: Noisy-Teacher}      # optional display names
+    comparisons:                                                   # optional; derived if absent
+      - {a: noisy/gen1, b: noisy/gen0, label: Student-1 − Noisy-Teacher}
+
+A model is named ``VARIANT/genG``. Without ``comparisons`` the study reports the thesis's
+questions for the variants it has: Noisy-Teacher − Teacher, Student-g − its teacher, Student-1
+− the equal-budget teacher of the same noise, Student-2 − Student-1.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mde.errors import ConfigError
+from mde.train.config import Config, load_config, read_config_file
+
+__all__ = ["StudySpec", "Variant", "Comparison", "WorldSpec", "STUDY_PRESETS", "load_study"]
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """A synthetic world laid out as the thesis's data: labeled : unlabeled = 1 : 6 by frames,
+    unlabeled frames from drives the labeled set does not contain, val and test drives seen by
+    neither (see mde.train.demo.make_dataset)."""
+
+    drives: int
+    frames: int
+    labeled_drives: int
+    image_size: tuple[int, int]
+    val_drives: int = 1
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> WorldSpec:
+        known = {"drives", "frames", "labeled_drives", "image_size", "val_drives", "seed"}
+        bad = sorted(set(d) - known)
+        if bad:
+            raise ConfigError(f"study data.world: unknown keys {bad}; valid keys are {sorted(known)}")
+        try:
+            return cls(drives=int(d["drives"]), frames=int(d["frames"]), labeled_drives=int(d["labeled_drives"]),
+                       image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
+                       val_drives=int(d.get("val_drives", 1)), seed=int(d.get("seed", 0)))
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise ConfigError(f"study data.world: needs drives, frames, labeled_drives, image_size [H, W] ({e})") from None
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    overlay: dict[str, Any]
+    generations: int
+
+    def config(self, base: Config, seed: int) -> Config:
+        return base.replace({**copy.deepcopy(self.overlay), "train": {**self.overlay.get("train", {}), "seed": seed},
+                             "iterate": {**self.overlay.get("iterate", {}), "generations": self.generations}},
+                            where=f"study variant {self.name!r}")
+
+
+@dataclass(frozen=True)
+class Comparison:
+    a: str
+    b: str
+    label: str
+
+
+@dataclass
+class StudySpec:
+    base: Config
+    variants: list[Variant]
+    data_path: Path | None = None
+    world: WorldSpec | None = None
+    rows: dict[str, str] = field(default_factory=dict)
+    comparisons: list[Comparison] = field(default_factory=list)
+    source: dict[str, Any] = field(default_factory=dict)  # the spec as given (for study.json)
+
+    def variant(self, name: str) -> Variant:
+        for v in self.variants:
+            if v.name == name:
+                return v
+        raise ConfigError(f"study: no variant {name!r}; variants are {[v.name for v in self.variants]}")
+
+    def models(self) -> list[str]:
+        return [f"{v.name}/gen{g}" for v in self.variants for g in range(v.generations + 1)]
+
+    def row_name(self, model: str) -> str:
+        if model in self.rows:
+            return self.rows[model]
+        from mde.train.iterate import model_name
+
+        vname, g = split_model(model)
+        it = self.variant(vname).config(self.base, 0).iterate
+        return f"{vname}: {model_name(g, it.teacher_noise, it.teacher_budget)}"
+
+    def resolved_comparisons(self) -> list[Comparison]:
+        return self.comparisons or derive_comparisons(self)
+
+
+def split_model(model: str) -> tuple[str, int]:
+    v, _, g = model.rpartition("/gen")
+    if not v or not g.isdigit():
+        raise ConfigError(f"study: a model is VARIANT/genG, got {model!r}")
+    return v, int(g)
+
+
+def derive_comparisons(spec: StudySpec) -> list[Comparison]:
+    info = {v.name: (v, v.config(spec.base, 0).iterate) for v in spec.variants}
+    out: list[Comparison] = []
+    own = [(n, v, it) for n, (v, it) in info.items() if it.teacher_budget == "own"]
+    plain = [n for n, _, it in own if not it.teacher_noise]
+    noisy = [n for n, _, it in own if it.teacher_noise]
+    if plain and noisy:
+        out.append(Comparison(f"{noisy[0]}/gen0", f"{plain[0]}/gen0", "Noisy-Teacher − Teacher"))
+    for n, v, it in own:
+        for g in range(1, v.generations + 1):
+            teacher = spec.row_name(f"{n}/gen{g - 1}")
+            out.append(Comparison(f"{n}/gen{g}", f"{n}/gen{g - 1}", f"{spec.row_name(f'{n}/gen{g}')} − {teacher}"))
+        if v.generations >= 1:
+            for m, (_, it2) in info.items():
+                if it2.teacher_budget == "student" and it2.teacher_noise == it.teacher_noise:
+                    out.append(Comparison(f"{n}/gen1", f"{m}/gen0",
+                                          f"{spec.row_name(f'{n}/gen1')} − {spec.row_name(f'{m}/gen0')}"))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+
+STUDY_PRESETS: dict[str, dict[str, Any]] = {
+    # The thesis's comparison (Tables 4.10-4.12) at full size, for a GPU: a plain chain and a
+    # noisy chain of 2 students each, and the equal-budget noisy teacher. Needs --data.
+    "thesis-study": {
+        "base": "thesis",
+        "generations": 2,
+        "variants": {
+            "plain": {"set": {"iterate": {"teacher_noise": False}}},
+            "noisy": {},
+            "noisy-equal-budget": {"generations": 0, "set": {"iterate": {"teacher_budget": "student"}}},
+        },
+        "rows": {"plain/gen0": "Teacher", "plain/gen1": "Student-1 (plain chain)",
+                 "plain/gen2": "Student-2 (plain chain)", "noisy/gen0": "Noisy-Teacher",
+                 "noisy/gen1": "Student-1", "noisy/gen2": "Student-2",
+                 "noisy-equal-budget/gen0": "Noisy-Teacher (equal budget)"},
+    },
+    # The same comparison at a size that fits a 2-core CPU (issue 12): B0 at 64×128 on a
+    # synthetic world laid out as the thesis's data (1 : 6 labeled : unlabeled frames).
+    "cpu-study": {
+        "base": "cpu-study",
+        "generations": 2,
+        "data": {"world": {"drives": 25, "frames": 10, "labeled_drives": 3, "val_drives": 1,
+                           "image_size": [64, 128], "seed": 0}},
+        "variants": {
+            "plain": {"generations": 0, "set": {"iterate": {"teacher_noise": False}}},
+            "noisy": {},
+            "noisy-equal-budget": {"generations": 0, "set": {"iterate": {"teacher_budget": "student"}}},
+        },
+        "rows": {"plain/gen0": "Teacher", "noisy/gen0": "Noisy-Teacher", "noisy/gen1": "Student-1",
+                 "noisy/gen2": "Student-2", "noisy-equal-budget/gen0": "Noisy-Teacher (equal budget)"},
+    },
+}
+
+
+def load_study(source: str | Path | dict[str, Any], *, data: Path | None = None,
+               overrides: list[str] | None = None) -> StudySpec:
+    """A study from a preset name, a file or a mapping; ``data`` (``--data``) replaces its data
+    section; ``overrides`` (``--set``) apply to the base of every variant."""
+    if isinstance(source, dict):
+        d, where = copy.deepcopy(source), "study"
+    elif str(source) in STUDY_PRESETS and not Path(source).is_file():
+        d, where = copy.deepcopy(STUDY_PRESETS[str(source)]), f"study preset {source!r}"
+    else:
+        d, where = read_config_file(source), str(source)
+    known = {"base", "set", "generations", "data", "variants", "rows", "comparisons"}
+    bad = sorted(set(d) - known)
+    if bad:
+        raise ConfigError(f"{where}: unknown keys {bad}; valid keys are {sorted(known)}")
+    base = load_config(d.get("base"), None)
+    base = base.replace(d.get("set") or {}, where=f"{where}: set")
+    if overrides:
+        base = load_config(base.to_dict(), overrides)
+    gens = int(d.get("generations", base.iterate.generations))
+    variants_d = d.get("variants") or {}
+    if not isinstance(variants_d, dict) or not variants_d:
+        raise ConfigError(f"{where}: variants must be a non-empty mapping of name → {{generations, set}}")
+    variants = []
+    for name, vd in variants_d.items():
+        vd = vd or {}
+        if "/" in name or not name:
+            raise ConfigError(f"{where}: variant name {name!r} must be non-empty and contain no '/'")
+        extra = sorted(set(vd) - {"generations", "set"})
+        if extra:
+            raise ConfigError(f"{where}: variant {name!r}: unknown keys {extra}; valid keys are generations, set")
+        v = Variant(name, copy.deepcopy(vd.get("set") or {}), int(vd.get("generations", gens)))
+        v.config(base, 0)  # a bad overlay fails now, not after hours of training
+        variants.append(v)
+    dd = d.get("data") or {}
+    data_path = Path(data) if data is not None else (Path(dd["path"]) if "path" in dd else None)
+    world = WorldSpec.from_dict(dd["world"]) if data_path is None and "world" in dd else None
+    if data_path is None and world is None:
+        raise ConfigError(f"{where}: no data: give --data DIR (a prepared dataset) or data.world in the study")
+    comps = [Comparison(str(c["a"]), str(c["b"]), str(c.get("label") or f"{c['a']} − {c['b']}"))
+             for c in d.get("comparisons") or []]
+    spec = StudySpec(base=base, variants=variants, data_path=data_path, world=world,
+                     rows={str(k): str(v) for k, v in (d.get("rows") or {}).items()}, comparisons=comps,
+                     source=json.loads(json.dumps(d, default=str)))
+    for c in spec.resolved_comparisons():
+        for m in (c.a, c.b):
+            if m not in spec.models():
+                raise ConfigError(f"{where}: comparison {c.label!r} names {m!r}, not a model of the study "
+                                  f"({', '.join(spec.models())})")
+    return spec
