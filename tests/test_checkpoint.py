@@ -157,6 +157,30 @@ def test_round_trip_layout_and_bytes_independent_of_dict_order(tmp_path):
     assert (tmp_path / "a.safetensors").read_bytes() == (tmp_path / "b.safetensors").read_bytes()
 
 
+def test_a_header_length_with_low_byte_0x80_is_no_pickle(tmp_path):
+    # A safetensors file starts with its header length (u64 LE); one length in 256 has the low
+    # byte 0x80, the pickle PROTO opcode. The demo met one (Student-2's checkpoint refused as a
+    # "torch pickle"); grow the metadata until the header length is such a one, then load it.
+    cfg, model, opt, sched = _b0_training_objects()
+    ck = {"model_config": cfg, "model": model.state_dict(), "input_size": [32, 64], "history": [], "step": 1}
+    for pad in range(600):
+        path = tmp_path / "c.safetensors"
+        C.save_atomic({**ck, "name": "S" * pad}, path)
+        head = path.read_bytes()[:16]
+        if head[0] == 0x80:
+            break
+    else:
+        pytest.fail("no header length with low byte 0x80 in 600 name lengths")
+    assert C.is_safetensors(head) and not C.is_pickle(head)
+    assert C.load(path)["name"].startswith("S")
+    # Pickles are still pickles: a bare pickle of protocols 2-5 and a torch.save zip.
+    for proto in (2, 3, 4, 5):
+        assert C.is_pickle(pickle.dumps({"a": 1}, protocol=proto)[:16])
+    buf = io.BytesIO()
+    torch.save({"a": torch.zeros(1)}, buf)
+    assert C.is_pickle(buf.getvalue()[:16]) and not C.is_safetensors(buf.getvalue()[:16])
+
+
 def test_channels_last_weights_are_stored_dense(tmp_path):
     """A channels_last model (train.channels_last on GPU) hands out non-contiguous weights."""
     conv = torch.nn.Conv2d(3, 4, 3).to(memory_format=torch.channels_last)

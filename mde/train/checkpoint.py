@@ -40,7 +40,7 @@ from mde.errors import InputError, MissingInputError
 from mde.format.atomic import write_bytes_atomic
 
 __all__ = ["FORMAT", "VERSION", "FILE_NAME", "LEGACY_FILE_NAME", "LegacyCheckpointError", "encode", "save_atomic",
-           "load", "is_pickle", "rng_state", "set_rng_state"]
+           "load", "is_pickle", "is_safetensors", "rng_state", "set_rng_state"]
 
 FORMAT = "mde-train-checkpoint"
 VERSION = 2  # 1 was the torch.save pickle
@@ -61,9 +61,20 @@ def legacy_message(path: Path) -> str:
             "refuses anything else)")
 
 
+def is_safetensors(head: bytes) -> bool:
+    """safetensors: an 8-byte little-endian header length, then the JSON header's ``{``."""
+    return len(head) >= 9 and head[8:9] == b"{" and int.from_bytes(head[:8], "little") >= 2
+
+
 def is_pickle(head: bytes) -> bool:
-    """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``)."""
-    return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
+    """A torch.save zip (``PK``) or a bare pickle (``PROTO`` 0x80 then the protocol, 2-5).
+
+    A safetensors file is never one: its first byte is the low byte of its header length, which
+    is 0x80 for one header length in 256 (an early check of only the first byte refused such
+    checkpoints as pickles)."""
+    if is_safetensors(head):
+        return False
+    return head.startswith(b"PK\x03\x04") or (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"))
 
 
 def safe_torch_pickles() -> bool:
