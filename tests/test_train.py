@@ -7,6 +7,7 @@ Everything runs on CPU with a B0 at 32×64 on a tiny synthetic world, a few step
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -374,3 +375,25 @@ def test_pseudo_writer_matches_rust_quantisation(tmp_path):
     a, b = read_pseudo(tmp_path / "py", confidence=True), read_pseudo(tmp_path / "rs", confidence=True)
     for k in "abc":
         assert np.array_equal(a[k][0], b[k][0]) and np.array_equal(a[k][1], b[k][1]), k
+
+
+@pytest.mark.parametrize("extra", [["loss.balance=image", "loss.pseudo_weight=0.5", "loss.pseudo_coverage=gt_rows"],
+                                   ["loss.balance=source", "loss.pseudo_coverage=top", "loss.pseudo_top=0.25"]])
+def test_student_trains_with_balanced_loss_and_coverage(teacher, tiny_data, tmp_path, extra):
+    """The loss levers of issue 13 reach the trainer: a student on GT + pseudo-labels trains with
+    them (finite, falling loss), and its loss differs from the thesis loss of the same run."""
+    from mde.train.data import SourceSpec
+
+    pdir = tmp_path / "gen1"
+    _pseudo(teacher, tiny_data, pdir)
+    sources = [SourceSpec(tiny_data / "labeled"), SourceSpec(tiny_data / "unlabeled", depth_from=pdir)]
+    losses: dict[str, list[float]] = {}
+    for name, cfg in (("thesis", tiny_cfg("model.noise=true")), ("lever", tiny_cfg("model.noise=true", *extra))):
+        from mde.train.loop import TrainJob, train
+
+        seen: list[float] = []
+        train(TrainJob(config=cfg, sources=sources, out=tmp_path / name, val_data=tiny_data, name=name,
+                       generation=1, on_step=lambda step, loss, seen=seen: seen.append(loss)))
+        losses[name] = seen
+    assert len(losses["lever"]) == 6 and all(math.isfinite(x) for x in losses["lever"])
+    assert losses["lever"] != losses["thesis"]

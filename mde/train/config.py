@@ -128,6 +128,12 @@ class LossSection:
     lam: Number = 0.85
     alpha: Number = 10.0
     min_depth: Number = 0.0  # GT > min_depth is valid (BTS uses 1.0 on KITTI)
+    # GT vs pseudo-labelled pixels in the loss (mde.train.objective; issue 13). The defaults are
+    # the thesis: one SILog pooled over the batch, every pseudo-label pixel counted.
+    balance: Literal["pooled", "image", "source"] = "pooled"
+    pseudo_weight: Number = 1.0  # weight of pseudo-labelled images (image) or of L_pseudo (source)
+    pseudo_coverage: Literal["full", "gt_rows", "top"] = "full"
+    pseudo_top: Number = 0.0  # coverage "top": fraction of rows left out of pseudo-labels
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -198,6 +204,10 @@ OPERATIONAL = {
 OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("train", "budget"): "epochs",
     ("iterate", "teacher_budget"): "own",
+    ("loss", "balance"): "pooled",
+    ("loss", "pseudo_weight"): 1.0,
+    ("loss", "pseudo_coverage"): "full",
+    ("loss", "pseudo_top"): 0.0,
 }
 
 
@@ -274,6 +284,11 @@ class Config:
             raise bad("data.val_limit must be ≥ 1 or null")
         if not d.pseudo_weight > 0:
             raise bad("data.pseudo_weight must be > 0")
+        lo = self.loss
+        if not lo.pseudo_weight >= 0:
+            raise bad("loss.pseudo_weight must be ≥ 0")
+        if not 0 <= lo.pseudo_top < 1 or (lo.pseudo_coverage == "top") != (lo.pseudo_top > 0):
+            raise bad("loss.pseudo_top must be in (0, 1) with loss.pseudo_coverage = top, and 0 otherwise")
         if not (o.lr > 0 and o.eps > 0 and o.weight_decay >= 0):
             raise bad("optim.lr and optim.eps must be > 0, optim.weight_decay ≥ 0")
         if len(o.betas) != 2 or not all(0 <= b < 1 for b in o.betas):

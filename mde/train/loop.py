@@ -164,6 +164,7 @@ class Trainer:
         if resume is not None and resume.get("complete"):
             return self._already_complete(resume)
         self._build_loader()
+        self.top_fraction = self._pseudo_top_fraction()
         self.state = self._build_model(resume)
         self.net = self._wrap_ddp()
         self.val = self._load_val()
@@ -242,6 +243,25 @@ class Trainer:
         if self.n_batches < 1:
             raise InputError(f"the training data is smaller than one batch of {per_rank} per rank")
         self.total_steps = cfg.train.epochs * self.n_batches
+
+    def _pseudo_top_fraction(self) -> float:
+        """Rows of a pseudo-label left out of the loss (``loss.pseudo_coverage``), as a fraction."""
+        lo = self.cfg.loss
+        self.pseudo_sources = [i for i, s in enumerate(self.job.sources) if s.depth_from is not None]
+        if lo.pseudo_coverage == "top":
+            return float(lo.pseudo_top)
+        if lo.pseudo_coverage == "gt_rows" and self.pseudo_sources:
+            from mde.train.objective import gt_top_row_fraction
+
+            labeled = [s for s in self.job.sources if s.depth_from is None]
+            if not labeled:
+                raise InputError("loss.pseudo_coverage = gt_rows needs a labeled source (its GT rows decide)")
+            frac = gt_top_row_fraction(labeled[0].path)
+            if self.main:
+                log.info(f"{self.job.name}: pseudo-labels above row {frac:.3f}·H are left out "
+                         f"(the labeled set's GT starts there)")
+            return frac
+        return 0.0
 
     def _build_model(self, resume: dict[str, Any] | None) -> TrainState:
         import torch
@@ -369,7 +389,14 @@ class Trainer:
             raise InputError(f"loader produced {tuple(x.shape[-2:])} batches, expected {self.size}")
         with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
             pred = self.net(x)
-        loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
+        if lo.balance == "pooled" and self.top_fraction == 0:  # the thesis's loss, exactly as before
+            loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
+        else:
+            from mde.train.objective import batch_loss
+
+            src = torch.from_numpy(np.asarray(b["source"]).astype(np.int64))
+            is_pseudo = torch.isin(src, torch.tensor(self.pseudo_sources, dtype=torch.int64)).to(dev)
+            loss = batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction)
         self.state.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         return float(loss.detach())

@@ -1,0 +1,110 @@
+"""How a batch of GT and pseudo-labelled images becomes one loss (issue 13, items 2 and 3).
+
+A 256×512 pseudo-label map has ~131k valid pixels, a raw-lidar GT map ~5 % of that, so with
+the thesis's loss (one SILog pooled over every valid pixel of the batch) the GT images, 1 in 7,
+carry a few percent of the loss. Two levers, both off by default so ``thesis`` stays the thesis:
+
+``loss.balance``
+    ``pooled`` (thesis, BTS): one SILog over all valid pixels of the batch.
+    ``image``: SILog per image (the scale-invariant term is defined per depth map), then the
+    mean over images, pseudo-labelled ones weighted ``loss.pseudo_weight``: a sparse GT map
+    weighs as much as a dense pseudo-label map, so the 1 : 6 image ratio holds in the loss.
+    ``source``: SILog pooled within the GT images and within the pseudo-labelled images,
+    ``L = L_gt + loss.pseudo_weight · L_pseudo`` (a source absent from the batch adds 0).
+
+``loss.pseudo_coverage``
+    ``full`` (thesis): every pixel of a pseudo-label counts.
+    ``gt_rows``: only rows where lidar GT exists in the labeled set (the teacher was never
+    supervised above them): the top row is the 5th percentile over labeled images of their
+    topmost valid GT row, found once per run.
+    ``top``: a fixed top fraction ``loss.pseudo_top`` of the rows is left out.
+The masks are in output coordinates; under geometric augmentation (scale, crop) they are the
+un-augmented rows, an approximation the docs state.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mde.model.loss import PRED_MIN, SQRT_EPS, silog_loss
+
+__all__ = ["batch_loss", "per_image_silog", "coverage_mask", "gt_top_row_fraction"]
+
+
+def per_image_silog(pred: Tensor, gt: Tensor, *, form: str, lam: float, alpha: float, min_depth: float,
+                    mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """(SILog of each image, whether it has a valid pixel): N values from N×1×H×W maps."""
+    pred32, gt32 = pred.float(), gt.float()
+    valid = (gt32 > min_depth) & torch.isfinite(gt32)
+    if mask is not None:
+        valid = valid & mask.bool()
+    w = valid.to(torch.float32)
+    log_gt = torch.log(torch.where(valid, gt32, torch.ones_like(gt32)))
+    d = (log_gt - torch.log(pred32.clamp_min(PRED_MIN))) * w
+    dims = tuple(range(1, d.dim()))
+    n = w.sum(dim=dims)
+    n_safe = n.clamp_min(1.0)
+    mean_d = d.sum(dim=dims) / n_safe
+    mean_d2 = (d * d).sum(dim=dims) / n_safe
+    value = mean_d2 - lam * mean_d * mean_d
+    if form == "bts":
+        value = alpha * torch.sqrt(value.clamp_min(SQRT_EPS))
+    has = n > 0
+    return value * has.to(value.dtype), has
+
+
+def coverage_mask(shape: tuple[int, ...], top_fraction: float, device: Any = None) -> Tensor:
+    """N×1×H×W bool: False on the top ``top_fraction`` of the rows."""
+    n, _, h, w = shape
+    first = int(round(top_fraction * h))
+    rows = torch.arange(h, device=device) >= first
+    return rows.view(1, 1, h, 1).expand(n, 1, h, w)
+
+
+def gt_top_row_fraction(split_dir: Path, quantile: float = 0.05, limit: int = 512) -> float:
+    """The topmost row (as a fraction of the height) where the labeled set has GT: the
+    ``quantile`` over images of each image's first row with a valid pixel."""
+    from mde.format import iter_rows
+
+    tops = []
+    for i, row in enumerate(iter_rows(split_dir, columns=["depth", "height", "width"])):
+        if i >= limit:
+            break
+        d = np.asarray(row["depth"])
+        valid_rows = np.flatnonzero((d > 0).any(axis=-1))
+        if valid_rows.size:
+            tops.append(valid_rows[0] / d.shape[0])
+    return float(np.quantile(tops, quantile)) if tops else 0.0
+
+
+def batch_loss(pred: Tensor, gt: Tensor, is_pseudo: Tensor, lo: Any, top_fraction: float = 0.0) -> Tensor:
+    """The training loss of a batch under ``lo`` (the config's loss section). ``is_pseudo`` is a
+    bool per image; ``top_fraction`` the rows left out of pseudo-labels (coverage)."""
+    kw = dict(form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
+    if gt.dim() == pred.dim() - 1:
+        gt = gt.unsqueeze(1)
+    mask = None
+    if top_fraction > 0 and bool(is_pseudo.any()):
+        cover = coverage_mask(tuple(pred.shape), top_fraction, pred.device)
+        keep_all = torch.ones_like(cover)
+        mask = torch.where(is_pseudo.view(-1, 1, 1, 1), cover, keep_all)
+    if lo.balance == "pooled":
+        return silog_loss(pred, gt, mask=mask, **kw)
+    w_p = float(lo.pseudo_weight)
+    if lo.balance == "image":
+        values, has = per_image_silog(pred, gt, mask=mask, **kw)
+        weights = torch.where(is_pseudo, torch.full_like(values, w_p), torch.ones_like(values)) * has.to(values.dtype)
+        return (values * weights).sum() / weights.sum().clamp_min(1e-12)
+    if lo.balance == "source":
+        total = pred.sum() * 0.0  # keeps the graph when a source is absent
+        for sel, w in ((~is_pseudo, 1.0), (is_pseudo, w_p)):
+            if bool(sel.any()):
+                m = None if mask is None else mask[sel]
+                total = total + w * silog_loss(pred[sel], gt[sel], mask=m, **kw)
+        return total
+    raise ValueError(f"loss.balance must be pooled, image or source, got {lo.balance!r}")
