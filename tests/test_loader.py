@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -153,8 +155,8 @@ def test_shapes_len_and_values(split):
 def test_same_seed_identical_batches(split):
     a = list(ShardLoader(split, 4, augment="student", seed=5, threads=1, prefetch=0))
     b = list(ShardLoader(split, 4, augment="student", seed=5, threads=2, prefetch=3))
-    assert keys_of(a) == keys_of(b)
-    for x, y in zip(a, b):
+    assert len(a) == 12 and keys_of(a) == keys_of(b)
+    for x, y in zip(a, b, strict=True):
         assert np.array_equal(x["image"], y["image"]) and np.array_equal(x["depth"], y["depth"])
     c = list(ShardLoader(split, 4, augment="student", seed=6))
     assert keys_of(c) != keys_of(a)
@@ -283,11 +285,22 @@ def test_parameters_stay_in_range():
             assert abs(p["angle"]) <= cfg["rotate_deg"]
         for count, prob in ((flips, cfg["hflip_p"]), (colors, cfg["color_p"]), (crops, cfg["crop_p"]), (rots, cfg["rotate_p"])):
             assert abs(count / 400 - prob) < 0.1, (name, count, prob)
-    # Deterministic in (seed, epoch, index).
+    # Deterministic in (seed, epoch, index) alone: a fresh process (its own frame, no draws
+    # before) and a fresh copy of the frame draw what this process drew after 1200 other draws.
     a = augment_sample(img, None, "student", 1, 2, 3)
-    b = augment_sample(img, None, "student", 1, 2, 3)
-    c = augment_sample(img, None, "student", 1, 3, 3)
-    assert np.array_equal(a[0], b[0]) and a[2] == b[2] and a[2] != c[2]
+    code = ("import json, sys, numpy as np; from mde.data import augment_sample; from mde.data.synth import synth_frame; "
+            "img = synth_frame(0, %d, %d)[0]; "
+            "x, _, p = augment_sample(img, None, 'student', 1, 2, 3); "
+            "print(json.dumps([p, float(x.sum())]))" % (H, W))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    p_child, sum_child = json.loads(out.stdout.strip().splitlines()[-1])
+    assert p_child == json.loads(json.dumps(a[2])) and sum_child == float(a[0].sum())
+    b = augment_sample(img.copy(), None, "student", 1, 2, 3)
+    assert np.array_equal(a[0], b[0]) and a[2] == b[2]
+    c = augment_sample(img, None, "student", 1, 3, 3)  # and the epoch does change it
+    assert a[2] != c[2]
     with pytest.raises(InputError, match="unknown key"):
         augment_sample(img, None, {"hflip": 1.0}, 0, 0, 0)
     with pytest.raises(ValueError, match="augment must be one of"):
@@ -411,8 +424,9 @@ def test_codecs_give_identical_batches(tmp_path):
     for c in (None, "lz4", "zstd"):
         write_split(tmp_path / str(c), 30, H, W, shard_rows=10, batch_rows=4, compression=c)
         out.append(list(ShardLoader(tmp_path / str(c), 6, augment="student", cache_mb=1)))
+    assert len(out[0]) == 5
     for other in out[1:]:
-        for x, y in zip(out[0], other):
+        for x, y in zip(out[0], other, strict=True):
             assert x["keys"] == y["keys"] and np.array_equal(x["image"], y["image"]) and np.array_equal(x["depth"], y["depth"])
 
 

@@ -154,24 +154,46 @@ def test_decoder_convs_are_xavier_initialised_with_zero_bias() -> None:
 # --------------------------------------------------------------------------- noise
 
 
+def _built(noise: bool, seed: int = 0) -> M.DepthModel:
+    torch.manual_seed(seed)
+    return create(B0, noise=noise)
+
+
 @small_input_warning
 def test_noise_active_in_train_only() -> None:
     x = _images(2, SMALL)
-    torch.manual_seed(0)
-    noisy = create(B0, noise=True)
+    # Two instances built independently from the same seed, compared before either has run in
+    # train mode (a train-mode forward moves the BN running stats that eval mode reads).
+    noisy, twin = _built(True), _built(True)
     assert noisy.config.effective_dropout == 0.2
     assert noisy.config.effective_drop_path_rate == M.DEFAULT_DROP_PATH_RATE
     with torch.no_grad():
-        noisy.train()
-        a, b = noisy(x), noisy(x)
-        assert not torch.allclose(a, b)
         noisy.eval()
-        assert torch.equal(noisy(x), noisy(x))
+        twin.eval()
+        torch.manual_seed(1)
+        ref = noisy(x)
+        torch.manual_seed(2)  # eval mode draws nothing: the RNG state does not matter
+        assert torch.equal(twin(x), ref)
+        noisy.train()
+        twin.train()
+        a, b = noisy(x), noisy(x)
+        assert not torch.allclose(a, b)  # fresh noise in every train-mode call
+        # ... drawn from torch's RNG: the same seed gives the twin the same noise.
+        torch.manual_seed(3)
+        c = noisy(x)
+        torch.manual_seed(3)
+        assert torch.equal(twin(x), c)
 
-    # Control: without noise, train mode is deterministic too, so the difference above is noise.
-    plain = create(B0, noise=False).train()
+    # Control: without noise, train mode is deterministic: two independently built models (same
+    # seed) agree under different RNG states, so the differences above are noise; a model of
+    # another seed differs, so the agreement is not vacuous.
+    p1, p2, other = _built(False).train(), _built(False).train(), _built(False, seed=1).train()
     with torch.no_grad():
-        assert torch.equal(plain(x), plain(x))
+        torch.manual_seed(1)
+        y1 = p1(x)
+        torch.manual_seed(2)
+        assert torch.equal(p2(x), y1)
+        assert not torch.allclose(other(x), y1)
 
 
 def test_noise_rates_per_size_and_overrides() -> None:

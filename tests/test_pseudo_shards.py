@@ -155,7 +155,8 @@ def test_uint16_input_equals_metres(tmp_path):
         w.write(["a", "b", "c"], arr)
         w.finish()
     f, q, s = (_native.read_pseudo(str(tmp_path / f"{n}.arrow")) for n in ("f", "q", "strided"))
-    assert all(np.array_equal(a[1], b[1]) and np.array_equal(a[1], c[1]) for a, b, c in zip(f, q, s))
+    assert len(f) == 3 and not quantize_depth(d)[:, :, ::-1].copy()[:, :, ::-1].flags.c_contiguous
+    assert all(np.array_equal(a[1], b[1]) and np.array_equal(a[1], c[1]) for a, b, c in zip(f, q, s, strict=True))
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
@@ -196,11 +197,28 @@ def test_bad_arguments(tmp_path):
         _native.PseudoWriter(str(tmp_path / "y.arrow"), H, W, compression="gzip")
     with pytest.raises(FileNotFoundError):
         _native.PseudoWriter(str(tmp_path / "no" / "dir.arrow"), H, W)
-    # Non-contiguous input is fine (quantised as a view).
-    d = depth_maps(2)[:, :, :]
-    w.write(["a", "b"], np.ascontiguousarray(d[::-1])[::1])
-    assert w.finish() == 2
-    assert len(_native.read_pseudo(str(tmp_path / "x.arrow"))) == 2
+    # Non-contiguous input is fine (quantised as a view): it stores what its contiguous copy does,
+    # the maps in the view's order and layout, not the buffer's.
+    from mde.train.pseudo_io import quantize_depth
+
+    d = depth_maps(4, seed=1)
+    views = {"reversed": d[::-1], "every_other_row": np.repeat(d, 2, axis=1)[:, ::2],
+             "column_reversed": d[:, :, ::-1], "fortran": np.asfortranarray(d)}
+    keys = ["a", "b", "c", "d"]
+    for name, v in views.items():
+        assert v.shape == (4, H, W) and not v.flags.c_contiguous, name
+        path = tmp_path / ("x.arrow" if name == "reversed" else f"{name}.arrow")
+        out = w if name == "reversed" else _native.PseudoWriter(str(path), H, W)
+        out.write(keys, v)
+        assert out.finish() == 4
+        ref = _native.PseudoWriter(str(tmp_path / f"{name}-copy.arrow"), H, W)
+        ref.write(keys, np.ascontiguousarray(v))
+        ref.finish()
+        got = _native.read_pseudo(str(path))
+        want = _native.read_pseudo(str(tmp_path / f"{name}-copy.arrow"))
+        assert [k for k, _ in got] == [k for k, _ in want] == keys, name
+        assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, want, strict=True)), name
+        assert all(np.array_equal(a, quantize_depth(v[i])) for i, (_, a) in enumerate(got)), name
     # An empty generation is a valid, readable shard.
     e = _native.PseudoWriter(str(tmp_path / "empty.arrow"), H, W, metadata={"mde": "{}"})
     assert e.finish() == 0
