@@ -2,23 +2,26 @@
 """Benchmark the Rust shard loader against the common torch practice, on the same frames.
 
 * ``mde.data.ShardLoader`` (augment="student": crop-rescale, rotation, flip, gamma, brightness,
-  gain, saturation, ImageNet normalisation) with 1 and 2 threads, reading uncompressed shards
-  (and zstd shards for reference);
+  gain, saturation, ImageNet normalisation) with 1 and 2 threads, reading shards in the format
+  ``mde prepare-kitti`` writes by default (zstd level 1 Arrow body compression, 16-row record
+  batches), and uncompressed shards as a secondary figure;
 * a ``torch.utils.data.DataLoader`` with ``num_workers`` = threads whose Dataset decodes the RGB
-  PNG and the 16-bit depth PNG with PIL and does the same augmentation with PIL + numpy;
+  PNG and the 16-bit depth PNG (PIL's default zlib level 6, the format KITTI ships) with PIL and
+  does the same augmentation with PIL + numpy;
 * the peak RSS of a fresh process streaming datasets of 1×, 2× and 4× the shards (it must stay
   flat: the loader never holds more than the prefetched batches).
 
-Prints a table; the LAST line is one JSON object with the figures (speed-ups are ``*_speedup``).
-Default size: a few hundred 256×512 frames, well under 3 minutes on 2 cores.
+The headline ``threads_N_speedup``, ``per_core_speedup`` and ``cpu_per_sample_speedup`` are the
+zstd (default-format) shards against the PNG DataLoader; the ``uncompressed_*_speedup`` keys are
+the same ratios on uncompressed shards. Prints a table; the LAST line is one JSON object with the
+figures. Default size: a few hundred 256×512 frames, a few minutes on 2 cores; ``--quick`` is
+a smaller run (about a minute).
 """
 
 from __future__ import annotations
 
 import argparse
-import io
 import json
-import math
 import os
 import random
 import subprocess
@@ -32,6 +35,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+# rust/mde-core/src/prepare.rs PREPARE_ZSTD_LEVEL: the level of `mde prepare-kitti`'s default zstd.
+ZSTD_LEVEL = 1
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 STD = np.array([0.229, 0.224, 0.225], np.float32)
 
@@ -180,9 +185,11 @@ def make_data(root: Path, n: int, h: int, w: int, shard_rows: int):
     from mde.data.synth import synth_frame, write_split
 
     frames = [synth_frame(i, h, w, density=0.2) for i in range(n)]
-    write_split(root / "shards", n, h, w, shard_rows=shard_rows, batch_rows=16, frames=frames)
+    # prepare-kitti's default: zstd at level 1 (PREPARE_ZSTD_LEVEL, pyarrow's default level too),
+    # 16-row record batches.
     write_split(root / "shards_zstd", n, h, w, shard_rows=shard_rows, batch_rows=16, frames=frames,
                 compression="zstd")
+    write_split(root / "shards", n, h, w, shard_rows=shard_rows, batch_rows=16, frames=frames)
     files = []
     (root / "png").mkdir()
     for i, (img, dep) in enumerate(frames):
@@ -204,13 +211,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shard-rows", type=int, default=64)
     ap.add_argument("--rss-scales", type=int, nargs="+", default=[1, 2, 4],
                     help="datasets of k × (frames / shard_rows) shards for the RSS check")
+    ap.add_argument("--quick", action="store_true",
+                    help="a short run: 96 frames, 1 measured epoch, RSS at 1× and 2×")
     ap.add_argument("--no-torch", action="store_true", help="skip the DataLoader baseline")
     ap.add_argument("--keep", type=Path, default=None, help="write the data here instead of a temp dir")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.frames, args.epochs, args.rss_scales = min(args.frames, 96), 1, [1, 2]
+        args.shard_rows = min(args.shard_rows, 32)
+
+    import pyarrow as pa
 
     from mde import _native
     from mde.data.synth import write_split
 
+    # write_split's zstd is pyarrow's default level; prepare-kitti writes PREPARE_ZSTD_LEVEL = 1.
+    assert pa.Codec.default_compression_level("zstd") == ZSTD_LEVEL, "pyarrow's zstd level is not prepare's"
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mde-bench-loader-") as tmp:
         root = args.keep or Path(tmp)
@@ -221,30 +237,41 @@ def main(argv: list[str] | None = None) -> int:
             "size": [args.height, args.width],
             "batch": args.batch,
             "augment": "student",
+            "headline_shards": f"zstd level {ZSTD_LEVEL} (prepare-kitti's default)",
+            "baseline_files": "PNG (RGB + 16-bit depth, PIL zlib level 6)",
             "build_profile": _native.build_profile,
             "cores": len(os.sched_getaffinity(0)),
             "load_avg_1m_at_start": round(os.getloadavg()[0], 2),
         }
+        res["bytes_per_frame"] = {
+            "zstd_shards": sum(f.stat().st_size for f in (root / "shards_zstd").glob("*.arrow")) / args.frames,
+            "uncompressed_shards": sum(f.stat().st_size for f in (root / "shards").glob("*.arrow")) / args.frames,
+            "png_files": sum(Path(p).stat().st_size for pair in files for p in pair) / args.frames,
+        }
         rows: list[tuple[str, float, float | None]] = []
+        t1 = args.threads[0]
+        for t in args.threads:
+            r, cpu = bench_loader(root / "shards_zstd", t, args.batch, args.epochs)
+            res[f"loader_{t}t_samples_s"], res[f"loader_{t}t_cpu_ms_per_sample"] = r, cpu
+            rows.append((f"ShardLoader, {t} thread(s), zstd-1 shards (prepare default)", r, cpu))
         for t in args.threads:
             r, cpu = bench_loader(root / "shards", t, args.batch, args.epochs)
-            res[f"loader_{t}t_samples_s"], res[f"loader_{t}t_cpu_ms_per_sample"] = r, cpu
+            res[f"loader_{t}t_uncompressed_samples_s"], res[f"loader_{t}t_uncompressed_cpu_ms_per_sample"] = r, cpu
             rows.append((f"ShardLoader, {t} thread(s), uncompressed shards", r, cpu))
-        t1 = args.threads[0]
-        r, cpu = bench_loader(root / "shards_zstd", t1, args.batch, 1)
-        res[f"loader_{t1}t_zstd_samples_s"], res[f"loader_{t1}t_zstd_cpu_ms_per_sample"] = r, cpu
-        rows.append((f"ShardLoader, {t1} thread(s), zstd shards (16-row batches)", r, cpu))
         if not args.no_torch:
             for t in args.threads:
                 r, cpu = bench_dataloader(files, t, args.batch, args.epochs)
                 res[f"dataloader_{t}w_samples_s"], res[f"dataloader_{t}w_cpu_ms_per_sample"] = r, cpu
-                rows.append((f"torch DataLoader, {t} worker(s), PIL + numpy from PNG", r, cpu))
-            for t in args.threads:
-                res[f"threads_{t}_speedup"] = res[f"loader_{t}t_samples_s"] / res[f"dataloader_{t}w_samples_s"]
-            # Per core: 1 loader thread against 1 DataLoader worker (wall), and CPU time per sample.
-            res["per_core_speedup"] = res[f"loader_{t1}t_samples_s"] / res[f"dataloader_{t1}w_samples_s"] / t1
-            res["cpu_per_sample_speedup"] = (res[f"dataloader_{t1}w_cpu_ms_per_sample"]
-                                             / res[f"loader_{t1}t_cpu_ms_per_sample"])
+                rows.append((f"torch DataLoader, {t} worker(s), PIL + numpy from PNG files", r, cpu))
+            for tag, sfx in (("", ""), ("uncompressed_", "_uncompressed")):
+                for t in args.threads:
+                    res[f"{tag}threads_{t}_speedup"] = (res[f"loader_{t}t{sfx}_samples_s"]
+                                                        / res[f"dataloader_{t}w_samples_s"])
+                # Per core: 1 loader thread against 1 DataLoader worker (wall), and CPU time per sample.
+                res[f"{tag}per_core_speedup"] = (res[f"loader_{t1}t{sfx}_samples_s"]
+                                                 / res[f"dataloader_{t1}w_samples_s"] / t1)
+                res[f"{tag}cpu_per_sample_speedup"] = (res[f"dataloader_{t1}w_cpu_ms_per_sample"]
+                                                       / res[f"loader_{t1}t{sfx}_cpu_ms_per_sample"])
         # Peak RSS streaming 1×, 2×, 4× the data (frames reused; new keys) in fresh processes.
         per = args.frames // args.shard_rows
         res["peak_rss_mb"] = {}
@@ -252,13 +279,13 @@ def main(argv: list[str] | None = None) -> int:
             d = root / f"rss_{k}x"
             n = args.frames * k
             write_split(d, n, args.height, args.width, shard_rows=args.shard_rows, batch_rows=16,
-                        frames=[frames[i % len(frames)] for i in range(n)])
+                        frames=[frames[i % len(frames)] for i in range(n)], compression="zstd")
             m = peak_rss(d, args.threads[0])
             gb = sum(f.stat().st_size for f in d.glob("*.arrow")) / 2**30
             res["peak_rss_mb"][f"{k}x"] = {"shards": per * k, "rows": n, "dataset_gb": round(gb, 3),
                                            "peak_mb": round(m["peak_mb"], 1), "after_import_mb": round(m["base_mb"], 1),
                                            "after_open_mb": round(m["opened_mb"], 1)}
-            rows.append((f"peak RSS streaming {per * k} shards ({gb:.2f} GB)", m["peak_mb"], None))
+            rows.append((f"peak RSS streaming {per * k} zstd shards ({gb:.2f} GB)", m["peak_mb"], None))
         peaks = [v["peak_mb"] for v in res["peak_rss_mb"].values()]
         res["rss_growth_mb"] = round(max(peaks) - min(peaks), 1)
         res["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
@@ -267,12 +294,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nloader benchmark: {args.frames} frames {args.height}x{args.width}, batch {args.batch}, "
           f"augment=student, {res['cores']} cores (load {res['load_avg_1m_at_start']} → {res['load_avg_1m_at_end']}), "
           f"native build {res['build_profile']}")
-    print(f"{'configuration':<60} {'value':>16} {'CPU/sample':>12}")
+    bpf = res["bytes_per_frame"]
+    print(f"mde reads {res['headline_shards']} shards ({bpf['zstd_shards'] / 1024:.0f} KiB/frame; uncompressed "
+          f"{bpf['uncompressed_shards'] / 1024:.0f} KiB/frame); the DataLoader reads {res['baseline_files']} "
+          f"({bpf['png_files'] / 1024:.0f} KiB/frame). Headline speed-ups: zstd shards vs PNG.")
+    print(f"{'configuration':<64} {'value':>16} {'CPU/sample':>12}")
     for name, v, cpu in rows:
         unit = "MB" if name.startswith("peak") else "samples/s"
-        print(f"{name:<60} {v:>9.1f} {unit:<9} {'' if cpu is None else f'{cpu:7.2f} ms':>10}")
+        print(f"{name:<64} {v:>9.1f} {unit:<9} {'' if cpu is None else f'{cpu:7.2f} ms':>10}")
     for k in [k for k in res if k.endswith("_speedup")]:
-        print(f"{k:<60} {res[k]:>9.2f} x")
+        print(f"{k:<64} {res[k]:>9.2f} x")
     print(json.dumps(res))
     return 0
 
