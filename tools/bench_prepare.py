@@ -6,9 +6,17 @@
    (decode the PNG, read and project the scan, resize image and sparse depth, write the image
    and a 16-bit PNG depth map per image), both on the same cores. The 9 sample frames are
    fed in several symlinked copies (--copies) so a run measures throughput, not start-up.
+   Output bytes of both sides are reported: mde writes Arrow shards with prepare-kitti's
+   default compression (zstd level 1, PREPARE_ZSTD_LEVEL in rust/mde-core/src/prepare.rs,
+   on every column: images and depth alike), the baseline PNGs at PIL's default zlib level 6
+   (``prepare_speedup``, ``size_ratio`` = mde bytes / baseline bytes). The two are not the same
+   size, so the baseline is also timed at the fastest zlib level whose output is no larger than
+   mde's (found by re-encoding its level-6 output; ``prepare_speedup_at_comparable_size``), and
+   at level 0 (stored, larger than mde's output; ``prepare_speedup_vs_png_stored``): the two
+   bracket mde's size.
 
 Uses the real KITTI sample frames in ../shared/data (or --raw). Prints a table; the last line
-is one JSON object with the figures.
+is one JSON object with the figures. ``--quick``: one round over 2 copies.
 """
 
 from __future__ import annotations
@@ -28,6 +36,8 @@ from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
 DATE = "2011_09_26"
+MDE_ZSTD_LEVEL = 1  # PREPARE_ZSTD_LEVEL: what prepare-kitti writes without --compression-level
+PIL_ZLIB_LEVEL = 6  # PIL's default PNG compress_level
 
 
 def calib(raw: Path) -> dict[str, np.ndarray]:
@@ -113,8 +123,8 @@ def bench_projection(raw: Path, reps: int) -> dict[str, float]:
 _C: dict = {}
 
 
-def _baseline_one(job: tuple[str, str, str, str, bool]) -> None:
-    raw, out, drive, frame_side, native = job
+def _baseline_one(job: tuple[str, str, str, str, bool, int]) -> None:
+    raw, out, drive, frame_side, native, level = job
     raw_p, out_p = Path(raw), Path(out)
     frame, side = frame_side.split()
     cam = 2 if side == "l" else 3
@@ -129,8 +139,8 @@ def _baseline_one(job: tuple[str, str, str, str, bool]) -> None:
         img = np.asarray(Image.fromarray(img).resize((512, 256), Image.Resampling.BILINEAR))
         q = np.asarray(Image.fromarray(q).resize((512, 256), Image.Resampling.NEAREST))
     stem = f"{drive.replace('/', '_')}_{frame}_{side}"
-    Image.fromarray(img).save(out_p / f"{stem}.png")
-    Image.fromarray(q).save(out_p / f"{stem}_depth.png")
+    Image.fromarray(img).save(out_p / f"{stem}.png", compress_level=level)
+    Image.fromarray(q).save(out_p / f"{stem}_depth.png", compress_level=level)
 
 
 def replicate(raw: Path, out: Path, copies: int) -> Path:
@@ -148,10 +158,38 @@ def replicate(raw: Path, out: Path, copies: int) -> Path:
     return out
 
 
+def tree_bytes(d: Path) -> int:
+    return sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+
+
+def comparable_level(pngs: list[Path], target: float) -> tuple[int, float]:
+    """The fastest zlib level (1 upward) whose re-encoding of ``pngs`` (the baseline's level-6
+    output: decoding gives exactly the arrays it wrote) is at most ``target`` bytes, and those
+    bytes; 9 (the smallest) if none is. Level 0 stores without compressing: never smaller."""
+    import io
+
+    ims = []
+    for p in pngs:
+        im = Image.open(p)
+        im.load()
+        ims.append(im)
+    size = 0.0
+    for level in range(1, 10):
+        size = 0.0
+        for im in ims:
+            buf = io.BytesIO()
+            im.save(buf, format="PNG", compress_level=level)
+            size += buf.tell()
+        if size <= target:
+            return level, size
+    return 9, size
+
+
 def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[str, float]:
     from mde.kitti.prepare import PrepareConfig, prepare
 
     tmp = Path(tempfile.mkdtemp(prefix="mde-bench-"))
+    sample_drives = sorted(d.name for d in (raw / DATE).glob("*_sync"))
     raw = replicate(raw, tmp / "raw", copies)
     fr = frames(raw)
     try:
@@ -162,27 +200,62 @@ def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[st
         drives = tmp / "drives.txt"
         drives.write_text("".join(sorted({f"{DATE}/{d}\n" for d, _ in fr})))
         n_images = 2 * len(fr) + len(fr)  # labeled (both cameras) + test (left, native)
-        mde_times, base_times = [], []
-        for r in range(reps):
-            out = tmp / f"mde-{r}"
+
+        def run_mde(out: Path) -> float:
             cfg = PrepareConfig(raw=raw, out=out, train_split=str(train), test_split=str(test),
                                 labeled_drives=[line for line in drives.read_text().split()],
                                 allow_overlap=True, workers=workers, progress=False, train_gt="raw")
+            assert cfg.compression == "zstd" and cfg.compression_level is None  # the defaults: zstd level 1
             t = time.perf_counter()
             prepare(cfg)
-            mde_times.append(time.perf_counter() - t)
-            bout = tmp / f"base-{r}"
-            bout.mkdir()
-            jobs = [(str(raw), str(bout), f"{DATE}/{d}", f"{f} {s}", False) for d, f in fr for s in "lr"]
-            jobs += [(str(raw), str(bout), f"{DATE}/{d}", f"{f} l", True) for d, f in fr]
+            return time.perf_counter() - t
+
+        def run_base(out: Path, level: int) -> float:
+            out.mkdir()
+            jobs = [(str(raw), str(out), f"{DATE}/{d}", f"{f} {s}", False, level) for d, f in fr for s in "lr"]
+            jobs += [(str(raw), str(out), f"{DATE}/{d}", f"{f} l", True, level) for d, f in fr]
             t = time.perf_counter()
             with mp.get_context("fork").Pool(workers) as pool:
                 pool.map(_baseline_one, jobs, chunksize=1)
-            base_times.append(time.perf_counter() - t)
+            return time.perf_counter() - t
+
+        mde_times: list[float] = []
+        base_times: list[float] = []
+        cmp_times: list[float] = []
+        stored_times: list[float] = []
+        mde_bytes = base_bytes = stored_bytes = 0
+        level, level_bytes = PIL_ZLIB_LEVEL, 0.0
+        for r in range(reps):
+            out, bout = tmp / f"mde-{r}", tmp / f"base-{r}"
+            mde_times.append(run_mde(out))
+            base_times.append(run_base(bout, PIL_ZLIB_LEVEL))
+            if r == 0:
+                mde_bytes, base_bytes = tree_bytes(out), tree_bytes(bout)
+                # The copies are the same frames: probe on the files of the first copy (the
+                # original drive numbers), against 1/copies of mde's bytes.
+                probe = [p for p in sorted(bout.iterdir()) if any(f"_{d}_" in p.name for d in sample_drives)]
+                assert len(probe) * copies == len(list(bout.iterdir())), "probe is not one copy"
+                level, _ = comparable_level(probe, mde_bytes / copies)
+            shutil.rmtree(out)
+            shutil.rmtree(bout)
+            cout, sout = tmp / f"cmp-{r}", tmp / f"stored-{r}"
+            cmp_times.append(run_base(cout, level))
+            stored_times.append(run_base(sout, 0))
+            if r == 0:
+                level_bytes, stored_bytes = tree_bytes(cout), tree_bytes(sout)
+            shutil.rmtree(cout)
+            shutil.rmtree(sout)
         return {
             "images": n_images,
             "mde_images_s": n_images / min(mde_times),
             "baseline_images_s": n_images / min(base_times),
+            "mde_bytes": mde_bytes,
+            "baseline_bytes": base_bytes,
+            "comparable_level": level,
+            "comparable_images_s": n_images / min(cmp_times),
+            "comparable_bytes": level_bytes,
+            "stored_images_s": n_images / min(stored_times),
+            "stored_bytes": stored_bytes,
         }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -195,7 +268,10 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--copies", type=int, default=6,
                     help="symlinked copies of each sample drive for the end-to-end run (default 6: 162 images)")
+    ap.add_argument("--quick", action="store_true", help="a short run: 1 round, 2 copies (54 images)")
     a = ap.parse_args()
+    if a.quick:
+        a.reps, a.copies = 1, 2
     if not (a.raw / DATE).is_dir():
         print(f"no KITTI sample at {a.raw}", file=sys.stderr)
         return 2
@@ -203,18 +279,46 @@ def main() -> int:
     e = bench_end_to_end(a.raw, a.workers, a.reps, a.copies)
     proj_x = p["numpy_ms"] / p["rust_ms"]
     e2e_x = e["mde_images_s"] / e["baseline_images_s"]
-    print(f"{'measure':<44}{'mde':>12}{'baseline':>12}{'speed-up':>10}")
-    print(f"{'projection per frame, 1 thread (ms)':<44}{p['rust_ms']:>12.2f}{p['numpy_ms']:>12.2f}{proj_x:>9.1f}x")
-    print(f"{f'prepare-kitti end to end, {a.workers} workers (img/s)':<44}{e['mde_images_s']:>12.1f}"
-          f"{e['baseline_images_s']:>12.1f}{e2e_x:>9.1f}x")
-    print(f"({e['images']} images per run: both cameras at 256x512 + native test GT, the {len(frames(a.raw))} sample "
-          f"frames in {a.copies} symlinked copies; best of {a.reps}; "
-          f"{p['points']:.0f} points per scan)")
+    cmp_x = e["mde_images_s"] / e["comparable_images_s"]
+    size_x = e["mde_bytes"] / e["baseline_bytes"]
+    cmp_size_x = e["mde_bytes"] / e["comparable_bytes"]
+    stored_x = e["mde_images_s"] / e["stored_images_s"]
+    stored_size_x = e["mde_bytes"] / e["stored_bytes"]
+    lv = e["comparable_level"]
+    mb = 1e6
+    print(f"{'measure':<58}{'mde':>10}{'baseline':>10}{'speed-up':>10}")
+    print(f"{'projection per frame, 1 thread (ms)':<58}{p['rust_ms']:>10.2f}{p['numpy_ms']:>10.2f}{proj_x:>9.1f}x")
+    print(f"{f'prepare-kitti end to end, {a.workers} workers (img/s), PNG zlib {PIL_ZLIB_LEVEL}':<58}"
+          f"{e['mde_images_s']:>10.1f}{e['baseline_images_s']:>10.1f}{e2e_x:>9.1f}x")
+    print(f"{f'  same, baseline PNG zlib {lv} (comparable size)':<58}"
+          f"{e['mde_images_s']:>10.1f}{e['comparable_images_s']:>10.1f}{cmp_x:>9.1f}x")
+    print(f"{'  same, baseline PNG zlib 0 (stored, larger than mde)':<58}"
+          f"{e['mde_images_s']:>10.1f}{e['stored_images_s']:>10.1f}{stored_x:>9.1f}x")
+    print(f"{'output MB per run, PNG zlib %d' % PIL_ZLIB_LEVEL:<58}{e['mde_bytes'] / mb:>10.1f}"
+          f"{e['baseline_bytes'] / mb:>10.1f}{size_x:>9.2f}x size")
+    print(f"{f'output MB per run, PNG zlib {lv}':<58}{e['mde_bytes'] / mb:>10.1f}"
+          f"{e['comparable_bytes'] / mb:>10.1f}{cmp_size_x:>9.2f}x size")
+    print(f"{'output MB per run, PNG zlib 0':<58}{e['mde_bytes'] / mb:>10.1f}"
+          f"{e['stored_bytes'] / mb:>10.1f}{stored_size_x:>9.2f}x size")
+    print(f"(mde: Arrow shards at prepare-kitti's default zstd level {MDE_ZSTD_LEVEL}, images and depth alike; "
+          f"baseline: RGB + 16-bit depth PNGs; zlib {lv} is the fastest level whose output is no larger than mde's. "
+          f"{e['images']} images per run: both cameras at 256x512 + native test GT, the {len(frames(a.raw))} sample "
+          f"frames in {a.copies} symlinked copies; best of {a.reps}; {p['points']:.0f} points per scan)")
     print(json.dumps({
         "projection_rust_ms": round(p["rust_ms"], 3), "projection_numpy_ms": round(p["numpy_ms"], 3),
         "projection_speedup": round(proj_x, 2), "prepare_mde_images_s": round(e["mde_images_s"], 2),
         "prepare_baseline_images_s": round(e["baseline_images_s"], 2), "prepare_speedup": round(e2e_x, 2),
+        "mde_zstd_level": MDE_ZSTD_LEVEL, "baseline_zlib_level": PIL_ZLIB_LEVEL,
+        "prepare_mde_bytes": e["mde_bytes"], "prepare_baseline_bytes": e["baseline_bytes"],
+        "size_ratio": round(size_x, 3),
+        "comparable_zlib_level": lv, "prepare_baseline_comparable_images_s": round(e["comparable_images_s"], 2),
+        "prepare_baseline_comparable_bytes": int(e["comparable_bytes"]), "comparable_size_ratio": round(cmp_size_x, 3),
+        "prepare_speedup_at_comparable_size": round(cmp_x, 2),
+        "prepare_baseline_stored_images_s": round(e["stored_images_s"], 2),
+        "prepare_baseline_stored_bytes": e["stored_bytes"], "stored_size_ratio": round(stored_size_x, 3),
+        "prepare_speedup_vs_png_stored": round(stored_x, 2),
         "workers": a.workers, "images_per_run": e["images"], "copies": a.copies,
+        "load_avg_1m_at_end": round(os.getloadavg()[0], 2),
     }))
     return 0
 
