@@ -2,8 +2,15 @@
 """Benchmarks of the iteration's moving parts.
 
 1. **Pseudo-labelling throughput** on CPU: frames/s of ``mde.train.pseudo.pseudo_label`` with a
-   (randomly initialised) teacher over a synthetic unlabeled split, and the share of the time
-   spent in the model vs reading/normalising inputs vs quantising/writing shards.
+   (randomly initialised) teacher over a synthetic unlabeled split (zstd shards, as prepare-kitti
+   writes them), and the share of the time spent in the model vs reading/normalising inputs vs
+   quantising/writing shards; against, in the same run, a plain torch loop over the same frames
+   as RGB PNG files (PIL decode → tensor → ImageNet normalisation → the same teacher under
+   ``torch.inference_mode`` in fp32, same batch size and threads → one 16-bit PNG per map), timed
+   from loading the checkpoint to the last file (``pseudo_label_speedup``; best wall of
+   ``--rounds`` alternating rounds, CPU time beside it). Both give the same labels to within a
+   quantisation step (checked). The model is the same work on both sides, so on CPU the ratio is
+   near 1; ``non_model_speedup`` compares the time outside the model.
 2. **Pseudo-label storage** per 256×512 map: write time, read time and bytes of Arrow shards
    (``mde._native.PseudoWriter``, zstd and lz4) vs one 16-bit PNG file per map (PIL, and
    ``mde._native.write_png``), in the same run, both sides handed the same uint16 maps (the
@@ -60,29 +67,100 @@ def save_random_teacher(model: str, size: tuple[int, int], path: Path) -> Path:
     return path
 
 
-def bench_pseudo(tmp: Path, frames: int, model: str, size: tuple[int, int], batch: int) -> dict:
+def plain_pseudo_label(teacher: Path, pngs: list[Path], out: Path, batch: int) -> dict:
+    """The baseline: what a plain torch script does to pseudo-label PNG frames with the teacher."""
     import torch
+    from PIL import Image
 
-    from mde.data.synth import write_split
+    from mde.model import create_from_config
+    from mde.train.checkpoint import load
+
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ck = load(teacher, resume_state=False)
+    model = create_from_config(ck["model_config"])
+    model.load_state_dict(ck["model"])
+    model.eval()
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    t = {"read": 0.0, "model": 0.0, "write": 0.0}
+    with torch.inference_mode():
+        for i in range(0, len(pngs), batch):
+            ta = time.perf_counter()
+            imgs = np.stack([np.asarray(Image.open(p).convert("RGB")) for p in pngs[i : i + batch]])
+            x = torch.from_numpy(imgs).permute(0, 3, 1, 2).contiguous().float().div_(255.0)  # ToTensor
+            x = (x - mean) / std
+            tb = time.perf_counter()
+            d = model(x)[:, 0]
+            tc = time.perf_counter()
+            q = torch.clamp(torch.round(d * 256.0), 1, 65535).to(torch.int32).numpy().astype(np.uint16)
+            for p, m in zip(pngs[i : i + batch], q, strict=True):
+                Image.fromarray(m).save(out / p.name)  # mode I;16, zlib level 6
+            td = time.perf_counter()
+            t["read"] += tb - ta
+            t["model"] += tc - tb
+            t["write"] += td - tc
+    return {"wall": time.perf_counter() - t0, **t}
+
+
+def bench_pseudo(tmp: Path, frames: int, model: str, size: tuple[int, int], batch: int, rounds: int = 2) -> dict:
+    import torch
+    from PIL import Image
+
+    from mde.data.synth import key_of, synth_frame, write_split
     from mde.train.pseudo import PseudoJob, pseudo_label
+    from mde.train.pseudo_io import read_pseudo
 
     h, w = size
     data = tmp / "data"
-    write_split(data / "unlabeled", frames, h, w, depth=False, shard_rows=64, compression="zstd")
+    fr = [synth_frame(i, h, w) for i in range(frames)]  # write_split's own frames, kept for the PNGs
+    keys = write_split(data / "unlabeled", frames, h, w, depth=False, shard_rows=64, compression="zstd", frames=fr)
+    png_dir = tmp / "png-unlabeled"
+    png_dir.mkdir()
+    pngs = [png_dir / f"{i:06d}.png" for i in range(frames)]
+    for p, (img, _) in zip(pngs, fr, strict=True):
+        Image.fromarray(img).save(p)
+    assert keys == [key_of(i) for i in range(frames)]
     teacher = save_random_teacher(model, size, tmp / "teacher.safetensors")
-    # Warm-up (first-call allocations), then the measured run.
+    # Warm-up of each side (first-call allocations, page cache), then the measured runs.
     pseudo_label(PseudoJob(teacher=teacher, data=data, out=tmp / "warm", batch_size=batch, progress=False,
                            shard_rows=512))
-    t0 = time.perf_counter()
-    res = pseudo_label(PseudoJob(teacher=teacher, data=data, out=tmp / "gen1", batch_size=batch, progress=False,
-                                 shard_rows=512))
-    wall = time.perf_counter() - t0
-    t = res.timings
+    plain_pseudo_label(teacher, pngs, tmp / "warm-plain", batch)
+    # Alternating rounds, best wall of each side (on a shared machine the least disturbed round);
+    # CPU seconds over all threads of the process beside it.
+    runs: list[tuple[float, float, dict]] = []
+    bases: list[tuple[float, float, dict]] = []
+    for r in range(rounds):
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = pseudo_label(PseudoJob(teacher=teacher, data=data, out=tmp / f"gen1-{r}", batch_size=batch,
+                                     progress=False, shard_rows=512))
+        runs.append((time.perf_counter() - t0, time.process_time() - c0, res.timings))
+        c0 = time.process_time()
+        b = plain_pseudo_label(teacher, pngs, tmp / f"gen1-plain-{r}", batch)
+        bases.append((b["wall"], time.process_time() - c0, b))
+    wall, cpu, t = min(runs, key=lambda x: x[0])
+    bw, bcpu, base = min(bases, key=lambda x: x[0])
+    # Both did the same work: the same maps, to within a quantisation step (ToTensor's /255 vs
+    # mde's ·(1/255), round-half-even vs half-away).
+    labels = read_pseudo(tmp / "gen1-0")
+    diff = np.stack([np.abs(np.round(labels[k] * 256).astype(np.int64)
+                            - np.asarray(Image.open(tmp / "gen1-plain-0" / p.name), np.int64))
+                     for k, p in zip(keys, pngs, strict=True)])
+    assert diff.max() <= 2, f"the plain loop's labels differ from mde's by {diff.max()} steps"
     return {
         "model": model, "size": f"{h}x{w}", "frames": frames, "batch": batch, "threads": torch.get_num_threads(),
-        "frames_per_s": frames / wall, "wall_s": wall,
+        "rounds": rounds, "frames_per_s": frames / wall, "wall_s": wall, "cpu_s": cpu,
         "share_model": t["model"] / wall, "share_read": t["read"] / wall, "share_write": t["write"] / wall,
         "share_other": 1 - (t["model"] + t["read"] + t["write"]) / wall,
+        "baseline": "plain torch loop: PIL-decoded RGB PNGs, same teacher, 16-bit PNG per map",
+        "baseline_frames_per_s": frames / bw, "baseline_wall_s": bw, "baseline_cpu_s": bcpu,
+        "baseline_share_model": base["model"] / bw, "baseline_share_read": base["read"] / bw,
+        "baseline_share_write": base["write"] / bw,
+        "labels_equal_fraction": float((diff == 0).mean()),
+        "pseudo_label_speedup": bw / wall,
+        "pseudo_label_cpu_speedup": bcpu / cpu,
+        # The model's share is the same work on both sides; the rest is what mde changes.
+        "non_model_speedup": (bw - base["model"]) / max(wall - t["model"], 1e-9),
     }
 
 
@@ -255,13 +333,17 @@ def main() -> int:
     ap.add_argument("--model", default="effnet-b0-wasp", help="teacher for the pseudo-labelling run")
     ap.add_argument("--size", default="256x512", help="pseudo-labelling input size HxW")
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=2, help="measured pseudo-labelling rounds per side (best wall)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--skip-storage", action="store_true", help="only the pseudo-labelling run")
+    ap.add_argument("--quick", action="store_true", help="a short run: 8 frames at 128x256, 1 round")
     ap.add_argument("--demo", action="store_true", help="also time `mde demo` end to end (minutes)")
     ap.add_argument("--gpu-model", default="effnet-b7-wasp")
     ap.add_argument("--gpu-batch", type=int, default=4)
     ap.add_argument("--gpu-steps", type=int, default=30)
     a = ap.parse_args()
+    if a.quick:
+        a.frames, a.size, a.rounds = min(a.frames, 8), "128x256", 1
     import warnings
 
     warnings.filterwarnings("ignore")
@@ -275,7 +357,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="mde-bench-") as td:
         tmp = Path(td)
         log(f"pseudo-labelling {a.frames} frames at {h}x{w} with {a.model} ...")
-        res["pseudo_label"] = bench_pseudo(tmp, a.frames, a.model, (h, w), a.batch)
+        res["pseudo_label"] = bench_pseudo(tmp, a.frames, a.model, (h, w), a.batch, a.rounds)
         if not a.skip_storage:
             log("storage: Arrow shards vs 16-bit PNG ...")
             maps = depth_maps(tmp, a.frames)
@@ -289,9 +371,17 @@ def main() -> int:
         res["gpu_training"] = gpu
 
     p = res["pseudo_label"]
-    print(f"pseudo-labelling ({p['model']}, {p['size']}, CPU {p['threads']} threads): {p['frames_per_s']:.2f} frames/s; "
+    print(f"pseudo-labelling ({p['model']}, {p['size']}, {p['frames']} frames, batch {p['batch']}, "
+          f"CPU {p['threads']} threads):")
+    print(f"  mde pseudo-label (zstd shards in, shards out): {p['frames_per_s']:6.2f} frames/s; "
           f"model {100 * p['share_model']:.0f}%, read {100 * p['share_read']:.0f}%, write {100 * p['share_write']:.0f}%, "
           f"other {100 * p['share_other']:.0f}%")
+    print(f"  plain torch loop (PNG in, 16-bit PNG out):     {p['baseline_frames_per_s']:6.2f} frames/s; "
+          f"model {100 * p['baseline_share_model']:.0f}%, read {100 * p['baseline_share_read']:.0f}%, "
+          f"write {100 * p['baseline_share_write']:.0f}%")
+    print(f"  pseudo_label_speedup {p['pseudo_label_speedup']:.2f}x (CPU time {p['pseudo_label_cpu_speedup']:.2f}x; "
+          f"outside the model {p['non_model_speedup']:.1f}x; best of {p['rounds']}); "
+          f"labels equal in {100 * p['labels_equal_fraction']:.2f}% of pixels, else within 2 steps of 1/256 m")
     for label in ("storage_smooth", "storage_noisy2cm"):
         if label not in res:
             continue
