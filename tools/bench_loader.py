@@ -8,12 +8,15 @@
 * a ``torch.utils.data.DataLoader`` with ``num_workers`` = threads whose Dataset decodes the RGB
   PNG and the 16-bit depth PNG (PIL's default zlib level 6, the format KITTI ships) with PIL and
   does the same augmentation with PIL + numpy;
-* the peak RSS of a fresh process streaming datasets of 1×, 2× and 4× the shards (it must stay
-  flat: the loader never holds more than the prefetched batches).
+* the peak RSS of a fresh process streaming datasets of 1×, 2× and 4× the uncompressed shards
+  (it must stay flat: the loader never holds more than the prefetched batches; compressed shards
+  add a decoded-column cache bounded by ``cache_mb``).
 
 The headline ``threads_N_speedup``, ``per_core_speedup`` and ``cpu_per_sample_speedup`` are the
-zstd (default-format) shards against the PNG DataLoader; the ``uncompressed_*_speedup`` keys are
-the same ratios on uncompressed shards. Prints a table; the LAST line is one JSON object with the
+zstd (default-format) shards against the PNG DataLoader, with a decoded-column cache smaller than
+the data (a KITTI split is far larger than the default 256 MB cache, so nearly every sample
+decompresses its record batch); ``zstd_cached_*_speedup`` are the same ratios when the bench's
+small dataset sits in the default cache, ``uncompressed_*_speedup`` on uncompressed shards. Prints a table; the LAST line is one JSON object with the
 figures. Default size: a few hundred 256×512 frames, a few minutes on 2 cores; ``--quick`` is
 a smaller run (about a minute).
 """
@@ -131,11 +134,12 @@ def bench_dataloader(files, workers: int, batch: int, epochs: int) -> tuple[floa
 # --- the Rust loader ------------------------------------------------------------------------------
 
 
-def bench_loader(split: Path, threads: int, batch: int, epochs: int, augment: str = "student") -> tuple[float, float]:
+def bench_loader(split: Path, threads: int, batch: int, epochs: int, augment: str = "student",
+                 cache_mb: int = 256) -> tuple[float, float]:
     """(samples/s, CPU ms per sample over all threads of this process)."""
     from mde.data import ShardLoader
 
-    loader = ShardLoader(split, batch, augment=augment, threads=threads, prefetch=4)
+    loader = ShardLoader(split, batch, augment=augment, threads=threads, prefetch=4, cache_mb=cache_mb)
     for _ in loader:  # warm-up (page cache, pool)
         pass
     n, t, c = 0, time.perf_counter(), time.process_time()
@@ -211,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shard-rows", type=int, default=64)
     ap.add_argument("--rss-scales", type=int, nargs="+", default=[1, 2, 4],
                     help="datasets of k × (frames / shard_rows) shards for the RSS check")
+    ap.add_argument("--zstd-cache-mb", type=int, default=1,
+                    help="decoded-column cache of the headline zstd run: smaller than the data, as for KITTI")
     ap.add_argument("--quick", action="store_true",
                     help="a short run: 96 frames, 1 measured epoch, RSS at 1× and 2×")
     ap.add_argument("--no-torch", action="store_true", help="skip the DataLoader baseline")
@@ -238,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             "batch": args.batch,
             "augment": "student",
             "headline_shards": f"zstd level {ZSTD_LEVEL} (prepare-kitti's default)",
+            "headline_cache_mb": args.zstd_cache_mb,
             "baseline_files": "PNG (RGB + 16-bit depth, PIL zlib level 6)",
             "build_profile": _native.build_profile,
             "cores": len(os.sched_getaffinity(0)),
@@ -250,20 +257,27 @@ def main(argv: list[str] | None = None) -> int:
         }
         rows: list[tuple[str, float, float | None]] = []
         t1 = args.threads[0]
-        for t in args.threads:
-            r, cpu = bench_loader(root / "shards_zstd", t, args.batch, args.epochs)
-            res[f"loader_{t}t_samples_s"], res[f"loader_{t}t_cpu_ms_per_sample"] = r, cpu
-            rows.append((f"ShardLoader, {t} thread(s), zstd-1 shards (prepare default)", r, cpu))
-        for t in args.threads:
-            r, cpu = bench_loader(root / "shards", t, args.batch, args.epochs)
-            res[f"loader_{t}t_uncompressed_samples_s"], res[f"loader_{t}t_uncompressed_cpu_ms_per_sample"] = r, cpu
-            rows.append((f"ShardLoader, {t} thread(s), uncompressed shards", r, cpu))
+        # zstd shards are read through an LRU cache of decoded record-batch columns (cache_mb,
+        # default 256 MB). A KITTI training split (tens of GB decoded) is far larger than it, so a
+        # shuffled epoch decompresses a whole record batch (16 rows) for nearly every sample: the
+        # headline runs with a cache too small to hold any batch (--zstd-cache-mb, default 1).
+        # The bench's own data would fit the default cache, which then decompresses each batch
+        # once and serves the measured epochs from memory: reported as zstd_cached.
+        configs = [("", "shards_zstd", args.zstd_cache_mb,
+                    f"zstd-1 shards (prepare default), {args.zstd_cache_mb} MB cache"),
+                   ("_zstd_cached", "shards_zstd", 256, "zstd-1 shards, all in the 256 MB cache"),
+                   ("_uncompressed", "shards", 256, "uncompressed shards")]
+        for sfx, d, cache, label in configs:
+            for t in args.threads:
+                r, cpu = bench_loader(root / d, t, args.batch, args.epochs, cache_mb=cache)
+                res[f"loader_{t}t{sfx}_samples_s"], res[f"loader_{t}t{sfx}_cpu_ms_per_sample"] = r, cpu
+                rows.append((f"ShardLoader, {t} thread(s), {label}", r, cpu))
         if not args.no_torch:
             for t in args.threads:
                 r, cpu = bench_dataloader(files, t, args.batch, args.epochs)
                 res[f"dataloader_{t}w_samples_s"], res[f"dataloader_{t}w_cpu_ms_per_sample"] = r, cpu
                 rows.append((f"torch DataLoader, {t} worker(s), PIL + numpy from PNG files", r, cpu))
-            for tag, sfx in (("", ""), ("uncompressed_", "_uncompressed")):
+            for tag, sfx in (("", ""), ("zstd_cached_", "_zstd_cached"), ("uncompressed_", "_uncompressed")):
                 for t in args.threads:
                     res[f"{tag}threads_{t}_speedup"] = (res[f"loader_{t}t{sfx}_samples_s"]
                                                         / res[f"dataloader_{t}w_samples_s"])
@@ -272,20 +286,22 @@ def main(argv: list[str] | None = None) -> int:
                                                  / res[f"dataloader_{t1}w_samples_s"] / t1)
                 res[f"{tag}cpu_per_sample_speedup"] = (res[f"dataloader_{t1}w_cpu_ms_per_sample"]
                                                        / res[f"loader_{t1}t{sfx}_cpu_ms_per_sample"])
-        # Peak RSS streaming 1×, 2×, 4× the data (frames reused; new keys) in fresh processes.
+        # Peak RSS streaming 1×, 2×, 4× the data (frames reused; new keys) in fresh processes, on
+        # uncompressed shards: compressed ones add the LRU cache of decoded columns, which grows to
+        # its cache_mb bound (256 MB) before it stays flat.
         per = args.frames // args.shard_rows
         res["peak_rss_mb"] = {}
         for k in args.rss_scales:
             d = root / f"rss_{k}x"
             n = args.frames * k
             write_split(d, n, args.height, args.width, shard_rows=args.shard_rows, batch_rows=16,
-                        frames=[frames[i % len(frames)] for i in range(n)], compression="zstd")
+                        frames=[frames[i % len(frames)] for i in range(n)])
             m = peak_rss(d, args.threads[0])
             gb = sum(f.stat().st_size for f in d.glob("*.arrow")) / 2**30
             res["peak_rss_mb"][f"{k}x"] = {"shards": per * k, "rows": n, "dataset_gb": round(gb, 3),
                                            "peak_mb": round(m["peak_mb"], 1), "after_import_mb": round(m["base_mb"], 1),
                                            "after_open_mb": round(m["opened_mb"], 1)}
-            rows.append((f"peak RSS streaming {per * k} zstd shards ({gb:.2f} GB)", m["peak_mb"], None))
+            rows.append((f"peak RSS streaming {per * k} uncompressed shards ({gb:.2f} GB)", m["peak_mb"], None))
         peaks = [v["peak_mb"] for v in res["peak_rss_mb"].values()]
         res["rss_growth_mb"] = round(max(peaks) - min(peaks), 1)
         res["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
@@ -297,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     bpf = res["bytes_per_frame"]
     print(f"mde reads {res['headline_shards']} shards ({bpf['zstd_shards'] / 1024:.0f} KiB/frame; uncompressed "
           f"{bpf['uncompressed_shards'] / 1024:.0f} KiB/frame); the DataLoader reads {res['baseline_files']} "
-          f"({bpf['png_files'] / 1024:.0f} KiB/frame). Headline speed-ups: zstd shards vs PNG.")
+          f"({bpf['png_files'] / 1024:.0f} KiB/frame). Headline speed-ups: zstd shards, cache smaller than the "
+          f"data ({res['headline_cache_mb']} MB, as for a KITTI-sized split), vs PNG.")
     print(f"{'configuration':<64} {'value':>16} {'CPU/sample':>12}")
     for name, v, cpu in rows:
         unit = "MB" if name.startswith("peak") else "samples/s"
