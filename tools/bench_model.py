@@ -8,7 +8,8 @@ baseline (fp32, contiguous) and for bf16 autocast + channels_last (and + torch.c
 
 Train step vs a plain torch loop (CPU, same run, same frames): mde's training step
 (``mde.train.loop.Trainer.step``: ShardLoader batches from zstd shards as prepare-kitti writes
-them, ``augment="student"``, one loader thread) against a plain loop (a torch ``DataLoader``
+them, read with a decoded-column cache smaller than the data as a KITTI split is,
+``augment="student"``, one loader thread) against a plain loop (a torch ``DataLoader``
 with one worker decoding the same frames from PNG files with PIL and augmenting them alike with
 PIL + numpy, see tools/bench_loader.py → the same model, built from the same seed → the same
 SILog loss → backward → Adam step). ``train_step_speedup`` = plain s/step ÷ mde s/step; the
@@ -145,9 +146,10 @@ def bench_train_step(short: str, batch: int, hw: tuple[int, int], warmup: int, i
     import bench_loader  # the PNG Dataset with the "student" augmentation in PIL + numpy
     from torch.utils.data import DataLoader
 
+    from mde.data import ShardLoader
     from mde.model import create_from_config
     from mde.train.config import load_config
-    from mde.train.data import SourceSpec
+    from mde.train.data import SourceSpec, _NativeAdapter
     from mde.train.loop import Trainer, TrainJob
     from mde.train.runtime import seed_all
 
@@ -181,6 +183,12 @@ def bench_train_step(short: str, batch: int, hw: tuple[int, int], warmup: int, i
         _log(f"train step {name}: mde Trainer.step, {warmup} warm-up + {iters} timed steps, batch {batch}")
         tr = Trainer(TrainJob(config=cfg, sources=[SourceSpec(root / "shards_zstd")], out=root / "run"))
         assert tr.build() is None
+        # The Trainer's loader as built, but with a decoded-column cache smaller than the data:
+        # these few frames would sit in the default 256 MB cache, a KITTI split does not, so
+        # there nearly every sample decompresses its record batch (see tools/bench_loader.py).
+        tr.loader = _NativeAdapter(ShardLoader(
+            [str(root / "shards_zstd")], batch, augment="student", seed=cfg.train.seed, shuffle=True,
+            drop_last=True, threads=cfg.data.threads, prefetch=cfg.data.prefetch, normalize="imagenet", cache_mb=1))
         lr = tr.state.optimizer.param_groups[0]["lr"]
         it = tr.loader.epoch(0)
         mde_s, mde_wait = timed(lambda: next(it), lambda b: tr.step(b, lr))
@@ -269,12 +277,12 @@ def main(argv: list[str] | None = None) -> int:
         figures["train_step"] = st
         print(f"\nCPU train step, {st['model']}, {hw[0]}x{hw[1]}, batch {args.batch}, augment=student, "
               f"{st['steps_timed']} timed steps per side, {torch.get_num_threads()} torch threads")
-        print(f"{'side':<58}{'s/step':>9}{'batch wait':>12}")
-        print(f"{'mde: Trainer.step on ShardLoader (zstd shards, 1 thread)':<58}{st['mde_s_per_step']:>9.3f}"
+        print(f"{'side':<72}{'s/step':>9}{'batch wait':>12}")
+        print(f"{'mde: Trainer.step on ShardLoader (zstd shards, 1 MB cache, 1 thread)':<72}{st['mde_s_per_step']:>9.3f}"
               f"{st['mde_batch_wait_s_per_step']:>12.3f}")
-        print(f"{'plain: DataLoader (1 worker, PIL from PNG) + torch step':<58}{st['baseline_s_per_step']:>9.3f}"
+        print(f"{'plain: DataLoader (1 worker, PIL from PNG) + torch step':<72}{st['baseline_s_per_step']:>9.3f}"
               f"{st['baseline_batch_wait_s_per_step']:>12.3f}")
-        print(f"{'train_step_speedup':<58}{st['train_step_speedup']:>9.2f}x")
+        print(f"{'train_step_speedup':<72}{st['train_step_speedup']:>9.2f}x")
 
     if torch.cuda.is_available():
         batches = [int(b) for b in args.gpu_batches.split(",")]
