@@ -27,20 +27,19 @@ merging of YAML layers) are what mde does not want in a hashed config, and it co
 ``"3"`` into an int field where mde wants an error. pydantic is not pulled in by torch or timm;
 it is declared in the ``train`` extra.
 
-What stays mde's own, here: the presets, canonical JSON and the hash (``OPERATIONAL`` keys left
-out), the per-generation configs, the cross-field checks (``Config.validate``), the
-did-you-mean message for unknown keys, YAML/TOML reading and ``--set`` parsing.
+What stays mde's own: canonical JSON and the hash (``OPERATIONAL`` keys left out, newer keys
+at their default omitted), the per-generation configs, the cross-field checks
+(``Config.validate``), YAML/TOML reading and ``--set`` parsing, here; the presets in
+mde.train.presets; the did-you-mean message for unknown keys in mde.train.config_errors.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import hashlib
 import json
 import os
-import re
 from dataclasses import field
 from pathlib import Path
 from typing import Any, Literal
@@ -51,6 +50,7 @@ from pydantic.dataclasses import dataclass
 from mde.data.augment import PRESETS as AUGMENT_PRESETS
 from mde.errors import ConfigError
 from mde.model.config import STRICT, ModelConfig, Number
+from mde.train.presets import PRESETS
 
 __all__ = [
     "ConfigError",
@@ -347,60 +347,9 @@ def build(d: dict[str, Any], *, where: str = "config") -> Config:
     try:
         return _CONFIG.validate_python(d)
     except ValidationError as e:
-        raise _config_error(e, where) from None
+        from mde.train.config_errors import config_error
 
-
-_EXPECTED = {
-    "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
-    "float_type": "a number", "finite_number": "a number", "list_type": "a list",
-    "tuple_type": "a list", "dict_type": "a mapping", "dataclass_type": "a mapping of keys",
-}
-
-
-def _config_error(err: ValidationError, where: str) -> ConfigError:
-    """One readable message for pydantic's errors: unknown keys first (with a did-you-mean),
-    then type errors, then a section's own checks; the location as ``section.key[index]``."""
-    errors = err.errors()
-    unknown = [e for e in errors if e["type"] == "unexpected_keyword_argument"]
-    if unknown:
-        parent = unknown[0]["loc"][:-1]
-        keys = [str(e["loc"][-1]) for e in unknown if e["loc"][:-1] == parent]
-        return ConfigError(_unknown_message(where, tuple(map(str, parent)), keys))
-    e = min(errors, key=lambda e: e["type"] == "value_error")
-    loc = e["loc"]
-    # Sections are flat: loc is (section, key, then union members' names and list indices).
-    path = ".".join(str(p) for p in loc[:2]) + "".join(f"[{p}]" for p in loc[2:] if isinstance(p, int))
-    members = [_member_name(str(x["loc"][2])) for x in errors if x["loc"][:2] == loc[:2]
-               and len(x["loc"]) > 2 and isinstance(x["loc"][2], str)]
-    if members:
-        value = next(x["input"] for x in errors if x["loc"][:2] == loc[:2])
-        return ConfigError(f"{where}: {path}: {value!r} fits none of {' | '.join(dict.fromkeys(members))}")
-    if e["type"] == "value_error":  # a section's own check (ModelConfig's)
-        return ConfigError(f"{where}: {path}: {e['msg'].removeprefix('Value error, ')}")
-    if e["type"] == "literal_error":
-        expected = e["msg"].removeprefix("Input should be ")
-    else:
-        expected = _EXPECTED.get(e["type"], e["msg"])
-    return ConfigError(f"{where}: {path}: expected {expected}, got {e['input']!r}")
-
-
-def _member_name(name: str) -> str:
-    """pydantic's name of a union member, as a config user writes it: ``'auto' | bool``,
-    ``str | list[int]`` (a tuple is a list in YAML)."""
-    name = re.sub(r"^literal\[(.*)\]$", r"\1", name)
-    return re.sub(r"tuple\[(.*), \.\.\.\]", r"list[\1]", name)
-
-
-def _unknown_message(where: str, parent: tuple[str, ...], keys: list[str]) -> str:
-    if parent:
-        what, valid = "key", [f.name for f in dataclasses.fields(SECTIONS[parent[0]])]
-        where = f"{where}: {'.'.join(parent)}"
-    else:
-        what, valid = "section", list(SECTIONS)
-    close = difflib.get_close_matches(keys[0], valid, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return (f"{where}: unknown {what}{'s' if len(keys) > 1 else ''} {', '.join(map(repr, keys))}"
-            f"{hint}; valid {what}s are: {', '.join(valid)}")
+        raise config_error(e, where, SECTIONS) from None
 
 
 def deep_merge(base: dict[str, Any], overlay: dict[str, Any]) -> dict[str, Any]:
@@ -415,55 +364,6 @@ def deep_merge(base: dict[str, Any], overlay: dict[str, Any]) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------------------------
 # Files, presets and overrides.
-
-# Named configs usable wherever a config file is accepted (``--config tiny``).
-PRESETS: dict[str, dict[str, Any]] = {
-    # The thesis's main pipeline (Table 4.12, lower half): B7, noisy teacher, 2 noisy students.
-    "thesis": {},
-    # Table 4.12, upper half: the plain teacher ("without injecting any noise").
-    "thesis-plain-teacher": {"iterate": {"teacher_noise": False}},
-    # The demo presets: B0 at low resolution, a few hundred CPU steps in all. The schedule keeps
-    # the thesis's shape (constant, then halved) compressed into the short run. One torch thread:
-    # on a busy 2-core machine two OpenMP threads wait on each other (measured 0.3 s/step with
-    # one thread vs 0.7-15 s with two at load 2.5; 0.21 s with two on an idle machine).
-    "tiny": {
-        "model": {"name": "effnet-b0-wasp"},
-        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
-        "optim": {"lr": 1e-3, "lr_decay_start": 10, "lr_decay_every": 3},
-        "train": {"epochs": 14, "batch_size": 4, "steps_per_epoch": 8, "log_every": 4, "threads": 1},
-        "pseudo": {"batch_size": 16, "shard_rows": 64},
-        "iterate": {"student": {"train": {"epochs": 12, "steps_per_epoch": 10},
-                                "optim": {"lr_decay_start": 8, "lr_decay_every": 3}}},
-    },
-    # The demo (issue 12): B0 at 64×128 on a world laid out as the thesis's data (1 : 6), every
-    # model the same epochs over its own set (the thesis's budget rule: a student takes ~7× the
-    # teacher's steps). The /32 feature map is 2×4, where every dilation above 1 reaches into the
-    # zero padding, so the WASP cascade uses rate 1 throughout.
-    "demo": {
-        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
-        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
-        "optim": {"lr": 1e-3, "lr_decay_start": 6, "lr_decay_every": 2},
-        "train": {"epochs": 10, "batch_size": 4, "log_every": 8, "threads": 1},
-        "pseudo": {"batch_size": 16, "shard_rows": 64},
-    },
-    # The CPU study (``mde study --config cpu-study``): the demo's model, longer schedule.
-    "cpu-study": {
-        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
-        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
-        "optim": {"lr": 1e-3, "lr_decay_start": 8, "lr_decay_every": 2},
-        "train": {"epochs": 12, "batch_size": 4, "log_every": 16, "threads": 1},
-        "pseudo": {"batch_size": 16, "shard_rows": 64},
-    },
-    "small": {
-        "model": {"name": "effnet-b0-wasp"},
-        "data": {"input_size": [128, 256], "val_limit": 32},
-        "optim": {"lr": 5e-4, "lr_decay_start": 20, "lr_decay_every": 5},
-        "train": {"epochs": 30, "batch_size": 4, "steps_per_epoch": 16, "log_every": 8},
-        "pseudo": {"batch_size": 16, "shard_rows": 128},
-        "iterate": {"student": {"train": {"epochs": 30, "steps_per_epoch": 24}}},
-    },
-}
-
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """A YAML (``.yaml``/``.yml``) or TOML (``.toml``) file, or a JSON file, as a dict."""

@@ -1,0 +1,68 @@
+"""pydantic's validation errors as one readable config message: unknown keys first (with a
+did-you-mean), then type errors, then a section's own checks; the location as
+``section.key[index]``. Split from mde.train.config, which calls :func:`config_error`."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import re
+from typing import Any
+
+from pydantic import ValidationError
+
+from mde.errors import ConfigError
+
+__all__ = ["config_error"]
+
+_EXPECTED = {
+    "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
+    "float_type": "a number", "finite_number": "a number", "list_type": "a list",
+    "tuple_type": "a list", "dict_type": "a mapping", "dataclass_type": "a mapping of keys",
+}
+
+
+def config_error(err: ValidationError, where: str, sections: dict[str, Any]) -> ConfigError:
+    """One readable message for pydantic's errors: unknown keys first (with a did-you-mean),
+    then type errors, then a section's own checks; the location as ``section.key[index]``."""
+    errors = err.errors()
+    unknown = [e for e in errors if e["type"] == "unexpected_keyword_argument"]
+    if unknown:
+        parent = unknown[0]["loc"][:-1]
+        keys = [str(e["loc"][-1]) for e in unknown if e["loc"][:-1] == parent]
+        return ConfigError(_unknown_message(where, tuple(map(str, parent)), keys, sections))
+    e = min(errors, key=lambda e: e["type"] == "value_error")
+    loc = e["loc"]
+    # Sections are flat: loc is (section, key, then union members' names and list indices).
+    path = ".".join(str(p) for p in loc[:2]) + "".join(f"[{p}]" for p in loc[2:] if isinstance(p, int))
+    members = [_member_name(str(x["loc"][2])) for x in errors if x["loc"][:2] == loc[:2]
+               and len(x["loc"]) > 2 and isinstance(x["loc"][2], str)]
+    if members:
+        value = next(x["input"] for x in errors if x["loc"][:2] == loc[:2])
+        return ConfigError(f"{where}: {path}: {value!r} fits none of {' | '.join(dict.fromkeys(members))}")
+    if e["type"] == "value_error":  # a section's own check (ModelConfig's)
+        return ConfigError(f"{where}: {path}: {e['msg'].removeprefix('Value error, ')}")
+    if e["type"] == "literal_error":
+        expected = e["msg"].removeprefix("Input should be ")
+    else:
+        expected = _EXPECTED.get(e["type"], e["msg"])
+    return ConfigError(f"{where}: {path}: expected {expected}, got {e['input']!r}")
+
+
+def _member_name(name: str) -> str:
+    """pydantic's name of a union member, as a config user writes it: ``'auto' | bool``,
+    ``str | list[int]`` (a tuple is a list in YAML)."""
+    name = re.sub(r"^literal\[(.*)\]$", r"\1", name)
+    return re.sub(r"tuple\[(.*), \.\.\.\]", r"list[\1]", name)
+
+
+def _unknown_message(where: str, parent: tuple[str, ...], keys: list[str], sections: dict[str, Any]) -> str:
+    if parent:
+        what, valid = "key", [f.name for f in dataclasses.fields(sections[parent[0]])]
+        where = f"{where}: {'.'.join(parent)}"
+    else:
+        what, valid = "section", list(sections)
+    close = difflib.get_close_matches(keys[0], valid, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return (f"{where}: unknown {what}{'s' if len(keys) > 1 else ''} {', '.join(map(repr, keys))}"
+            f"{hint}; valid {what}s are: {', '.join(valid)}")

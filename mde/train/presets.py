@@ -1,0 +1,56 @@
+"""Named training configs, usable wherever a config file is accepted (``--config tiny``):
+partial configs merged over the defaults (the thesis's) by mde.train.config.load_config."""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["PRESETS"]
+
+# Named configs usable wherever a config file is accepted (``--config tiny``).
+PRESETS: dict[str, dict[str, Any]] = {
+    # The thesis's main pipeline (Table 4.12, lower half): B7, noisy teacher, 2 noisy students.
+    "thesis": {},
+    # Table 4.12, upper half: the plain teacher ("without injecting any noise").
+    "thesis-plain-teacher": {"iterate": {"teacher_noise": False}},
+    # The demo presets: B0 at low resolution, a few hundred CPU steps in all. The schedule keeps
+    # the thesis's shape (constant, then halved) compressed into the short run. One torch thread:
+    # on a busy 2-core machine two OpenMP threads wait on each other (measured 0.3 s/step with
+    # one thread vs 0.7-15 s with two at load 2.5; 0.21 s with two on an idle machine).
+    "tiny": {
+        "model": {"name": "effnet-b0-wasp"},
+        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
+        "optim": {"lr": 1e-3, "lr_decay_start": 10, "lr_decay_every": 3},
+        "train": {"epochs": 14, "batch_size": 4, "steps_per_epoch": 8, "log_every": 4, "threads": 1},
+        "pseudo": {"batch_size": 16, "shard_rows": 64},
+        "iterate": {"student": {"train": {"epochs": 12, "steps_per_epoch": 10},
+                                "optim": {"lr_decay_start": 8, "lr_decay_every": 3}}},
+    },
+    # The demo (issue 12): B0 at 64×128 on a world laid out as the thesis's data (1 : 6), every
+    # model the same epochs over its own set (the thesis's budget rule: a student takes ~7× the
+    # teacher's steps). The /32 feature map is 2×4, where every dilation above 1 reaches into the
+    # zero padding, so the WASP cascade uses rate 1 throughout.
+    "demo": {
+        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
+        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
+        "optim": {"lr": 1e-3, "lr_decay_start": 6, "lr_decay_every": 2},
+        "train": {"epochs": 10, "batch_size": 4, "log_every": 8, "threads": 1},
+        "pseudo": {"batch_size": 16, "shard_rows": 64},
+    },
+    # The CPU study (``mde study --config cpu-study``): the demo's model, longer schedule.
+    "cpu-study": {
+        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
+        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
+        "optim": {"lr": 1e-3, "lr_decay_start": 8, "lr_decay_every": 2},
+        "train": {"epochs": 12, "batch_size": 4, "log_every": 16, "threads": 1},
+        "pseudo": {"batch_size": 16, "shard_rows": 64},
+    },
+    "small": {
+        "model": {"name": "effnet-b0-wasp"},
+        "data": {"input_size": [128, 256], "val_limit": 32},
+        "optim": {"lr": 5e-4, "lr_decay_start": 20, "lr_decay_every": 5},
+        "train": {"epochs": 30, "batch_size": 4, "steps_per_epoch": 16, "log_every": 8},
+        "pseudo": {"batch_size": 16, "shard_rows": 128},
+        "iterate": {"student": {"train": {"epochs": 30, "steps_per_epoch": 24}}},
+    },
+}
