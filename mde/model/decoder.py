@@ -7,6 +7,7 @@ thesis). The output is ``max_depth · sigmoid`` at input resolution.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -73,13 +74,22 @@ class DepthDecoder(nn.Module):
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
 
-    def forward(self, feats: Sequence[Tensor], head: Tensor) -> Tensor:
+    def levels(self, feats: Sequence[Tensor], head: Tensor) -> list[Tensor]:
+        """The decoder's feature maps, coarse to fine: strides 32, 16, 8, 4, 2 (after each
+        iconv) and 1 (after the last upconv, before the output convs). The disparity decoder
+        (:mod:`mde.model.stereo`) attaches its heads to these."""
         x = self.iconv32(torch.cat([self.wasp(head), feats[4]], dim=1))
+        out = [x]
         for up, iconv, skip in zip(self.ups, self.iconvs, reversed(feats[:4])):
             x = iconv(torch.cat([up(x), skip], dim=1))
-        x = self.up1(x)
+            out.append(x)
+        out.append(self.up1(x))
+        return out
+
+    def forward(self, feats: Sequence[Tensor], head: Tensor) -> Tensor:
+        x = self.levels(feats, head)[-1]
         # The output layers run outside autocast: a bf16 logit/sigmoid quantises 0–80 m to
         # ~0.3 m steps, far coarser than the 1/256 m of the stored pseudo-labels. They are tiny.
         with torch.autocast(device_type=x.device.type, enabled=False):
-            x = x.to(self.out[0].weight.dtype)
+            x = x.to(cast(nn.Conv2d, self.out[0]).weight.dtype)
             return self.max_depth * torch.sigmoid(self.out(x))

@@ -8,13 +8,25 @@ from mde.model.config import ModelConfig
 from mde.model.decoder import DepthDecoder
 from mde.model.encoder import EfficientNetEncoder
 
-__all__ = ["DepthModel", "count_parameters"]
+__all__ = ["DepthModel", "check_input", "count_parameters"]
 
 STRIDE = 32
 
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+def check_input(x: Tensor) -> None:
+    """ValueError unless ``x`` is N×3×H×W with H and W multiples of the encoder stride."""
+    if x.dim() != 4 or x.shape[1] != 3:
+        raise ValueError(f"expected images of shape N×3×H×W, got {tuple(x.shape)}")
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    if h % STRIDE or w % STRIDE:
+        raise ValueError(
+            f"input height and width must be multiples of {STRIDE} (the encoder's output "
+            f"stride), got {h}×{w}; resize or pad, e.g. to 256×512"
+        )
 
 
 class DepthModel(nn.Module):
@@ -43,13 +55,6 @@ class DepthModel(nn.Module):
         return (*self.encoder.skip_channels, self.encoder.head_channels)
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.dim() != 4 or x.shape[1] != 3:
-            raise ValueError(f"expected images of shape N×3×H×W, got {tuple(x.shape)}")
-        h, w = int(x.shape[-2]), int(x.shape[-1])
-        if h % STRIDE or w % STRIDE:
-            raise ValueError(
-                f"input height and width must be multiples of {STRIDE} (the encoder's output "
-                f"stride), got {h}×{w}; resize or pad, e.g. to 256×512"
-            )
+        check_input(x)
         feats, head = self.encoder(x)
         return self.decoder(feats, head)
