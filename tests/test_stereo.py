@@ -1,5 +1,6 @@
 """Tests of the stereo self-supervision (Modified Monodepth, thesis Table 4.5): Monodepth's loss
-and pair augmentation (mde.stereo) and the disparity models (mde.model.stereo).
+and pair augmentation (mde.stereo), the disparity models (mde.model.stereo) and the KITTI 2015
+scoring as Monodepth scores it (mde.eval.stereo2015, protocol "monodepth").
 
 The synthetic stereo pair is rendered here with exact depth: a rectified pair (right camera B to
 the right of the left one) looking at a background plane, a ground plane and a near box. Each
@@ -9,9 +10,11 @@ of one world and the left view's disparity is exactly f·B/Z.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -457,3 +460,250 @@ def test_b7_models_have_the_thesis_encoder_and_disparity_heads():
     assert wasp.decoder.out[-1].out_channels == 2
     report("params_monodepth_effnet_b7_M", count_parameters(mono) / 1e6)
     report("params_monodepth_effnet_b7_wasp_M", count_parameters(wasp) / 1e6)
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI 2015 scored as Monodepth scores it
+
+
+FOCAL_1242 = 721.5377
+
+
+def _read_png(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.array(im)
+
+
+def _write_png16(path: Path, a: np.ndarray) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.ascontiguousarray(a, np.uint16)).save(path)
+    assert np.array_equal(_read_png(path), a)
+
+
+@pytest.fixture
+def stereo_root(tmp_path) -> Path:
+    """The KITTI 2015 sample plus a disp_noc_0 (the sample ships only disp_occ_0): the occ map
+    with a lattice of pixels removed (standing in for occlusions) and a small patch of 2-px
+    disparity (≈ 195 m, beyond the 80 m cap, which the monodepth protocol does not apply to GT)."""
+    src = sample(STEREO_SAMPLE, "training")
+    root = tmp_path / "kitti2015" / "training"
+    for d in ("image_2", "image_3", "disp_occ_0"):
+        shutil.copytree(src / d, root / d)
+    occ = _read_png(src / "disp_occ_0" / f"{KEY}.png")
+    rows, cols = np.mgrid[0 : occ.shape[0], 0 : occ.shape[1]]
+    noc = np.where((rows // 3 + cols // 7) % 4 == 0, 0, occ).astype(np.uint16)
+    noc[300:310, 600:640] = 2 * 256
+    _write_png16(root / "disp_noc_0" / f"{KEY}.png", noc)
+    return root
+
+
+def _monodepth_reference(gt_disp: np.ndarray, pred_disp_px: np.ndarray | None = None,
+                         pred_depth: np.ndarray | None = None) -> dict[str, float]:
+    """Monodepth's KITTI-split figures for one image, from plain numpy (independent of mde.eval):
+    mask = GT disparity > 0, depth = f·0.54/disparity, predictions clamped to [1e-3, 80]."""
+    f = {1242: 721.5377, 1241: 718.856, 1224: 707.0493, 1238: 718.3351}[gt_disp.shape[1]]
+    mask = gt_disp > 0
+    gd = gt_disp[mask]
+    g = f * 0.54 / gd
+    if pred_disp_px is not None:
+        pdisp = pred_disp_px[mask]
+        p = np.clip(f * 0.54 / pdisp, 1e-3, 80.0)
+    else:
+        p = np.clip(pred_depth[mask], 1e-3, 80.0)
+        pdisp = f * 0.54 / p
+    thr = np.maximum(g / p, p / g)
+    err = np.abs(gd - pdisp)
+    return {
+        "abs_rel": np.mean(np.abs(g - p) / g),
+        "sq_rel": np.mean((g - p) ** 2 / g),
+        "rmse": np.sqrt(np.mean((g - p) ** 2)),
+        "rmse_log": np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
+        "a1": np.mean(thr < 1.25),
+        "a2": np.mean(thr < 1.25**2),
+        "a3": np.mean(thr < 1.25**3),
+        "d1_all": 100.0 * np.mean((err >= 3) & (err >= 0.05 * gd)),
+        "n": int(mask.sum()),
+    }
+
+
+def _torch_resize(a: np.ndarray, size) -> np.ndarray:
+    t = torch.from_numpy(np.asarray(a, np.float64))[None, None]
+    return F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0, 0].numpy()
+
+
+def _disparity_prediction(gt_disp: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A 256×512 disparity (fraction of the width) near the GT: GT where known (30 px elsewhere),
+    nearest-sampled, times log-normal noise of 20 %."""
+    rng = np.random.default_rng(seed)
+    h, w = gt_disp.shape
+    filled = np.where(gt_disp > 0, gt_disp, 30.0)
+    r = (np.arange(256) * h // 256)[:, None]
+    c = (np.arange(512) * w // 512)[None, :]
+    return filled[r, c] / w * np.exp(rng.normal(0, 0.2, (256, 512)))
+
+
+def test_monodepth_protocol_reproduces_hand_computed_numbers(stereo_root, tmp_path):
+    from mde.eval.predictions import open_predictions
+    from mde.eval.stereo2015 import evaluate_stereo2015
+
+    gt_disp = _read_png(stereo_root / "disp_noc_0" / f"{KEY}.png").astype(np.float64) / 256.0
+    h, w = gt_disp.shape
+    assert w == 1242
+    pred = _disparity_prediction(gt_disp)
+    np.savez(tmp_path / "disp.npz", **{KEY: pred})
+    want = _monodepth_reference(gt_disp, pred_disp_px=_torch_resize(pred, (h, w)) * w)
+    res = evaluate_stereo2015(open_predictions(tmp_path / "disp.npz"), stereo_root.parent,
+                              protocol="monodepth", prediction_kind="disparity")
+    pr = res.protocols["monodepth"]
+    assert res.gt_variant == pr.gt_variant == "kitti2015_disp_noc_0"
+    assert pr.n_images == 1 and pr.n_pixels == want["n"]
+    # the 2-px patch is scored although its GT depth (≈ 195 m) is beyond the cap
+    assert int((FOCAL_1242 * 0.54 / gt_disp[gt_disp > 0] >= 80).sum()) == 400
+    assert pr.n_pixels == int((gt_disp > 0).sum())
+    for k, v in want.items():
+        if k != "n":
+            assert math.isclose(pr.metrics[k], float(v), rel_tol=1e-9, abs_tol=1e-12), (k, pr.metrics[k], v)
+    assert 5 < pr.metrics["d1_all"] < 95  # a non-trivial mix of inliers and outliers
+    for k in ("abs_rel", "rmse", "a1", "d1_all"):
+        report(f"monodepth_protocol_{k}", pr.metrics[k])
+    # a depth prediction: resized as depth, clamped, disparity for D1 = f·B/depth
+    depth = FOCAL_1242 * 0.54 / (pred * w)
+    np.savez(tmp_path / "depth.npz", **{KEY: depth})
+    want_d = _monodepth_reference(gt_disp, pred_depth=_torch_resize(depth, (h, w)))
+    res_d = evaluate_stereo2015(open_predictions(tmp_path / "depth.npz"), stereo_root,
+                                protocol="monodepth")
+    for k, v in want_d.items():
+        if k != "n":
+            assert math.isclose(res_d.protocols["monodepth"].metrics[k], float(v), rel_tol=1e-9, abs_tol=1e-12), k
+    # the GT disparity itself: D1 is 0, and only the GT beyond the cap (the 2-px patch, clamped
+    # prediction 80 m vs GT 195 m) keeps the depth errors above 0
+    np.savez(tmp_path / "gt.npz", **{KEY: gt_disp / w})
+    perfect = evaluate_stereo2015(open_predictions(tmp_path / "gt.npz"), stereo_root, protocol="monodepth",
+                                  prediction_kind="disparity").protocols["monodepth"].metrics
+    n = int((gt_disp > 0).sum())
+    g_patch = FOCAL_1242 * 0.54 / 2.0
+    assert perfect["d1_all"] == 0.0
+    assert math.isclose(perfect["abs_rel"], 400 * (g_patch - 80) / g_patch / n, rel_tol=1e-9)
+    assert math.isclose(perfect["a1"], (n - 400) / n, rel_tol=1e-12)
+
+
+def test_stereo_protocols_read_their_gt_and_say_so(stereo_root, tmp_path):
+    from mde.eval.predictions import open_predictions
+    from mde.eval.stereo2015 import evaluate_stereo2015, focal_for_width
+    from mde.eval.tables import build_tables, format_markdown
+
+    assert [focal_for_width(w) for w in (1242, 1241, 1224, 1238)] == [721.5377, 718.856, 707.0493, 718.3351]
+    with pytest.raises(InputError, match="1226"):
+        focal_for_width(1226)
+    gt = {g: _read_png(stereo_root / f"disp_{g}_0" / f"{KEY}.png").astype(np.float64) / 256 for g in ("noc", "occ")}
+    pred = _disparity_prediction(gt["occ"], seed=1)
+    np.savez(tmp_path / "p.npz", **{KEY: pred})
+    store = open_predictions(tmp_path / "p.npz")
+    out = {}
+    for proto in ("noc", "occ"):
+        r = evaluate_stereo2015(store, stereo_root, protocol=proto, focal=FOCAL_1242, baseline=0.54,
+                                prediction_kind="disparity")
+        assert r.gt_variant == f"kitti2015_disp_{proto}_0"
+        pr = r.protocols["none"]
+        d = gt[proto]
+        gdepth = np.where(d > 0, FOCAL_1242 * 0.54 / np.where(d > 0, d, 1), 0)
+        assert pr.n_pixels == int(((gdepth > 1e-3) & (gdepth < 80)).sum())  # mde's capped validity
+        out[proto] = pr
+        md = format_markdown(build_tables([r]))
+        assert f"kitti2015_disp_{proto}_0" in md and f"stereo protocol `{proto}`" in md
+    assert out["noc"].n_pixels < out["occ"].n_pixels
+    mono = evaluate_stereo2015(store, stereo_root, protocol="monodepth", prediction_kind="disparity")
+    md = format_markdown(build_tables([mono]))
+    for text in ("protocol `monodepth`", "kitti2015_disp_noc_0", "no GT depth cap", "721.538",
+                 "B = 0.54 m", "D1-all %", "≥ 3 px"):
+        assert text in md, text
+    # misuse is refused with a pointer
+    with pytest.raises(InputError, match="noc/occ"):
+        evaluate_stereo2015(store, stereo_root, protocol="monodepth", focal=700.0, baseline=0.5)
+    with pytest.raises(InputError, match="full frame"):
+        evaluate_stereo2015(store, stereo_root, protocol="monodepth", protocols=["garg"])
+    with pytest.raises(InputError, match="--focal"):
+        evaluate_stereo2015(store, stereo_root, protocol="noc")
+    only_occ = sample(STEREO_SAMPLE)
+    with pytest.raises(InputError, match="disp_noc_0.*disp_occ_0"):
+        evaluate_stereo2015(store, only_occ, protocol="monodepth")
+
+
+def test_table_4_5_layout_and_cli(stereo_root, tmp_path):
+    from mde.eval.cli import add_evaluate_arguments, run_evaluate
+    from mde.eval.predictions import open_predictions
+    from mde.eval.stereo2015 import evaluate_stereo2015
+    from mde.eval.table45 import QUOTED_MONODEPTH, format_table_4_5, table_4_5
+
+    gt = _read_png(stereo_root / "disp_noc_0" / f"{KEY}.png").astype(np.float64) / 256
+    np.savez(tmp_path / "p.npz", **{KEY: _disparity_prediction(gt, seed=2)})
+    r = evaluate_stereo2015(open_predictions(tmp_path / "p.npz"), stereo_root, protocol="monodepth",
+                            prediction_kind="disparity", name="Mod. Monodepth Eff.&ASPP (B7)")
+    t = table_4_5([r])
+    assert [row.model for row in t.rows] == ["Monodepth (VGG)", "Mod. Monodepth Eff.&ASPP (B7)"]
+    assert t.rows[0].quoted and not t.rows[1].quoted
+    assert QUOTED_MONODEPTH.metrics["abs_rel"] == 0.124 and QUOTED_MONODEPTH.metrics["a3"] == 0.975
+    md = format_table_4_5([r], include_thesis=True).splitlines()
+    assert md[2] == "| model | train data | AbsRel | SqRel | RMSE | RMSElog | δ1 | δ2 | δ3 | D1-all % |"
+    assert md[4].startswith("| Monodepth (VGG) (quoted) | stereo, KITTI (Godard et al. 2017) | 0.124 | 1.388 | "
+                            "6.125 | 0.217 | 0.841 | 0.936 | 0.975 | – |")
+    assert "quoted" in md[0] and len(md) == 4 + 4
+    assert format_table_4_5([]).count("(quoted)") == 1
+    # the CLI: monodepth by default, --table45 layout, --disparity-predictions
+    parser = add_evaluate_arguments(argparse.ArgumentParser())
+    out = tmp_path / "r.json"
+    args = parser.parse_args(["--predictions", str(tmp_path / "p.npz"), "--name", "Mod. Monodepth Eff.&ASPP (B7)",
+                              "--stereo2015", str(stereo_root), "--disparity-predictions", "--table45",
+                              "--json", str(out), "--csv", str(tmp_path / "r.csv"), "--quiet"])
+    assert run_evaluate(args) == 0
+    doc = json.loads(out.read_text())
+    (table,) = doc["tables"]
+    assert [row["quoted"] for row in table["rows"]] == [True, False]
+    assert table["rows"][1]["metrics"] == r.protocols["monodepth"].metrics
+    assert doc["results"][0]["protocols"]["monodepth"]["extra_metrics"] == ["d1_all"]
+    csv_lines = (tmp_path / "r.csv").read_text().splitlines()
+    assert csv_lines[0].endswith(",d1_all,quoted") and csv_lines[1].endswith(",,1")
+    # several protocols: one table each; occ needs the calibration
+    args = parser.parse_args(["--predictions", str(tmp_path / "p.npz"), "--stereo2015", str(stereo_root),
+                              "--disparity-predictions", "--stereo-protocol", "all", "--focal", "721.5377",
+                              "--baseline", "0.54", "--json", str(out), "--quiet"])
+    assert run_evaluate(args) == 0
+    doc = json.loads(out.read_text())
+    assert [(t["protocol"], t["gt_variant"]) for t in doc["tables"]] == [
+        ("monodepth", "kitti2015_disp_noc_0"), ("none", "kitti2015_disp_noc_0"), ("none", "kitti2015_disp_occ_0")]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--stereo2015", str(stereo_root), "--stereo-protocol", "garg"])
+    bad = parser.parse_args(["--predictions", str(tmp_path / "p.npz"), "--stereo2015", str(stereo_root),
+                             "--focal", "700", "--baseline", "0.5"])
+    with pytest.raises(InputError, match="noc/occ"):
+        run_evaluate(bad)
+
+
+def test_checkpoint_of_a_stereo_model_is_scored_as_disparity(stereo_root, tmp_path):
+    from mde.eval.evaluate import evaluate
+    from mde.eval.predictor import load_predictor
+    from mde.eval.stereo2015 import evaluate_stereo2015
+    from mde.model import create
+
+    model = create("monodepth-effnet-b0")
+    ckpt = {"model_config": model.config.to_dict(), "model": model.state_dict(), "input_size": [64, 128],
+            "name": "Mod. Monodepth Eff. (B0)"}
+    predictor = load_predictor(ckpt)
+    assert predictor.kind == "disparity"
+    rgb = _read_png(stereo_root / "image_2" / f"{KEY}.png")
+    disp = predictor.predict(rgb)
+    assert disp.shape == (64, 128) and 0 < disp.min() and disp.max() < 0.3
+    r = evaluate_stereo2015(predictor, stereo_root, protocol="monodepth")
+    pr = r.protocols["monodepth"]
+    assert r.model == "Mod. Monodepth Eff. (B0)" and pr.n_images == 1
+    want = _monodepth_reference(
+        _read_png(stereo_root / "disp_noc_0" / f"{KEY}.png").astype(np.float64) / 256,
+        pred_disp_px=_torch_resize(disp, (375, 1242)) * 1242)
+    assert math.isclose(pr.metrics["abs_rel"], want["abs_rel"], rel_tol=1e-6)
+    assert math.isclose(pr.metrics["d1_all"], want["d1_all"], rel_tol=1e-6, abs_tol=1e-9)
+    with pytest.raises(InputError, match="disparity model"):
+        evaluate(predictor, tmp_path)

@@ -36,6 +36,11 @@ protocols:
 """ + "\n".join(f"  {k:<8} {v}" for k, v in PROTOCOL_DESCRIPTIONS.items()) + """
   all      every protocol above
 
+stereo protocols (--stereo2015, --stereo-protocol):
+  monodepth  Table 4.5 as Monodepth scores it (default): disp_noc_0, F by image width, B = 0.54 m,
+             every pixel with GT disparity > 0, full frame, plus D1-all
+  noc, occ   disp_noc_0 / disp_occ_0 with the scoring above; needs --focal/--baseline or --stereo-calib
+
 exit codes: 0 ok, 2 bad input (the message names the file), 3 missing input or optional dependency.
 """
 
@@ -74,6 +79,18 @@ def _add_stereo_calib(p: argparse.ArgumentParser | Any) -> None:
     p.add_argument("--stereo-calib", type=Path, metavar="PATH",
                    help="calib_cam_to_cam-style file, or a folder of <id>.txt files, to read F and "
                         "B from P_rect_02/P_rect_03 instead of --focal/--baseline")
+
+
+def _stereo_protocol(value: str) -> str:
+    from mde.eval.stereo2015 import STEREO_PROTOCOLS
+
+    if value in PROTOCOLS:
+        raise argparse.ArgumentTypeError(
+            f"{value!r} is a crop; crops of the stereo frames are --stereo-crop (the stereo "
+            f"protocols are {', '.join(STEREO_PROTOCOLS)}, all)")
+    if value not in STEREO_PROTOCOLS + ("all",):
+        raise argparse.ArgumentTypeError(f"choose from {', '.join(STEREO_PROTOCOLS)}, all")
+    return value
 
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -118,13 +135,25 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                       help="score only the first N frames with GT (smoke tests; not a valid figure)")
     stereo = parser.add_argument_group("KITTI stereo 2015 (thesis Table 4.5)")
     stereo.add_argument("--stereo2015", type=Path, metavar="DIR",
-                        help="KITTI 2015 'training' folder (image_2/, disp_occ_0/): also score "
-                             "against depth = F*B/disparity of disp_occ_0; needs --focal and "
-                             "--baseline or --stereo-calib; --predictions are keyed by file stem "
-                             "(e.g. 000046_10)")
+                        help="KITTI 2015 'training' folder (image_2/, disp_noc_0/ and/or "
+                             "disp_occ_0/): also score against depth = F*B/disparity; "
+                             "--predictions are keyed by file stem (e.g. 000046_10)")
+    stereo.add_argument("--stereo-protocol", action="append", type=_stereo_protocol, metavar="NAME",
+                        help="monodepth (default; Table 4.5 as Monodepth scores it: disp_noc_0, F by "
+                             "image width, B = 0.54 m, every GT pixel, full frame, plus D1-all), noc "
+                             "(disp_noc_0) or occ (disp_occ_0) with mde's scoring and --focal/"
+                             "--baseline or --stereo-calib, or all; repeatable, one table each")
     _add_stereo_calib(stereo)
-    stereo.add_argument("--stereo-protocol", action="append", choices=PROTOCOLS + ("all",),
-                        metavar="NAME", help="crop for the stereo frames (default: none = full frame)")
+    stereo.add_argument("--stereo-crop", action="append", choices=PROTOCOLS + ("all",),
+                        metavar="NAME", help="crop for the noc/occ protocols (default: none = full "
+                                             "frame); repeatable")
+    stereo.add_argument("--disparity-predictions", action="store_true",
+                        help="the --predictions hold disparity as a fraction of the image width "
+                             "(Monodepth's disparities), not depth; checkpoints of stereo models "
+                             "say so themselves")
+    stereo.add_argument("--table45", action="store_true",
+                        help="print the monodepth-protocol table in the layout of thesis Table "
+                             "4.5: the quoted Monodepth (VGG) row, then the rows scored here")
     out = parser.add_argument_group("output")
     out.add_argument("--json", type=Path, metavar="PATH",
                      help="write every table's figures plus per-model details (excluded keys, "
@@ -182,8 +211,22 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise InputError(f"need 0 < --min-depth < --max-depth, got {args.min_depth}, {args.max_depth}")
     protocols = expand_protocols(args.protocol or ["garg"])
     averaging = ("macro", "micro") if args.micro else ("macro",)
+    from mde.eval.stereo2015 import expand_stereo_protocols
+
+    stereo_protocols = expand_stereo_protocols(args.stereo_protocol)
+    stereo_calib_given = (args.focal is not None or args.baseline is not None
+                          or args.stereo_calib is not None)
+    if args.stereo2015 is not None and stereo_calib_given and not set(stereo_protocols) & {"noc", "occ"}:
+        raise InputError("--focal/--baseline/--stereo-calib apply to --stereo-protocol noc/occ; the "
+                         "monodepth protocol fixes F by image width and B = 0.54 m")
+    if args.stereo2015 is None and (args.disparity_predictions or args.table45 or args.stereo_crop):
+        raise InputError("--disparity-predictions, --table45 and --stereo-crop need --stereo2015")
+    if args.disparity_predictions and args.data is not None:
+        raise InputError("--disparity-predictions: the Eigen split (--data) scores depth only")
+    if args.table45 and "monodepth" not in stereo_protocols:
+        raise InputError("--table45 shows the monodepth protocol; add --stereo-protocol monodepth")
     results = []
-    stereo_results = []
+    stereo_results: dict[str, list[Any]] = {p: [] for p in stereo_protocols}
     for i, (kind, value) in enumerate(sources):
         source = _open_source(kind, value, args)
         name = args.name[i] if i < len(args.name) else None
@@ -198,17 +241,32 @@ def run_evaluate(args: argparse.Namespace) -> int:
         if args.stereo2015 is not None:
             from mde.eval.stereo2015 import evaluate_stereo2015
 
-            r = evaluate_stereo2015(
-                source, args.stereo2015, focal=args.focal, baseline=args.baseline,
-                calib=args.stereo_calib, protocols=expand_protocols(args.stereo_protocol or ["none"]),
-                median_scaling=args.median_scaling, min_depth=args.min_depth,
-                max_depth=args.max_depth, keep_per_image=args.per_image, name=name,
-            )
-            if tdata is not None:
-                r.train_data = tdata
-            stereo_results.append(r)
-    tables = build_tables(results, averaging) + build_tables(stereo_results, averaging)
-    all_results = results + stereo_results
+            pkind = "disparity" if args.disparity_predictions and kind == "predictions" else None
+            for sp in stereo_protocols:
+                mono = sp == "monodepth"
+                r = evaluate_stereo2015(
+                    source, args.stereo2015, protocol=sp,
+                    focal=None if mono else args.focal, baseline=None if mono else args.baseline,
+                    calib=None if mono else args.stereo_calib,
+                    protocols=("none",) if mono else expand_protocols(args.stereo_crop or ["none"]),
+                    median_scaling=args.median_scaling, min_depth=args.min_depth,
+                    max_depth=args.max_depth, keep_per_image=args.per_image, name=name,
+                    prediction_kind=pkind,
+                )
+                if tdata is not None:
+                    r.train_data = tdata
+                stereo_results[sp].append(r)
+    tables = build_tables(results, averaging)
+    for sp, rs in stereo_results.items():
+        if sp == "monodepth" and args.table45:
+            from mde.eval.table45 import table_4_5
+
+            tables.append(table_4_5(rs))  # the quoted rows are macro figures
+            if "micro" in averaging:
+                tables += build_tables(rs, ("micro",))
+        else:
+            tables += build_tables(rs, averaging)  # per protocol: noc and occ never share a table
+    all_results = results + [r for rs in stereo_results.values() for r in rs]
     extra = {"command": "evaluate", "argv": sys.argv[1:]}
     csv_path = None if args.csv is None or str(args.csv) == "-" else args.csv
     write_outputs(tables, all_results, markdown=args.markdown, csv_path=csv_path,

@@ -51,7 +51,8 @@ DEPTH_SOURCES = {
     "velodyne_velo_x": "raw LiDAR, depth = x_velo (monodepth2 eigen export)",
     "velodyne_camera_z": "raw LiDAR, depth = camera z",
     # Not a shard source: the GT of mde.eval.stereo2015, listed so captions can describe it.
-    "kitti2015_disp_occ_0": "KITTI 2015 disp_occ_0, depth = f·B/disparity",
+    "kitti2015_disp_occ_0": "KITTI 2015 disp_occ_0, all pixels incl. occluded, depth = f·B/disparity",
+    "kitti2015_disp_noc_0": "KITTI 2015 disp_noc_0, non-occluded pixels, depth = f·B/disparity",
 }
 _REQUIRED = ("key", "height", "width", "image", "depth")
 _SCALAR_COLUMNS = (

@@ -63,6 +63,12 @@ class ProtocolResult:
     excluded_empty: list[str] = field(default_factory=list)
     median_ratio: dict[str, float] | None = None
     per_image: list[dict[str, Any]] | None = None
+    # Protocols that define validity differently from `min_depth < d* < cap` state it here
+    # (the caption prints it instead); extra_metrics are further columns in `metrics` (e.g.
+    # KITTI 2015's d1_all); notes are further caption facts (focal length, baseline, ...).
+    valid_rule: str | None = None
+    extra_metrics: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -249,6 +255,10 @@ def evaluate(
     first N rows that have GT (smoke tests).
     """
     protocols = expand_protocols(protocols)
+    if getattr(source, "kind", "depth") == "disparity":
+        raise InputError(f"{getattr(source, 'checkpoint', None) or 'source'}: a disparity model "
+                         "(stereo objective); score it on KITTI 2015 with --stereo2015, the Eigen "
+                         "split needs depth")
     info: TestSetInfo = read_test_info(data_dir, split)
     label, tdata, generation, kind, path, sha, flip = _describe(source)
     scorer = _Scorer(protocols, median_scaling=median_scaling, min_depth=min_depth,

@@ -106,8 +106,13 @@ def _as_predictors(checkpoints: Any, flip: bool, device: str) -> list[Any]:
     from mde.eval.predictor import load_predictor
 
     items = checkpoints if isinstance(checkpoints, (list, tuple)) else [checkpoints]
-    return [c if hasattr(c, "predict_batch") else load_predictor(c, flip=flip, device=device)
-            for c in items]
+    preds = [c if hasattr(c, "predict_batch") else load_predictor(c, flip=flip, device=device)
+             for c in items]
+    for p in preds:
+        if getattr(p, "kind", "depth") != "depth":
+            raise InputError(f"{getattr(p, 'checkpoint', None) or p}: predicts disparity, not depth; "
+                             "`mde predict` draws depth models only")
+    return preds
 
 
 def _resolve_gt(images: Sequence[Path], gt: Any) -> list[Path | None]:

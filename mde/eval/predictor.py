@@ -13,7 +13,10 @@ safetensors and JSON only and so never runs anything in the file)::
       "train_data": "unl. + GT",      # optional, the "train data" column of Table 4.12
     }
 
-The model maps ``N×3×H×W`` ImageNet-normalised float input to ``N×1×H×W`` depth in metres.
+The model maps ``N×3×H×W`` ImageNet-normalised float input to ``N×1×H×W`` depth in metres; a
+model whose ``prediction_kind`` is ``"disparity"`` (``mde.model.stereo``) returns disparity scales
+instead, and the predictor returns the left view's full-resolution disparity (a fraction of the
+width; :attr:`Predictor.kind`).
 
 :class:`Predictor` resizes the native uint8 RGB frame to ``input_size`` (bilinear, antialiased,
 on ``[0, 1]`` floats), normalises with ImageNet mean/std, runs the model in eval mode under
@@ -108,8 +111,19 @@ class Predictor:
         std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
         return (x - mean) / std
 
+    @property
+    def kind(self) -> str:
+        """``depth`` (metres) or ``disparity`` (a fraction of the width, left view) — what the
+        model's ``prediction_kind`` says (disparity models of the stereo objective)."""
+        return str(getattr(self.model, "prediction_kind", "depth"))
+
     def _forward(self, x: Any) -> Any:
         out = self.model(x)
+        if self.kind == "disparity":
+            # stereo models: a list of scales of N×2×H×W (left, right); the left one is scored
+            if isinstance(out, (tuple, list)):
+                out = out[0]
+            return out[:, 0].float()
         if isinstance(out, Mapping):
             out = out["depth"]
         elif isinstance(out, (tuple, list)):
@@ -121,7 +135,8 @@ class Predictor:
         return out.float()
 
     def predict_batch(self, images: Sequence[np.ndarray], flip: bool | None = None) -> np.ndarray:
-        """``N × h × w`` float32 depth (metres) at the model's output size (normally input size)."""
+        """``N × h × w`` float32 depth (metres) — or disparity, see :attr:`kind` — at the model's
+        output size (normally input size)."""
         import torch
 
         flip = self.flip if flip is None else flip

@@ -29,12 +29,17 @@ __all__ = [
     "tables_to_json",
     "write_outputs",
     "HEADERS",
+    "EXTRA_METRIC_NAMES",
 ]
 
 HEADERS = {
     "abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
     "a1": "δ1", "a2": "δ2", "a3": "δ3", "silog": "SILog", "log10": "log10",
+    "d1_all": "D1-all %",
 }
+# Metrics some protocols add (ProtocolResult.extra_metrics): KITTI 2015's D1-all, in percent.
+EXTRA_METRIC_NAMES = ("d1_all",)
+MISSING = "–"  # a figure a row does not have (e.g. a quoted row without D1-all)
 
 
 @dataclass
@@ -43,6 +48,7 @@ class TableRow:
     train_data: str
     n_images: int
     metrics: dict[str, float]
+    quoted: bool = False  # copied from a publication, not measured here
 
 
 @dataclass
@@ -56,6 +62,9 @@ class MetricsTable:
     median_scaling: bool
     flip: bool
     rows: list[TableRow] = field(default_factory=list)
+    valid_rule: str | None = None  # replaces "valid min < d* < cap m" in the caption
+    extra_metrics: list[str] = field(default_factory=list)  # columns after the seven
+    notes: list[str] = field(default_factory=list)  # further caption facts
 
     @property
     def n_images(self) -> int | None:
@@ -68,12 +77,16 @@ class MetricsTable:
             f"{r.model} {r.n_images}" for r in self.rows)
         gt = DEPTH_SOURCES.get(self.gt_variant, self.gt_variant)
         avg = "mean over images" if self.averaging == "macro" else "pooled over pixels"
+        valid = self.valid_rule or f"valid {self.min_depth:g} < d* < {self.cap:g} m"
+        notes = "".join(f" · {n}" for n in self.notes)
+        quoted = (" · rows marked *quoted* are copied from the publication, not measured here"
+                  if any(r.quoted for r in self.rows) else "")
         return (
             f"protocol `{self.protocol}` ({self.crop}) · GT `{self.gt_variant}` ({gt}) · {n_text} · "
             f"{self.averaging} average ({avg}) · "
-            f"valid {self.min_depth:g} < d* < {self.cap:g} m, predictions clamped to "
-            f"[{self.min_depth:g}, {self.cap:g}] · median scaling {'on' if self.median_scaling else 'off'} · "
-            f"flip {'on' if self.flip else 'off'}"
+            f"{valid}, predictions clamped to "
+            f"[{self.min_depth:g}, {self.cap:g}]{notes} · median scaling {'on' if self.median_scaling else 'off'} · "
+            f"flip {'on' if self.flip else 'off'}{quoted}"
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -106,7 +119,8 @@ def build_tables(
                     table = MetricsTable(
                         protocol=p, crop=pr.crop, gt_variant=pr.gt_variant, averaging=avg,
                         min_depth=pr.min_depth, cap=pr.cap, median_scaling=pr.median_scaling,
-                        flip=pr.flip,
+                        flip=pr.flip, valid_rule=pr.valid_rule,
+                        extra_metrics=list(pr.extra_metrics), notes=list(pr.notes),
                     )
                 table.flip = table.flip or pr.flip
                 table.rows.append(TableRow(
@@ -125,25 +139,34 @@ def _md_escape(s: str) -> str:
 def format_markdown(
     tables: Sequence[MetricsTable], metrics: Sequence[str] = TABLE_METRICS, digits: int = 3
 ) -> str:
-    """Markdown: per table a caption line, then ``model | train data | <metrics>``."""
+    """Markdown: per table a caption line, then ``model | train data | <metrics>`` plus the
+    table's ``extra_metrics`` columns; a figure a row lacks prints as ``–``, a quoted row's
+    model as ``<model> (quoted)``."""
     out = []
     for t in tables:
-        cols = ["model", "train data"] + [HEADERS[m] for m in metrics]
+        cols_m = list(metrics) + [m for m in t.extra_metrics if m not in metrics]
+        cols = ["model", "train data"] + [HEADERS.get(m, m) for m in cols_m]
         lines = [f"**{_md_escape(t.caption())}**", "", "| " + " | ".join(cols) + " |",
-                 "|" + "|".join(["---"] * 2 + ["---:"] * len(metrics)) + "|"]
+                 "|" + "|".join(["---"] * 2 + ["---:"] * len(cols_m)) + "|"]
         for r in t.rows:
-            vals = [f"{r.metrics[m]:.{digits}f}" for m in metrics]
-            lines.append("| " + " | ".join([_md_escape(r.model), _md_escape(r.train_data)] + vals) + " |")
+            vals = [_fmt(r.metrics.get(m), digits) for m in cols_m]
+            model = f"{r.model} (quoted)" if r.quoted else r.model
+            lines.append("| " + " | ".join([_md_escape(model), _md_escape(r.train_data)] + vals) + " |")
         out.append("\n".join(lines))
     return "\n\n".join(out) + "\n"
 
 
+def _fmt(v: float | None, digits: int) -> str:
+    return MISSING if v is None or v != v else f"{v:.{digits}f}"
+
+
 CSV_FIELDS = ("protocol", "gt_variant", "averaging", "n_images", "min_depth", "cap",
-              "median_scaling", "flip", "model", "train_data") + METRIC_NAMES
+              "median_scaling", "flip", "model", "train_data") + METRIC_NAMES + EXTRA_METRIC_NAMES + ("quoted",)
 
 
 def format_csv(tables: Sequence[MetricsTable]) -> str:
-    """One CSV row per (table, model), every metric at full precision."""
+    """One CSV row per (table, model), every metric at full precision (empty where a row lacks
+    it: depth tables have no ``d1_all``, quoted rows only the seven table figures)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_FIELDS)
@@ -151,7 +174,9 @@ def format_csv(tables: Sequence[MetricsTable]) -> str:
         for r in t.rows:
             w.writerow([t.protocol, t.gt_variant, t.averaging, r.n_images, t.min_depth, t.cap,
                         int(t.median_scaling), int(t.flip), r.model, r.train_data]
-                       + [repr(float(r.metrics[m])) for m in METRIC_NAMES])
+                       + [repr(float(r.metrics[m])) if m in r.metrics else ""
+                          for m in METRIC_NAMES + EXTRA_METRIC_NAMES]
+                       + [int(r.quoted)])
     return buf.getvalue()
 
 
