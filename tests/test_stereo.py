@@ -568,6 +568,10 @@ def test_monodepth_protocol_reproduces_hand_computed_numbers(stereo_root, tmp_pa
         if k != "n":
             assert math.isclose(pr.metrics[k], float(v), rel_tol=1e-9, abs_tol=1e-12), (k, pr.metrics[k], v)
     assert 5 < pr.metrics["d1_all"] < 95  # a non-trivial mix of inliers and outliers
+    # the in-memory scorer (for a training loop's validation) gives the same figures
+    from mde.eval.stereo2015 import score_monodepth_frames
+
+    assert score_monodepth_frames([(KEY, pred, gt_disp)]).metrics == pr.metrics
     for k in ("abs_rel", "rmse", "a1", "d1_all"):
         report(f"monodepth_protocol_{k}", pr.metrics[k])
     # a depth prediction: resized as depth, clamped, disparity for D1 = f·B/depth

@@ -53,6 +53,7 @@ __all__ = [
     "PREDICTION_KINDS",
     "focal_for_width",
     "d1_bad_pixels",
+    "score_monodepth_frames",
     "expand_stereo_protocols",
     "StereoFrame",
     "read_disparity_png",
@@ -284,6 +285,27 @@ class _MonodepthScorer:
                    "depth = f·B/disparity",
                    "D1-all = % of GT pixels with |Δd| ≥ 3 px and ≥ 5 %"],
         )
+
+
+def score_monodepth_frames(
+    frames: Iterable[tuple[str, np.ndarray, np.ndarray]],
+    *,
+    prediction_kind: str = "disparity",
+    median_scaling: bool = False,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
+    flip: bool = False,
+    keep_per_image: bool = False,
+) -> ProtocolResult:
+    """The ``monodepth`` protocol on in-memory ``(key, prediction, GT disparity in pixels)``
+    triples (e.g. a stereo training loop's validation); the GT's width picks the focal length."""
+    if prediction_kind not in PREDICTION_KINDS:
+        raise ValueError(f"prediction_kind must be one of {PREDICTION_KINDS}, got {prediction_kind!r}")
+    scorer = _MonodepthScorer(min_depth=min_depth, max_depth=max_depth, median_scaling=median_scaling,
+                              keep_per_image=keep_per_image)
+    for key, pred, gt_disp in frames:
+        scorer.add(key, pred, np.asarray(gt_disp, np.float64), prediction_kind)
+    return scorer.result(flip)
 
 
 def _prediction_kind(source: Any, kind: str | None) -> str:
