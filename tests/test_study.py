@@ -63,14 +63,17 @@ def test_budget_rules():
     cfg = load_config("cpu-study")
     t, tb = generation_config(cfg, 0, rows)
     s1, sb = generation_config(cfg, 1, rows)
-    assert (tb.epochs, tb.batches_per_epoch) == (12, 6)  # 24 // 4
-    assert (sb.epochs, sb.batches_per_epoch) == (12, 43)  # 174 // 4: the thesis rule, ~7× the steps
-    # Equal-budget control: 516 student steps = 86 teacher epochs of 6; the schedule stretches
-    # by 86/12 (decay from epoch 8 → 57, every 2 → 14).
+    assert (tb.epochs, tb.batches_per_epoch) == (8, 6)  # 24 // 4
+    assert (sb.epochs, sb.batches_per_epoch) == (8, 43)  # 174 // 4: the thesis rule, ~7× the steps
+    # Equal-budget control: 344 student steps ≈ 57 teacher epochs of 6 (342 steps, within half an
+    # epoch); the schedule stretches by 57/8 (decay from epoch 5 → 36, every 1 → 7).
     eq = cfg.replace({"iterate": {"teacher_budget": "student"}})
     e, eb = generation_config(eq, 0, rows)
-    assert (eb.epochs, eb.batches_per_epoch, eb.steps) == (86, 6, 516) == (86, 6, sb.steps)
-    assert (e.optim.lr_decay_start, e.optim.lr_decay_every) == (57, 14)
+    assert (eb.epochs, eb.batches_per_epoch, eb.steps) == (57, 6, 342) and abs(eb.steps - sb.steps) <= 3
+    assert (e.optim.lr_decay_start, e.optim.lr_decay_every) == (36, 7)
+    # exact when the student's steps are a multiple of the teacher's batches
+    e2, eb2 = generation_config(eq, 0, TrainRows(labeled=24, unlabeled=144))
+    assert eb2.steps == generation_config(cfg, 1, TrainRows(labeled=24, unlabeled=144))[1].steps == 336
     assert e.hash() != t.hash()
     # budget = steps: the student takes the teacher's steps.
     st = cfg.replace({"train": {"budget": "steps"}})

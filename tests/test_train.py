@@ -378,7 +378,8 @@ def test_pseudo_writer_matches_rust_quantisation(tmp_path):
 
 
 @pytest.mark.parametrize("extra", [["loss.balance=image", "loss.pseudo_weight=0.5", "loss.pseudo_coverage=gt_rows"],
-                                   ["loss.balance=source", "loss.pseudo_coverage=top", "loss.pseudo_top=0.25"]])
+                                   ["loss.balance=source", "loss.pseudo_coverage=top", "loss.pseudo_top=0.25"],
+                                   ["data.unlabeled_ratio=2", "loss.balance=source", "loss.pseudo_weight=0.5"]])
 def test_student_trains_with_balanced_loss_and_coverage(teacher, tiny_data, tmp_path, extra):
     """The loss levers of issue 13 reach the trainer: a student on GT + pseudo-labels trains with
     them (finite, falling loss), and its loss differs from the thesis loss of the same run."""
@@ -395,5 +396,41 @@ def test_student_trains_with_balanced_loss_and_coverage(teacher, tiny_data, tmp_
         train(TrainJob(config=cfg, sources=sources, out=tmp_path / name, val_data=tiny_data, name=name,
                        generation=1, on_step=lambda step, loss, seen=seen: seen.append(loss)))
         losses[name] = seen
+    # 2 epochs × 3 steps (steps_per_epoch caps the paired loader's 24 // 8 = 3 batches too)
     assert len(losses["lever"]) == 6 and all(math.isfinite(x) for x in losses["lever"])
     assert losses["lever"] != losses["thesis"]
+
+
+def test_paired_batches_compose_cycle_resume_and_stay_disjoint_across_ranks(tiny_data):
+    """Separate batches (data.unlabeled_ratio): B labeled + r·B second-source rows per step,
+    marked source 0/1; the labeled loader cycles; a resume mid-epoch continues the same
+    sequence; two ranks never share a row within a step's draws of an epoch."""
+    from mde.train.data import PairedLoader, SourceSpec, make_loader
+
+    def paired(rank: int = 0, world: int = 1):
+        kw = dict(augment="none", rank=rank, world_size=world, threads=1)
+        return PairedLoader(make_loader([SourceSpec(tiny_data / "labeled")], 2, seed=0, **kw),
+                            make_loader([SourceSpec(tiny_data / "unlabeled")], 6, seed=1, **kw))
+
+    p = paired()
+    assert len(p) == 24 // 6
+    batches = [b for e in range(3) for b in p.epoch(e)]
+    assert len(batches) == 12
+    for b in batches:
+        assert b["image"].shape[0] == b["depth"].shape[0] == 8 == len(b["keys"])
+        assert b["source"].tolist() == [0, 0] + [1] * 6
+    lab_keys = [k for b in batches for k in b["keys"][:2]]
+    assert len(lab_keys) == 24 and len(set(lab_keys[:16])) == 16  # 16 labeled rows: one epoch, then again
+    assert set(lab_keys[16:]) <= set(lab_keys[:16])
+    unl = {k for b in batches[:4] for k in b["keys"][2:]}
+    assert len(unl) == 24 and not unl & set(lab_keys)
+    # resume at epoch 1, batch 2: the same batches as the uninterrupted run
+    again = list(paired().epoch(1, 2))
+    for x, y in zip(again, batches[6:8], strict=True):
+        assert x["keys"] == y["keys"] and np.array_equal(x["image"], y["image"])
+    # two ranks: disjoint labeled and second-source rows in every epoch
+    r0, r1 = paired(0, 2), paired(1, 2)
+    for e in range(2):
+        k0 = [k for b in r0.epoch(e) for k in b["keys"]]
+        k1 = [k for b in r1.epoch(e) for k in b["keys"]]
+        assert k0 and k1 and not set(k0) & set(k1)

@@ -69,7 +69,8 @@ def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:
     w = spec.world
     assert w is not None
     return make_dataset(out, drives=w.drives, frames=w.frames, image_size=w.image_size, seed=w.seed,
-                        progress=progress, labeled_drives=w.labeled_drives, val_drives=w.val_drives)
+                        progress=progress, labeled_drives=w.labeled_drives, val_drives=w.val_drives,
+                        sides=w.sides)
 
 
 def model_keys(cfg: Config, data: Path) -> list[str]:

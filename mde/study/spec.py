@@ -9,7 +9,8 @@ A study file (YAML, TOML or JSON) or a preset name::
     data:                      # either a prepared dataset ...
       path: /data/kitti-prepared
     # ... or a synthetic world the study builds once (shared by every run):
-    #  world: {drives: 21, frames: 10, labeled_drives: 3, val_drives: 1, image_size: [64, 128], seed: 0}
+    #  world: {drives: 25, frames: 10, labeled_drives: 3, val_drives: 1, image_size: [64, 128], seed: 0,
+    #          sides: [l]}
     variants:
       plain: {generations: 0, set: {iterate: {teacher_noise: false}}}
       noisy: {}
@@ -49,17 +50,19 @@ class WorldSpec:
     image_size: tuple[int, int]
     val_drives: int = 1
     seed: int = 0
+    sides: tuple[str, ...] = ("l", "r")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldSpec:
-        known = {"drives", "frames", "labeled_drives", "image_size", "val_drives", "seed"}
+        known = {"drives", "frames", "labeled_drives", "image_size", "val_drives", "seed", "sides"}
         bad = sorted(set(d) - known)
         if bad:
             raise ConfigError(f"study data.world: unknown keys {bad}; valid keys are {sorted(known)}")
         try:
             return cls(drives=int(d["drives"]), frames=int(d["frames"]), labeled_drives=int(d["labeled_drives"]),
                        image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
-                       val_drives=int(d.get("val_drives", 1)), seed=int(d.get("seed", 0)))
+                       val_drives=int(d.get("val_drives", 1)), seed=int(d.get("seed", 0)),
+                       sides=tuple(str(x) for x in d.get("sides", ("l", "r"))))
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise ConfigError(f"study data.world: needs drives, frames, labeled_drives, image_size [H, W] ({e})") from None
 
@@ -166,7 +169,7 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
         "base": "cpu-study",
         "generations": 2,
         "data": {"world": {"drives": 25, "frames": 10, "labeled_drives": 3, "val_drives": 1,
-                           "image_size": [64, 128], "seed": 0}},
+                           "image_size": [64, 128], "seed": 0, "sides": ["l"]}},
         "variants": {
             "plain": {"generations": 0, "set": {"iterate": {"teacher_noise": False}}},
             "noisy": {},

@@ -59,8 +59,12 @@ def epoch_batches(rows: int, batch_size: int, cap: int | None) -> int:
     return min(n, cap) if cap else n
 
 
-def _own_budget(gcfg: Config, rows: int) -> Budget:
-    t = gcfg.train
+def _own_budget(gcfg: Config, rows: int, unlabeled: int = 0) -> Budget:
+    """A student with separate batches (``data.unlabeled_ratio`` r > 0) steps through its
+    pseudo-labelled rows ``r × batch_size`` at a time; otherwise a model steps through its rows."""
+    t, r = gcfg.train, gcfg.data.unlabeled_ratio
+    if r > 0 and unlabeled > 0:
+        return Budget(t.epochs, epoch_batches(unlabeled, t.batch_size * r, t.steps_per_epoch))
     return Budget(t.epochs, epoch_batches(rows, t.batch_size, t.steps_per_epoch))
 
 
@@ -90,7 +94,7 @@ def generation_config(cfg: Config, generation: int, rows: TrainRows) -> tuple[Co
         teacher = _own_budget(cfg.for_generation(0), rows.labeled)
         gcfg = gcfg.replace({"train": {"epochs": teacher.epochs, "steps_per_epoch": teacher.batches_per_epoch}},
                             where="train.budget = steps")
-    return gcfg, _own_budget(gcfg, train_rows)
+    return gcfg, _own_budget(gcfg, train_rows, rows.unlabeled)
 
 
 def describe_rule(cfg: Config) -> str:

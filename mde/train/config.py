@@ -104,6 +104,10 @@ class DataSection:
     val_split: StrictStr = "val"  # "" = no validation
     val_limit: StrictInt | None = 200  # validate on the first N val rows (None = all)
     pseudo_weight: Number = 1.0  # sampling weight of the pseudo-labeled source
+    # Batch composition of a student (issue 13): 0 = uniform draws from labeled ∪ pseudo-labelled
+    # (the thesis); r ≥ 1 = every step a labeled batch of train.batch_size and a pseudo-labelled
+    # batch r times as large (Noisy Student), loss L_gt + loss.pseudo_weight · L_pseudo.
+    unlabeled_ratio: StrictInt = 0
 
     def resolved_augment(self, noise: bool) -> str:
         if self.augment == "auto":
@@ -204,6 +208,7 @@ OPERATIONAL = {
 OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("train", "budget"): "epochs",
     ("iterate", "teacher_budget"): "own",
+    ("data", "unlabeled_ratio"): 0,
     ("loss", "balance"): "pooled",
     ("loss", "pseudo_weight"): 1.0,
     ("loss", "pseudo_coverage"): "full",
@@ -285,6 +290,11 @@ class Config:
         if not d.pseudo_weight > 0:
             raise bad("data.pseudo_weight must be > 0")
         lo = self.loss
+        if d.unlabeled_ratio < 0:
+            raise bad("data.unlabeled_ratio must be ≥ 0 (0 = uniform mixing)")
+        if d.unlabeled_ratio > 0 and lo.balance != "source":
+            raise bad("data.unlabeled_ratio > 0 (separate labeled and pseudo-labelled batches) takes its loss "
+                      "per source: set loss.balance = source (L_gt + loss.pseudo_weight · L_pseudo)")
         if not lo.pseudo_weight >= 0:
             raise bad("loss.pseudo_weight must be ≥ 0")
         if not 0 <= lo.pseudo_top < 1 or (lo.pseudo_coverage == "top") != (lo.pseudo_top > 0):

@@ -10,7 +10,7 @@ count, and a sample's augmentation depends only on ``(seed, epoch, index)``.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,8 @@ from mde.errors import MissingInputError
 from mde.format import Manifest
 from mde.format.rows import open_shard
 
-__all__ = ["SourceSpec", "make_loader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_images"]
+__all__ = ["SourceSpec", "make_loader", "PairedLoader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD",
+           "normalize_images"]
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -61,7 +62,7 @@ class _NativeAdapter:
     def __len__(self) -> int:
         return len(self.loader)
 
-    def epoch(self, epoch: int, start_batch: int = 0) -> Iterator[dict[str, Any]]:
+    def epoch(self, epoch: int, start_batch: int = 0) -> Generator[dict[str, Any], None, None]:
         ld = self.loader
         ld.set_epoch(epoch)
         it = ld.iter(start_batch)
@@ -87,3 +88,50 @@ def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str, see
                      shuffle=shuffle, drop_last=drop_last, threads=threads, prefetch=prefetch,
                      normalize="imagenet", output_size=output_size)
     return _NativeAdapter(ld)
+
+
+class PairedLoader:
+    """Noisy Student's batch composition (issue 13 item 4): every step takes a labeled batch and
+    a pseudo-labelled batch ``ratio`` times as large, from two loaders over disjoint sources.
+
+    An epoch is one pass over the pseudo-labelled loader; the labeled loader cycles through its
+    own epochs, its position a function of the global step (``step // len`` its epoch,
+    ``step % len`` its batch), so a resume at any step restores both. Batches are concatenated
+    (labeled first) with ``source`` 0 for labeled rows and 1 for pseudo-labelled ones; both
+    loaders are rank-sharded, so ranks stay disjoint under DDP.
+    """
+
+    def __init__(self, labeled: _NativeAdapter, pseudo: _NativeAdapter) -> None:
+        self.labeled, self.pseudo = labeled, pseudo
+
+    def __len__(self) -> int:
+        return len(self.pseudo)
+
+    def epoch(self, epoch: int, start_batch: int = 0) -> Iterator[dict[str, Any]]:
+        n_lab, n_unl = len(self.labeled), len(self.pseudo)
+        step = epoch * n_unl + start_batch
+        lab_epoch, lab_batch = divmod(step, n_lab)
+        unl = self.pseudo.epoch(epoch, start_batch)
+        lab = self.labeled.epoch(lab_epoch, lab_batch)
+        try:
+            for u in unl:
+                try:
+                    a = next(lab)
+                except StopIteration:
+                    lab.close()
+                    lab_epoch += 1
+                    lab = self.labeled.epoch(lab_epoch, 0)
+                    a = next(lab)
+                yield _concat(a, u)
+        finally:
+            lab.close()
+            unl.close()
+
+
+def _concat(a: dict[str, Any], u: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {k: np.concatenate([np.asarray(a[k]), np.asarray(u[k])])
+                           for k in ("image", "depth", "index", "seed_index")}
+    out["source"] = np.concatenate([np.zeros(len(a["keys"]), np.int32), np.ones(len(u["keys"]), np.int32)])
+    out["keys"] = list(a["keys"]) + list(u["keys"])
+    out["batch"] = u["batch"]
+    return out

@@ -35,14 +35,15 @@ class DemoPreset:
     image_size: tuple[int, int]
     config: str  # a mde.train.config preset name
     labeled_drives: int | None = None  # None = the synthetic world's own choice (~1/3 of train)
+    sides: tuple[str, ...] = ("l", "r")  # cameras of the train splits (the test split keeps its list's)
 
 
 # The default is laid out as the thesis's data (issue 12): 2 labeled drives (16 frames with GT),
-# 1 val drive, 10 unlabeled drives (100 frames, 1 : 6.25), 4 unseen test drives; the thesis's
-# budget rule (every model 10 epochs over its own set).
+# 1 val drive, 10 unlabeled drives (100 frames, 1 : 6.25), 4 unseen test drives, the left camera
+# of the train drives; the thesis's budget rule (every model 10 epochs over its own set).
 DEMO_PRESETS = {
-    "tiny": DemoPreset(drives=17, frames=10, image_size=(64, 128), config="demo", labeled_drives=2),
-    "small": DemoPreset(drives=17, frames=10, image_size=(128, 256), config="small", labeled_drives=2),
+    "tiny": DemoPreset(drives=17, frames=10, image_size=(64, 128), config="demo", labeled_drives=2, sides=("l",)),
+    "small": DemoPreset(drives=17, frames=10, image_size=(128, 256), config="small", labeled_drives=2, sides=("l",)),
 }
 
 DEMO_NOTE = (
@@ -58,7 +59,7 @@ DEMO_NOTE = (
 
 def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
                  progress: bool = False, shard_rows: int = 64, labeled_drives: int | None = None,
-                 val_drives: int = 1) -> Path:
+                 val_drives: int = 1, sides: tuple[str, ...] = ("l", "r")) -> Path:
     """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
 
     The world's last quarter of drives is the test split (seen by no model). Of the train drives
@@ -92,7 +93,7 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
         raw=world, out=out / "data", annotated=world / "data_depth_annotated",
         train_split=str(out / "splits" / "train.txt"), test_split=str(info.split_files["test"]),
         image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled, val_drives=val or None, test_gt="annotated",
-        shard_rows=shard_rows, progress=progress, workers=2,
+        shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides),
     )
     prepare(cfg)
     return out / "data"
@@ -113,7 +114,7 @@ def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny
     log.info(f"[demo] 1/3 synthetic world + prepared shards in {out} ({p.drives} drives × {p.frames} frames, "
              f"{p.image_size[0]}x{p.image_size[1]})")
     data = make_dataset(out, drives=p.drives, frames=p.frames, image_size=p.image_size, seed=seed,
-                        progress=progress, labeled_drives=p.labeled_drives)
+                        progress=progress, labeled_drives=p.labeled_drives, sides=p.sides)
     t1 = time.perf_counter()
     cfg = load_config(p.config, [f"train.seed={seed}"])
     log.info(f"[demo] 2/3 iterate: teacher + {generations} students ({cfg.model.name}, preset {p.config}) "

@@ -38,7 +38,7 @@ from mde.format import Manifest, manifest_path, sha256_file, write_json_atomic, 
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, config_hash, lr_factor
-from mde.train.data import SourceSpec, make_loader, normalize_images, split_size
+from mde.train.data import PairedLoader, SourceSpec, make_loader, normalize_images, split_size
 from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
 from mde.train.scalars import Scalars
 from mde.train.state import RunFacts, RunSpec, TrainState
@@ -233,11 +233,24 @@ class Trainer:
         if cfg.train.batch_size % world:
             raise InputError(f"train.batch_size {cfg.train.batch_size} (global) is not divisible by {world} ranks")
         per_rank = cfg.train.batch_size // world
-        self.loader = make_loader(
-            self.job.sources, per_rank, augment=cfg.data.resolved_augment(cfg.model.noise), seed=cfg.train.seed,
-            rank=self.dist.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
-            prefetch=cfg.data.prefetch, output_size=self.size if cfg.data.input_size else None,
-        )
+
+        def loader(sources: list[SourceSpec], batch: int, seed: int) -> Any:
+            return make_loader(
+                sources, batch, augment=cfg.data.resolved_augment(cfg.model.noise), seed=seed,
+                rank=self.dist.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
+                prefetch=cfg.data.prefetch, output_size=self.size if cfg.data.input_size else None,
+            )
+
+        pseudo = [s for s in self.job.sources if s.depth_from is not None]
+        if cfg.data.unlabeled_ratio > 0 and pseudo:
+            labeled = [s for s in self.job.sources if s.depth_from is None]
+            if not labeled:
+                raise InputError("data.unlabeled_ratio > 0 needs a labeled source besides the pseudo-labelled one")
+            # Its own augmentation stream: sample i of either loader must not share draws.
+            self.loader = PairedLoader(loader(labeled, per_rank, cfg.train.seed),
+                                       loader(pseudo, per_rank * cfg.data.unlabeled_ratio, cfg.train.seed + 7919))
+        else:
+            self.loader = loader(self.job.sources, per_rank, cfg.train.seed)
         n = len(self.loader)
         self.n_batches = min(n, cfg.train.steps_per_epoch) if cfg.train.steps_per_epoch else n
         if self.n_batches < 1:
@@ -248,6 +261,8 @@ class Trainer:
         """Rows of a pseudo-label left out of the loss (``loss.pseudo_coverage``), as a fraction."""
         lo = self.cfg.loss
         self.pseudo_sources = [i for i, s in enumerate(self.job.sources) if s.depth_from is not None]
+        if isinstance(self.loader, PairedLoader):
+            self.pseudo_sources = [1]  # the paired batch marks its pseudo-labelled rows source 1
         if lo.pseudo_coverage == "top":
             return float(lo.pseudo_top)
         if lo.pseudo_coverage == "gt_rows" and self.pseudo_sources:
