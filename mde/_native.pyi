@@ -2,7 +2,7 @@
 
 from os import PathLike
 from pathlib import Path
-from typing import Any, final
+from typing import Any, Literal, TypedDict, final
 
 import numpy as np
 import numpy.typing as npt
@@ -49,46 +49,135 @@ shard_format_version: int
 
 _Path = str | PathLike[str]
 
-def read_calib(path: _Path) -> dict[str, list[float] | str]: ...
-def load_stereo_calib(date_dir: _Path, camera: int) -> dict[str, Any]: ...
-def read_velodyne(path: _Path) -> npt.NDArray[np.float32]: ...
+# Mode strings (aliases accepted by the core are spelled out where it has them).
+_DepthMode = Literal["camera_z", "camera-z", "z", "velo_x", "velo-x", "x"]
+_ImageFilter = Literal["bilinear", "area"]
+_DepthResize = Literal["nearest", "min", "min-pool", "closest"]
+_CropName = Literal["garg", "eigen", "kb"]
+_PrepareDepth = Literal["none", "camera_z", "velo_x", "annotated"]
+_Compression = Literal["zstd", "lz4", "none"]
+
+class _StereoCalib(TypedDict):
+    p_rect: npt.NDArray[np.float64]
+    r_rect: npt.NDArray[np.float64]
+    r_velo: npt.NDArray[np.float64]
+    t_velo: list[float]
+    velo_to_image: npt.NDArray[np.float64]
+    width: int
+    height: int
+    intrinsics: list[float]
+    baseline_to_cam0: float
+
+class _AugmentConfig(TypedDict, total=False):
+    """An augmentation config; a partial one may name its base with ``preset``."""
+
+    preset: str
+    hflip_p: float
+    color_p: float
+    gamma: list[float]
+    brightness: list[float]
+    gain: list[float]
+    saturation: list[float]
+    crop_p: float
+    crop_scale: list[float]
+    rotate_p: float
+    rotate_deg: float
+
+class _AugmentParams(TypedDict):
+    """The parameters one augmentation draw used."""
+
+    flip: bool
+    color: bool
+    gamma: float
+    brightness: float
+    gain: list[float]
+    saturation: float
+    crop: bool
+    crop_scale: float
+    crop_box: tuple[int, int, int, int] | None
+    rotate: bool
+    angle: float
+
+class _BatchMeta(TypedDict):
+    """``next_into``'s batch: the arrays went into the caller's buffers, ``n`` rows of them."""
+
+    keys: list[str]
+    index: npt.NDArray[np.int64]
+    seed_index: npt.NDArray[np.int64]
+    source: npt.NDArray[np.int32]
+    batch: int
+    n: int
+
+class _Batch(TypedDict):
+    """One loader batch: images N×3×H×W float32, depth N×1×H×W float32 metres (0 = invalid)."""
+
+    image: npt.NDArray[np.float32]
+    depth: npt.NDArray[np.float32]
+    keys: list[str]
+    index: npt.NDArray[np.int64]
+    seed_index: npt.NDArray[np.int64]
+    source: npt.NDArray[np.int32]
+    batch: int
+
+def read_calib(path: _Path) -> dict[str, list[float] | str]:
+    """A KITTI calibration text file as ``{key: numbers or text}``."""
+def load_stereo_calib(date_dir: _Path, camera: int) -> _StereoCalib:
+    """The projection of a drive date's velodyne into camera 2 or 3."""
+def read_velodyne(path: _Path) -> npt.NDArray[np.float32]:
+    """A velodyne ``.bin`` scan as N×4 float32 (x, y, z, reflectance)."""
 def project_velodyne(
-    points: npt.NDArray[np.float32], date_dir: _Path, camera: int, mode: str = "camera_z"
-) -> npt.NDArray[np.float32]: ...
+    points: npt.NDArray[np.float32], date_dir: _Path, camera: int, mode: _DepthMode = "camera_z"
+) -> npt.NDArray[np.float32]:
+    """A scan projected into camera ``camera``'s image as an H×W depth map (0 = no point)."""
 def project_points(
     points: npt.NDArray[np.float32],
     velo_to_image: npt.NDArray[np.float64],
     width: int,
     height: int,
-    mode: str = "camera_z",
-) -> npt.NDArray[np.float32]: ...
-def read_rgb_png(path: _Path) -> npt.NDArray[np.uint8]: ...
-def read_depth_png(path: _Path) -> npt.NDArray[np.uint16]: ...
-def write_png(path: _Path, array: npt.NDArray[np.uint8] | npt.NDArray[np.uint16]) -> None: ...
+    mode: _DepthMode = "camera_z",
+) -> npt.NDArray[np.float32]:
+    """Points projected with an explicit 3×4 velodyne-to-image matrix."""
+def read_rgb_png(path: _Path) -> npt.NDArray[np.uint8]:
+    """An 8-bit PNG as H×W×3 uint8."""
+def read_depth_png(path: _Path) -> npt.NDArray[np.uint16]:
+    """A 16-bit depth PNG (metres·256, 0 = invalid) as H×W uint16."""
+def write_png(path: _Path, array: npt.NDArray[np.uint8] | npt.NDArray[np.uint16]) -> None:
+    """An H×W×3 uint8 or H×W uint16 array as PNG, written atomically."""
 def resize_image(
-    image: npt.NDArray[np.uint8], height: int, width: int, filter: str = "bilinear"
-) -> npt.NDArray[np.uint8]: ...
-def resize_depth(depth: npt.NDArray[Any], height: int, width: int, mode: str = "nearest") -> npt.NDArray[Any]: ...
-def crop_box(name: str, height: int, width: int) -> tuple[int, int, int, int]: ...
-def read_split(path: _Path) -> list[str]: ...
-def parse_key(line: str) -> str: ...
-def verify_shard(path: _Path) -> int: ...
-def read_shard(path: _Path) -> list[dict[str, Any]]: ...
+    image: npt.NDArray[np.uint8], height: int, width: int, filter: _ImageFilter = "bilinear"
+) -> npt.NDArray[np.uint8]:
+    """An RGB image resized (bilinear or area)."""
+def resize_depth(
+    depth: npt.NDArray[Any], height: int, width: int, mode: _DepthResize = "nearest"
+) -> npt.NDArray[Any]:
+    """A sparse depth map resized without blending depths (nearest or min-pool)."""
+def crop_box(name: _CropName, height: int, width: int) -> tuple[int, int, int, int]:
+    """An evaluation crop as (top, bottom, left, right) for an H×W frame."""
+def read_split(path: _Path) -> list[str]:
+    """A split list file as frame keys."""
+def parse_key(line: str) -> str:
+    """One split-list line as a frame key."""
+def verify_shard(path: _Path) -> int:
+    """Read a shard end to end; its row count."""
+def read_shard(path: _Path) -> list[dict[str, Any]]:
+    """Every row of a shard as a dict of column values."""
 
 @final
 class PrepareWriter:
+    """Writes one prepared shard from KITTI keys, on a background thread (prepare-kitti)."""
+
     def __new__(
         cls,
         path: _Path,
         raw_root: _Path,
-        depth: str = "none",
+        depth: _PrepareDepth = "none",
         *,
         annotated_root: _Path | None = None,
         size: tuple[int, int] | None = None,
-        image_filter: str = "bilinear",
-        depth_resize: str = "nearest",
+        image_filter: _ImageFilter = "bilinear",
+        depth_resize: _DepthResize = "nearest",
         missing_depth_is_null: bool = False,
-        compression: str = "zstd",
+        compression: _Compression = "zstd",
         compression_level: int | None = None,
         metadata: dict[str, str] | None = None,
         workers: int = 1,
@@ -102,19 +191,23 @@ class PrepareWriter:
 
 # ---- augmentation, loader and pseudo-label shards (docs/loader.md) -------------------------
 
-def augment_preset(name: str) -> dict[str, Any]: ...
+def augment_preset(name: str) -> _AugmentConfig:
+    """The full config of an augmentation preset (none, default, student)."""
 def augment_sample(
     image: npt.NDArray[np.uint8],
     depth: npt.NDArray[np.float32] | None,
-    config: str | dict[str, Any] | None,
+    config: str | _AugmentConfig | dict[str, Any] | None,
     seed: int,
     epoch: int,
     index: int,
     *,
     output_size: tuple[int, int] | None = None,
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], dict[str, Any]]: ...
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], _AugmentParams]:
+    """One sample augmented exactly as the loader does for ``(seed, epoch, index)``."""
 @final
 class Loader:
+    """The batch loader (docs/loader.md); mde.data.ShardLoader wraps it."""
+
     def __new__(
         cls,
         sources: list[tuple[_Path, _Path | None, float]],
@@ -128,14 +221,14 @@ class Loader:
         threads: int = 2,
         prefetch: int = 2,
         normalize: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None,
-        augment: str | dict[str, Any] | None = None,
+        augment: str | _AugmentConfig | dict[str, Any] | None = None,
         weights: list[float] | None = None,
         output_size: tuple[int, int] | None = None,
         cache_mb: int = 256,
     ) -> Loader: ...
     def key(self, row: int) -> str: ...
     def epoch_indices(self, epoch: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
-    def load_batch(self, epoch: int, number: int) -> dict[str, Any]: ...
+    def load_batch(self, epoch: int, number: int) -> _Batch: ...
     def iter(self, epoch: int, start_batch: int = 0) -> LoaderIterator: ...
     @property
     def num_samples(self) -> int: ...
@@ -150,26 +243,28 @@ class Loader:
     @property
     def source_counts(self) -> list[int]: ...
     @property
-    def augment(self) -> dict[str, Any]: ...
+    def augment(self) -> _AugmentConfig: ...
 @final
 class LoaderIterator:
     def __iter__(self) -> LoaderIterator: ...
-    def __next__(self) -> dict[str, Any]: ...
+    def __next__(self) -> _Batch: ...
     def next_into(
         self, image: npt.NDArray[np.float32], depth: npt.NDArray[np.float32]
-    ) -> dict[str, Any] | None: ...
+    ) -> _BatchMeta | None: ...
     def close(self) -> None: ...
     @property
     def remaining(self) -> int: ...
 @final
 class PseudoWriter:
+    """Writes one pseudo-label shard (docs/shards.md)."""
+
     def __new__(
         cls,
         path: _Path,
         height: int,
         width: int,
         *,
-        compression: str = "zstd",
+        compression: _Compression = "zstd",
         metadata: dict[str, str] | None = None,
     ) -> PseudoWriter: ...
     def write(
@@ -184,4 +279,5 @@ class PseudoWriter:
     def rows(self) -> int: ...
     @property
     def path(self) -> Path: ...
-def read_pseudo(path: _Path) -> list[tuple[str, npt.NDArray[np.uint16]]]: ...
+def read_pseudo(path: _Path) -> list[tuple[str, npt.NDArray[np.uint16]]]:
+    """A pseudo-label shard as (key, H×W uint16 metres·256) pairs."""

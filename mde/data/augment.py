@@ -34,7 +34,7 @@ def preset(name: str) -> dict[str, Any]:
     """The full configuration dict of a preset."""
     from mde import _native
 
-    return _native.augment_preset(name)
+    return dict(_native.augment_preset(name))
 
 
 def resolve(augment: AugmentSpec) -> str | dict[str, Any] | None:
@@ -71,4 +71,6 @@ def augment_sample(
     image = np.ascontiguousarray(image, dtype=np.uint8)
     if depth is not None:
         depth = np.ascontiguousarray(depth, dtype=np.float32)
-    return _native.augment_sample(image, depth, resolve(config), seed, epoch, index, output_size=output_size)
+    img, dep, params = _native.augment_sample(image, depth, resolve(config), seed, epoch, index,
+                                              output_size=output_size)
+    return img, dep, dict(params)

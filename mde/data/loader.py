@@ -189,7 +189,7 @@ class ShardLoader:
     @property
     def augment(self) -> dict[str, Any]:
         """The resolved augmentation config."""
-        return self._native.augment
+        return dict(self._native.augment)
 
     @property
     def epoch(self) -> int:
@@ -214,7 +214,7 @@ class ShardLoader:
 
     def load_batch(self, number: int, epoch: int | None = None) -> dict[str, Any]:
         """Decode one batch synchronously (random access; the same data iteration yields)."""
-        return self._native.load_batch(self._epoch if epoch is None else int(epoch), int(number))
+        return dict(self._native.load_batch(self._epoch if epoch is None else int(epoch), int(number)))
 
     # -- iteration -----------------------------------------------------------------------------
     def __iter__(self) -> "EpochIterator":
@@ -286,15 +286,17 @@ class EpochIterator(Iterator[dict[str, Any]]):
         return self._it.remaining
 
     def __next__(self) -> dict[str, Any]:
+        b: dict[str, Any]
         if self._buffers is None:
-            b = next(self._it)
+            b = dict(next(self._it))
         else:
             img, dep = self._buffers[self._k % len(self._buffers)]
             meta = self._it.next_into(img, dep)
             if meta is None:
                 raise StopIteration
-            n = meta.pop("n")
-            b = {"image": img[:n], "depth": dep[:n], **meta}
+            n = meta["n"]
+            b = {"image": img[:n], "depth": dep[:n], "keys": meta["keys"], "index": meta["index"],
+                 "seed_index": meta["seed_index"], "source": meta["source"], "batch": meta["batch"]}
             self._k += 1
         if self._loader._token == self._token:
             self._loader._consumed = b["batch"] + 1

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -130,7 +130,7 @@ def write_pseudo_split(
     *,
     shard_rows: int = 64,
     batch_rows: int = 16,
-    compression: str = "zstd",
+    compression: Literal["zstd", "lz4", "none"] = "zstd",
     metadata: dict | None = None,
 ) -> list[Path]:
     """Write a pseudo-label generation (``PseudoWriter`` shards + manifest.json) for ``keys``

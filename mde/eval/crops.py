@@ -18,7 +18,7 @@ Protocols (what pixels are scored):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 
@@ -77,7 +77,8 @@ def _native_box(name: str, height: int, width: int) -> Box:
     from mde import _native
 
     _check_size(height, width)
-    return Box(*_native.crop_box(name, int(height), int(width)))  # InputError on a smaller frame
+    # the core names an unknown crop in its InputError; InputError on a smaller frame too
+    return Box(*_native.crop_box(cast(Any, name), int(height), int(width)))
 
 
 def garg_box(height: int, width: int) -> Box:

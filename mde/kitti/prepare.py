@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from mde import __version__
 from mde.errors import InputError, MissingInputError
@@ -36,6 +36,9 @@ from mde.runlock import hold
 log = logging.getLogger(__name__)
 
 
+DepthName = Literal["none", "camera_z", "velo_x", "annotated"]
+
+
 @dataclass
 class PrepareConfig:
     raw: Path
@@ -52,10 +55,10 @@ class PrepareConfig:
     labeled_drives: list[str] | None = None
     val_drives: list[str] | None = None
     sides: tuple[str, ...] = ("l", "r")
-    compression: str = "zstd"
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
     compression_level: int | None = None  # zstd only; None = 1 (images barely compress further)
-    image_filter: str = "bilinear"
-    depth_resize: str = "nearest"
+    image_filter: Literal["bilinear", "area"] = "bilinear"
+    depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
     batch_rows: int = 16
     workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
@@ -75,12 +78,12 @@ class PrepareConfig:
 class SplitPlan:
     name: str
     keys: list[str]
-    depth: str  # native depth source name
+    depth: DepthName  # native depth source name
     size: tuple[int, int] | None
     null_ok: bool = False
 
 
-def _depth_names(cfg: PrepareConfig) -> tuple[str, str]:
+def _depth_names(cfg: PrepareConfig) -> tuple[DepthName, DepthName]:
     train_gt = cfg.train_gt
     if train_gt == "auto":
         train_gt = "annotated" if cfg.annotated else "raw"
@@ -90,8 +93,8 @@ def _depth_names(cfg: PrepareConfig) -> tuple[str, str]:
         if v not in ("raw", "annotated"):
             raise InputError(f"{name} must be raw or annotated, got {v!r}")
     # Published practice: training GT uses camera z, the raw Eigen test GT lidar forward x.
-    train = "annotated" if train_gt == "annotated" else "camera_z"
-    test = "annotated" if cfg.test_gt == "annotated" else "velo_x"
+    train: DepthName = "annotated" if train_gt == "annotated" else "camera_z"
+    test: DepthName = "annotated" if cfg.test_gt == "annotated" else "velo_x"
     return train, test
 
 

@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -75,7 +75,7 @@ class PseudoJob:
     batch_size: int = 8
     shard_rows: int = 512
     confidence: bool = False
-    compression: str = "zstd"
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
     device: str = "auto"
     amp: bool = False
     threads: int | None = None  # torch intra-op threads (labels' last bits depend on it on CPU)

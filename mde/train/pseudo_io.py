@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -190,7 +190,8 @@ class PyPseudoWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-def open_writer(path: Path, height: int, width: int, *, compression: str, metadata: dict[str, str]) -> Any:
+def open_writer(path: Path, height: int, width: int, *, compression: Literal["zstd", "lz4", "none"],
+                metadata: dict[str, str]) -> Any:
     from mde import _native
 
     if hasattr(_native, "PseudoWriter"):
