@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mde.study.stats import paired_difference, summarize, t_quantile_975
@@ -203,3 +204,37 @@ def test_study_spec_errors(tmp_path: Path):
     assert labels == ["Noisy-Teacher − Teacher", "Student-1 − Noisy-Teacher", "Student-2 − Student-1",
                       "Student-1 − Noisy-Teacher (equal budget)"]
     assert load_study("thesis-study", data=tmp_path).data_path == tmp_path
+
+
+def test_pseudo_label_quality_against_exact_depth(tmp_path: Path):
+    """Pseudo-labels 10 % too far everywhere except the top third, 50 % too far there: the
+    scores recover both, per band and over the frame; the GT share counts pixels."""
+    from mde import _native
+    from mde.format import Manifest, ShardEntry, sha256_file
+    from mde.study.pseudo_quality import pseudo_label_quality
+
+    h, w = 12, 24
+    world = tmp_path / "world"
+    exact = np.linspace(5.0, 40.0, h * w, dtype=np.float32).reshape(h, w)
+    keys = []
+    for f in range(3):
+        d = world / "2011_09_26" / "2011_09_26_drive_1001_sync" / "dense_depth" / "image_02"
+        d.mkdir(parents=True, exist_ok=True)
+        # the exact map at twice the label resolution: nearest sampling at pixel centres
+        np.save(d / f"{f:010d}.npy", np.repeat(np.repeat(exact, 2, 0), 2, 1))
+        keys.append(f"2011_09_26/2011_09_26_drive_1001_sync {f:010d} l")
+    pred = exact * 1.1
+    pred[:4] = exact[:4] * 1.5
+    pdir = tmp_path / "pseudo"
+    pdir.mkdir()
+    wr = _native.PseudoWriter(str(pdir / "p.arrow"), h, w, compression="zstd")
+    wr.write(keys, np.stack([pred] * 3))
+    rows = wr.finish()
+    Manifest(rows=rows, complete=True, shards=[ShardEntry(file="p.arrow", rows=rows, sha256=sha256_file(pdir / "p.arrow"),
+                                                          bytes=(pdir / "p.arrow").stat().st_size)]).write_atomic(pdir)
+    q = pseudo_label_quality(pdir, world)
+    assert q["images"] == 3
+    assert q["bands"]["top third"]["abs_rel"] == pytest.approx(0.5, abs=0.01)
+    assert q["bands"]["middle third"]["abs_rel"] == pytest.approx(0.1, abs=0.01)
+    assert q["bands"]["bottom third"]["abs_rel"] == pytest.approx(0.1, abs=0.01)
+    assert q["all"]["abs_rel"] == pytest.approx((0.5 + 0.1 + 0.1) / 3, abs=0.01)

@@ -119,6 +119,10 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
                            "per_seed": {m: {str(s): v for s, v in t["models"].get(m, {}).items()} for m in models},
                            "summary": summ, "differences": diffs})
         lines.append("")
+    quality: list[dict[str, Any]] = []
+    if spec.world is not None:
+        lines_q, quality = _pseudo_section(spec, runs, out, data)
+        lines += lines_q
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
     plot_paths = []
@@ -138,11 +142,48 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
         "runs": [{"variant": r.variant, "seed": r.seed, "run_dir": str(r.run_dir), "models": r.keys,
                   "trained": r.trained} for r in runs],
         "rows": {m: spec.row_name(m) for m in models},
-        "tables": doc_tables, "plots": plot_paths,
+        "tables": doc_tables, "plots": plot_paths, "pseudo_labels": quality,
     }
     write_json_atomic(out / "study.json", doc)
     return {"markdown": md, "summary_md": str(out / "summary.md"), "study_json": str(out / "study.json"),
             "tables": doc_tables, "plots": plot_paths}
+
+
+def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
+                    ) -> tuple[list[str], list[dict[str, Any]]]:
+    """Pseudo-label error against the synthetic world's exact depth per generation, by row
+    band, and the GT share of a student's loss pixels."""
+    from mde.study.pseudo_quality import BANDS, loss_pixel_shares, pseudo_label_quality
+
+    rows: list[dict[str, Any]] = []
+    for r in runs:
+        for g in range(1, len(r.keys)):
+            pdir = r.run_dir / f"gen{g}" / "pseudo"
+            if (pdir / "manifest.json").is_file() and not any(x["model"] == r.keys[g] for x in rows):
+                q = pseudo_label_quality(pdir, out / "world")
+                q.update(variant=r.variant, seed=r.seed, generation=g, model=r.keys[g],
+                         shares=loss_pixel_shares(data, pdir))
+                rows.append(q)
+    if not rows:
+        return [], rows
+    lines = ["## Pseudo-labels against the exact depth", "",
+             "AbsRel of each generation's pseudo-labels (made by generation g − 1) against the synthetic "
+             "world's exact depth (0 < d ≤ 80 m), over the frame and by row band; the GT share is that of "
+             "a student's pooled loss pixels per epoch (labeled images × GT pixels against unlabeled "
+             "images × pseudo-label pixels).", "",
+             "| variant | seed | gen | all | " + " | ".join(b for b, _, _ in BANDS) + " | GT share of loss pixels |",
+             "|---|---:|---:|---:|" + "---:|" * len(BANDS) + "---:|"]
+    for q in sorted(rows, key=lambda x: (x["variant"], x["generation"], x["seed"])):
+        bands = " | ".join(_fmt(q["bands"][b]["abs_rel"]) for b, _, _ in BANDS)
+        lines.append(f"| {q['variant']} | {q['seed']} | {q['generation']} | {_fmt(q['all']['abs_rel'])} | {bands} | "
+                     f"{100 * q['shares']['gt_share_of_loss_pixels']:.1f} % |")
+    sh = rows[0]["shares"]
+    lines += ["", f"Per epoch a student sees {sh['labeled_images']} labeled images with "
+                  f"{sh['gt_pixels_per_image']:.0f} GT pixels each and {sh['unlabeled_images']} pseudo-labelled "
+                  f"images with {sh['pseudo_pixels_per_image']:.0f} pixels each: GT images are "
+                  f"{100 * sh['gt_share_of_images']:.1f} % of the images but "
+                  f"{100 * sh['gt_share_of_loss_pixels']:.1f} % of the loss pixels.", ""]
+    return lines, rows
 
 
 def chains(spec: StudySpec) -> dict[str, list[str]]:
