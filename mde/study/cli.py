@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 from mde.errors import EXIT_OK, InputError
@@ -40,6 +41,16 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
+def _command(a: argparse.Namespace) -> str:
+    """The command line that regenerates this study (for its report)."""
+    parts = ["mde study", "--config", str(a.config), "--seeds", a.seeds, "--out", str(a.out)]
+    if a.data is not None:
+        parts += ["--data", str(a.data)]
+    for s in a.set or []:
+        parts += ["--set", s]
+    return " ".join(shlex.quote(p) if p != "mde study" else p for p in parts)
+
+
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.description = DESCRIPTION
     p.add_argument("--config", required=True,
@@ -63,7 +74,7 @@ def run_study_command(a: argparse.Namespace) -> int:
     seeds = _seeds(a.seeds)
     with hold(a.out, "mde study"):
         s = run_study(StudyJob(spec=spec, seeds=seeds, out=a.out, device=a.device, progress=a.progress,
-                               callbacks=getattr(a, "callbacks", None) or Callbacks()))
+                               callbacks=getattr(a, "callbacks", None) or Callbacks(), command=_command(a)))
     print(s["markdown"])
     print(f"summary: {s['summary_md']}; study.json: {s['study_json']}; plots: {', '.join(s['plots'])}\n"
           f"study finished in {s['seconds']:.0f} s ({s['trained_now']} model(s) trained by this call)")

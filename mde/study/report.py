@@ -8,6 +8,7 @@ count, the budget rule, the GT and the protocol.
 from __future__ import annotations
 
 import json
+import os
 import platform
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,13 +59,29 @@ def _caption(spec: StudySpec, seeds: list[int], t: dict[str, Any]) -> str:
             f"{describe_rule(spec.base)} · {gt_protocol} · {rest}")
 
 
-def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: Path, data: Path) -> dict[str, Any]:
+def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: Path, data: Path, *,
+                 command: str | None = None, seconds_total: float | None = None) -> dict[str, Any]:
     from mde.study.plots import plot_study
 
     tables = collect(runs)
     comps = spec.resolved_comparisons()
     models = spec.models()
-    lines = ["# mde study", "",
+    machine = {"platform": platform.platform(), "python": platform.python_version(),
+               "cpus": len(os.sched_getaffinity(0)), "processor": platform.processor() or platform.machine()}
+    try:
+        import torch
+
+        machine["torch"] = torch.__version__
+        machine["device"] = "cuda: " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
+    except ImportError:
+        pass
+    lines = ["# mde study", ""]
+    if command:
+        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines += [f"Machine: {machine['cpus']} CPU core(s), {machine.get('device', 'cpu')}, {machine['platform']}, "
+              f"torch {machine.get('torch', '-')}."
+              + (f" Wall time of the calls that trained: {seconds_total / 60:.1f} min." if seconds_total else ""), ""]
+    lines += [
              f"Variants: {', '.join(f'`{v.name}` ({v.generations} student generation(s))' for v in spec.variants)}; "
              f"seeds {', '.join(map(str, seeds))}; base model `{spec.base.model.name}`; data `{data}`. "
              "Differences are paired by seed (A − B of the same seed); the interval is the 95 % t interval of "
@@ -137,8 +154,7 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
     doc = {
         "format": "mde-study", "version": 1, "spec": spec.source, "base_config": spec.base.to_dict(),
         "seeds": seeds, "budget_rule": describe_rule(spec.base), "data": str(data),
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpus": len(__import__("os").sched_getaffinity(0))},
+        "machine": machine, "command": command, "seconds_total": seconds_total,
         "runs": [{"variant": r.variant, "seed": r.seed, "run_dir": str(r.run_dir), "models": r.keys,
                   "trained": r.trained} for r in runs],
         "rows": {m: spec.row_name(m) for m in models},

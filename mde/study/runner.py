@@ -50,6 +50,7 @@ class StudyJob:
     device: str | None = None
     progress: bool | None = None
     callbacks: Callbacks = field(default_factory=Callbacks)
+    command: str | None = None  # the command line, for the report's header
 
 
 @dataclass
@@ -157,11 +158,15 @@ def run_study(job: StudyJob) -> dict[str, Any]:
                                callbacks=job.callbacks))
             r.trained = [not d for d in done_before]
         runs.append(r)
-    summary = write_report(spec, job.seeds, runs, out, data)
-    summary["seconds"] = time.perf_counter() - t0
-    summary["trained_now"] = sum(sum(r.trained) for r in runs)
+    seconds = time.perf_counter() - t0
+    trained_now = sum(sum(r.trained) for r in runs)
+    before = read_json(out / STUDY_FILE)
+    # Wall time over every call that trained something (a call that only reports adds nothing).
+    total = float(before.get("seconds_total", before.get("seconds_last_call", 0.0))) + (seconds if trained_now else 0.0)
+    summary = write_report(spec, job.seeds, runs, out, data, command=job.command, seconds_total=total)
+    summary["seconds"] = seconds
+    summary["trained_now"] = trained_now
     doc = read_json(out / STUDY_FILE)
-    doc["seconds_last_call"] = round(summary["seconds"], 1)
-    doc["trained_by_last_call"] = summary["trained_now"]
+    doc.update(seconds_last_call=round(seconds, 1), trained_by_last_call=trained_now, seconds_total=round(total, 1))
     write_json_atomic(out / STUDY_FILE, doc)
     return summary
