@@ -168,7 +168,7 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
     "cpu-study": {
         "base": "cpu-study",
         "generations": 2,
-        "data": {"world": {"drives": 25, "frames": 10, "labeled_drives": 3, "val_drives": 1,
+        "data": {"world": {"drives": 17, "frames": 10, "labeled_drives": 2, "val_drives": 1,
                            "image_size": [64, 128], "seed": 0, "sides": ["l"]}},
         "variants": {
             "plain": {"generations": 0, "set": {"iterate": {"teacher_noise": False}}},
