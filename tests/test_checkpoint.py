@@ -157,6 +157,22 @@ def test_round_trip_layout_and_bytes_independent_of_dict_order(tmp_path):
     assert (tmp_path / "a.safetensors").read_bytes() == (tmp_path / "b.safetensors").read_bytes()
 
 
+def test_header_length_ending_in_0x80_is_no_pickle(tmp_path):
+    """A safetensors file starts with its header's length: one of 256 lengths has the low byte
+    0x80, a pickle's first byte. Such a checkpoint (seen: a 147,840-byte header) still loads."""
+    for pad in range(256):
+        ck = {"model_config": {}, "model": {"w": torch.zeros(2)}, "name": "x" * pad}
+        C.save_atomic(ck, tmp_path / "h.safetensors")
+        head = (tmp_path / "h.safetensors").read_bytes()[:16]
+        if head[0] == 0x80:
+            break
+    else:
+        raise AssertionError("no name length gave a header length ending in 0x80")
+    assert not C.is_pickle(head)
+    assert C.load(tmp_path / "h.safetensors")["name"] == "x" * pad
+    assert C.is_pickle(pickle.dumps({"a": 1})[:16]) and C.is_pickle(b"PK\x03\x04" + bytes(12))
+
+
 def test_channels_last_weights_are_stored_dense(tmp_path):
     """A channels_last model (train.channels_last on GPU) hands out non-contiguous weights."""
     conv = torch.nn.Conv2d(3, 4, 3).to(memory_format=torch.channels_last)

@@ -62,7 +62,11 @@ def legacy_message(path: Path) -> str:
 
 
 def is_pickle(head: bytes) -> bool:
-    """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``)."""
+    """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``), given a
+    file's first 16 bytes. A safetensors file (an 8-byte little-endian header length, then the
+    JSON header's ``{``) is none, even where its length's low byte happens to be ``0x80``."""
+    if len(head) >= 9 and head[8:9] == b"{":
+        return False  # safetensors; "{" is no pickle opcode, so no pickle has it at byte 8
     return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
 
 
