@@ -52,7 +52,9 @@ OUT/prepare.json. The train list is partitioned by frame (both cameras of a fram
 side) with a seeded RNG into labeled : unlabeled at --labeled-ratio, plus a val share the size
 of the labeled one; the defaults reproduce the thesis's 5,790 labeled / 34,736 unlabeled images
 (and 5,790 val) from the BTS Eigen train list. Train images are resized to --image-size; test
-images and GT stay at native resolution, as evaluation needs.
+images and GT stay at native resolution, as evaluation needs. With --annotated the test frames
+are kept with both GTs: OUT/test/ (raw lidar, all 697 Eigen frames) and OUT/test-annotated/ (the
+improved GT, the 652 that have it); `mde evaluate` and `mde iterate` score both (--test-gt).
 
 Rerunning the same command resumes: finished shards are verified against the manifest (size
 and sha256) and kept, missing or corrupt ones are rebuilt.
@@ -95,8 +97,11 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the labeled/unlabeled/val partition (default 0)")
     p.add_argument("--train-gt", choices=["auto", "raw", "annotated"], default="auto",
                    help="labels for labeled/val: annotated PNGs or projected raw lidar (camera z); auto = annotated when --annotated is given")
-    p.add_argument("--test-gt", choices=["raw", "annotated"], default="raw",
-                   help="test GT: raw lidar forward distance (the Eigen 697 protocol, default) or annotated (frames without it are stored as null and reported)")
+    p.add_argument("--test-gt", choices=["auto", "both", "raw", "annotated"], default="auto",
+                   help="test GT, each kept as its own split at native resolution: raw = lidar forward distance in test/ "
+                        "(every test frame: the Eigen 697 protocol), annotated = improved GT in test-annotated/ (only the "
+                        "frames that have it, 652 of the Eigen 697; the others are listed in its manifest and reported by "
+                        "evaluation), both; auto (default) = both when --annotated is given, else raw")
     p.add_argument("--no-val", dest="val", action="store_false", help="do not write the val split")
     p.add_argument("--labeled-drives", type=_lines, metavar="FILE", help="partition by drive: these drives (one per line) are labeled, the other train drives unlabeled")
     p.add_argument("--val-drives", type=_lines, metavar="FILE", help="with --labeled-drives: drives held out as val")
@@ -126,6 +131,8 @@ def _run_prepare(a: argparse.Namespace) -> int:
     counts = ", ".join(f"{k} {v}" for k, v in s["counts"].items())
     rate = f" at {s['images_per_s']:.1f} images/s" if s["images_per_s"] else ""
     print(f"prepared {s['out']}: {counts} images; built {s['built_images']}{rate}, reused {s['reused_shards']} shards")
+    for k, v in s["missing_gt"].items():
+        print(f"  {k}: {v} test frames have no GT of this kind (left out, listed in its manifest; evaluation reports them)")
     for k, v in s["null_depth"].items():
         print(f"  {k}: {v} images have no GT of this kind (stored as null depth; evaluation reports and excludes them)")
     for k, v in s["skipped"].items():

@@ -463,6 +463,117 @@ def test_predictions_npz_and_png_folder_agree(real_shard, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
+# Both test GT variants (prepare-kitti --annotated keeps raw lidar in test/, improved GT in
+# test-annotated/; evaluate scores both, one captioned table per GT variant x protocol)
+
+
+@pytest.fixture(scope="module")
+def both_gt_data(tmp_path_factory) -> Path:
+    """The real sample prepared with both test GTs: 3 test frames with raw lidar, of which the 2
+    of drive 0001 frame 5 have improved GT (drive 0009 frame 0 is one of the 45 without)."""
+    from mde.cli import main
+
+    tmp = tmp_path_factory.mktemp("both-gt")
+    (tmp / "train.txt").write_text("2011_09_26/2011_09_26_drive_0009_sync 1 l\n")
+    (tmp / "test.txt").write_text(f"{KEY_L}\n{KEY_NULL}\n{KEY_R}\n")
+    out = tmp / "data"
+    code = main(["prepare-kitti", "--raw", str(sample("kitti_raw_sample")), "--annotated",
+                 str(sample("kitti_depth_annotated_sample", "data_depth_annotated")),
+                 "--train-split", str(tmp / "train.txt"), "--test-split", str(tmp / "test.txt"),
+                 "--out", str(out), "--labeled-ratio", "1:0", "--no-val", "--no-progress",
+                 "--train-gt", "raw", "--allow-overlap", "--workers", "2"])
+    assert code == 0
+    return out
+
+
+def test_evaluate_reports_both_test_gt_variants_with_captions(both_gt_data, tmp_path, capsys):
+    from mde.cli import main
+    from mde.eval.data import gt_variant_splits, iter_test_rows
+    from mde.eval.evaluate import score_frames
+
+    infos = gt_variant_splits(both_gt_data)
+    assert [(i.split_dir.name, i.depth_source, i.rows) for i in infos] == [
+        ("test-annotated", "annotated", 2), ("test", "velo_x", 3)]
+    assert infos[0].missing_gt_keys == (KEY_NULL,)
+    raw_gt = {r["key"]: r["depth"] for r in iter_test_rows(both_gt_data, "test", with_images=False)}
+    ann_gt = {r["key"]: r["depth"] for r in iter_test_rows(both_gt_data, "test-annotated", with_images=False)}
+    assert set(ann_gt) < set(raw_gt)
+    np.testing.assert_array_equal(ann_gt[KEY_L], real_gt("image_02").astype(np.float32))
+    rng = np.random.default_rng(3)
+    preds = {k: rng.uniform(2, 60, (256, 512)) for k in raw_gt}
+    np.savez(tmp_path / "p.npz", **preds)
+    code = main(["evaluate", "--predictions", str(tmp_path / "p.npz"), "--name", "M",
+                 "--data", str(both_gt_data), "--protocol", "garg", "--protocol", "eigen",
+                 "--json", str(tmp_path / "r.json"), "--csv", str(tmp_path / "r.csv")])
+    assert code == 0
+    out = capsys.readouterr().out
+    captions = [line for line in out.splitlines() if line.startswith("**protocol")]
+    assert len(captions) == 4
+    ann_desc = "GT `annotated` (improved/annotated GT (KITTI depth completion)) in `test-annotated`"
+    raw_desc = "GT `velo_x` (raw LiDAR, depth = x_velo (monodepth2 eigen export)) in `test`"
+    for cap, (prot, gt, n) in zip(captions, [("garg", ann_desc, 2), ("eigen", ann_desc, 2),
+                                             ("garg", raw_desc, 3), ("eigen", raw_desc, 3)]):
+        assert cap.startswith(f"**protocol `{prot}` (") and gt in cap and f" {n} images " in cap, cap
+    assert "M [test-annotated, GT annotated]: 1 frame(s) without GT excluded" in out
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert [(t["gt_variant"], t["split"], t["protocol"]) for t in doc["tables"]] == [
+        ("annotated", "test-annotated", "garg"), ("annotated", "test-annotated", "eigen"),
+        ("velo_x", "test", "garg"), ("velo_x", "test", "eigen")]
+    res = {r["split"]: r for r in doc["results"]}
+    assert res["test-annotated"]["excluded_null"] == [KEY_NULL] and res["test-annotated"]["n_rows"] == 3
+    assert res["test"]["excluded_null"] == [] and res["test"]["n_rows"] == 3
+    # each table is scored against its own GT
+    for t in doc["tables"]:
+        gts = ann_gt if t["gt_variant"] == "annotated" else raw_gt
+        want = score_frames([(k, preds[k], g) for k, g in gts.items()], protocols=t["protocol"])[t["protocol"]]
+        assert_metrics_close(t["rows"][0]["metrics"], want.metrics, 1e-12)
+    csv_rows = (tmp_path / "r.csv").read_text().splitlines()
+    assert csv_rows[0].split(",")[8] == "split" and csv_rows[1].split(",")[8] == "test-annotated"
+    # --gt picks one variant
+    for gt, want in (("raw", ["velo_x"]), ("annotated", ["annotated"])):
+        assert main(["evaluate", "--predictions", str(tmp_path / "p.npz"), "--data", str(both_gt_data),
+                     "--gt", gt, "--json", str(tmp_path / f"{gt}.json"), "--quiet"]) == 0
+        assert [t["gt_variant"] for t in json.loads((tmp_path / f"{gt}.json").read_text())["tables"]] == want
+    capsys.readouterr()
+
+
+def test_single_gt_dataset_still_evaluates(real_shard, tmp_path, capsys):
+    """A dataset prepared before both GTs were kept has test/ only: one variant, as before; asking
+    for the other is a clear error."""
+    from mde.cli import main
+    from mde.eval.data import gt_variant_splits
+
+    assert [i.split_dir.name for i in gt_variant_splits(real_shard)] == ["test"]
+    np.savez(tmp_path / "p.npz", **{KEY_L: real_gt("image_02"), KEY_R: real_gt("image_03")})
+    assert main(["evaluate", "--predictions", str(tmp_path / "p.npz"), "--data", str(real_shard),
+                 "--json", str(tmp_path / "r.json"), "--quiet"]) == 0
+    tables = json.loads((tmp_path / "r.json").read_text())["tables"]
+    assert [(t["gt_variant"], t["split"]) for t in tables] == [("annotated", "test")]
+    assert main(["evaluate", "--predictions", str(tmp_path / "p.npz"), "--data", str(real_shard),
+                 "--gt", "raw", "--quiet"]) == 2
+    assert "no raw GT for split 'test'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("source,desc", [
+    ("velo_x", "raw LiDAR, depth = x_velo (monodepth2 eigen export)"),
+    ("velodyne_velo_x", "raw LiDAR, depth = x_velo (monodepth2 eigen export)"),
+    ("camera_z", "raw LiDAR, depth = camera z"),
+    ("annotated", "improved/annotated GT (KITTI depth completion)"),
+])
+def test_caption_describes_the_gt_prepare_writes(source, desc):
+    from mde.eval.data import gt_kind
+    from mde.eval.evaluate import score_frames
+    from mde.eval.tables import MetricsTable
+
+    gt = np.full((375, 1242), 10.0)
+    pr = score_frames([("k", gt, gt)], protocols="garg", gt_variant=source)["garg"]
+    t = MetricsTable(protocol="garg", crop=pr.crop, gt_variant=source, averaging="macro",
+                     min_depth=1e-3, cap=80.0, median_scaling=False, flip=False, split="test")
+    assert f"GT `{source}` ({desc}) in `test`" in t.caption()
+    assert gt_kind(source) == ("annotated" if source == "annotated" else "raw")
+
+
+# ---------------------------------------------------------------------------------------------
 # Stereo 2015
 
 

@@ -126,10 +126,18 @@ def test_two_generations_complete(reference_run):
     for name in ("Noisy-Teacher", "Student-1", "Student-2"):
         assert f"| {name} |" in md
     assert "protocol `garg`" in md and "median scaling off" in md
+    # Both test GT variants, one captioned table each: improved GT (test-annotated), raw lidar (test).
+    assert "GT `annotated` (improved/annotated GT (KITTI depth completion)) in `test-annotated`" in md
+    assert "GT `velo_x` (raw LiDAR, depth = x_velo (monodepth2 eigen export)) in `test`" in md
+    assert read_json(run / "gen0" / "metrics.json")["splits"] == ["test-annotated", "test"]
     doc = read_json(run / "results.json")
-    rows = doc["tables"][0]["rows"]
-    assert [r["model"] for r in rows] == ["Noisy-Teacher", "Student-1", "Student-2"]
-    assert all(np.isfinite(r["metrics"]["abs_rel"]) and 0 <= r["metrics"]["a1"] <= 1 for r in rows)
+    assert [(t["gt_variant"], t["protocol"]) for t in doc["tables"]] == [("annotated", "garg"), ("velo_x", "garg")]
+    ann, raw = doc["tables"]
+    assert 0 < ann["n_images"] < raw["n_images"]  # frames with improved GT ⊂ frames with raw lidar
+    for table in doc["tables"]:
+        rows = table["rows"]
+        assert [r["model"] for r in rows] == ["Noisy-Teacher", "Student-1", "Student-2"]
+        assert all(np.isfinite(r["metrics"]["abs_rel"]) and 0 <= r["metrics"]["a1"] <= 1 for r in rows)
     assert (run / "plots" / "training_loss.png").stat().st_size > 1000
     assert (run / "plots" / "metrics_per_generation.png").stat().st_size > 1000
     assert "Student-2" in (reference_run.parent / "stdout.txt").read_text()
@@ -241,3 +249,16 @@ def test_ddp_training_two_processes(tiny_data, tmp_path):
 
     assert load_predictor(out / "checkpoint.safetensors").input_size == (32, 64)
     shutil.rmtree(out)
+
+
+def test_metrics_json_of_an_earlier_mde_still_reads(reference_run):
+    """A metrics.json from before both test GTs were scored holds one ``result``: it still makes
+    the tables, and counts as done for a dataset with one test GT."""
+    from mde.train.iterate import _metric_results, _metric_splits
+
+    new = read_json(reference_run / "gen0" / "metrics.json")
+    old = {"checkpoint_sha256": new["checkpoint_sha256"], "protocols": new["protocols"],
+           "result": new["results"][1]}
+    assert _metric_splits(old) == ["test"] and _metric_splits(new) == ["test-annotated", "test"]
+    (r,) = _metric_results(old)
+    assert r.split == "test" and r.gt_variant == "velo_x" and r.model == "Noisy-Teacher"

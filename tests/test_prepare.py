@@ -64,17 +64,63 @@ def test_shards_read_back_with_pyarrow_equal_inputs(synthetic_world, tmp_path, c
     assert no_temp_files(out)
 
 
-def test_annotated_test_gt_reports_missing_as_null(synthetic_world, tmp_path):
+def _has_annotated(world: Path, key: str) -> bool:
+    drive, frame, side = key.split(" ")
+    cam = "image_02" if side == "l" else "image_03"
+    return (world / "data_depth_annotated" / "train" / drive.split("/")[1] / "proj_depth" / "groundtruth"
+            / cam / f"{frame}.png").is_file()
+
+
+def test_prepare_keeps_both_test_gt_variants(synthetic_world, tmp_path):
+    """With --annotated the test frames are kept twice: raw lidar on every test frame in test/,
+    the improved GT on the frames that have it in test-annotated/ (a strict subset here, as the
+    652 of the 697 Eigen frames); the manifests say which GT each holds."""
     out = tmp_path / "prep"
+    s = prepare(cfg_for(synthetic_world, out))  # --annotated given: --test-gt auto = both
+    raw, ann = Manifest.read(out / "test"), Manifest.read(out / "test-annotated")
+    assert (raw.depth_source, raw.meta["gt_kind"]) == ("velo_x", "raw")
+    assert (ann.depth_source, ann.meta["gt_kind"]) == ("annotated", "annotated")
+    raw_rows = {r["key"]: r for r in iter_rows(out / "test")}
+    ann_rows = {r["key"]: r for r in iter_rows(out / "test-annotated")}
+    assert set(ann_rows) < set(raw_rows)  # frames with improved GT ⊂ frames with raw lidar
+    assert len(raw_rows) == raw.rows and len(ann_rows) == ann.rows
+    assert all(r["depth"] is not None for r in raw_rows.values())
+    assert all(r["depth"] is not None for r in ann_rows.values())  # no NULL rows: left out instead
+    test_list = [line for line in (synthetic_world / "splits/test_files.txt").read_text().splitlines() if line.strip()]
+    assert set(raw_rows) == set(test_list)
+    assert set(ann_rows) == {k for k in test_list if _has_annotated(synthetic_world, k)}
+    missing = ann.meta["missing_gt_keys"]
+    assert sorted(missing) == sorted(set(raw_rows) - set(ann_rows)) and s["missing_gt"] == {"test-annotated": len(missing)}
+    assert s["counts"]["test"] == len(raw_rows) and s["counts"]["test-annotated"] == len(ann_rows)
+    assert (out / "lists" / "test-annotated.txt").read_text().split("\n")[:len(ann_rows)] == list(ann_rows)
+    state = json.loads((out / "prepare.json").read_text())
+    assert state["options"]["test_gt"] == "both"
+    assert state["test_gt"]["test-annotated"] == {"kind": "annotated", "depth_source": "annotated",
+                                                  "rows": len(ann_rows), "missing_gt": len(missing)}
+    # Both native resolution, the same image bytes; plain pyarrow reads the shard metadata.
+    for k, r in ann_rows.items():
+        assert r["depth"].shape == r["image"].shape[:2] == (375, 1242)
+        np.testing.assert_array_equal(r["image"], raw_rows[k]["image"])
+    meta = json.loads(pa.ipc.open_file(str(out / "test-annotated" / "part-00000.arrow")).schema.metadata[b"mde"])
+    assert meta["depth_source"] == "annotated" and meta["split"] == "test-annotated"
+    assert main(["inspect", str(out)]) == 0
+
+
+def test_test_gt_annotated_only_and_upgrade_of_a_raw_dataset(synthetic_world, tmp_path):
+    out = tmp_path / "ann"
     s = prepare(cfg_for(synthetic_world, out, test_gt="annotated"))
-    man = Manifest.read(out / "test")
-    nulls = man.null_depth_keys
-    assert nulls and s["null_depth"]["test"] == len(nulls)
-    rows = {r["key"]: r for r in iter_rows(out / "test")}
-    assert len(rows) == man.rows
-    for k in nulls:
-        assert rows[k]["depth"] is None  # never zero-filled
-    assert any(r["depth"] is not None for r in rows.values())
+    assert not (out / "test").exists() and Manifest.read(out / "test-annotated").meta["missing_gt_keys"]
+    assert s["missing_gt"]["test-annotated"] and not s["null_depth"].get("test-annotated")
+    # A dataset prepared with raw test GT only (as before both were kept) gains test-annotated
+    # when rerun with both; everything already there is verified and kept.
+    out = tmp_path / "raw"
+    prepare(cfg_for(synthetic_world, out, test_gt="raw"))
+    assert not (out / "test-annotated").exists()
+    s = prepare(cfg_for(synthetic_world, out, test_gt="both"))
+    assert s["built_images"] == Manifest.read(out / "test-annotated").rows > 0
+    assert json.loads((out / "prepare.json").read_text())["options"]["test_gt"] == "both"
+    with pytest.raises(Exception, match="different options.*test_gt"):
+        prepare(cfg_for(synthetic_world, out, test_gt="raw"))
 
 
 def test_crash_truncated_shard_is_detected_and_rebuilt(synthetic_world, tmp_path):
@@ -92,7 +138,8 @@ def test_crash_truncated_shard_is_detected_and_rebuilt(synthetic_world, tmp_path
     s = prepare(cfg)
     # Only the damaged shard was rebuilt; every other shard was verified and kept.
     assert s["built_images"] == Manifest.read(out / "unlabeled").shards[1].rows
-    n_shards = sum(len(Manifest.read(out / d).shards) for d in ("labeled", "unlabeled", "val", "test") if (out / d).exists())
+    n_shards = sum(len(Manifest.read(out / d).shards)
+                   for d in ("labeled", "unlabeled", "val", "test", "test-annotated") if (out / d).exists())
     assert s["reused_shards"] == n_shards - 1
     assert victim.read_bytes() == before  # rebuilt byte-identical (deterministic)
     assert shards[0].read_bytes() == good

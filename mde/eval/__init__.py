@@ -11,8 +11,8 @@ Main entry points::
 """
 
 from mde.eval.crops import PROTOCOLS, Box, eigen_box, garg_box, kb_crop_box, kb_garg_box, protocol_box
-from mde.eval.data import TestSetInfo, iter_test_rows, read_test_info
-from mde.eval.evaluate import EvalResult, ProtocolResult, evaluate, score_frames
+from mde.eval.data import TestSetInfo, gt_variant_splits, iter_test_rows, read_test_info
+from mde.eval.evaluate import EvalResult, ProtocolResult, evaluate, evaluate_gt_variants, score_frames
 from mde.eval.metrics import METRIC_NAMES, TABLE_METRICS, compute_metrics
 from mde.eval.predictions import key_to_filename, key_to_stem, open_predictions
 from mde.eval.predictor import Predictor, load_predictor
@@ -20,8 +20,8 @@ from mde.eval.tables import MetricsTable, build_tables, format_csv, format_markd
 
 __all__ = [
     "PROTOCOLS", "Box", "garg_box", "eigen_box", "kb_crop_box", "kb_garg_box", "protocol_box",
-    "TestSetInfo", "iter_test_rows", "read_test_info",
-    "EvalResult", "ProtocolResult", "evaluate", "score_frames",
+    "TestSetInfo", "gt_variant_splits", "iter_test_rows", "read_test_info",
+    "EvalResult", "ProtocolResult", "evaluate", "evaluate_gt_variants", "score_frames",
     "METRIC_NAMES", "TABLE_METRICS", "compute_metrics",
     "key_to_filename", "key_to_stem", "open_predictions",
     "Predictor", "load_predictor",

@@ -28,9 +28,13 @@ Score checkpoints or precomputed predictions on a prepared test split (SPEC §3)
 
 Per image, over GT pixels with 1e-3 < d* < cap inside the protocol's crop, after resizing the
 prediction bilinearly to the GT's native size and clamping it to [1e-3, cap]; the table figure is
-the mean over images. Frames whose GT is NULL (e.g. the 45 Eigen frames without annotated GT) are
+the mean over images. Frames without GT (e.g. the 45 Eigen frames without annotated GT) are
 listed in the JSON and excluded, never scored as empty. Several --checkpoint/--predictions give
 one row each, side by side in the layout of the thesis's Table 4.12.
+
+GT variants: a dataset prepared with --annotated holds both test GTs, the improved GT in
+<data>/test-annotated (652 Eigen frames) and raw LiDAR in <data>/test (697); both are scored, one
+table per GT variant and protocol, each caption naming both (--gt picks one).
 
 protocols:
 """ + "\n".join(f"  {k:<8} {v}" for k, v in PROTOCOL_DESCRIPTIONS.items()) + """
@@ -96,7 +100,13 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                       help="prepared dataset directory holding <split>/manifest.json and its "
                            "Arrow shards (from `mde prepare-kitti`); the GT variant is read from "
                            "the shard metadata (depth_source)")
-    data.add_argument("--split", default="test", help="split sub-directory of --data (default: test)")
+    data.add_argument("--split", default="test",
+                      help="split sub-directory of --data (default: test); its improved-GT copy "
+                           "<split>-annotated is scored too when it exists")
+    data.add_argument("--gt", choices=("all", "raw", "annotated"), default="all",
+                      help="which test GT to score: all (default: every variant the dataset holds, "
+                           "one table each), raw (LiDAR, <split>) or annotated (improved GT, "
+                           "<split>-annotated, or <split> itself in a dataset prepared with only it)")
     data.add_argument("--protocol", action="append", choices=PROTOCOLS + ("all",), metavar="NAME",
                       help="crop protocol: garg (default; Garg box on the full frame), kb-garg "
                            "(KB crop, then Garg fractions), eigen, none, or all; repeatable")
@@ -168,7 +178,7 @@ def _open_source(kind: str, value: str, args: argparse.Namespace) -> Any:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     """Run ``mde evaluate``."""
-    from mde.eval.evaluate import evaluate, expand_protocols
+    from mde.eval.evaluate import evaluate_gt_variants, expand_protocols
     from mde.eval.tables import build_tables, format_csv, format_markdown, write_outputs
 
     sources = _sources(args)
@@ -189,12 +199,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
         name = args.name[i] if i < len(args.name) else None
         tdata = args.train_data[i] if i < len(args.train_data) else None
         if args.data is not None:
-            results.append(evaluate(
-                source, args.data, protocols=protocols, median_scaling=args.median_scaling,
-                min_depth=args.min_depth, max_depth=args.max_depth, split=args.split,
-                batch_size=args.batch_size, keep_per_image=args.per_image, name=name,
-                train_data=tdata, progress=args.progress, limit=args.limit,
-            ))
+            results += evaluate_gt_variants(
+                source, args.data, split=args.split, gt=args.gt, protocols=protocols,
+                median_scaling=args.median_scaling, min_depth=args.min_depth,
+                max_depth=args.max_depth, batch_size=args.batch_size,
+                keep_per_image=args.per_image, name=name, train_data=tdata,
+                progress=args.progress, limit=args.limit,
+            )
         if args.stereo2015 is not None:
             from mde.eval.stereo2015 import evaluate_stereo2015
 
@@ -222,12 +233,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
         notes = []
         for r in all_results:
             if r.excluded_null:
-                notes.append(f"{r.model}: {len(r.excluded_null)} frame(s) without GT excluded "
-                             f"(listed in --json)")
+                notes.append(f"{r.model} [{r.split}, GT {r.gt_variant}]: {len(r.excluded_null)} "
+                             f"frame(s) without GT excluded (listed in --json)")
             for p in r.protocols.values():
                 if p.excluded_empty:
-                    notes.append(f"{r.model} [{p.protocol}]: {len(p.excluded_empty)} frame(s) "
-                                 f"with no valid GT pixel in the crop excluded")
+                    notes.append(f"{r.model} [{r.split}, GT {r.gt_variant}, {p.protocol}]: "
+                                 f"{len(p.excluded_empty)} frame(s) with no valid GT pixel in the "
+                                 f"crop excluded")
         if notes:
             print("\n" + "\n".join(f"- {n}" for n in notes))
     if args.csv is not None and str(args.csv) == "-":

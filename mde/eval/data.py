@@ -20,7 +20,13 @@ depth          binary?   H·W uint16 little-endian, metres·256, 0 = invalid;
 ============== ========= ==========================================================
 
 Schema metadata ``b"mde"`` is JSON with at least ``format_version`` (1), ``split`` and
-``depth_source`` (``velodyne_velo_x`` | ``velodyne_camera_z`` | ``annotated``).
+``depth_source`` (``velo_x`` | ``camera_z`` | ``annotated``; the Rust core's long forms
+``velodyne_velo_x`` | ``velodyne_camera_z`` mean the same).
+
+Test GT variants: ``mde prepare-kitti --annotated`` writes the test frames twice, once per GT:
+``DATA/test`` (raw LiDAR, every frame of the test list, 697 for Eigen) and ``DATA/test-annotated``
+(the improved GT, only the frames that have it, 652 for Eigen; the others are listed in its
+manifest as ``missing_gt_keys``). :func:`gt_variant_splits` finds the variants a dataset holds.
 """
 
 from __future__ import annotations
@@ -38,6 +44,11 @@ __all__ = [
     "SUPPORTED_FORMAT_VERSIONS",
     "DEPTH_SOURCES",
     "TestSetInfo",
+    "GT_KINDS",
+    "gt_kind",
+    "gt_description",
+    "annotated_split",
+    "gt_variant_splits",
     "resolve_split_dir",
     "read_test_info",
     "iter_test_rows",
@@ -48,11 +59,37 @@ __all__ = [
 SUPPORTED_FORMAT_VERSIONS = (1,)
 DEPTH_SOURCES = {
     "annotated": "improved/annotated GT (KITTI depth completion)",
+    # The names prepare-kitti writes (velo_x, camera_z) and the Rust core's long forms.
+    "velo_x": "raw LiDAR, depth = x_velo (monodepth2 eigen export)",
+    "camera_z": "raw LiDAR, depth = camera z",
     "velodyne_velo_x": "raw LiDAR, depth = x_velo (monodepth2 eigen export)",
     "velodyne_camera_z": "raw LiDAR, depth = camera z",
     # Not a shard source: the GT of mde.eval.stereo2015, listed so captions can describe it.
     "kitti2015_disp_occ_0": "KITTI 2015 disp_occ_0, depth = f·B/disparity",
 }
+GT_KINDS = ("raw", "annotated")
+ANNOTATED_SUFFIX = "-annotated"
+
+
+def gt_description(depth_source: str) -> str:
+    """What a ``depth_source`` name means, for captions (the name itself if unknown)."""
+    return DEPTH_SOURCES.get(depth_source, depth_source)
+
+
+def gt_kind(depth_source: str) -> str:
+    """``annotated`` (improved GT), ``raw`` (projected LiDAR) or the name itself (other GT)."""
+    if depth_source == "annotated":
+        return "annotated"
+    if depth_source.removeprefix("velodyne_") in ("velo_x", "camera_z"):
+        return "raw"
+    return depth_source
+
+
+def annotated_split(split: str) -> str:
+    """The split directory holding the improved-GT copy of ``split`` (``test`` → ``test-annotated``)."""
+    return split if split.endswith(ANNOTATED_SUFFIX) else split + ANNOTATED_SUFFIX
+
+
 _REQUIRED = ("key", "height", "width", "image", "depth")
 _SCALAR_COLUMNS = (
     "key", "drive", "frame", "side", "height", "width", "native_height", "native_width",
@@ -71,6 +108,9 @@ class TestSetInfo:
     shards: tuple[Path, ...]
     shard_rows: tuple[int | None, ...]
     metadata: dict[str, Any] = field(default_factory=dict)
+    # Frames of the test list left out of this split because they have no GT of this kind
+    # (manifest ``missing_gt_keys``; e.g. the 45 Eigen frames in ``test-annotated``).
+    missing_gt_keys: tuple[str, ...] = ()
 
     @property
     def rows(self) -> int | None:
@@ -81,7 +121,11 @@ class TestSetInfo:
 
     @property
     def gt_description(self) -> str:
-        return DEPTH_SOURCES.get(self.depth_source, self.depth_source)
+        return gt_description(self.depth_source)
+
+    @property
+    def gt_kind(self) -> str:
+        return gt_kind(self.depth_source)
 
 
 def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
@@ -89,7 +133,7 @@ def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
     return find_split_dir(data_dir, split)
 
 
-def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None]]:
+def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None], Manifest]:
     manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
     shards = [split_dir / e.file for e in manifest.shards]
@@ -98,7 +142,7 @@ def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None]]:
     for s in shards:
         if not s.is_file():
             raise InputError(f"{s}: listed in {path} but missing")
-    return shards, [None if e.rows is None else int(e.rows) for e in manifest.shards]
+    return shards, [None if e.rows is None else int(e.rows) for e in manifest.shards], manifest
 
 
 def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
@@ -118,7 +162,7 @@ def _check_schema(path: Path, reader: Any) -> None:
 def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     """Describe a prepared split without reading any rows."""
     split_dir = resolve_split_dir(data_dir, split)
-    shards, rows = _listed_shards(split_dir)
+    shards, rows, manifest = _listed_shards(split_dir)
     reader = open_shard(shards[0])
     _check_schema(shards[0], reader)
     meta = _schema_meta(shards[0], reader)
@@ -139,7 +183,33 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
         shards=tuple(shards),
         shard_rows=tuple(rows),
         metadata=meta,
+        missing_gt_keys=tuple(str(k) for k in manifest.meta.get("missing_gt_keys") or ()),
     )
+
+
+def gt_variant_splits(data_dir: str | Path, split: str = "test", gt: str = "all") -> list[TestSetInfo]:
+    """Every GT variant of ``split`` that ``data_dir`` holds: the improved-GT copy
+    ``<split>-annotated`` (:func:`annotated_split`; SPEC §3's primary figures) and ``split`` itself
+    (raw LiDAR), in that order, whichever exist.
+
+    ``gt`` keeps only one kind: ``raw`` (LiDAR) or ``annotated``; ``all`` (default) keeps both.
+    A dataset prepared before the two variants existed has ``test`` only, holding whichever GT
+    ``--test-gt`` chose; that one is returned. ``data_dir`` may also be a split directory itself.
+    """
+    if gt not in ("all",) + GT_KINDS:
+        raise InputError(f"GT kind must be all, raw or annotated, got {gt!r}")
+    data = Path(data_dir)
+    cands = list(dict.fromkeys([annotated_split(split), split]))
+    found = [c for c in cands if (data / c / "manifest.json").is_file()]
+    infos = [read_test_info(data, c) for c in found] if found else [read_test_info(data, split)]
+    if gt != "all":
+        kept = [i for i in infos if i.gt_kind == gt]
+        if not kept:
+            have = ", ".join(f"{i.split_dir.name} ({i.depth_source})" for i in infos)
+            hint = "; prepare with `mde prepare-kitti --annotated ROOT`" if gt == "annotated" else ""
+            raise InputError(f"{data}: no {gt} GT for split {split!r} (found: {have}){hint}")
+        infos = kept
+    return infos
 
 
 def iter_test_rows(

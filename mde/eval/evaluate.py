@@ -5,6 +5,11 @@ Per test row with GT: get the prediction (from a :class:`~mde.eval.predictor.Pre
 unchanged), and score every requested protocol's crop box on that one prediction. Rows whose
 ``depth`` is NULL are reported (count + keys) and excluded; rows with no valid GT pixel inside a
 protocol's box are reported per protocol and excluded from that protocol. Nothing is zero-filled.
+Frames of the test list that a split leaves out for lack of its GT (``test-annotated``'s
+``missing_gt_keys``) are reported with the NULL ones.
+
+:func:`evaluate_gt_variants` scores every GT variant a dataset holds (the improved GT in
+``test-annotated``, raw LiDAR in ``test``), one :class:`EvalResult` per variant.
 """
 
 from __future__ import annotations
@@ -19,11 +24,12 @@ import numpy as np
 
 from mde.errors import InputError
 from mde.eval import crops
-from mde.eval.data import TestSetInfo, iter_test_rows, read_test_info
+from mde.eval.data import TestSetInfo, gt_variant_splits, iter_test_rows, read_test_info
 from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH, MetricAccumulator, image_pixel_sums
 from mde.eval.resize import resize_bilinear
 
-__all__ = ["ProtocolResult", "EvalResult", "evaluate", "score_frames", "expand_protocols"]
+__all__ = ["ProtocolResult", "EvalResult", "evaluate", "evaluate_gt_variants", "score_frames",
+           "expand_protocols"]
 
 
 def expand_protocols(names: Iterable[str] | str | None) -> tuple[str, ...]:
@@ -85,8 +91,8 @@ class EvalResult:
     data_dir: str
     split: str
     gt_variant: str
-    n_rows: int
-    excluded_null: list[str]
+    n_rows: int  # frames of the test list: rows of the split plus those it leaves out for lack of GT
+    excluded_null: list[str]  # frames without GT of this kind (NULL rows and left-out frames)
     protocols: dict[str, ProtocolResult]
 
     def to_dict(self) -> dict[str, Any]:
@@ -265,9 +271,9 @@ def evaluate(
     else:
         raise TypeError(f"cannot evaluate a {type(source).__name__}")
 
-    excluded_null: list[str] = []
+    excluded_null: list[str] = list(info.missing_gt_keys)
     missing: list[str] = []
-    n_rows = 0
+    n_rows = len(info.missing_gt_keys)
     n_scored = 0
     warned = False
     pending: list[dict[str, Any]] = []
@@ -317,7 +323,7 @@ def evaluate(
             f"{path}: no prediction for {len(missing)} test key(s) with GT, e.g. {shown}"
         )
     if n_scored == 0:
-        raise InputError(f"{info.split_dir}: no row has GT depth ({len(excluded_null)} NULL)")
+        raise InputError(f"{info.split_dir}: no row has GT depth ({len(excluded_null)} without GT)")
     return EvalResult(
         model=name or label,
         train_data=tdata if train_data is None else train_data,
@@ -332,3 +338,20 @@ def evaluate(
         excluded_null=excluded_null,
         protocols=scorer.results(info.depth_source, flip),
     )
+
+
+def evaluate_gt_variants(
+    source: Source,
+    data_dir: str | Path,
+    *,
+    split: str = "test",
+    gt: str = "all",
+    **kwargs: Any,
+) -> list[EvalResult]:
+    """:func:`evaluate` on every GT variant of ``split`` in ``data_dir``
+    (:func:`mde.eval.data.gt_variant_splits`): ``test-annotated`` (improved GT) and ``test``
+    (raw LiDAR) when both exist, in that order; ``gt`` = ``raw`` or ``annotated`` keeps one.
+    A dataset with a single test GT gives one result. Other keyword arguments go to
+    :func:`evaluate`; the model runs once per variant."""
+    infos = gt_variant_splits(data_dir, split, gt)
+    return [evaluate(source, info.split_dir.parent, split=info.split_dir.name, **kwargs) for info in infos]

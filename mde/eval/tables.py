@@ -1,8 +1,8 @@
 """Result tables: markdown (thesis Table 4.12 layout), CSV and JSON.
 
-A :class:`MetricsTable` is one protocol × one averaging across one or more models; its caption
-states everything that defines the figures: protocol and crop order, GT variant, number of images,
-averaging, depth cap, median scaling and flip. Rows follow Table 4.12:
+A :class:`MetricsTable` is one GT variant × one protocol × one averaging across one or more
+models; its caption states everything that defines the figures: protocol and crop order, GT variant
+(with its description and split), number of images, averaging, depth cap, median scaling and flip. Rows follow Table 4.12:
 ``model | train data | AbsRel SqRel RMSE RMSElog δ1 δ2 δ3``.
 """
 
@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.eval.data import DEPTH_SOURCES
+from mde.eval.data import gt_description
 from mde.eval.evaluate import EvalResult
 from mde.eval.metrics import METRIC_NAMES, TABLE_METRICS
 
@@ -56,6 +56,7 @@ class MetricsTable:
     median_scaling: bool
     flip: bool
     rows: list[TableRow] = field(default_factory=list)
+    split: str = ""  # the split the GT came from (``test``, ``test-annotated``, …); "" = unknown
 
     @property
     def n_images(self) -> int | None:
@@ -66,10 +67,11 @@ class MetricsTable:
         n = self.n_images
         n_text = f"{n} image{'s' if n != 1 else ''}" if n is not None else "images: " + ", ".join(
             f"{r.model} {r.n_images}" for r in self.rows)
-        gt = DEPTH_SOURCES.get(self.gt_variant, self.gt_variant)
+        gt = gt_description(self.gt_variant)
+        where = f" in `{self.split}`" if self.split else ""
         avg = "mean over images" if self.averaging == "macro" else "pooled over pixels"
         return (
-            f"protocol `{self.protocol}` ({self.crop}) · GT `{self.gt_variant}` ({gt}) · {n_text} · "
+            f"protocol `{self.protocol}` ({self.crop}) · GT `{self.gt_variant}` ({gt}){where} · {n_text} · "
             f"{self.averaging} average ({avg}) · "
             f"valid {self.min_depth:g} < d* < {self.cap:g} m, predictions clamped to "
             f"[{self.min_depth:g}, {self.cap:g}] · median scaling {'on' if self.median_scaling else 'off'} · "
@@ -86,36 +88,53 @@ class MetricsTable:
 def build_tables(
     results: Sequence[EvalResult], averaging: Iterable[str] = ("macro",)
 ) -> list[MetricsTable]:
-    """One table per (protocol, averaging), models side by side in the given order."""
+    """One table per (GT variant, protocol, averaging), models side by side in the given order.
+
+    A GT variant is a result's (``gt_variant``, ``split``): scoring the same models on
+    ``test-annotated`` and ``test`` gives one set of tables for each, in the order first seen."""
+    averaging = tuple(averaging)
+    for avg in averaging:
+        if avg not in ("macro", "micro"):
+            raise ValueError(f"averaging must be macro or micro, got {avg!r}")
     tables: list[MetricsTable] = []
-    protocols: list[str] = []
+    variants: list[tuple[str, str]] = []
+    protocols: dict[tuple[str, str], list[str]] = {}
     for r in results:
+        v = (r.gt_variant, r.split)
+        if v not in variants:
+            variants.append(v)
+            protocols[v] = []
         for p in r.protocols:
-            if p not in protocols:
-                protocols.append(p)
-    for p in protocols:
-        for avg in averaging:
-            if avg not in ("macro", "micro"):
-                raise ValueError(f"averaging must be macro or micro, got {avg!r}")
-            table: MetricsTable | None = None
-            for r in results:
-                pr = r.protocols.get(p)
-                if pr is None:
-                    continue
-                if table is None:
-                    table = MetricsTable(
-                        protocol=p, crop=pr.crop, gt_variant=pr.gt_variant, averaging=avg,
-                        min_depth=pr.min_depth, cap=pr.cap, median_scaling=pr.median_scaling,
-                        flip=pr.flip,
-                    )
-                table.flip = table.flip or pr.flip
-                table.rows.append(TableRow(
-                    model=r.model, train_data=r.train_data, n_images=pr.n_images,
-                    metrics=dict(pr.metrics if avg == "macro" else pr.micro),
-                ))
-            if table is not None:
-                tables.append(table)
+            if p not in protocols[v]:
+                protocols[v].append(p)
+    for v in variants:
+        for p in protocols[v]:
+            for avg in averaging:
+                table = _table(v, p, avg, [r for r in results if (r.gt_variant, r.split) == v])
+                if table is not None:
+                    tables.append(table)
     return tables
+
+
+def _table(variant: tuple[str, str], p: str, avg: str, results: Sequence[EvalResult]) -> MetricsTable | None:
+    """Protocol ``p`` of every result that has it (all of one GT variant), or None."""
+    table: MetricsTable | None = None
+    for r in results:
+        pr = r.protocols.get(p)
+        if pr is None:
+            continue
+        if table is None:
+            table = MetricsTable(
+                protocol=p, crop=pr.crop, gt_variant=pr.gt_variant, averaging=avg,
+                min_depth=pr.min_depth, cap=pr.cap, median_scaling=pr.median_scaling,
+                flip=pr.flip, split=variant[1],
+            )
+        table.flip = table.flip or pr.flip
+        table.rows.append(TableRow(
+            model=r.model, train_data=r.train_data, n_images=pr.n_images,
+            metrics=dict(pr.metrics if avg == "macro" else pr.micro),
+        ))
+    return table
 
 
 def _md_escape(s: str) -> str:
@@ -139,7 +158,7 @@ def format_markdown(
 
 
 CSV_FIELDS = ("protocol", "gt_variant", "averaging", "n_images", "min_depth", "cap",
-              "median_scaling", "flip", "model", "train_data") + METRIC_NAMES
+              "median_scaling", "flip", "split", "model", "train_data") + METRIC_NAMES
 
 
 def format_csv(tables: Sequence[MetricsTable]) -> str:
@@ -150,7 +169,7 @@ def format_csv(tables: Sequence[MetricsTable]) -> str:
     for t in tables:
         for r in t.rows:
             w.writerow([t.protocol, t.gt_variant, t.averaging, r.n_images, t.min_depth, t.cap,
-                        int(t.median_scaling), int(t.flip), r.model, r.train_data]
+                        int(t.median_scaling), int(t.flip), t.split, r.model, r.train_data]
                        + [repr(float(r.metrics[m])) for m in METRIC_NAMES])
     return buf.getvalue()
 

@@ -1,5 +1,10 @@
 """``mde prepare-kitti``: KITTI raw drives → labeled / unlabeled / val / test Arrow shards.
 
+The test frames are kept once per test GT (``--test-gt``; both when ``--annotated`` is given):
+``test/`` holds raw LiDAR (x_velo) for every frame of the test list (697 Eigen frames) and
+``test-annotated/`` the improved GT for the frames that have it (652); its manifest lists the
+others as ``missing_gt_keys``. Both are ordinary prepared splits at native resolution.
+
 Python plans (splits, partition, shard boundaries, manifests, resume); the Rust core does the
 per-frame work (decode, project, resize, encode) in parallel with the GIL released.
 Each shard is finished under a temporary name and renamed; the split's manifest is rewritten
@@ -47,7 +52,7 @@ class PrepareConfig:
     labeled_ratio: str = "1:6"
     seed: int = 0
     train_gt: str = "auto"  # annotated when --annotated is given, else raw
-    test_gt: str = "raw"
+    test_gt: str = "auto"  # both when --annotated is given, else raw; or raw, annotated
     val: bool = True
     labeled_drives: list[str] | None = None
     val_drives: list[str] | None = None
@@ -68,6 +73,7 @@ class PrepareConfig:
         d = asdict(self)
         for k in ("out", "workers", "progress", "skip_missing"):
             d.pop(k)
+        d["test_gt"] = resolve_test_gt(self)
         return json.loads(json.dumps(d, default=str))
 
 
@@ -78,28 +84,59 @@ class SplitPlan:
     depth: str  # native depth source name
     size: tuple[int, int] | None
     null_ok: bool = False
+    gt_kind: str | None = None  # test splits: which test GT they hold (raw | annotated)
+    missing_gt: list[str] = field(default_factory=list)  # test-list frames left out: no GT of this kind
 
 
-def _depth_names(cfg: PrepareConfig) -> tuple[str, str]:
+# Test GT kind → (split directory, depth source). Published practice: the raw Eigen test GT is the
+# lidar forward distance x_velo; training GT uses camera z.
+TEST_GT_SPLITS = {"raw": ("test", "velo_x"), "annotated": ("test-annotated", "annotated")}
+
+
+def resolve_test_gt(cfg: PrepareConfig) -> str:
+    """``--test-gt`` with ``auto`` resolved: ``both`` when --annotated is given, else ``raw``."""
+    if cfg.test_gt == "auto":
+        return "both" if cfg.annotated else "raw"
+    return cfg.test_gt
+
+
+def _test_gt_kinds(cfg: PrepareConfig) -> list[str]:
+    test_gt = resolve_test_gt(cfg)
+    if test_gt not in ("raw", "annotated", "both"):
+        raise InputError(f"--test-gt must be auto, both, raw or annotated, got {cfg.test_gt!r}")
+    return ["raw", "annotated"] if test_gt == "both" else [test_gt]
+
+
+def _depth_names(cfg: PrepareConfig) -> tuple[str, list[str]]:
+    """(training depth source, test GT kinds)."""
     train_gt = cfg.train_gt
     if train_gt == "auto":
         train_gt = "annotated" if cfg.annotated else "raw"
-    if "annotated" in (train_gt, cfg.test_gt) and cfg.annotated is None:
-        raise InputError("annotated GT requested (--train-gt/--test-gt annotated) but no --annotated ROOT given")
-    for name, v in (("--train-gt", train_gt), ("--test-gt", cfg.test_gt)):
-        if v not in ("raw", "annotated"):
-            raise InputError(f"{name} must be raw or annotated, got {v!r}")
-    # Published practice: training GT uses camera z, the raw Eigen test GT lidar forward x.
+    if train_gt not in ("raw", "annotated"):
+        raise InputError(f"--train-gt must be raw or annotated, got {train_gt!r}")
+    tests = _test_gt_kinds(cfg)
+    if "annotated" in [train_gt, *tests] and cfg.annotated is None:
+        raise InputError("annotated GT requested (--train-gt/--test-gt annotated or both) but no --annotated ROOT given")
     train = "annotated" if train_gt == "annotated" else "camera_z"
-    test = "annotated" if cfg.test_gt == "annotated" else "velo_x"
-    return train, test
+    return train, tests
+
+
+def _annotated_file(root: Path, key: str) -> Path | None:
+    """The annotated depth PNG of ``key`` (looked up as the Rust core does), or None."""
+    drive, frame, side = key.split(" ")
+    cam = "image_02" if side == "l" else "image_03"
+    rel = Path(drive.split("/")[1]) / "proj_depth" / "groundtruth" / cam / f"{frame}.png"
+    for c in (root / "train" / rel, root / "val" / rel, root / rel):
+        if c.is_file():
+            return c
+    return None
 
 
 def plan(cfg: PrepareConfig) -> tuple[list[SplitPlan], dict[str, Any]]:
     train = resolve_split(cfg.train_split)
     test = resolve_split(cfg.test_split)
     ratio = parse_ratio(cfg.labeled_ratio)
-    train_depth, test_depth = _depth_names(cfg)
+    train_depth, test_kinds = _depth_names(cfg)
     test_drives = {k.split(" ")[0] for k in test.keys}
     overlap = sorted({k.split(" ")[0] for k in train.keys} & test_drives)
     if overlap and not cfg.allow_overlap:
@@ -121,12 +158,29 @@ def plan(cfg: PrepareConfig) -> tuple[list[SplitPlan], dict[str, Any]]:
     ]
     if cfg.val and part.val:
         plans.append(SplitPlan("val", part.val, train_depth, cfg.image_size))
-    # Test GT stays at native resolution: evaluation resizes predictions to it.
-    plans.append(SplitPlan("test", list(dict.fromkeys(test.keys)), test_depth, None, null_ok=test_depth == "annotated"))
+    # Test GT stays at native resolution: evaluation resizes predictions to it. One split per test
+    # GT; the annotated one keeps only the frames that have improved GT (the Rust writer would
+    # still store a NULL for one that vanished in between).
+    test_keys = list(dict.fromkeys(test.keys))
+    for kind in test_kinds:
+        name, depth = TEST_GT_SPLITS[kind]
+        if kind == "annotated":
+            root = Path(cfg.annotated)  # type: ignore[arg-type]
+            has = [_annotated_file(root, k) is not None for k in test_keys]
+            keys = [k for k, h in zip(test_keys, has) if h]
+            plans.append(SplitPlan(name, keys, depth, None, null_ok=True, gt_kind=kind,
+                                   missing_gt=[k for k, h in zip(test_keys, has) if not h]))
+            if not keys:
+                log.warning(f"warning: no test frame of {test.name} has annotated GT under {root}; "
+                            f"{name} is not written")
+        else:
+            plans.append(SplitPlan(name, test_keys, depth, None, gt_kind=kind))
     info = {
         "train_split": _split_info(train),
         "test_split": _split_info(test),
         "counts": {p.name: len(p.keys) for p in plans},
+        "test_gt": {p.name: {"kind": p.gt_kind, "depth_source": p.depth, "rows": len(p.keys),
+                             "missing_gt": len(p.missing_gt)} for p in plans if p.gt_kind},
     }
     return [p for p in plans if p.keys], info
 
@@ -143,11 +197,9 @@ def _required_files(p: SplitPlan, cfg: PrepareConfig, key: str) -> list[Path]:
     if p.depth in ("camera_z", "velo_x"):
         files.append(base / "velodyne_points" / "data" / f"{frame}.bin")
     if p.depth == "annotated" and not p.null_ok:
-        rel = Path(drive.split("/")[1]) / "proj_depth" / "groundtruth" / cam / f"{frame}.png"
         root = Path(cfg.annotated)  # type: ignore[arg-type]
-        cands = [root / "train" / rel, root / "val" / rel, root / rel]
-        if not any(c.is_file() for c in cands):
-            files.append(cands[0])
+        if _annotated_file(root, key) is None:
+            files.append(root / "train" / drive.split("/")[1] / "proj_depth" / "groundtruth" / cam / f"{frame}.png")
     return [f for f in files if not f.is_file()]
 
 
@@ -215,12 +267,17 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     state_path = cfg.out / PREPARE_STATE
     if state_path.is_file():
         old = json.loads(state_path.read_text())
-        if old.get("options") != opts:
-            changed = sorted(k for k in set(opts) | set(old.get("options", {})) if opts.get(k) != old.get("options", {}).get(k))
-            raise InputError(
-                f"{cfg.out} was prepared with different options ({', '.join(changed)}); "
-                "rerun with the same options to resume, or use a new --out"
-            )
+        old_opts = old.get("options", {})
+        if old_opts != opts:
+            changed = sorted(k for k in set(opts) | set(old_opts) if opts.get(k) != old_opts.get(k))
+            if changed == ["test_gt"] and old_opts.get("test_gt") == "raw" and opts["test_gt"] == "both":
+                # Adding the improved-GT test split to a raw-GT dataset: everything else is kept.
+                log.info(f"{cfg.out}: adding test-annotated (improved test GT) to a dataset prepared with --test-gt raw")
+            else:
+                raise InputError(
+                    f"{cfg.out} was prepared with different options ({', '.join(changed)}); "
+                    "rerun with the same options to resume, or use a new --out"
+                )
 
     missing = find_missing(cfg, plans)
     skipped: dict[str, list[str]] = {}
@@ -334,6 +391,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
         "images_per_s": total / dt if dt > 0 and total else None,
         "skipped": {k: len(v) for k, v in skipped.items()},
         "null_depth": {n: len(m.null_depth_keys) for n, m in manifests.items() if m.null_depth_keys},
+        "missing_gt": {p.name: len(p.missing_gt) for p in plans if p.missing_gt},
     }
 
 
@@ -355,6 +413,7 @@ def _new_manifest(cfg: PrepareConfig, p: SplitPlan, info: dict[str, Any], n_shar
         "split_lists": {"train": info["train_split"], "test": info["test_split"]},
         "options": cfg.fingerprint_options(),
         "depth_source": p.depth,
+        **({"gt_kind": p.gt_kind, "missing_gt_keys": list(p.missing_gt)} if p.gt_kind else {}),
         "stored_size": list(p.size) if p.size else None,
         "plan": {"rows": len(p.keys), "n_shards": n_shards, "keys_sha256": _keys_hash(p.keys)},
     })

@@ -5,7 +5,8 @@ Writes under OUT (default ``./mde-demo``)::
     OUT/world/   the synthetic KITTI-format world (mde.synthetic.make_synthetic)
     OUT/splits/  the train list used (labeled/val drives: frames with annotated GT only)
     OUT/data/    prepared shards: labeled (a few drives), val (one drive), unlabeled (the other
-                 train drives), test (unseen drives, annotated GT at native resolution)
+                 train drives), test (unseen drives, raw lidar GT at native resolution) and
+                 test-annotated (the same drives' frames with annotated GT)
     OUT/run/     the iterate run: gen0 (teacher), gen1, gen2 (students), results.md, plots/
 
 Every stage resumes, so rerunning the command after an interruption continues where it
@@ -77,7 +78,7 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     cfg = PrepareConfig(
         raw=world, out=out / "data", annotated=world / "data_depth_annotated",
         train_split=str(out / "splits" / "train.txt"), test_split=str(info.split_files["test"]),
-        image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled, val_drives=val or None, test_gt="annotated",
+        image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled, val_drives=val or None, test_gt="both",
         shard_rows=shard_rows, progress=progress, workers=2,
     )
     prepare(cfg)

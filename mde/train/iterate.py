@@ -10,10 +10,12 @@ The run directory keeps everything::
 
     RUN/run.json                     config, hash, data, steps done and their times
     RUN/gen0/                        checkpoint.safetensors, history.jsonl, scalars.csv, config.json,
-                                     done.json (train done marker), metrics.json (test scores)
+                                     done.json (train done marker), metrics.json (test scores, one
+                                     result per test GT variant: test-annotated, test)
     RUN/gen1/pseudo/                 pseudo-label shards + manifest.json + done.json
     RUN/gen1/ …                      the student, as gen0
-    RUN/results.md, results.json     the Table 4.12-style table (teacher and every student)
+    RUN/results.md, results.json     the Table 4.12-style tables (teacher and every student), one
+                                     per test GT variant × protocol
     RUN/plots/training_loss.png      loss per epoch per generation (thesis Fig. 4.5)
     RUN/plots/metrics_per_generation.png
 
@@ -230,11 +232,13 @@ def iterate(job: IterateJob) -> dict[str, Any]:
 
         # --- evaluation of generation g on the test split (rank 0) ---------------------------
         ck_sha = _read(gdir / DONE).get("checkpoint_sha256")
+        eval_splits = _eval_splits(data, cfg.iterate.eval_split)
 
         def eval_done() -> bool:
             m = _read(gdir / METRICS)
             return bool(m and m.get("checkpoint_sha256") == ck_sha and
-                        m.get("protocols") == list(cfg.iterate.eval_protocols))
+                        m.get("protocols") == list(cfg.iterate.eval_protocols) and
+                        _metric_splits(m) == eval_splits)
 
         if _decide(eval_done):
             _say(f"gen {g}: test metrics kept")
@@ -242,13 +246,14 @@ def iterate(job: IterateJob) -> dict[str, Any]:
             from mde.eval import evaluate, load_predictor
 
             t = time.perf_counter()
-            _say(f"gen {g}: evaluating {name} on {data / cfg.iterate.eval_split}")
+            _say(f"gen {g}: evaluating {name} on {', '.join(str(data / s) for s in eval_splits)}")
             pred = load_predictor(gdir / CHECKPOINT, device=device)
-            ev = evaluate(pred, data, protocols=cfg.iterate.eval_protocols, split=cfg.iterate.eval_split,
-                          batch_size=max(1, cfg.pseudo.batch_size), progress=False)
+            evs = [evaluate(pred, data, protocols=cfg.iterate.eval_protocols, split=s,
+                            batch_size=max(1, cfg.pseudo.batch_size), progress=False) for s in eval_splits]
             write_json_atomic(gdir / METRICS, {"checkpoint_sha256": ck_sha,
                                                "protocols": list(cfg.iterate.eval_protocols),
-                                               "result": ev.to_dict()})
+                                               "splits": eval_splits,
+                                               "results": [ev.to_dict() for ev in evs]})
             record(f"eval-{g}", seconds=round(time.perf_counter() - t, 2))
         ddp.barrier()
         results.append(gdir)
@@ -261,6 +266,26 @@ def iterate(job: IterateJob) -> dict[str, Any]:
     return summary
 
 
+def _eval_splits(data: Path, split: str) -> list[str]:
+    """The test GT variants scored: ``split`` and its improved-GT copy ``<split>-annotated``
+    (mde.eval.data.gt_variant_splits), those that exist."""
+    from mde.eval.data import gt_variant_splits
+
+    return [i.split_dir.name for i in gt_variant_splits(data, split)]
+
+
+def _metric_splits(m: dict[str, Any]) -> list[str]:
+    """The splits a ``metrics.json`` scored (one ``result`` of an earlier mde: its split)."""
+    if "splits" in m:
+        return list(m["splits"])
+    return [Path(m.get("result", {}).get("data_dir", "")).name]
+
+
+def _metric_results(m: dict[str, Any]) -> list[Any]:
+    """The ``EvalResult`` of every GT variant in a ``metrics.json`` (old files: one ``result``)."""
+    return [load_eval_result(r) for r in (m["results"] if "results" in m else [m["result"]])]
+
+
 def _describe(s: SourceSpec) -> str:
     return f"{s.path.name} (pseudo: {s.depth_from})" if s.depth_from else s.path.name
 
@@ -270,14 +295,15 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
     from mde.eval.tables import build_tables, format_markdown, tables_to_json
 
-    results = [load_eval_result(_read(run / f"gen{g}" / METRICS)["result"]) for g in range(G + 1)]
+    per_gen = [_metric_results(_read(run / f"gen{g}" / METRICS)) for g in range(G + 1)]
+    results = [r for rs in per_gen for r in rs]
     tables = build_tables(results)
     gens = []
     for g in range(G + 1):
         hist = [json.loads(x) for x in (run / f"gen{g}" / "history.jsonl").read_text().splitlines() if x.strip()]
         last = hist[-1] if hist else {}
         gens.append({
-            "generation": g, "name": results[g].model, "epochs": last.get("epoch"), "steps": last.get("steps"),
+            "generation": g, "name": per_gen[g][0].model, "epochs": last.get("epoch"), "steps": last.get("steps"),
             "final_loss": last.get("loss"), "val": {k[4:]: v for k, v in last.items() if k.startswith("val_")},
             "checkpoint": str(run / f"gen{g}" / CHECKPOINT),
         })
@@ -291,6 +317,7 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     ]
     if note:
         lines += [note, ""]
+    lines += [_gt_paragraph(results), ""]
     lines += [md, "", "| generation | model | epochs | steps | final train loss | val AbsRel | val RMSE | val δ1 |",
               "|---:|---|---:|---:|---:|---:|---:|---:|"]
     for gi in gens:
@@ -310,3 +337,14 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     write_json_atomic(run / "results.json", doc)
     return {"markdown": md, "results_md": str(run / "results.md"), "tables": tables, "generations": gens,
             "plots": [str(p1), str(p2)]}
+
+
+def _gt_paragraph(results: list[Any]) -> str:
+    """One line on which test GT variants the tables score (one table per variant × protocol)."""
+    from mde.eval.data import gt_description
+
+    seen: dict[tuple[str, str], int] = {}
+    for r in results:
+        seen.setdefault((r.split, r.gt_variant), r.n_rows - len(r.excluded_null))
+    parts = [f"`{s}`: GT `{v}` ({gt_description(v)}), {n} frames with GT" for (s, v), n in seen.items()]
+    return "Test GT variants, one table per variant and protocol: " + "; ".join(parts) + "."
