@@ -238,3 +238,18 @@ def test_pseudo_label_quality_against_exact_depth(tmp_path: Path):
     assert q["bands"]["middle third"]["abs_rel"] == pytest.approx(0.1, abs=0.01)
     assert q["bands"]["bottom third"]["abs_rel"] == pytest.approx(0.1, abs=0.01)
     assert q["all"]["abs_rel"] == pytest.approx((0.5 + 0.1 + 0.1) / 3, abs=0.01)
+
+
+def test_lever_variants_share_one_teacher_per_seed(tiny_data: Path):
+    """cpu-levers puts every lever in the student overlay: the teachers' keys agree, the
+    students' differ (so a study trains one teacher per seed for all of them)."""
+    from mde.study.runner import model_keys
+    from mde.study.spec import load_study
+
+    spec = load_study("cpu-levers", data=tiny_data, overrides=["data.input_size=null"])
+    keys = {v.name: model_keys(v.config(spec.base, 0), tiny_data) for v in spec.variants}
+    levers = [n for n in keys if n != "equal-budget"]
+    assert len({keys[n][0] for n in levers}) == 1
+    assert len({keys[n][1] for n in levers}) == len(levers)
+    assert keys["equal-budget"][0] != keys["thesis"][0]
+    assert [c.label for c in spec.resolved_comparisons()][0] == "Student-1 (thesis) − Noisy-Teacher"

@@ -178,6 +178,36 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
         "rows": {"plain/gen0": "Teacher", "noisy/gen0": "Noisy-Teacher", "noisy/gen1": "Student-1",
                  "noisy/gen2": "Student-2", "noisy-equal-budget/gen0": "Noisy-Teacher (equal budget)"},
     },
+    # The levers of issue 13 against the thesis's setting, one student generation each: every
+    # lever is a student overlay, so all variants share one teacher per seed.
+    "cpu-levers": {
+        "base": "cpu-study",
+        "generations": 1,
+        "data": {"world": {"drives": 17, "frames": 10, "labeled_drives": 2, "val_drives": 1,
+                           "image_size": [64, 128], "seed": 0, "sides": ["l"]}},
+        "variants": {
+            "thesis": {},
+            "image-balance": {"set": {"iterate": {"student": {"loss": {"balance": "image"}}}}},
+            "gt-rows": {"set": {"iterate": {"student": {"loss": {"pseudo_coverage": "gt_rows"}}}}},
+            "separate-batches": {"set": {"iterate": {"student": {
+                "data": {"unlabeled_ratio": 3}, "loss": {"balance": "source", "pseudo_weight": 1.0}}}}},
+            "equal-budget": {"generations": 0, "set": {"iterate": {"teacher_budget": "student"}}},
+        },
+        "rows": {"thesis/gen0": "Noisy-Teacher", "thesis/gen1": "Student-1 (thesis)",
+                 "image-balance/gen1": "Student-1 (per-image loss)", "gt-rows/gen1": "Student-1 (GT rows only)",
+                 "separate-batches/gen1": "Student-1 (separate batches, r = 3)",
+                 "equal-budget/gen0": "Noisy-Teacher (equal budget)"},
+        "comparisons": [
+            {"a": "thesis/gen1", "b": "thesis/gen0", "label": "Student-1 (thesis) − Noisy-Teacher"},
+            {"a": "thesis/gen1", "b": "equal-budget/gen0", "label": "Student-1 (thesis) − equal-budget teacher"},
+            {"a": "image-balance/gen1", "b": "thesis/gen1", "label": "per-image loss − thesis"},
+            {"a": "gt-rows/gen1", "b": "thesis/gen1", "label": "GT rows only − thesis"},
+            {"a": "separate-batches/gen1", "b": "thesis/gen1", "label": "separate batches − thesis"},
+            {"a": "image-balance/gen1", "b": "equal-budget/gen0", "label": "per-image loss − equal-budget teacher"},
+            {"a": "separate-batches/gen1", "b": "equal-budget/gen0",
+             "label": "separate batches − equal-budget teacher"},
+        ],
+    },
 }
 
 
