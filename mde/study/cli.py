@@ -22,7 +22,7 @@ Models are shared: a teacher two variants configure identically is trained once 
 Resumable: rerun the same command; finished models are never recomputed, a changed variant is
 a new run. Output: OUT/summary.md, OUT/study.json, OUT/plots/.
 
-Presets: cpu-study (B0 64x128 on a synthetic world laid out 1 : 6, about an hour for 3 seeds on
+Presets: cpu-study (B0 64x128 on a synthetic world laid out 1 : 6, ~45 min for 3 seeds on
 2 CPU cores), thesis-study (B7 at 256x512, the thesis's schedule; needs --data and a GPU).
 
 examples:
