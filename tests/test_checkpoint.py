@@ -166,6 +166,35 @@ def test_channels_last_weights_are_stored_dense(tmp_path):
     assert torch.equal(back["weight"], conv.weight) and back["weight"].is_contiguous()
 
 
+def test_a_header_length_with_low_byte_0x80_is_no_pickle(tmp_path):
+    """tools/chaos.py found it: a safetensors file starts with its header length (u64 LE), and
+    when that length's low byte is 0x80 (one checkpoint in ~256: here iterate's gen2 step-4 state)
+    the file was taken for a bare pickle, so resuming, evaluating or pseudo-labelling refused it."""
+    from mde.eval.predictor import load_predictor
+
+    conv = torch.nn.Conv2d(3, 4, 3)
+    for pad in range(0, 512):
+        ck = {"model_config": {"name": "x"}, "model": conv.state_dict(), "pad": "p" * pad}
+        data = C.encode(ck)
+        if data[0] == 0x80:
+            break
+    else:
+        pytest.fail("no padding gives a header length with low byte 0x80")
+    path = tmp_path / "checkpoint.safetensors"
+    C.save_atomic(ck, path)
+    back = C.load(path)  # was: LegacyCheckpointError ("is a torch pickle")
+    assert not C.is_pickle(data[:16]) and C.is_safetensors(data[:16])
+    assert back["pad"] == "p" * pad and torch.equal(back["model"]["weight"], conv.weight)
+    with pytest.raises(InputError) as e:  # past the format sniffing: the predictor reads it (and finds no real model)
+        load_predictor(path)
+    assert "pickle" not in str(e.value)
+    # Pickles are still pickles.
+    buf = io.BytesIO()
+    torch.save({"a": 1}, buf)
+    assert C.is_pickle(buf.getvalue()[:16]) and C.is_pickle(pickle.dumps({"a": 1}, protocol=4)[:16])
+    assert C.is_pickle(pickle.dumps({"a": 1}, protocol=2)[:16])
+
+
 def test_malformed_files_are_input_errors(tmp_path):
     from safetensors.torch import save_file
 

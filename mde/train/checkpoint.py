@@ -40,7 +40,7 @@ from mde.errors import InputError, MissingInputError
 from mde.format.atomic import write_bytes_atomic
 
 __all__ = ["FORMAT", "VERSION", "FILE_NAME", "LEGACY_FILE_NAME", "LegacyCheckpointError", "encode", "save_atomic",
-           "load", "is_pickle", "rng_state", "set_rng_state"]
+           "load", "is_pickle", "is_safetensors", "rng_state", "set_rng_state"]
 
 FORMAT = "mde-train-checkpoint"
 VERSION = 2  # 1 was the torch.save pickle
@@ -61,8 +61,18 @@ def legacy_message(path: Path) -> str:
             "refuses anything else)")
 
 
+def is_safetensors(head: bytes) -> bool:
+    """The first bytes of a safetensors file: an 8-byte little-endian header length, then the
+    JSON header's ``{``."""
+    return len(head) >= 9 and head[8:9] == b"{" and 2 <= int.from_bytes(head[:8], "little") <= 100_000_000
+
+
 def is_pickle(head: bytes) -> bool:
-    """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``)."""
+    """A torch.save zip (``PK``) or a bare pickle (protocol ≥ 2 starts with ``0x80``), and not a
+    safetensors file: the low byte of a safetensors header length is 0x80 in about one file of
+    256 (the header is padded to 8 bytes), and such a checkpoint is no pickle."""
+    if is_safetensors(head):
+        return False
     return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
 
 
