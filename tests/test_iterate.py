@@ -172,10 +172,16 @@ def test_sigkill_mid_training_and_mid_pseudo_then_rerun_matches(reference_run, t
     kept_shard = run / "gen1" / "pseudo" / read_json(prog)["shards"][0]["file"]
     inode = kept_shard.stat().st_ino
 
-    # 3) Rerun to the end.
+    # 3) Rerun to the end (with the temp files of writes a kill interrupted, which it removes).
+    stale = [run / ".run.json.k1ll3d00.tmp", run / "gen0" / ".metrics.json.k1ll3d00.tmp",
+             run / "gen1" / "pseudo" / ".done.json.k1ll3d00.tmp"]
+    for f in stale:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(b"{")
     p = subprocess.run(iterate_cmd(tmp_path, tiny_data, run), env=env(), capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-4000:]
     assert kept_shard.stat().st_ino == inode, "a finished shard was rewritten"
+    assert not [f for f in stale if f.exists()] and not list(run.rglob(".*.tmp"))
 
     # Training resumed from the saved step, not from scratch.
     t0 = read_json(run / "gen0" / "train.json")

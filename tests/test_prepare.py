@@ -88,6 +88,8 @@ def test_crash_truncated_shard_is_detected_and_rebuilt(synthetic_world, tmp_path
     before = victim.read_bytes()
     victim.write_bytes(before[: len(before) // 2])  # a crash mid-copy
     (out / "unlabeled" / "part-00000.arrow.tmp-999").write_bytes(b"junk")  # a killed writer's temp
+    (out / ".prepare.json.k1ll3d00.tmp").write_bytes(b"{")  # write_json_atomic's, killed before the rename
+    (out / "lists" / ".labeled.txt.k1ll3d00.tmp").write_bytes(b"")
     assert main(["inspect", str(out)]) == 4
     s = prepare(cfg)
     # Only the damaged shard was rebuilt; every other shard was verified and kept.

@@ -149,8 +149,13 @@ def test_train_checkpoint_contract_history_and_bitwise_resume(tiny_data, tmp_pat
         _train(cfg, tiny_data, tmp_path / "b", name="Noisy-Teacher", on_step=boom)
     prog = json.loads((tmp_path / "b" / "progress.json").read_text())
     assert prog["step"] == 4 and not prog["complete"]
+    # A SIGKILL mid-checkpoint leaves the atomic writer's temp file (tools/chaos.py found one, the
+    # checkpoint's size): the resumed run removes it.
+    stale = tmp_path / "b" / ".checkpoint.safetensors.k1ll3d00.tmp"
+    stale.write_bytes(b"half a checkpoint")
     b = _train(cfg, tiny_data, tmp_path / "b", name="Noisy-Teacher")
     assert b.resumed_from == [4] and b.steps == 6
+    assert not stale.exists()
     assert a.sha256 == b.sha256, "a resumed CPU run must reproduce the uninterrupted checkpoint bit for bit"
     assert (tmp_path / "a" / "history.jsonl").read_text() == (tmp_path / "b" / "history.jsonl").read_text()
 
@@ -352,6 +357,11 @@ def test_pseudo_resumes_per_shard(teacher, tiny_data, tmp_path, monkeypatch):
     man = json.loads((tmp_path / "g" / "manifest.json").read_text())
     assert [e["sha256"] for e in man["shards"]] == [e["sha256"] for e in ref_man["shards"]]
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["manifest.json"] + sorted(e["file"] for e in man["shards"])
+    # Killed after the manifest, before .progress/ went: the rerun finds the generation complete and tidies up.
+    (tmp_path / "g" / ".progress").mkdir()
+    (tmp_path / "g" / ".progress" / "rank-00000-of-00001.json").write_text("{}")
+    assert _pseudo(teacher, tiny_data, tmp_path / "g").already_complete
+    assert not (tmp_path / "g" / ".progress").exists()
 
 
 def test_pseudo_writer_matches_rust_quantisation(tmp_path):

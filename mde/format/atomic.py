@@ -22,7 +22,7 @@ from typing import Any
 from mde.errors import StorageError, StoragePermissionError
 
 __all__ = ["sha256_file", "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic",
-           "json_text", "storage_error", "STORAGE_ERRNOS"]
+           "json_text", "storage_error", "remove_stale_temps", "STORAGE_ERRNOS"]
 
 # errnos that say "the storage refused", not "mde has a bug": no space, over quota, read-only
 # file system, file too large; and the two permission ones.
@@ -81,6 +81,25 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         if mapped is not None and mapped is not e:
             raise mapped from e
         raise
+
+
+def remove_stale_temps(directory: str | Path) -> list[Path]:
+    """Delete the temp files that writes killed mid-way left in ``directory`` (the
+    ``.NAME.XXXXXXXX.tmp`` files of :func:`write_bytes_atomic`; not recursive); returns them.
+
+    A SIGKILL between mkstemp and the rename leaves one behind (as big as the file: a checkpoint),
+    and no later write reuses its random name. Call this only while holding the directory's run
+    lock (:mod:`mde.runlock`): then no live writer can be mid-write there."""
+    removed: list[Path] = []
+    try:
+        entries = list(Path(directory).iterdir())
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for f in entries:
+        if f.name.startswith(".") and f.name.endswith(".tmp") and f.is_file():
+            f.unlink(missing_ok=True)
+            removed.append(f)
+    return removed
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

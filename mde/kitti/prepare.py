@@ -26,6 +26,7 @@ from mde.format import (
     ShardEntry,
     manifest_path,
     part_name,
+    remove_stale_temps,
     sha256_file,
     write_json_atomic,
     write_lines_atomic,
@@ -243,6 +244,8 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
                     f"(listed in {cfg.out / 'missing.txt'}); first: {'; '.join(first)}")
 
     cfg.out.mkdir(parents=True, exist_ok=True)
+    for d in (cfg.out, cfg.out / "lists"):  # temp files of writes a killed run left (we hold OUT's lock)
+        remove_stale_temps(d)
     write_json_atomic(state_path, {"mde_version": __version__, "options": opts, **info, "created": time.time()})
     write_lines_atomic(cfg.out / "missing.txt", [f"{s}\t{k}" for s, ks in skipped.items() for k in ks])
     for p in plans:

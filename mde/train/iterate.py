@@ -35,7 +35,7 @@ from typing import Any
 
 from mde import __version__
 from mde.errors import InputError, MissingInputError
-from mde.format import MANIFEST, manifest_path, sha256_file, write_json_atomic
+from mde.format import MANIFEST, manifest_path, remove_stale_temps, sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
@@ -145,7 +145,9 @@ def iterate(job: IterateJob) -> dict[str, Any]:
             f"{run} was started with a different config (changed: {', '.join(changed) or 'unknown'}); "
             "rerun with the same config to resume, or use a new --out"
         )
-    if info.main:
+    if info.main:  # temp files of writes a killed run left (run.json, done.json, metrics.json, ...)
+        for d in [run, *sorted(run.glob("gen*")), *sorted(run.glob("gen*/pseudo"))]:
+            remove_stale_temps(d)
         run_info = {
             "format": "mde-run", "version": 1, "mde_version": __version__,
             "config": cfg.to_dict(), "run_hash": rhash, "data": str(data),

@@ -34,7 +34,14 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError, RunInterrupted
-from mde.format import Manifest, manifest_path, sha256_file, write_json_atomic, write_lines_atomic
+from mde.format import (
+    Manifest,
+    manifest_path,
+    remove_stale_temps,
+    sha256_file,
+    write_json_atomic,
+    write_lines_atomic,
+)
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, config_hash, lr_factor
@@ -160,6 +167,9 @@ class Trainer:
         setup_torch(self.device, threads=t.threads, deterministic=t.deterministic)
         self.size = self._input_size()
         self.fingerprint, self.chash = data_fingerprint(self.job.sources), self.cfg.hash()
+        if self.main:  # a run killed mid-write left them (the command holds OUT's lock)
+            for f in remove_stale_temps(self.out):
+                log.info(f"{self.job.name}: removed {f.name}, the temp file of a killed write")
         resume = self._resume_checkpoint()
         if resume is not None and resume.get("complete"):
             return self._already_complete(resume)

@@ -201,6 +201,8 @@ class PseudoLabeler:
         man = verify_generation(self.out)
         if man is not None:
             if man.fingerprint == self.fingerprint:
+                if self.rank == 0:  # a run killed after writing the manifest, before tidying up
+                    shutil.rmtree(self.out / PROGRESS, ignore_errors=True)
                 ddp.barrier()
                 return PseudoResult(self.out, int(man.rows or 0), len(man.shards), self.fingerprint, self.generation,
                                     already_complete=True, seconds=time.perf_counter() - self.t0)
