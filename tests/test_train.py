@@ -249,7 +249,7 @@ def test_sigterm_finishes_the_step_checkpoints_and_resumes(tiny_data, tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
-    assert "rerun the same command to resume" in err
+    assert "rerun the command with --resume to continue" in err  # the same command (no --resume) would refuse
     prog = read_json(out / "progress.json")
     assert 2 <= prog["step"] < 9 and not prog["complete"]
     from mde.train.checkpoint import load as load_checkpoint

@@ -360,7 +360,9 @@ class Trainer:
             self._log_step(lv, lr)
         if flags[1] > 0:
             self.save()
-            raise RunInterrupted(f"stopped by signal at step {s.step}; rerun the same command to resume")
+            # `mde train` without --resume refuses the checkpoint it just wrote: say what resumes.
+            how = "rerun the same command to resume" if self.job.resume else "rerun the command with --resume to continue"
+            raise RunInterrupted(f"stopped by signal at step {s.step}; {how}")
         every = self.cfg.train.checkpoint_every
         if every and s.step % every == 0 and s.batch < self.n_batches:
             self.save()
