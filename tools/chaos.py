@@ -1,0 +1,503 @@
+#!/usr/bin/env python
+"""Chaos campaign: seeded SIGKILLs across mde's resumable jobs, each followed by a rerun.
+
+On a tiny synthetic world (built once under WORK/world) every stage runs once uninterrupted as
+the reference, then N times killed at a random moment and rerun to completion:
+
+    prepare-kitti   world → labeled / unlabeled / val / test shards
+    train           the teacher, on the reference's shards (``--resume``, see below)
+    pseudo-label    the reference teacher over the reference's unlabeled split
+    iterate         teacher → pseudo-labels → 2 noisy students → test metrics (``--generations 2``)
+
+For each kill: the stage's command starts in a fresh output directory, its process group gets
+SIGKILL at a time drawn uniformly from (0, the reference's wall time), the same command is rerun
+(it must exit 0), and every artefact is compared with the reference's (sha256). Wasted
+recomputation = (time of the killed run + time of the rerun) − the reference's time; under
+load on a shared machine it is noisy, and a rerun that finds most work done can make it negative.
+
+Each trial runs in the same path as its reference (WORK/run/STAGE; the reference then moves to
+WORK/ref/STAGE and serves as the input of later stages), so artefacts that record their own
+paths (iterate's done.json, results.json, config.json) compare byte for byte. Stages are drawn
+balanced: the kills cycle through the chosen stages in a seeded shuffled order. Shard metadata
+is made reproducible with ``SOURCE_DATE_EPOCH``. ``mde train`` refuses an output directory that
+already holds a checkpoint unless ``--resume`` is given, so the train command carries
+``--resume`` in both the killed run and the rerun (harmless on a fresh directory).
+
+Compared: every file under the output directory (shards, manifests, checkpoints, histories,
+configs, done markers, pseudo-label shards, metrics and results JSON, results.md, plots), except
+
+    .mde.lock          the advisory run lock: holder pid and start time (removed on a clean exit)
+    train.json         run facts by design (device, epoch wall times, steps resumed from)
+    tb/, *.log         TensorBoard event files and logs carry wall-clock times
+    prepare.json       compared with its "created" timestamp removed
+    run.json           (iterate) compared without "created" and each step's "seconds" and
+                       "resumed_from" (wall times; resumes)
+    scalars.csv        compared without the elapsed_s column (wall time)
+
+A reference file missing after the rerun, or differing, counts as a differing artefact; a file
+that the reference lacks (e.g. a temp file left behind) is reported as a stray file.
+
+The output is a table (one row per kill), a summary, and as the last line one JSON object.
+
+    PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 20 --seed 0
+    PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 2 --preset micro --stages prepare-kitti,train
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import hashlib
+import io
+import json
+import os
+import random
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+STAGES = ("prepare-kitti", "train", "pseudo-label", "iterate")
+NEEDS = {"prepare-kitti": (), "train": ("prepare-kitti",), "pseudo-label": ("prepare-kitti", "train"),
+         "iterate": ("prepare-kitti",)}
+EXCLUDED = {
+    ".mde.lock": "the advisory run lock (holder pid, start time)",
+    "train.json": "run facts by design: device, epoch wall times, steps resumed from",
+    "tb/": "TensorBoard event files carry wall-clock times",
+    "*.log": "logs",
+}
+NORMALISED = {
+    "prepare.json": "without its 'created' timestamp",
+    "run.json": "without 'created' and each step's 'seconds' and 'resumed_from'",
+    "scalars.csv": "without the elapsed_s column",
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    drives: int
+    frames: int
+    image_size: tuple[int, int]
+    shard_rows: int  # prepare-kitti rows per shard
+    epochs: int
+    steps_per_epoch: int
+    checkpoint_every: int
+    pseudo_shard_rows: int
+
+
+PRESETS = {
+    # ~13 minutes for 20 kills on a busy 2-core machine (iterate is ~50 s of it per kill).
+    "tiny": Preset(drives=6, frames=6, image_size=(32, 64), shard_rows=4, epochs=2, steps_per_epoch=4,
+                   checkpoint_every=2, pseudo_shard_rows=8),
+    # For the test: the smallest world that still has labeled, unlabeled, val and test drives.
+    "micro": Preset(drives=4, frames=4, image_size=(32, 64), shard_rows=2, epochs=2, steps_per_epoch=1,
+                    checkpoint_every=1, pseudo_shard_rows=4),
+}
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# --- the world and the commands -------------------------------------------------------------------
+
+
+def build_world(work: Path, p: Preset, seed: int) -> dict[str, Path]:
+    """The synthetic KITTI world and the split files prepare-kitti reads (as ``mde demo``: labeled
+    and val drives keep only frames with annotated GT; the last unlabeled drive is val)."""
+    from mde.format import write_lines_atomic
+    from mde.synthetic import make_synthetic
+
+    world = work / "world"
+    info = make_synthetic(world / "kitti", drives=p.drives, frames=p.frames, seed=seed, annotated=True, progress=False)
+    date = info.date
+    labeled = [f"{date}/{d}" for d in info.labeled_drives]
+    others = [f"{date}/{d}" for d in info.train_drives if d not in info.labeled_drives]
+    val = others[-1:] if len(others) >= 2 else []
+    lines = []
+    for d in info.train_drives:
+        dd = f"{date}/{d}"
+        keep = info.annotated_frames.get(d, []) if dd in labeled or dd in val else info.frames[d]
+        lines += [f"{dd} {f:010d} l" for f in keep]
+    splits = world / "splits"
+    write_lines_atomic(splits / "train.txt", lines)
+    write_lines_atomic(splits / "labeled_drives.txt", labeled)
+    write_lines_atomic(splits / "val_drives.txt", val)
+    return {"raw": world / "kitti", "annotated": world / "kitti" / "data_depth_annotated",
+            "train": splits / "train.txt", "test": Path(info.split_files["test"]),
+            "labeled": splits / "labeled_drives.txt", "val": splits / "val_drives.txt"}
+
+
+def config_sets(p: Preset) -> list[str]:
+    sets = [
+        "data.input_size=null", "data.val_limit=4",
+        f"train.epochs={p.epochs}", f"train.steps_per_epoch={p.steps_per_epoch}",
+        f"train.checkpoint_every={p.checkpoint_every}", "train.log_every=1",
+        f"iterate.student.train.epochs={p.epochs}", f"iterate.student.train.steps_per_epoch={p.steps_per_epoch}",
+        "pseudo.batch_size=4", f"pseudo.shard_rows={p.pseudo_shard_rows}", "iterate.eval_protocols=[garg]",
+    ]
+    return sum((["--set", s] for s in sets), [])
+
+
+def command(stage: str, out: Path, work: Path, world: dict[str, Path], p: Preset) -> list[str]:
+    mde = [sys.executable, "-m", "mde.cli", "-q"]
+    data = work / "ref" / "prepare-kitti"
+    if stage == "prepare-kitti":
+        h, w = p.image_size
+        return mde + ["prepare-kitti", "--raw", str(world["raw"]), "--annotated", str(world["annotated"]),
+                      "--train-split", str(world["train"]), "--test-split", str(world["test"]),
+                      "--labeled-drives", str(world["labeled"]), "--val-drives", str(world["val"]),
+                      "--image-size", f"{h}x{w}", "--test-gt", "annotated", "--shard-rows", str(p.shard_rows),
+                      "--workers", "1", "--no-progress", "--out", str(out)]
+    common = ["--config", "tiny", "--no-progress", *config_sets(p)]
+    if stage == "train":
+        return mde + ["train", "--data", str(data), "--out", str(out), "--resume", *common]
+    if stage == "pseudo-label":
+        teacher = work / "ref" / "train" / "checkpoint.safetensors"
+        return mde + ["pseudo-label", "--teacher", str(teacher), "--data", str(data), "--out", str(out), *common]
+    if stage == "iterate":
+        return mde + ["iterate", "--data", str(data), "--out", str(out), "--generations", "2", *common]
+    raise ValueError(stage)
+
+
+def child_env() -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(ROOT) + (os.pathsep + e["PYTHONPATH"] if e.get("PYTHONPATH") else "")
+    e["SOURCE_DATE_EPOCH"] = "1700000000"  # the pseudo-label shards' "time" field
+    e["PYTHONWARNINGS"] = "ignore"
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        e.setdefault(k, "1")
+    return e
+
+
+# --- running and killing ---------------------------------------------------------------------------
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether a process of group ``pgid`` that is not a zombie remains (from /proc)."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rfind(")") + 2:].split()  # state ppid pgrp ...
+        if len(fields) > 2 and int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+@dataclass
+class RunOutcome:
+    rc: int | None  # None: killed
+    seconds: float
+    killed: bool
+
+
+def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, timeout: float = 900.0) -> RunOutcome:
+    """Run ``cmd`` in its own process group; SIGKILL the whole group at ``kill_at`` seconds if it
+    is still running then (and wait until none of the group is left)."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    limit = timeout if kill_at is None else min(kill_at, timeout)
+    with log.open("w") as f:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, env=child_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                                cwd=str(ROOT))
+        try:
+            rc = proc.wait(timeout=limit)
+            return RunOutcome(rc, time.perf_counter() - t0, killed=False)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            dt = time.perf_counter() - t0
+            deadline = time.monotonic() + 30
+            while _group_alive(proc.pid) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if kill_at is None or kill_at > timeout:
+                return RunOutcome(124, dt, killed=False)  # ran past the timeout
+            return RunOutcome(None, dt, killed=True)
+
+
+# --- artefacts -----------------------------------------------------------------------------------
+
+
+def _excluded(rel: str) -> bool:
+    name = rel.rsplit("/", 1)[-1]
+    return name in (".mde.lock", "train.json") or rel.startswith("tb/") or "/tb/" in rel or name.endswith(".log")
+
+
+def _normalised(rel: str, data: bytes) -> bytes:
+    name = rel.rsplit("/", 1)[-1]
+    if name == "prepare.json":
+        d = json.loads(data)
+        d.pop("created", None)
+        return json.dumps(d, sort_keys=True).encode()
+    if name == "run.json":
+        d = json.loads(data)
+        d.pop("created", None)
+        for s in d.get("steps", {}).values():
+            s.pop("seconds", None)
+            s.pop("resumed_from", None)
+        return json.dumps(d, sort_keys=True).encode()
+    if name == "scalars.csv":
+        rows = list(csv.reader(io.StringIO(data.decode())))
+        if rows and "elapsed_s" in rows[0]:
+            i = rows[0].index("elapsed_s")
+            rows = [r[:i] + r[i + 1:] for r in rows]
+        return "\n".join(",".join(r) for r in rows).encode()
+    return data
+
+
+def digests(out: Path) -> dict[str, str]:
+    """sha256 of every compared file under ``out`` (relative posix path → hex)."""
+    res: dict[str, str] = {}
+    if not out.is_dir():
+        return res
+    for p in sorted(out.rglob("*")):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(out).as_posix()
+        if _excluded(rel):
+            continue
+        try:
+            data = _normalised(rel, p.read_bytes())
+        except (OSError, ValueError):  # vanished, or a half-written file where a temp name was not used
+            data = b"\0unreadable"
+        res[rel] = hashlib.sha256(data).hexdigest()
+    return res
+
+
+def compare(ref: dict[str, str], got: dict[str, str]) -> tuple[list[str], list[str]]:
+    """(reference files missing or different, files the reference lacks)."""
+    differing = sorted(k for k in ref if got.get(k) != ref[k])
+    stray = sorted(k for k in got if k not in ref)
+    return differing, stray
+
+
+# --- the campaign --------------------------------------------------------------------------------
+
+
+@dataclass
+class Kill:
+    n: int
+    stage: str
+    kill_at: float
+    ref_s: float
+    phase: str = ""  # nothing-written / mid-run / finished-first
+    done_at_kill: int = 0  # reference artefacts already final when killed
+    artefacts: int = 0
+    killed_s: float = 0.0
+    rerun_rc: int = -1
+    rerun_s: float = 0.0
+    differing: list[str] = field(default_factory=list)
+    stray: list[str] = field(default_factory=list)
+    wasted_s: float = 0.0
+    log_tail: str = ""
+
+    @property
+    def survived(self) -> bool:
+        return self.rerun_rc == 0 and not self.differing
+
+
+def reference(stage: str, work: Path, world: dict[str, Path], p: Preset, timeout: float) -> tuple[float, dict[str, str]]:
+    active, ref = work / "run" / stage, work / "ref" / stage
+    shutil.rmtree(active, ignore_errors=True)
+    shutil.rmtree(ref, ignore_errors=True)
+    log = work / "logs" / f"ref-{stage}.log"
+    r = run_cmd(command(stage, active, work, world, p), log, timeout=timeout)
+    if r.rc != 0:
+        raise SystemExit(f"reference {stage} failed (exit {r.rc}); see {log}:\n{_tail(log)}")
+    d = digests(active)
+    ref.parent.mkdir(parents=True, exist_ok=True)
+    active.rename(ref)
+    return r.seconds, d
+
+
+def _tail(p: Path, n: int = 2000) -> str:
+    try:
+        return p.read_text(errors="replace")[-n:]
+    except OSError:
+        return ""
+
+
+def trial(k: Kill, work: Path, world: dict[str, Path], p: Preset, ref: dict[str, str], keep: bool,
+          timeout: float) -> None:
+    active = work / "run" / k.stage
+    shutil.rmtree(active, ignore_errors=True)
+    cmd = command(k.stage, active, work, world, p)
+    logs = work / "logs"
+    r = run_cmd(cmd, logs / f"{k.n:02d}-{k.stage}-killed.log", kill_at=k.kill_at, timeout=timeout)
+    k.killed_s = r.seconds
+    at_kill = digests(active)
+    k.artefacts = len(ref)
+    k.done_at_kill = sum(1 for f, h in at_kill.items() if ref.get(f) == h)
+    if not r.killed:
+        k.phase = "finished-first" if r.rc == 0 else f"exit-{r.rc}-first"
+    elif not at_kill:
+        k.phase = "nothing-written"
+    else:
+        k.phase = "mid-run"
+    rerun_log = logs / f"{k.n:02d}-{k.stage}-rerun.log"
+    rr = run_cmd(cmd, rerun_log, timeout=timeout)
+    k.rerun_rc, k.rerun_s = int(rr.rc if rr.rc is not None else -9), rr.seconds
+    if k.rerun_rc != 0:
+        k.log_tail = _tail(rerun_log)
+    k.differing, k.stray = compare(ref, digests(active))
+    k.wasted_s = k.killed_s + k.rerun_s - k.ref_s
+    if keep:
+        dest = work / "kills" / f"{k.n:02d}-{k.stage}"
+        shutil.rmtree(dest, ignore_errors=True)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        active.rename(dest)
+    else:
+        shutil.rmtree(active, ignore_errors=True)
+
+
+def plan_kills(n: int, seed: int, stages: list[str], ref_s: dict[str, float]) -> list[Kill]:
+    rng = random.Random(seed)
+    order = [stages[i % len(stages)] for i in range(n)]
+    rng.shuffle(order)
+    kills = []
+    for i, s in enumerate(order, 1):
+        t = 0.0
+        while t <= 0.0:
+            t = rng.uniform(0.0, ref_s[s])
+        kills.append(Kill(n=i, stage=s, kill_at=round(t, 3), ref_s=ref_s[s]))
+    return kills
+
+
+def _stats(xs: list[float]) -> dict[str, float | None]:
+    if not xs:
+        return {"mean": None, "max": None}
+    return {"mean": round(statistics.fmean(xs), 2), "max": round(max(xs), 2)}
+
+
+def summarise(kills: list[Kill], stages: list[str], ref_s: dict[str, float], ref_n: dict[str, int],
+              seconds: float, seed: int) -> dict[str, Any]:
+    per: dict[str, Any] = {}
+    for s in stages:
+        ks = [k for k in kills if k.stage == s]
+        w = _stats([k.wasted_s for k in ks])
+        per[s] = {
+            "kills": len(ks), "survived": sum(k.survived for k in ks),
+            "artefacts_differing": sum(len(k.differing) for k in ks),
+            "rerun_failures": sum(k.rerun_rc != 0 for k in ks), "stray_files": sum(len(k.stray) for k in ks),
+            "nothing_written": sum(k.phase == "nothing-written" for k in ks),
+            "finished_first": sum(k.phase.endswith("-first") for k in ks),
+            "reference_s": round(ref_s[s], 2), "artefacts": ref_n[s],
+            "wasted_s_mean": w["mean"], "wasted_s_max": w["max"],
+        }
+    w = _stats([k.wasted_s for k in kills])
+    return {
+        "kills": len(kills), "survived": sum(k.survived for k in kills),
+        "artefacts_differing": sum(len(k.differing) for k in kills),
+        "rerun_failures": sum(k.rerun_rc != 0 for k in kills),
+        "stray_files": sum(len(k.stray) for k in kills),
+        "nothing_written": sum(k.phase == "nothing-written" for k in kills),
+        "finished_first": sum(k.phase.endswith("-first") for k in kills),
+        "wasted_s_mean": w["mean"], "wasted_s_max": w["max"],
+        "seed": seed, "seconds": round(seconds, 1), "per_stage": per,
+    }
+
+
+def print_table(kills: list[Kill]) -> None:
+    head = (f"{'#':>3}  {'stage':<13} {'kill at s':>9} {'ref s':>6}  {'phase':<15} {'final at kill':>13}  "
+            f"{'rerun exit':>10} {'rerun s':>7}  {'differing':>9} {'stray':>5}  {'wasted s':>8}")
+    print(head)
+    print("-" * len(head))
+    for k in kills:
+        print(f"{k.n:>3}  {k.stage:<13} {k.kill_at:>9.2f} {k.ref_s:>6.1f}  {k.phase:<15} "
+              f"{f'{k.done_at_kill}/{k.artefacts}':>13}  {k.rerun_rc:>10} {k.rerun_s:>7.1f}  "
+              f"{len(k.differing):>9} {len(k.stray):>5}  {k.wasted_s:>8.1f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--kills", type=int, default=20, help="number of SIGKILLs (default 20)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the stage order and the kill times (default 0)")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="work directory (default: a temporary one, removed at the end unless --keep)")
+    ap.add_argument("--keep", action="store_true", help="keep every killed-and-rerun output dir (WORK/kills/) "
+                    "and a temporary work directory")
+    ap.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {', '.join(STAGES)}")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny", help="world and schedule size (default tiny)")
+    ap.add_argument("--world-seed", type=int, default=1, help="seed of the synthetic world (default 1)")
+    ap.add_argument("--timeout", type=float, default=900.0, help="seconds any one command may run (default 900)")
+    a = ap.parse_args(argv)
+    stages = [s.strip() for s in a.stages.split(",") if s.strip()]
+    bad = [s for s in stages if s not in STAGES]
+    if bad or not stages:
+        ap.error(f"--stages: unknown {', '.join(bad) or '(none given)'}; choose from {', '.join(STAGES)}")
+    if a.kills < 0:
+        ap.error("--kills must be ≥ 0")
+    p = PRESETS[a.preset]
+    t_start = time.perf_counter()
+    temp = a.work is None
+    work = Path(tempfile.mkdtemp(prefix="mde-chaos-")) if temp else a.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        say(f"[chaos] world ({p.drives} drives × {p.frames} frames) in {work / 'world'}")
+        world = build_world(work, p, a.world_seed)
+        needed = [s for s in STAGES if s in stages or any(s in NEEDS[t] for t in stages)]
+        ref_s: dict[str, float] = {}
+        ref_d: dict[str, dict[str, str]] = {}
+        for s in needed:
+            ref_s[s], ref_d[s] = reference(s, work, world, p, a.timeout)
+            say(f"[chaos] reference {s}: {ref_s[s]:.1f} s, {len(ref_d[s])} artefacts")
+        kills = plan_kills(a.kills, a.seed, stages, ref_s)
+        for k in kills:
+            trial(k, work, world, p, ref_d[k.stage], a.keep, a.timeout)
+            say(f"[chaos] kill {k.n}/{len(kills)} {k.stage} at {k.kill_at:.2f} s ({k.phase}): rerun exit {k.rerun_rc}, "
+                f"{len(k.differing)} differing, wasted {k.wasted_s:.1f} s")
+        seconds = time.perf_counter() - t_start
+        summary = summarise(kills, stages, ref_s, {s: len(ref_d[s]) for s in stages}, seconds, a.seed)
+        print(f"chaos campaign: {len(kills)} SIGKILLs, seed {a.seed}, preset {a.preset}, work {work}")
+        print("reference (uninterrupted) runs: " + ", ".join(f"{s} {ref_s[s]:.1f} s / {len(ref_d[s])} artefacts"
+                                                           for s in needed))
+        print()
+        print_table(kills)
+        print()
+        print(f"survived {summary['survived']}/{summary['kills']}; artefacts differing from the uninterrupted run: "
+              f"{summary['artefacts_differing']}; rerun failures: {summary['rerun_failures']}; "
+              f"stray files: {summary['stray_files']}")
+        print(f"kills before anything was written: {summary['nothing_written']}; runs that finished before their "
+              f"kill time: {summary['finished_first']} (both counted)")
+        print(f"wasted recomputation per kill: mean {summary['wasted_s_mean']} s, max {summary['wasted_s_max']} s "
+              "(killed run + rerun − reference)")
+        for s, v in summary["per_stage"].items():
+            print(f"  {s:<13} {v['kills']:>2} kills, survived {v['survived']}, differing {v['artefacts_differing']}, "
+                  f"wasted mean {v['wasted_s_mean']} s max {v['wasted_s_max']} s (reference {v['reference_s']} s)")
+        for k in kills:
+            if k.differing or k.stray or k.rerun_rc != 0:
+                print(f"kill {k.n} ({k.stage} at {k.kill_at:.2f} s): rerun exit {k.rerun_rc}; "
+                      f"differing {k.differing[:10]}; stray {k.stray[:10]}")
+                if k.log_tail:
+                    print("  rerun log tail:\n" + "\n".join("    " + line for line in k.log_tail.splitlines()[-15:]))
+        print("excluded from the comparison: " + "; ".join(f"{k} ({v})" for k, v in EXCLUDED.items()))
+        print("compared normalised: " + "; ".join(f"{k} {v}" for k, v in NORMALISED.items()))
+        print(f"campaign wall time {seconds:.0f} s")
+        summary["kill_rows"] = [{k2: round(v, 2) if isinstance(v, float) else v for k2, v in asdict(k).items()
+                                 if k2 != "log_tail"} for k in kills]
+        print(json.dumps(summary, sort_keys=False))
+        return 0 if summary["survived"] == summary["kills"] else 1
+    finally:
+        if temp and not a.keep:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
