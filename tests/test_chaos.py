@@ -39,7 +39,7 @@ def test_two_kills_json_line(tmp_path):
     last = p.stdout.strip().splitlines()[-1]
     s = json.loads(last)
     for k in ("kills", "survived", "artefacts_differing", "rerun_failures", "stray_files", "wasted_s_mean",
-              "wasted_s_max", "per_stage", "kill_rows"):
+              "wasted_s_max", "wasted_cpu_s_mean", "wasted_cpu_s_max", "per_stage", "kill_rows"):
         assert k in s, k
     assert s["kills"] == 2 and s["survived"] == 2
     assert s["artefacts_differing"] == 0 and s["rerun_failures"] == 0
@@ -48,6 +48,7 @@ def test_two_kills_json_line(tmp_path):
     for row in s["kill_rows"]:
         assert 0 < row["kill_at"] < row["ref_s"] and row["rerun_rc"] == 0 and row["differing"] == []
         assert abs(row["wasted_s"] - (row["killed_s"] + row["rerun_s"] - row["ref_s"])) < 0.05
+        assert row["rerun_cpu_s"] > 0 and "wasted_cpu_s" in row
     assert "  #  stage" in p.stdout  # the table
     assert time.perf_counter() - t0 < 120
 
@@ -63,8 +64,12 @@ def test_kill_takes_the_whole_process_group(tmp_path):
     child = int(pidfile.read_text())
     stat = Path(f"/proc/{child}/stat")
     assert not stat.exists() or stat.read_text().split(")")[-1].split()[0] == "Z", "the child outlived the kill"
-    r = chaos.run_cmd([sys.executable, "-c", "pass"], tmp_path / "log2.txt", kill_at=20, timeout=30)
-    assert not r.killed and r.rc == 0
+    burn = "import time; t = time.process_time(); open('out.txt', 'w')\nwhile time.process_time() - t < 0.3: pass"
+    (tmp_path / "w").mkdir()
+    r = chaos.run_cmd([sys.executable, "-c", f"import os; os.chdir({str(tmp_path / 'w')!r})\n{burn}"],
+                      tmp_path / "log2.txt", kill_at=20, timeout=30, watch=tmp_path / "w")
+    assert not r.killed and r.rc == 0 and r.cpu_s >= 0.3 and r.first_write_s is not None
+    assert chaos.run_cmd([sys.executable, "-c", "raise SystemExit(3)"], tmp_path / "log3.txt").rc == 3
 
 
 def test_artefact_normalisation_and_comparison(tmp_path):
@@ -93,11 +98,14 @@ def test_artefact_normalisation_and_comparison(tmp_path):
 
 def test_plan_is_seeded_balanced_and_inside_the_reference_time():
     chaos = _load_tool()
-    ref = {"prepare-kitti": 2.0, "train": 20.0, "pseudo-label": 10.0, "iterate": 50.0}
+    secs = {"prepare-kitti": 2.0, "train": 20.0, "pseudo-label": 10.0, "iterate": 50.0}
+    ref = {s: chaos.Reference(seconds=t, cpu_s=t, first_write_s=t / 2, digests={}) for s, t in secs.items()}
     k1 = chaos.plan_kills(20, 0, list(chaos.STAGES), ref)
     k2 = chaos.plan_kills(20, 0, list(chaos.STAGES), ref)
     assert [(k.stage, k.kill_at) for k in k1] == [(k.stage, k.kill_at) for k in k2]
     assert all(sum(k.stage == s for k in k1) == 5 for s in chaos.STAGES)
-    assert all(0 < k.kill_at < ref[k.stage] for k in k1)
+    assert all(0 < k.kill_at < secs[k.stage] for k in k1)
     assert [(k.stage, k.kill_at) for k in chaos.plan_kills(20, 1, list(chaos.STAGES), ref)] != \
         [(k.stage, k.kill_at) for k in k1]
+    assert all(secs[k.stage] / 2 < k.kill_at < secs[k.stage]
+               for k in chaos.plan_kills(40, 0, list(chaos.STAGES), ref, window="work"))

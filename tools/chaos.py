@@ -12,8 +12,12 @@ the reference, then N times killed at a random moment and rerun to completion:
 For each kill: the stage's command starts in a fresh output directory, its process group gets
 SIGKILL at a time drawn uniformly from (0, the reference's wall time), the same command is rerun
 (it must exit 0), and every artefact is compared with the reference's (sha256). Wasted
-recomputation = (time of the killed run + time of the rerun) − the reference's time; under
-load on a shared machine it is noisy, and a rerun that finds most work done can make it negative.
+recomputation = (time of the killed run + time of the rerun) − the reference's time, in wall
+time and in CPU time (user + system, from wait4): wall time on a busy shared machine is noisy
+(a rerun that meets more load than the reference did looks wasteful), CPU time much less so.
+A kill before the run's first output file (imports, model set-up: most of a tiny run) only
+tests a fresh start and the lock takeover; ``--window work`` draws kill times from (the
+reference's first output, its end) instead, to put every kill into the writing phase.
 
 Each trial runs in the same path as its reference (WORK/run/STAGE; the reference then moves to
 WORK/ref/STAGE and serves as the input of later stages), so artefacts that record their own
@@ -40,6 +44,7 @@ that the reference lacks (e.g. a temp file left behind) is reported as a stray f
 The output is a table (one row per kill), a summary, and as the last line one JSON object.
 
     PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 20 --seed 0
+    PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 20 --seed 1 --window work
     PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 2 --preset micro --stages prepare-kitti,train
 """
 
@@ -202,33 +207,58 @@ def _group_alive(pgid: int) -> bool:
 @dataclass
 class RunOutcome:
     rc: int | None  # None: killed
-    seconds: float
+    seconds: float  # wall time
     killed: bool
+    cpu_s: float = 0.0  # user + system time of the process and the children it waited for
+    first_write_s: float | None = None  # when a file other than the lock first appeared under ``watch``
 
 
-def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, timeout: float = 900.0) -> RunOutcome:
+def _has_output(d: Path | None) -> bool:
+    if d is None or not d.is_dir():
+        return False
+    for _, _, files in os.walk(d):
+        if any(f != ".mde.lock" for f in files):
+            return True
+    return False
+
+
+def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, timeout: float = 900.0,
+            watch: Path | None = None) -> RunOutcome:
     """Run ``cmd`` in its own process group; SIGKILL the whole group at ``kill_at`` seconds if it
-    is still running then (and wait until none of the group is left)."""
+    is still running then (and wait until none of the group is left). With ``watch``, note when
+    the first output file appears there."""
     log.parent.mkdir(parents=True, exist_ok=True)
     limit = timeout if kill_at is None else min(kill_at, timeout)
+    first: float | None = None
     with log.open("w") as f:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, env=child_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
                                 cwd=str(ROOT))
-        try:
-            rc = proc.wait(timeout=limit)
-            return RunOutcome(rc, time.perf_counter() - t0, killed=False)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        while True:  # wait4 rather than Popen.wait: the rusage is the CPU time it spent
+            pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
             dt = time.perf_counter() - t0
-            deadline = time.monotonic() + 30
-            while _group_alive(proc.pid) and time.monotonic() < deadline:
-                time.sleep(0.02)
-            if kill_at is None or kill_at > timeout:
-                return RunOutcome(124, dt, killed=False)  # ran past the timeout
-            return RunOutcome(None, dt, killed=True)
+            if pid:
+                break
+            if first is None and watch is not None and _has_output(watch):
+                first = dt
+            if dt >= limit:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                pid, status, ru = os.wait4(proc.pid, 0)
+                dt = time.perf_counter() - t0
+                break
+            time.sleep(0.01)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    cpu = ru.ru_utime + ru.ru_stime
+    signalled = os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL and dt >= limit
+    if signalled:
+        deadline = time.monotonic() + 30
+        while _group_alive(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if kill_at is None or kill_at > timeout:
+            return RunOutcome(124, dt, killed=False, cpu_s=cpu, first_write_s=first)  # ran past the timeout
+        return RunOutcome(None, dt, killed=True, cpu_s=cpu, first_write_s=first)
+    return RunOutcome(proc.returncode, dt, killed=False, cpu_s=cpu, first_write_s=first)
 
 
 # --- artefacts -----------------------------------------------------------------------------------
@@ -291,20 +321,32 @@ def compare(ref: dict[str, str], got: dict[str, str]) -> tuple[list[str], list[s
 
 
 @dataclass
+class Reference:
+    seconds: float
+    cpu_s: float
+    first_write_s: float  # when its first output file appeared (before: imports, model set-up)
+    digests: dict[str, str]
+
+
+@dataclass
 class Kill:
     n: int
     stage: str
     kill_at: float
     ref_s: float
+    ref_cpu_s: float
     phase: str = ""  # nothing-written / mid-run / finished-first
     done_at_kill: int = 0  # reference artefacts already final when killed
     artefacts: int = 0
     killed_s: float = 0.0
+    killed_cpu_s: float = 0.0
     rerun_rc: int = -1
     rerun_s: float = 0.0
+    rerun_cpu_s: float = 0.0
     differing: list[str] = field(default_factory=list)
     stray: list[str] = field(default_factory=list)
-    wasted_s: float = 0.0
+    wasted_s: float = 0.0  # wall: killed run + rerun − reference
+    wasted_cpu_s: float = 0.0  # the same in CPU time (less sensitive to a busy machine)
     log_tail: str = ""
 
     @property
@@ -312,18 +354,18 @@ class Kill:
         return self.rerun_rc == 0 and not self.differing
 
 
-def reference(stage: str, work: Path, world: dict[str, Path], p: Preset, timeout: float) -> tuple[float, dict[str, str]]:
+def reference(stage: str, work: Path, world: dict[str, Path], p: Preset, timeout: float) -> Reference:
     active, ref = work / "run" / stage, work / "ref" / stage
     shutil.rmtree(active, ignore_errors=True)
     shutil.rmtree(ref, ignore_errors=True)
     log = work / "logs" / f"ref-{stage}.log"
-    r = run_cmd(command(stage, active, work, world, p), log, timeout=timeout)
+    r = run_cmd(command(stage, active, work, world, p), log, timeout=timeout, watch=active)
     if r.rc != 0:
         raise SystemExit(f"reference {stage} failed (exit {r.rc}); see {log}:\n{_tail(log)}")
     d = digests(active)
     ref.parent.mkdir(parents=True, exist_ok=True)
     active.rename(ref)
-    return r.seconds, d
+    return Reference(r.seconds, r.cpu_s, r.first_write_s if r.first_write_s is not None else 0.0, d)
 
 
 def _tail(p: Path, n: int = 2000) -> str:
@@ -340,7 +382,7 @@ def trial(k: Kill, work: Path, world: dict[str, Path], p: Preset, ref: dict[str,
     cmd = command(k.stage, active, work, world, p)
     logs = work / "logs"
     r = run_cmd(cmd, logs / f"{k.n:02d}-{k.stage}-killed.log", kill_at=k.kill_at, timeout=timeout)
-    k.killed_s = r.seconds
+    k.killed_s, k.killed_cpu_s = r.seconds, r.cpu_s
     at_kill = digests(active)
     k.artefacts = len(ref)
     k.done_at_kill = sum(1 for f, h in at_kill.items() if ref.get(f) == h)
@@ -352,11 +394,12 @@ def trial(k: Kill, work: Path, world: dict[str, Path], p: Preset, ref: dict[str,
         k.phase = "mid-run"
     rerun_log = logs / f"{k.n:02d}-{k.stage}-rerun.log"
     rr = run_cmd(cmd, rerun_log, timeout=timeout)
-    k.rerun_rc, k.rerun_s = int(rr.rc if rr.rc is not None else -9), rr.seconds
+    k.rerun_rc, k.rerun_s, k.rerun_cpu_s = int(rr.rc if rr.rc is not None else -9), rr.seconds, rr.cpu_s
     if k.rerun_rc != 0:
         k.log_tail = _tail(rerun_log)
     k.differing, k.stray = compare(ref, digests(active))
     k.wasted_s = k.killed_s + k.rerun_s - k.ref_s
+    k.wasted_cpu_s = k.killed_cpu_s + k.rerun_cpu_s - k.ref_cpu_s
     if keep:
         dest = work / "kills" / f"{k.n:02d}-{k.stage}"
         shutil.rmtree(dest, ignore_errors=True)
@@ -366,16 +409,20 @@ def trial(k: Kill, work: Path, world: dict[str, Path], p: Preset, ref: dict[str,
         shutil.rmtree(active, ignore_errors=True)
 
 
-def plan_kills(n: int, seed: int, stages: list[str], ref_s: dict[str, float]) -> list[Kill]:
+def plan_kills(n: int, seed: int, stages: list[str], refs: dict[str, Reference], window: str = "full") -> list[Kill]:
+    """Stages in a seeded shuffle of a balanced cycle; kill times uniform in (0, reference time),
+    or with ``window="work"`` in (first output, reference time)."""
     rng = random.Random(seed)
     order = [stages[i % len(stages)] for i in range(n)]
     rng.shuffle(order)
     kills = []
     for i, s in enumerate(order, 1):
-        t = 0.0
-        while t <= 0.0:
-            t = rng.uniform(0.0, ref_s[s])
-        kills.append(Kill(n=i, stage=s, kill_at=round(t, 3), ref_s=ref_s[s]))
+        r = refs[s]
+        lo = r.first_write_s if window == "work" else 0.0
+        t = lo
+        while t <= lo:
+            t = rng.uniform(lo, r.seconds)
+        kills.append(Kill(n=i, stage=s, kill_at=round(t, 3), ref_s=r.seconds, ref_cpu_s=r.cpu_s))
     return kills
 
 
@@ -385,43 +432,39 @@ def _stats(xs: list[float]) -> dict[str, float | None]:
     return {"mean": round(statistics.fmean(xs), 2), "max": round(max(xs), 2)}
 
 
-def summarise(kills: list[Kill], stages: list[str], ref_s: dict[str, float], ref_n: dict[str, int],
-              seconds: float, seed: int) -> dict[str, Any]:
+def _counts(ks: list[Kill]) -> dict[str, Any]:
+    w, c = _stats([k.wasted_s for k in ks]), _stats([k.wasted_cpu_s for k in ks])
+    return {
+        "kills": len(ks), "survived": sum(k.survived for k in ks),
+        "artefacts_differing": sum(len(k.differing) for k in ks),
+        "rerun_failures": sum(k.rerun_rc != 0 for k in ks), "stray_files": sum(len(k.stray) for k in ks),
+        "nothing_written": sum(k.phase == "nothing-written" for k in ks),
+        "finished_first": sum(k.phase.endswith("-first") for k in ks),
+        "wasted_s_mean": w["mean"], "wasted_s_max": w["max"],
+        "wasted_cpu_s_mean": c["mean"], "wasted_cpu_s_max": c["max"],
+    }
+
+
+def summarise(kills: list[Kill], stages: list[str], refs: dict[str, Reference], seconds: float, seed: int,
+              window: str) -> dict[str, Any]:
     per: dict[str, Any] = {}
     for s in stages:
-        ks = [k for k in kills if k.stage == s]
-        w = _stats([k.wasted_s for k in ks])
-        per[s] = {
-            "kills": len(ks), "survived": sum(k.survived for k in ks),
-            "artefacts_differing": sum(len(k.differing) for k in ks),
-            "rerun_failures": sum(k.rerun_rc != 0 for k in ks), "stray_files": sum(len(k.stray) for k in ks),
-            "nothing_written": sum(k.phase == "nothing-written" for k in ks),
-            "finished_first": sum(k.phase.endswith("-first") for k in ks),
-            "reference_s": round(ref_s[s], 2), "artefacts": ref_n[s],
-            "wasted_s_mean": w["mean"], "wasted_s_max": w["max"],
-        }
-    w = _stats([k.wasted_s for k in kills])
-    return {
-        "kills": len(kills), "survived": sum(k.survived for k in kills),
-        "artefacts_differing": sum(len(k.differing) for k in kills),
-        "rerun_failures": sum(k.rerun_rc != 0 for k in kills),
-        "stray_files": sum(len(k.stray) for k in kills),
-        "nothing_written": sum(k.phase == "nothing-written" for k in kills),
-        "finished_first": sum(k.phase.endswith("-first") for k in kills),
-        "wasted_s_mean": w["mean"], "wasted_s_max": w["max"],
-        "seed": seed, "seconds": round(seconds, 1), "per_stage": per,
-    }
+        r = refs[s]
+        per[s] = {**_counts([k for k in kills if k.stage == s]), "reference_s": round(r.seconds, 2),
+                  "reference_cpu_s": round(r.cpu_s, 2), "reference_first_write_s": round(r.first_write_s, 2),
+                  "artefacts": len(r.digests)}
+    return {**_counts(kills), "seed": seed, "window": window, "seconds": round(seconds, 1), "per_stage": per}
 
 
 def print_table(kills: list[Kill]) -> None:
     head = (f"{'#':>3}  {'stage':<13} {'kill at s':>9} {'ref s':>6}  {'phase':<15} {'final at kill':>13}  "
-            f"{'rerun exit':>10} {'rerun s':>7}  {'differing':>9} {'stray':>5}  {'wasted s':>8}")
+            f"{'rerun exit':>10} {'rerun s':>7}  {'differing':>9} {'stray':>5}  {'wasted s':>8} {'wasted cpu s':>12}")
     print(head)
     print("-" * len(head))
     for k in kills:
         print(f"{k.n:>3}  {k.stage:<13} {k.kill_at:>9.2f} {k.ref_s:>6.1f}  {k.phase:<15} "
               f"{f'{k.done_at_kill}/{k.artefacts}':>13}  {k.rerun_rc:>10} {k.rerun_s:>7.1f}  "
-              f"{len(k.differing):>9} {len(k.stray):>5}  {k.wasted_s:>8.1f}")
+              f"{len(k.differing):>9} {len(k.stray):>5}  {k.wasted_s:>8.1f} {k.wasted_cpu_s:>12.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -435,6 +478,9 @@ def main(argv: list[str] | None = None) -> int:
                     "and a temporary work directory")
     ap.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {', '.join(STAGES)}")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny", help="world and schedule size (default tiny)")
+    ap.add_argument("--window", choices=["full", "work"], default="full",
+                    help="kill times uniform in (0, reference time) (full, default), or in (the reference's first "
+                    "output file, reference time) (work: no kills during imports and set-up)")
     ap.add_argument("--world-seed", type=int, default=1, help="seed of the synthetic world (default 1)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds any one command may run (default 900)")
     a = ap.parse_args(argv)
@@ -453,21 +499,22 @@ def main(argv: list[str] | None = None) -> int:
         say(f"[chaos] world ({p.drives} drives × {p.frames} frames) in {work / 'world'}")
         world = build_world(work, p, a.world_seed)
         needed = [s for s in STAGES if s in stages or any(s in NEEDS[t] for t in stages)]
-        ref_s: dict[str, float] = {}
-        ref_d: dict[str, dict[str, str]] = {}
+        refs: dict[str, Reference] = {}
         for s in needed:
-            ref_s[s], ref_d[s] = reference(s, work, world, p, a.timeout)
-            say(f"[chaos] reference {s}: {ref_s[s]:.1f} s, {len(ref_d[s])} artefacts")
-        kills = plan_kills(a.kills, a.seed, stages, ref_s)
+            r = refs[s] = reference(s, work, world, p, a.timeout)
+            say(f"[chaos] reference {s}: {r.seconds:.1f} s (CPU {r.cpu_s:.1f} s, first output at "
+                f"{r.first_write_s:.1f} s), {len(r.digests)} artefacts")
+        kills = plan_kills(a.kills, a.seed, stages, refs, a.window)
         for k in kills:
-            trial(k, work, world, p, ref_d[k.stage], a.keep, a.timeout)
+            trial(k, work, world, p, refs[k.stage].digests, a.keep, a.timeout)
             say(f"[chaos] kill {k.n}/{len(kills)} {k.stage} at {k.kill_at:.2f} s ({k.phase}): rerun exit {k.rerun_rc}, "
-                f"{len(k.differing)} differing, wasted {k.wasted_s:.1f} s")
+                f"{len(k.differing)} differing, wasted {k.wasted_s:.1f} s (CPU {k.wasted_cpu_s:.1f} s)")
         seconds = time.perf_counter() - t_start
-        summary = summarise(kills, stages, ref_s, {s: len(ref_d[s]) for s in stages}, seconds, a.seed)
-        print(f"chaos campaign: {len(kills)} SIGKILLs, seed {a.seed}, preset {a.preset}, work {work}")
-        print("reference (uninterrupted) runs: " + ", ".join(f"{s} {ref_s[s]:.1f} s / {len(ref_d[s])} artefacts"
-                                                           for s in needed))
+        summary = summarise(kills, stages, refs, seconds, a.seed, a.window)
+        print(f"chaos campaign: {len(kills)} SIGKILLs, seed {a.seed}, preset {a.preset}, window {a.window}, work {work}")
+        print("reference (uninterrupted) runs: " + ", ".join(
+            f"{s} {r.seconds:.1f} s (CPU {r.cpu_s:.1f} s, first output at {r.first_write_s:.1f} s) / "
+            f"{len(r.digests)} artefacts" for s, r in refs.items()))
         print()
         print_table(kills)
         print()
@@ -476,11 +523,14 @@ def main(argv: list[str] | None = None) -> int:
               f"stray files: {summary['stray_files']}")
         print(f"kills before anything was written: {summary['nothing_written']}; runs that finished before their "
               f"kill time: {summary['finished_first']} (both counted)")
-        print(f"wasted recomputation per kill: mean {summary['wasted_s_mean']} s, max {summary['wasted_s_max']} s "
-              "(killed run + rerun − reference)")
+        print(f"wasted recomputation per kill (killed run + rerun − reference): wall mean {summary['wasted_s_mean']} s, "
+              f"max {summary['wasted_s_max']} s; CPU mean {summary['wasted_cpu_s_mean']} s, "
+              f"max {summary['wasted_cpu_s_max']} s")
         for s, v in summary["per_stage"].items():
             print(f"  {s:<13} {v['kills']:>2} kills, survived {v['survived']}, differing {v['artefacts_differing']}, "
-                  f"wasted mean {v['wasted_s_mean']} s max {v['wasted_s_max']} s (reference {v['reference_s']} s)")
+                  f"wasted wall mean {v['wasted_s_mean']} s max {v['wasted_s_max']} s, CPU mean "
+                  f"{v['wasted_cpu_s_mean']} s max {v['wasted_cpu_s_max']} s (reference {v['reference_s']} s, "
+                  f"CPU {v['reference_cpu_s']} s)")
         for k in kills:
             if k.differing or k.stray or k.rerun_rc != 0:
                 print(f"kill {k.n} ({k.stage} at {k.kill_at:.2f} s): rerun exit {k.rerun_rc}; "
