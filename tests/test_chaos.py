@@ -57,8 +57,9 @@ def test_kill_takes_the_whole_process_group(tmp_path):
     chaos = _load_tool()
     pidfile = tmp_path / "child.pid"
     # A parent that starts a long-lived child of its own, then waits.
-    script = f"import subprocess, sys, time; c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); " \
-             f"open({str(pidfile)!r}, 'w').write(str(c.pid)); time.sleep(60)"
+    script = ("import subprocess, sys, time; "
+              "c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); "
+              f"open({str(pidfile)!r}, 'w').write(str(c.pid)); time.sleep(60)")
     r = chaos.run_cmd([sys.executable, "-c", script], tmp_path / "log.txt", kill_at=1.5, timeout=30)
     assert r.killed and r.rc is None and 1.4 < r.seconds < 10
     child = int(pidfile.read_text())
@@ -70,6 +71,12 @@ def test_kill_takes_the_whole_process_group(tmp_path):
                       tmp_path / "log2.txt", kill_at=20, timeout=30, watch=tmp_path / "w")
     assert not r.killed and r.rc == 0 and r.cpu_s >= 0.3 and r.first_write_s is not None
     assert chaos.run_cmd([sys.executable, "-c", "raise SystemExit(3)"], tmp_path / "log3.txt").rc == 3
+    # The CPU clock: a process that sleeps first is killed only after it has used 0.3 s of CPU.
+    r = chaos.run_cmd([sys.executable, "-c", "import time; time.sleep(1.0)\nwhile True: pass"], tmp_path / "log4.txt",
+                      kill_at=0.3, clock="cpu", timeout=30)
+    assert r.killed and r.seconds >= 1.2 and r.cpu_s >= 0.3
+    assert chaos.run_cmd([sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "log5.txt",
+                         timeout=0.5).rc == 124
 
 
 def test_artefact_normalisation_and_comparison(tmp_path):
@@ -99,7 +106,8 @@ def test_artefact_normalisation_and_comparison(tmp_path):
 def test_plan_is_seeded_balanced_and_inside_the_reference_time():
     chaos = _load_tool()
     secs = {"prepare-kitti": 2.0, "train": 20.0, "pseudo-label": 10.0, "iterate": 50.0}
-    ref = {s: chaos.Reference(seconds=t, cpu_s=t, first_write_s=t / 2, digests={}) for s, t in secs.items()}
+    ref = {s: chaos.Reference(seconds=t, cpu_s=t / 4, first_write_s=t / 2, first_write_cpu_s=t / 8, digests={})
+           for s, t in secs.items()}
     k1 = chaos.plan_kills(20, 0, list(chaos.STAGES), ref)
     k2 = chaos.plan_kills(20, 0, list(chaos.STAGES), ref)
     assert [(k.stage, k.kill_at) for k in k1] == [(k.stage, k.kill_at) for k in k2]
@@ -109,3 +117,5 @@ def test_plan_is_seeded_balanced_and_inside_the_reference_time():
         [(k.stage, k.kill_at) for k in k1]
     assert all(secs[k.stage] / 2 < k.kill_at < secs[k.stage]
                for k in chaos.plan_kills(40, 0, list(chaos.STAGES), ref, window="work"))
+    assert all(secs[k.stage] / 8 < k.kill_at < secs[k.stage] / 4 and k.clock == "cpu"
+               for k in chaos.plan_kills(40, 0, list(chaos.STAGES), ref, window="work", clock="cpu"))

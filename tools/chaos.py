@@ -17,7 +17,11 @@ time and in CPU time (user + system, from wait4): wall time on a busy shared mac
 (a rerun that meets more load than the reference did looks wasteful), CPU time much less so.
 A kill before the run's first output file (imports, model set-up: most of a tiny run) only
 tests a fresh start and the lock takeover; ``--window work`` draws kill times from (the
-reference's first output, its end) instead, to put every kill into the writing phase.
+reference's first output, its end) instead, to put every kill into the writing phase. Kill
+times are wall seconds; with ``--clock cpu`` they are CPU seconds the run has used, drawn from
+the reference's CPU time (polled from /proc), so that a kill lands at the same point of the work
+however busy the machine is (with wall times, a run that meets less load than its reference
+finishes before a late kill time: counted as "finished-first").
 
 Each trial runs in the same path as its reference (WORK/run/STAGE; the reference then moves to
 WORK/ref/STAGE and serves as the input of later stages), so artefacts that record their own
@@ -44,7 +48,7 @@ that the reference lacks (e.g. a temp file left behind) is reported as a stray f
 The output is a table (one row per kill), a summary, and as the last line one JSON object.
 
     PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 20 --seed 0
-    PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 20 --seed 1 --window work
+    PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 20 --seed 1 --window work --clock cpu
     PYTHONPATH=. .venv/bin/python tools/chaos.py --kills 2 --preset micro --stages prepare-kitti,train
 """
 
@@ -211,6 +215,7 @@ class RunOutcome:
     killed: bool
     cpu_s: float = 0.0  # user + system time of the process and the children it waited for
     first_write_s: float | None = None  # when a file other than the lock first appeared under ``watch``
+    first_write_cpu_s: float | None = None  # the CPU time the run had used by then
 
 
 def _has_output(d: Path | None) -> bool:
@@ -222,14 +227,29 @@ def _has_output(d: Path | None) -> bool:
     return False
 
 
-def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, timeout: float = 900.0,
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_of(pid: int) -> float:
+    """CPU seconds (user + system, all threads, plus children it waited for) of a live process."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0.0
+    f = stat[stat.rfind(")") + 2:].split()
+    return (int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])) / _TICK
+
+
+def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, clock: str = "wall", timeout: float = 900.0,
             watch: Path | None = None) -> RunOutcome:
-    """Run ``cmd`` in its own process group; SIGKILL the whole group at ``kill_at`` seconds if it
-    is still running then (and wait until none of the group is left). With ``watch``, note when
-    the first output file appears there."""
+    """Run ``cmd`` in its own process group; SIGKILL the whole group once it has run ``kill_at``
+    seconds (``clock="wall"``) or used ``kill_at`` CPU seconds (``clock="cpu"``), and wait until
+    none of the group is left. Any run is killed after ``timeout`` wall seconds (rc 124). With
+    ``watch``, note when (wall and CPU) the first output file appears there."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    limit = timeout if kill_at is None else min(kill_at, timeout)
     first: float | None = None
+    first_cpu: float | None = None
+    killed = timed_out = False
     with log.open("w") as f:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, env=child_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
@@ -240,25 +260,28 @@ def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, timeout:
             if pid:
                 break
             if first is None and watch is not None and _has_output(watch):
-                first = dt
-            if dt >= limit:
+                first, first_cpu = dt, _cpu_of(proc.pid)
+            timed_out = dt >= timeout
+            if kill_at is not None and not timed_out:
+                killed = (dt if clock == "wall" else _cpu_of(proc.pid)) >= kill_at
+            if killed or timed_out:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 pid, status, ru = os.wait4(proc.pid, 0)
                 dt = time.perf_counter() - t0
+                deadline = time.monotonic() + 30
+                while _group_alive(proc.pid) and time.monotonic() < deadline:
+                    time.sleep(0.02)
                 break
             time.sleep(0.01)
         proc.returncode = os.waitstatus_to_exitcode(status)
-    cpu = ru.ru_utime + ru.ru_stime
-    signalled = os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL and dt >= limit
-    if signalled:
-        deadline = time.monotonic() + 30
-        while _group_alive(proc.pid) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        if kill_at is None or kill_at > timeout:
-            return RunOutcome(124, dt, killed=False, cpu_s=cpu, first_write_s=first)  # ran past the timeout
-        return RunOutcome(None, dt, killed=True, cpu_s=cpu, first_write_s=first)
-    return RunOutcome(proc.returncode, dt, killed=False, cpu_s=cpu, first_write_s=first)
+    out = RunOutcome(proc.returncode, dt, killed=False, cpu_s=ru.ru_utime + ru.ru_stime, first_write_s=first,
+                     first_write_cpu_s=first_cpu)
+    if timed_out:
+        out.rc = 124
+    elif killed:
+        out.rc, out.killed = None, True
+    return out
 
 
 # --- artefacts -----------------------------------------------------------------------------------
@@ -325,16 +348,24 @@ class Reference:
     seconds: float
     cpu_s: float
     first_write_s: float  # when its first output file appeared (before: imports, model set-up)
+    first_write_cpu_s: float  # the CPU time it had used by then
     digests: dict[str, str]
+
+    def span(self, clock: str) -> float:
+        return self.seconds if clock == "wall" else self.cpu_s
+
+    def first(self, clock: str) -> float:
+        return self.first_write_s if clock == "wall" else self.first_write_cpu_s
 
 
 @dataclass
 class Kill:
     n: int
     stage: str
-    kill_at: float
+    kill_at: float  # seconds of the clock below
     ref_s: float
     ref_cpu_s: float
+    clock: str = "wall"  # wall: kill after kill_at seconds; cpu: once the run has used kill_at CPU seconds
     phase: str = ""  # nothing-written / mid-run / finished-first
     done_at_kill: int = 0  # reference artefacts already final when killed
     artefacts: int = 0
@@ -365,7 +396,8 @@ def reference(stage: str, work: Path, world: dict[str, Path], p: Preset, timeout
     d = digests(active)
     ref.parent.mkdir(parents=True, exist_ok=True)
     active.rename(ref)
-    return Reference(r.seconds, r.cpu_s, r.first_write_s if r.first_write_s is not None else 0.0, d)
+    return Reference(r.seconds, r.cpu_s, r.first_write_s if r.first_write_s is not None else 0.0,
+                     r.first_write_cpu_s if r.first_write_cpu_s is not None else 0.0, d)
 
 
 def _tail(p: Path, n: int = 2000) -> str:
@@ -381,7 +413,8 @@ def trial(k: Kill, work: Path, world: dict[str, Path], p: Preset, ref: dict[str,
     shutil.rmtree(active, ignore_errors=True)
     cmd = command(k.stage, active, work, world, p)
     logs = work / "logs"
-    r = run_cmd(cmd, logs / f"{k.n:02d}-{k.stage}-killed.log", kill_at=k.kill_at, timeout=timeout)
+    r = run_cmd(cmd, logs / f"{k.n:02d}-{k.stage}-killed.log", kill_at=k.kill_at, clock=k.clock,
+                timeout=timeout)
     k.killed_s, k.killed_cpu_s = r.seconds, r.cpu_s
     at_kill = digests(active)
     k.artefacts = len(ref)
@@ -409,20 +442,22 @@ def trial(k: Kill, work: Path, world: dict[str, Path], p: Preset, ref: dict[str,
         shutil.rmtree(active, ignore_errors=True)
 
 
-def plan_kills(n: int, seed: int, stages: list[str], refs: dict[str, Reference], window: str = "full") -> list[Kill]:
-    """Stages in a seeded shuffle of a balanced cycle; kill times uniform in (0, reference time),
-    or with ``window="work"`` in (first output, reference time)."""
+def plan_kills(n: int, seed: int, stages: list[str], refs: dict[str, Reference], window: str = "full",
+               clock: str = "wall") -> list[Kill]:
+    """Stages in a seeded shuffle of a balanced cycle; kill times uniform in (0, the reference's
+    time), or with ``window="work"`` in (its first output, its time); times in wall seconds or,
+    with ``clock="cpu"``, in CPU seconds used."""
     rng = random.Random(seed)
     order = [stages[i % len(stages)] for i in range(n)]
     rng.shuffle(order)
     kills = []
     for i, s in enumerate(order, 1):
         r = refs[s]
-        lo = r.first_write_s if window == "work" else 0.0
+        lo = r.first(clock) if window == "work" else 0.0
         t = lo
         while t <= lo:
-            t = rng.uniform(lo, r.seconds)
-        kills.append(Kill(n=i, stage=s, kill_at=round(t, 3), ref_s=r.seconds, ref_cpu_s=r.cpu_s))
+            t = rng.uniform(lo, r.span(clock))
+        kills.append(Kill(n=i, stage=s, kill_at=round(t, 3), ref_s=r.seconds, ref_cpu_s=r.cpu_s, clock=clock))
     return kills
 
 
@@ -446,29 +481,34 @@ def _counts(ks: list[Kill]) -> dict[str, Any]:
 
 
 def summarise(kills: list[Kill], stages: list[str], refs: dict[str, Reference], seconds: float, seed: int,
-              window: str) -> dict[str, Any]:
+              window: str, clock: str) -> dict[str, Any]:
     per: dict[str, Any] = {}
     for s in stages:
         r = refs[s]
         per[s] = {**_counts([k for k in kills if k.stage == s]), "reference_s": round(r.seconds, 2),
                   "reference_cpu_s": round(r.cpu_s, 2), "reference_first_write_s": round(r.first_write_s, 2),
+                  "reference_first_write_cpu_s": round(r.first_write_cpu_s, 2),
                   "artefacts": len(r.digests)}
-    return {**_counts(kills), "seed": seed, "window": window, "seconds": round(seconds, 1), "per_stage": per}
+    return {**_counts(kills), "seed": seed, "window": window, "clock": clock, "seconds": round(seconds, 1),
+            "per_stage": per}
 
 
-def print_table(kills: list[Kill]) -> None:
-    head = (f"{'#':>3}  {'stage':<13} {'kill at s':>9} {'ref s':>6}  {'phase':<15} {'final at kill':>13}  "
+def print_table(kills: list[Kill], clock: str = "wall") -> None:
+    at, ref = ("kill at s", "ref s") if clock == "wall" else ("kill at cpu s", "ref cpu s")
+    head = (f"{'#':>3}  {'stage':<13} {at:>13} {ref:>9}  {'phase':<15} {'final at kill':>13}  "
             f"{'rerun exit':>10} {'rerun s':>7}  {'differing':>9} {'stray':>5}  {'wasted s':>8} {'wasted cpu s':>12}")
     print(head)
     print("-" * len(head))
     for k in kills:
-        print(f"{k.n:>3}  {k.stage:<13} {k.kill_at:>9.2f} {k.ref_s:>6.1f}  {k.phase:<15} "
+        r = k.ref_s if clock == "wall" else k.ref_cpu_s
+        print(f"{k.n:>3}  {k.stage:<13} {k.kill_at:>13.2f} {r:>9.1f}  {k.phase:<15} "
               f"{f'{k.done_at_kill}/{k.artefacts}':>13}  {k.rerun_rc:>10} {k.rerun_s:>7.1f}  "
               f"{len(k.differing):>9} {len(k.stray):>5}  {k.wasted_s:>8.1f} {k.wasted_cpu_s:>12.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog=__doc__.split("\n\n", 1)[1])
     ap.add_argument("--kills", type=int, default=20, help="number of SIGKILLs (default 20)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the stage order and the kill times (default 0)")
@@ -481,6 +521,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--window", choices=["full", "work"], default="full",
                     help="kill times uniform in (0, reference time) (full, default), or in (the reference's first "
                     "output file, reference time) (work: no kills during imports and set-up)")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="kill after a wall time drawn from the reference's wall time (default), or once the run "
+                    "has used a CPU time drawn from the reference's CPU time (cpu: the kill lands at the same point "
+                    "of the work whatever the load on a shared machine)")
     ap.add_argument("--world-seed", type=int, default=1, help="seed of the synthetic world (default 1)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds any one command may run (default 900)")
     a = ap.parse_args(argv)
@@ -503,27 +547,31 @@ def main(argv: list[str] | None = None) -> int:
         for s in needed:
             r = refs[s] = reference(s, work, world, p, a.timeout)
             say(f"[chaos] reference {s}: {r.seconds:.1f} s (CPU {r.cpu_s:.1f} s, first output at "
-                f"{r.first_write_s:.1f} s), {len(r.digests)} artefacts")
-        kills = plan_kills(a.kills, a.seed, stages, refs, a.window)
+                f"{r.first_write_s:.1f} s / CPU {r.first_write_cpu_s:.1f} s), {len(r.digests)} artefacts")
+        kills = plan_kills(a.kills, a.seed, stages, refs, a.window, a.clock)
         for k in kills:
             trial(k, work, world, p, refs[k.stage].digests, a.keep, a.timeout)
-            say(f"[chaos] kill {k.n}/{len(kills)} {k.stage} at {k.kill_at:.2f} s ({k.phase}): rerun exit {k.rerun_rc}, "
+            say(f"[chaos] kill {k.n}/{len(kills)} {k.stage} at {k.kill_at:.2f} {k.clock} s ({k.phase}): "
+                f"rerun exit {k.rerun_rc}, "
                 f"{len(k.differing)} differing, wasted {k.wasted_s:.1f} s (CPU {k.wasted_cpu_s:.1f} s)")
         seconds = time.perf_counter() - t_start
-        summary = summarise(kills, stages, refs, seconds, a.seed, a.window)
-        print(f"chaos campaign: {len(kills)} SIGKILLs, seed {a.seed}, preset {a.preset}, window {a.window}, work {work}")
+        summary = summarise(kills, stages, refs, seconds, a.seed, a.window, a.clock)
+        print(f"chaos campaign: {len(kills)} SIGKILLs, seed {a.seed}, preset {a.preset}, window {a.window}, "
+              f"clock {a.clock}, work {work}")
         print("reference (uninterrupted) runs: " + ", ".join(
-            f"{s} {r.seconds:.1f} s (CPU {r.cpu_s:.1f} s, first output at {r.first_write_s:.1f} s) / "
+            f"{s} {r.seconds:.1f} s (CPU {r.cpu_s:.1f} s, first output at {r.first_write_s:.1f} s / "
+            f"CPU {r.first_write_cpu_s:.1f} s) / "
             f"{len(r.digests)} artefacts" for s, r in refs.items()))
         print()
-        print_table(kills)
+        print_table(kills, a.clock)
         print()
         print(f"survived {summary['survived']}/{summary['kills']}; artefacts differing from the uninterrupted run: "
               f"{summary['artefacts_differing']}; rerun failures: {summary['rerun_failures']}; "
               f"stray files: {summary['stray_files']}")
         print(f"kills before anything was written: {summary['nothing_written']}; runs that finished before their "
               f"kill time: {summary['finished_first']} (both counted)")
-        print(f"wasted recomputation per kill (killed run + rerun − reference): wall mean {summary['wasted_s_mean']} s, "
+        print("wasted recomputation per kill (killed run + rerun − reference): "
+              f"wall mean {summary['wasted_s_mean']} s, "
               f"max {summary['wasted_s_max']} s; CPU mean {summary['wasted_cpu_s_mean']} s, "
               f"max {summary['wasted_cpu_s_max']} s")
         for s, v in summary["per_stage"].items():
@@ -533,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"CPU {v['reference_cpu_s']} s)")
         for k in kills:
             if k.differing or k.stray or k.rerun_rc != 0:
-                print(f"kill {k.n} ({k.stage} at {k.kill_at:.2f} s): rerun exit {k.rerun_rc}; "
+                print(f"kill {k.n} ({k.stage} at {k.kill_at:.2f} {k.clock} s): rerun exit {k.rerun_rc}; "
                       f"differing {k.differing[:10]}; stray {k.stray[:10]}")
                 if k.log_tail:
                     print("  rerun log tail:\n" + "\n".join("    " + line for line in k.log_tail.splitlines()[-15:]))
