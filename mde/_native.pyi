@@ -24,6 +24,7 @@ __all__ = [
     "augment_preset",
     "augment_sample",
     "build_profile",
+    "check_shard",
     "crop_box",
     "load_stereo_calib",
     "parse_key",
@@ -39,6 +40,7 @@ __all__ = [
     "resize_depth",
     "resize_image",
     "shard_format_version",
+    "shard_hashes_computed",
     "verify_shard",
     "write_png",
 ]
@@ -74,6 +76,8 @@ def read_split(path: _Path) -> list[str]: ...
 def parse_key(line: str) -> str: ...
 def verify_shard(path: _Path) -> int: ...
 def read_shard(path: _Path) -> list[dict[str, Any]]: ...
+def check_shard(path: _Path, *, bytes: int | None = None, sha256: str | None = None) -> None: ...
+def shard_hashes_computed() -> int: ...
 
 @final
 class PrepareWriter:

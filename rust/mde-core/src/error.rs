@@ -17,6 +17,10 @@ pub enum CoreError {
     /// A shard that cannot be written or read back.
     #[error("{path}: {msg}")]
     Shard { path: PathBuf, msg: String },
+    /// A file that differs from what its manifest promises (size, sha256, rows): corrupt,
+    /// truncated, or replaced by another.
+    #[error("{path}: {msg}")]
+    Verify { path: PathBuf, msg: String },
     /// Bad arguments from the caller (sizes, modes).
     #[error("{0}")]
     Invalid(String),
@@ -54,6 +58,12 @@ impl CoreError {
             CoreError::NotFound { .. } => Some(std::io::ErrorKind::NotFound),
             CoreError::Io { source, .. } => Some(source.kind()),
             _ => None,
+        }
+    }
+    pub fn verify(path: &Path, msg: impl Into<String>) -> Self {
+        CoreError::Verify {
+            path: path.to_path_buf(),
+            msg: msg.into(),
         }
     }
     pub fn shard(path: &Path, msg: impl Into<String>) -> Self {

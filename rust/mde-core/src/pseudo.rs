@@ -240,8 +240,18 @@ pub struct PseudoRow {
     pub confidence: Option<Vec<u8>>,
 }
 
-/// Read every row (tests and tools; training reads through the loader).
+/// Read every row (tests and tools; training reads through the loader). A shard listed in the
+/// manifest beside it is held to its entry first (size, sha256 once per process, rows).
 pub fn read_pseudo(path: &Path) -> Result<Vec<PseudoRow>> {
+    let expect = crate::shard::integrity::check_listed(path)?;
+    let rows = read_pseudo_rows(path)?;
+    if let Some(e) = expect {
+        e.check_rows(path, rows.len() as u64)?;
+    }
+    Ok(rows)
+}
+
+fn read_pseudo_rows(path: &Path) -> Result<Vec<PseudoRow>> {
     let r = crate::shard::reader::open(path)?;
     let encoding =
         DepthEncoding::from_metadata(r.schema().metadata().get(DEPTH_ENCODING_KEY).map(String::as_str))

@@ -14,6 +14,7 @@ pyo3::import_exception!(mde.errors, MdeError);
 pyo3::import_exception!(mde.errors, InputError);
 pyo3::import_exception!(mde.errors, KittiFormatError);
 pyo3::import_exception!(mde.errors, ShardError);
+pyo3::import_exception!(mde.errors, VerifyError);
 pyo3::import_exception!(mde.errors, MissingInputError);
 pyo3::import_exception!(mde.errors, StorageError);
 pyo3::import_exception!(mde.errors, StoragePermissionError);
@@ -31,6 +32,7 @@ pub fn err(e: CoreError) -> PyErr {
         CoreError::NotFound { .. } | CoreError::Io { .. } => unreachable!("mapped by kind above"),
         CoreError::Format { .. } => KittiFormatError::new_err(msg),
         CoreError::Shard { .. } => ShardError::new_err(msg),
+        CoreError::Verify { .. } => VerifyError::new_err(msg),
         CoreError::Invalid(_) => InputError::new_err(msg),
         CoreError::Internal(_) => PyRuntimeError::new_err(msg),
     }

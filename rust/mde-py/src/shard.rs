@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use mde_core::shard;
+use mde_core::shard::integrity::{self, Expected};
 use numpy::IntoPyArray;
 use numpy::ndarray::{Array2, Array3};
 use pyo3::prelude::*;
@@ -14,6 +15,31 @@ use crate::errors::err;
 #[pyfunction]
 pub fn verify_shard(py: Python<'_>, path: PathBuf) -> PyResult<usize> {
     py.detach(|| shard::verify(&path)).map_err(err)
+}
+
+/// Hold a shard to its manifest entry: its size, and its sha256 once per file and process
+/// unless `MDE_VERIFY=0` (raises VerifyError naming the file). The registry of verified files
+/// is the one the Rust readers use.
+#[pyfunction]
+#[pyo3(signature = (path, *, bytes = None, sha256 = None))]
+pub fn check_shard(
+    py: Python<'_>,
+    path: PathBuf,
+    bytes: Option<u64>,
+    sha256: Option<String>,
+) -> PyResult<()> {
+    let e = Expected {
+        bytes,
+        sha256: sha256.map(|s| s.trim().to_ascii_lowercase()),
+        rows: None,
+    };
+    py.detach(|| integrity::check(&path, &e)).map_err(err)
+}
+
+/// Full-file sha256 passes this process has run to verify shards.
+#[pyfunction]
+pub fn shard_hashes_computed() -> u64 {
+    integrity::hashes_computed()
 }
 
 /// Read every row of a prepared shard (for tests and tools; training uses the loader).

@@ -176,10 +176,15 @@ fn depth_metres(
     let geo = depth_crop(src, h, w, oh, ow, p, out.len(), scratch)?;
     let metres = |v: u16| v as f32 / 256.0;
     #[cfg(target_arch = "x86_64")]
-    if simd && std::arch::is_x86_feature_detected!("avx2") && geo.len() >= 2 && geo.len() <= i32::MAX as usize
+    if simd
+        && std::arch::is_x86_feature_detected!("avx2")
+        && geo.len() >= 2
+        && geo.len() <= i32::MAX as usize
+        && geo.len() >= oh * ow
     {
         let fast = |dst: &mut [f32], uv, step, rev, src: &[u16]| {
-            // SAFETY: AVX2 was detected; 2 ≤ src.len() ≤ i32::MAX was checked.
+            // SAFETY: AVX2 was detected; 2 ≤ src.len() ≤ i32::MAX and src.len() ≥ ow·oh were
+            // checked (src is `geo`).
             unsafe { simd_x86::rotate_span_metres_avx2(src, ow, oh, dst, uv, step, rev) }
         };
         rotate_flip_with(geo, oh, ow, p.angle, p.flip, out, metres, fast);

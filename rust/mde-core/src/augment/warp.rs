@@ -39,6 +39,14 @@ pub(super) fn warp_rgb8(
     angle: f64,
     out: &mut Vec<u8>,
 ) {
+    // The SIMD spans below read the frame through raw pointers, bounded by w and h only: what
+    // keeps them inside `src` is this (the callers' size checks make it hold; a corrupt row's
+    // sizes are refused before it gets here).
+    assert!(
+        src.len() >= h * w * 3,
+        "warp_rgb8: a {}-byte frame for {h}x{w}x3",
+        src.len()
+    );
     let rot = Rotation::new(angle, oh, ow);
     let (kx, ky) = (b.width as f64 / ow as f64, b.height as f64 / oh as f64);
     // Source sample position (pixel-centre convention) + 1, so that it is always positive.

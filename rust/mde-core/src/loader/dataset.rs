@@ -1,13 +1,20 @@
 //! Datasets: sources, their shards (from the split's manifest), the row index and the key join
 //! with pseudo-label generations.
+//!
+//! Every shard is held to its manifest entry ([`crate::shard::integrity`]): size and row count
+//! when the index is built, sha256 lazily, on the worker thread that first reads one of its
+//! rows (once per file and process), so no batch holds a row of a file that differs from its
+//! manifest. An index that cannot be built is explained by a differing file when there is one.
 
 use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use super::ipc_rows::{COL_NAMES, Col, ShardFile, VarCol, parse_shard, read_i32_col, sherr};
 use crate::error::{CoreError, Result};
 use crate::shard::Manifest;
+use crate::shard::integrity::{self, Expected};
 use crate::shard::naming::MANIFEST;
 
 /// One source of rows: a split directory (manifest.json + shards), optionally taking its depth
@@ -20,14 +27,16 @@ pub struct SourceSpec {
     pub weight: f64,
 }
 
-/// A shard file with the row count and byte size its manifest entry promises.
-type ShardEntry = (PathBuf, Option<u64>, Option<u64>);
+/// A shard file with what its manifest entry promises.
+type ShardEntry = (PathBuf, Expected);
 
 /// Shards of a split, in manifest order; without a manifest, the directory's `.arrow` files
-/// in name order; a file path is a split of one shard.
+/// in name order; a file path is a split of one shard (held to the entry of the manifest
+/// beside it, when one lists it).
 fn split_files(dir: &Path) -> Result<Vec<ShardEntry>> {
     if dir.is_file() {
-        return Ok(vec![(dir.to_path_buf(), None, None)]);
+        let e = integrity::listed(dir)?.unwrap_or_default();
+        return Ok(vec![(dir.to_path_buf(), e)]);
     }
     if !dir.is_dir() {
         return Err(CoreError::NotFound {
@@ -39,8 +48,8 @@ fn split_files(dir: &Path) -> Result<Vec<ShardEntry>> {
         let m = Manifest::read(dir)?;
         return Ok(m
             .shards
-            .into_iter()
-            .map(|e| (dir.join(e.file), e.rows, e.bytes))
+            .iter()
+            .map(|e| (dir.join(&e.file), Expected::from(e)))
             .collect());
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -52,7 +61,7 @@ fn split_files(dir: &Path) -> Result<Vec<ShardEntry>> {
     if files.is_empty() {
         return Err(CoreError::NotFound { path: man });
     }
-    Ok(files.into_iter().map(|p| (p, None, None)).collect())
+    Ok(files.into_iter().map(|p| (p, Expected::default())).collect())
 }
 
 /// Keys (one arena) and stored sizes of a run of rows.
@@ -73,41 +82,31 @@ impl RowMeta {
     }
 }
 
+/// The shard files of every source, with what their manifests promise (file ids are indices).
+#[derive(Default)]
+struct Files {
+    shards: Vec<ShardFile>,
+    expect: Vec<Expected>,
+}
+
 /// Open and index a split's shards; read keys and sizes. Returns file indices into `files`.
 fn index_split(
     dir: &Path,
     need: &[Col],
-    files: &mut Vec<ShardFile>,
+    files: &mut Files,
     meta: &mut RowMeta,
 ) -> Result<(Vec<usize>, Vec<u64>)> {
     let mut ids = Vec::new();
     let mut starts = vec![0u64];
-    for (path, rows, bytes) in split_files(dir)? {
-        if let Some(b) = bytes {
-            let actual = std::fs::metadata(&path)
-                .map_err(|e| CoreError::io(&path, e))?
-                .len();
-            if actual != b {
-                return Err(sherr(
-                    &path,
-                    format!("{actual} bytes but the manifest says {b} (truncated or replaced?)"),
-                ));
-            }
-        }
+    for (path, expect) in split_files(dir)? {
+        integrity::check_size(&path, &expect)?;
         let sf = parse_shard(&path)?;
         for c in need {
             if !sf.has[*c as usize] {
                 return Err(sherr(&path, format!("column {} missing", COL_NAMES[*c as usize])));
             }
         }
-        if let Some(r) = rows
-            && r != sf.rows()
-        {
-            return Err(sherr(
-                &path,
-                format!("{} rows but the manifest says {r}", sf.rows()),
-            ));
-        }
+        expect.check_rows(&path, sf.rows())?;
         let f = File::open(&path).map_err(|e| CoreError::io(&path, e))?;
         for b in &sf.batches {
             let key = VarCol::read(&f, &path, b.col(&path, Col::Key)?, b.codec)?;
@@ -126,8 +125,9 @@ fn index_split(
             }
         }
         starts.push(starts.last().unwrap() + sf.rows());
-        ids.push(files.len());
-        files.push(sf);
+        ids.push(files.shards.len());
+        files.shards.push(sf);
+        files.expect.push(expect);
     }
     Ok((ids, starts))
 }
@@ -180,14 +180,25 @@ pub struct Dataset {
     pub(super) files: Vec<ShardFile>,
     pub(super) sources: Vec<SourceIndex>,
     meta: RowMeta,
+    /// What each file's manifest entry promises, and whether its sha256 was checked here.
+    expect: Vec<Expected>,
+    checked: Vec<AtomicBool>,
+    /// Whether files are hashed before their rows are read (`MDE_VERIFY`, at open).
+    sha256: bool,
 }
 
 impl Dataset {
+    /// Index the sources. A failure caused by a file that differs from its manifest (a
+    /// corrupt key, a row count) is reported as that difference ([`CoreError::Verify`]).
     pub fn open(specs: &[SourceSpec]) -> Result<Self> {
+        Self::open_index(specs).map_err(|e| explain(specs, e))
+    }
+
+    fn open_index(specs: &[SourceSpec]) -> Result<Self> {
         if specs.is_empty() {
             return Err(CoreError::Invalid("the loader needs at least one source".into()));
         }
-        let mut files = Vec::new();
+        let mut files = Files::default();
         let mut meta = RowMeta::default();
         let mut sources = Vec::new();
         for s in specs {
@@ -220,7 +231,28 @@ impl Dataset {
                 depth_from,
             });
         }
-        Ok(Self { files, sources, meta })
+        let checked = files.expect.iter().map(|_| AtomicBool::new(false)).collect();
+        Ok(Self {
+            files: files.shards,
+            sources,
+            meta,
+            expect: files.expect,
+            checked,
+            sha256: integrity::sha256_enabled(),
+        })
+    }
+
+    /// Hold file `file` to its manifest's sha256 before its first row is read (once per
+    /// process; an atomic load after that).
+    pub(super) fn ensure_checked(&self, file: usize) -> Result<()> {
+        if !self.sha256 || self.checked[file].load(Ordering::Acquire) {
+            return Ok(());
+        }
+        if let Some(want) = &self.expect[file].sha256 {
+            integrity::check_sha256(&self.files[file].path, want)?;
+        }
+        self.checked[file].store(true, Ordering::Release);
+        Ok(())
     }
 
     pub fn num_rows(&self) -> u64 {
@@ -266,14 +298,7 @@ impl Dataset {
 
 /// Index the pseudo-label generation `dp` and find, by key, the row of each of the source's
 /// rows (`first..first + rows` of `meta`); every key must have one.
-fn join(
-    dp: &Path,
-    s: &SourceSpec,
-    meta: &RowMeta,
-    first: u64,
-    rows: u64,
-    files: &mut Vec<ShardFile>,
-) -> Result<Join> {
+fn join(dp: &Path, s: &SourceSpec, meta: &RowMeta, first: u64, rows: u64, files: &mut Files) -> Result<Join> {
     let mut pm = RowMeta::default();
     let (pids, pstarts) = index_split(
         dp,
@@ -315,6 +340,39 @@ fn join(
         sizes: pm.sizes,
         rows_for,
     })
+}
+
+/// `e`, or the [`CoreError::Verify`] of a listed shard that differs from its manifest, which
+/// is then the cause: the shard `e` names when it names one, else any of the sources'. Runs
+/// only on failure (and files already checked in this process are not hashed again).
+pub(super) fn explain(specs: &[SourceSpec], e: CoreError) -> CoreError {
+    if matches!(
+        e,
+        CoreError::Verify { .. } | CoreError::NotFound { .. } | CoreError::Io { .. }
+    ) || !integrity::sha256_enabled()
+    {
+        return e;
+    }
+    let mut all = Vec::new();
+    for s in specs {
+        for dir in std::iter::once(&s.path).chain(s.depth_from.as_ref()) {
+            all.extend(split_files(dir).unwrap_or_default());
+        }
+    }
+    let named = match &e {
+        CoreError::Shard { path, .. } => all.iter().position(|(p, _)| p == path),
+        _ => None,
+    };
+    let suspects = match named {
+        Some(i) => &all[i..=i],
+        None => &all[..],
+    };
+    for (p, x) in suspects {
+        if let Err(v @ CoreError::Verify { .. }) = integrity::check(p, x) {
+            return v;
+        }
+    }
+    e
 }
 
 #[cfg(test)]

@@ -134,15 +134,19 @@ impl Loader {
                     let first = ds.size(0);
                     if let Some(r) = (0..ds.num_rows()).find(|&r| ds.size(r) != first) {
                         let s = ds.source_of(r);
-                        return inv(format!(
-                            "rows have different stored sizes ({}x{} for {:?}, {}x{} for {:?} in {}); pass output_size",
-                            first.0,
-                            first.1,
-                            ds.key(0),
-                            ds.size(r).0,
-                            ds.size(r).1,
-                            ds.key(r),
-                            ds.source_path(s).display()
+                        // Sizes come from the index: a corrupt one is reported as such.
+                        return Err(super::dataset::explain(
+                            specs,
+                            CoreError::Invalid(format!(
+                                "rows have different stored sizes ({}x{} for {:?}, {}x{} for {:?} in {}); pass output_size",
+                                first.0,
+                                first.1,
+                                ds.key(0),
+                                ds.size(r).0,
+                                ds.size(r).1,
+                                ds.key(r),
+                                ds.source_path(s).display()
+                            )),
                         ));
                     }
                     first

@@ -29,7 +29,8 @@ thread_local! {
 }
 
 impl Dataset {
-    /// Bytes of a variable-width cell into `buf` (false = null).
+    /// Bytes of a variable-width cell into `buf` (false = null); the file is held to its
+    /// manifest's sha256 first (once).
     fn read_var(
         &self,
         rt: &Runtime,
@@ -39,6 +40,7 @@ impl Dataset {
         col: Col,
         buf: &mut impl CellBuf,
     ) -> Result<bool> {
+        self.ensure_checked(file)?;
         let sf = &self.files[file];
         let b = &sf.batches[batch];
         let c = b.col(&sf.path, col)?;

@@ -146,8 +146,22 @@ pub fn confidence_is_zstd(value: Option<&str>) -> std::result::Result<bool, Stri
     }
 }
 
-/// Decompress one zstd frame that must hold exactly `len` bytes into `out`.
+/// Decompress one zstd frame that must hold exactly `len` bytes into `out`. The frame's header
+/// is checked before `len` bytes are allocated: `len` comes from a row's height and width,
+/// which a corrupt file can make absurd.
 pub fn unzstd(frame: &[u8], len: usize, out: &mut Vec<u8>) -> Result<()> {
+    // Our writers record the content size; without one, no frame of this length can hold
+    // more than a block (128 KiB) per 3 input bytes.
+    let plausible = match zstd::zstd_safe::get_frame_content_size(frame) {
+        Ok(Some(n)) => n == len as u64,
+        Ok(None) => (len as u64) <= (frame.len() as u64).saturating_mul(1 << 16),
+        Err(_) => false,
+    };
+    if !plausible {
+        return Err(CoreError::Invalid(format!(
+            "zstd cell: not a frame of {len} bytes (corrupt)"
+        )));
+    }
     out.resize(len, 0); // overwritten by the frame (or an error): no clearing pass
     let got = zstd::bulk::decompress_to_buffer(frame, &mut out[..])
         .map_err(|e| CoreError::Invalid(format!("zstd cell: {e} (corrupt, or not {len} bytes)")))?;

@@ -9,10 +9,12 @@
 //! * [`manifest`]: `manifest.json`, typed and validated.
 //! * [`writer`]: one shard under a temporary name, fsynced and renamed.
 //! * [`background`]: the one writer thread of every shard kind (prepared rows, pseudo-labels).
+//! * [`integrity`]: a shard against its manifest entry (size, sha256 once per process, rows).
 //! * [`reader`]: verification, metadata, prepared rows.
 
 pub mod background;
 pub mod codec;
+pub mod integrity;
 pub mod manifest;
 pub mod naming;
 pub mod reader;

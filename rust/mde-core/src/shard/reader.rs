@@ -106,11 +106,17 @@ pub fn batch_to_samples(b: &RecordBatch, path: &Path) -> Result<Vec<Sample>> {
     Ok(out)
 }
 
+/// Every row of a prepared shard; one listed in the manifest beside it is held to its entry
+/// first (size, sha256 once per process, rows).
 pub fn read_samples(path: &Path) -> Result<Vec<Sample>> {
+    let expect = crate::shard::integrity::check_listed(path)?;
     let mut out = Vec::new();
     for b in open(path)? {
         let b = b.map_err(|e| CoreError::shard(path, format!("corrupt record batch: {e}")))?;
         out.extend(batch_to_samples(&b, path)?);
+    }
+    if let Some(e) = expect {
+        e.check_rows(path, out.len() as u64)?;
     }
     Ok(out)
 }

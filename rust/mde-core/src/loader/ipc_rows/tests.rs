@@ -359,3 +359,89 @@ fn corrupt_compressed_lengths_are_errors_not_aborts() {
         }
     }
 }
+
+/// A seeded campaign of random corruptions (bit flips, zeroed or random runs, truncation) of
+/// every shard kind and codec: opening and reading every cell (and, for pseudo-label shards,
+/// `read_pseudo`'s decode) either succeeds or fails with an error naming the file, never a
+/// panic (this profile checks overflow too) or an out-of-bounds access.
+#[test]
+fn random_corruption_is_an_error_or_harmless_never_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move |n: usize| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % n.max(1) as u64) as usize
+    };
+    let (mut tried, mut failed) = (0, 0);
+    for (ci, c) in CODECS.into_iter().enumerate() {
+        type Write = Box<dyn Fn(&Path)>;
+        let kinds: [(&str, Write); 3] = [
+            ("prepared", Box::new(move |p| prepared(p, c, 10, 3, true))),
+            ("pseudo", Box::new(move |p| pseudo(p, c, 7, true))),
+            ("wide", Box::new(move |p| wide(p, c, 9))),
+        ];
+        for (name, write) in kinds {
+            let good = dir.path().join(format!("{name}-{ci}.arrow"));
+            write(&good);
+            let orig = std::fs::read(&good).unwrap();
+            let p = dir.path().join(format!("{name}-{ci}-bad.arrow"));
+            for _ in 0..150 {
+                let mut b = orig.clone();
+                match next(4) {
+                    0 => {
+                        for _ in 0..1 + next(8) {
+                            let i = next(b.len());
+                            b[i] ^= 1 << next(8);
+                        }
+                    }
+                    1 | 2 => {
+                        let len = [1, 4, 8, 64, 512][next(5)].min(b.len());
+                        let at = next(b.len() - len + 1);
+                        let random = next(2) == 0;
+                        for v in &mut b[at..at + len] {
+                            *v = if random { next(256) as u8 } else { 0 };
+                        }
+                    }
+                    _ => b.truncate(next(b.len())),
+                }
+                std::fs::write(&p, &b).unwrap();
+                let read_all = || -> Result<()> {
+                    let rr = RowReader::open(&p)?;
+                    let mut buf = Vec::new();
+                    for r in 0..rr.num_rows() {
+                        let cols: &[&str] = if name == "pseudo" {
+                            &["key", "depth"]
+                        } else {
+                            &["key", "image", "depth"]
+                        };
+                        for col in cols {
+                            rr.read_cell(r, col, &mut buf)?;
+                        }
+                    }
+                    rr.sizes()?;
+                    if name == "pseudo" {
+                        crate::pseudo::read_pseudo(&p)?;
+                    }
+                    Ok(())
+                };
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(read_all));
+                tried += 1;
+                match r {
+                    Err(_) => panic!("{name} {c:?}: a corrupt shard made the reader panic"),
+                    Ok(Err(e)) => {
+                        failed += 1;
+                        let e = e.to_string();
+                        assert!(e.contains(&p.display().to_string()), "{name} {c:?}: {e}");
+                    }
+                    Ok(Ok(())) => {}
+                }
+            }
+        }
+    }
+    assert!(
+        failed > tried / 4,
+        "{failed} of {tried} corruptions detected at all"
+    );
+}
