@@ -155,6 +155,8 @@ def write_test_shards(data_dir: Path, rows: list[dict], depth_source="annotated"
                       format_version=1, manifest_rows=None) -> Path:
     import pyarrow as pa
 
+    from mde.format import sha256_file
+
     split = data_dir / "test"
     split.mkdir(parents=True, exist_ok=True)
     meta = {"format_version": format_version, "split": "test", "depth_source": depth_source}
@@ -190,7 +192,8 @@ def write_test_shards(data_dir: Path, rows: list[dict], depth_source="annotated"
         table = pa.table(cols, schema=schema)
         with pa.OSFile(str(split / name), "wb") as sink, pa.ipc.new_file(sink, schema) as w:
             w.write_table(table, max_chunksize=2)  # several record batches per shard
-        entries.append({"file": name, "rows": len(chunk), "sha256": "0" * 64})
+        entries.append({"file": name, "rows": len(chunk), "bytes": (split / name).stat().st_size,
+                        "sha256": sha256_file(split / name)})
     if manifest_rows is not None:
         entries[0]["rows"] = manifest_rows
     (split / "manifest.json").write_text(json.dumps({"shards": entries}))

@@ -21,6 +21,9 @@ depth          binary?   H·W uint16 little-endian, metres·256, 0 = invalid;
 
 Schema metadata ``b"mde"`` is JSON with at least ``format_version`` (1), ``split`` and
 ``depth_source`` (``velodyne_velo_x`` | ``velodyne_camera_z`` | ``annotated``).
+
+Each shard is held to its manifest entry (size, sha256 once per process, rows) before it is
+opened (:mod:`mde.format.integrity`): a difference is a :class:`~mde.errors.VerifyError` naming it.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from mde.errors import InputError
-from mde.format import Manifest, find_split_dir
+from mde.format import Manifest, ShardEntry, find_split_dir
+from mde.format.integrity import check_rows, check_shard
 from mde.format.rows import decode_depth, decode_image, iter_shard_rows, open_shard, shard_metadata
 
 __all__ = [
@@ -71,6 +75,7 @@ class TestSetInfo:
     shards: tuple[Path, ...]
     shard_rows: tuple[int | None, ...]
     metadata: dict[str, Any] = field(default_factory=dict)
+    entries: tuple[ShardEntry, ...] = field(default=(), repr=False, compare=False)  # the manifest's
 
     @property
     def rows(self) -> int | None:
@@ -89,7 +94,7 @@ def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
     return find_split_dir(data_dir, split)
 
 
-def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None]]:
+def _listed_shards(split_dir: Path) -> tuple[list[Path], list[ShardEntry]]:
     manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
     shards = [split_dir / e.file for e in manifest.shards]
@@ -98,7 +103,7 @@ def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None]]:
     for s in shards:
         if not s.is_file():
             raise InputError(f"{s}: listed in {path} but missing")
-    return shards, [None if e.rows is None else int(e.rows) for e in manifest.shards]
+    return shards, manifest.shards
 
 
 def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
@@ -118,8 +123,8 @@ def _check_schema(path: Path, reader: Any) -> None:
 def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     """Describe a prepared split without reading any rows."""
     split_dir = resolve_split_dir(data_dir, split)
-    shards, rows = _listed_shards(split_dir)
-    reader = open_shard(shards[0])
+    shards, entries = _listed_shards(split_dir)
+    reader = open_shard(check_shard(split_dir, entries[0]))
     _check_schema(shards[0], reader)
     meta = _schema_meta(shards[0], reader)
     version = meta.get("format_version")
@@ -137,8 +142,9 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
         depth_source=depth_source,
         format_version=int(version),
         shards=tuple(shards),
-        shard_rows=tuple(rows),
+        shard_rows=tuple(None if e.rows is None else int(e.rows) for e in entries),
         metadata=meta,
+        entries=tuple(entries),
     )
 
 
@@ -153,7 +159,8 @@ def iter_test_rows(
     or **None** where the shard stores NULL), plus ``shard`` (the file it came from).
     """
     info = read_test_info(data_dir, split)
-    for path, expected in zip(info.shards, info.shard_rows):
+    for path, entry in zip(info.shards, info.entries):
+        check_shard(info.split_dir, entry)
         reader = open_shard(path)
         _check_schema(path, reader)
         meta = _schema_meta(path, reader)
@@ -172,7 +179,4 @@ def iter_test_rows(
             row["shard"] = path
             seen += 1
             yield row
-        if expected is not None and seen != expected:
-            raise InputError(
-                f"{path}: manifest.json lists {expected} rows but the shard holds {seen}"
-            )
+        check_rows(path, entry, seen)

@@ -1,12 +1,15 @@
 """What ``mde inspect`` prints: a shard file, a split directory or a whole prepared dataset,
-each split verified against its manifest."""
+each shard verified against its manifest (size and, unless ``--quick``, sha256; a shard file is
+held to the manifest beside it, and one that differs is reported, not parsed)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
-from mde.errors import MissingInputError
+from mde.errors import MissingInputError, ShardError
+from mde.format.integrity import listed_entry
 from mde.format.manifest import Manifest
 from mde.format.naming import MANIFEST, PREPARE_STATE
 
@@ -24,6 +27,13 @@ def _fmt_bytes(n: float) -> str:
 def describe_shard(path: Path) -> list[str]:
     import pyarrow as pa
 
+    try:
+        return _describe(pa, path)
+    except (OSError, pa.ArrowException) as e:
+        raise ShardError(f"{path}: not a readable Arrow IPC shard ({e})") from e
+
+
+def _describe(pa: Any, path: Path) -> list[str]:
     lines = []
     with pa.memory_map(str(path)) as src:
         r = pa.ipc.open_file(src)
@@ -53,6 +63,11 @@ def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
     """Summary lines for a shard, a split directory or a prepared dataset; and whether all is ok."""
     path = Path(path)
     if path.is_file():
+        entry = listed_entry(path)
+        if entry is not None:
+            c = entry.check(path.parent, deep=deep)
+            if not c.ok:
+                return [f"{path}: differs from {path.parent / MANIFEST}: {c.problem}"], False
         return describe_shard(path), True
     if (path / MANIFEST).is_file():
         return _inspect_split(path, deep=deep)

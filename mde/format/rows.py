@@ -4,6 +4,9 @@ Columns and encodings are those of docs/shards.md: ``image`` is H·W·3 uint8 RG
 uint16 little-endian metres·256 (0 = invalid, NULL = no GT of this kind), ``height``/``width`` the
 stored size of the row. Schema metadata ``b"mde"`` is a JSON object (format version, split,
 depth source, provenance).
+
+The split readers (:func:`iter_rows`, :class:`SplitRows`) hold every shard to its manifest entry
+before reading it (:mod:`mde.format.integrity`); the single-file helpers read what they are given.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import ShardError
+from mde.format.integrity import check_rows, check_shard
 from mde.format.manifest import Manifest
 
 __all__ = ["decode_image", "decode_depth", "decode_row", "open_shard", "shard_metadata", "shard_keys",
@@ -97,9 +101,15 @@ def iter_shard_rows(path: str | Path, columns: list[str] | None = None) -> Itera
 
 
 def iter_rows(split_dir: str | Path, columns: list[str] | None = None) -> Iterator[dict[str, Any]]:
-    """Rows of a prepared split as numpy arrays, in manifest order."""
+    """Rows of a prepared split as numpy arrays, in manifest order (each shard checked against
+    its manifest entry before its first row)."""
     for entry in Manifest.read(split_dir).shards:
-        yield from iter_shard_rows(Path(split_dir) / entry.file, columns)
+        path = check_shard(split_dir, entry)
+        n = 0
+        for row in iter_shard_rows(path, columns):
+            n += 1
+            yield row
+        check_rows(path, entry, n)
 
 
 class SplitRows:
@@ -110,11 +120,12 @@ class SplitRows:
     def __init__(self, split_dir: str | Path, manifest: Manifest | None = None) -> None:
         self.dir = Path(split_dir)
         self.manifest = manifest if manifest is not None else Manifest.read(self.dir)
-        self.files = [self.dir / e.file for e in self.manifest.shards]
+        self.files = [check_shard(self.dir, e) for e in self.manifest.shards]
         keys: list[str] = []
         counts = []
-        for f in self.files:
+        for f, e in zip(self.files, self.manifest.shards):
             k = shard_keys(f)
+            check_rows(f, e, len(k))
             keys += k
             counts.append(len(k))
         self.keys = keys

@@ -19,6 +19,7 @@ import numpy as np
 
 from mde.errors import MissingInputError
 from mde.format import Manifest
+from mde.format.integrity import check_shard
 from mde.format.rows import open_shard
 
 __all__ = ["SourceSpec", "make_loader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_images"]
@@ -41,7 +42,7 @@ def split_size(split_dir: Path) -> tuple[int, int]:
     man = Manifest.read(split_dir).require_complete(split_dir)
     if man.stored_size:
         return man.stored_size
-    b = open_shard(Path(split_dir) / man.shards[0].file).get_batch(0)
+    b = open_shard(check_shard(split_dir, man.shards[0])).get_batch(0)
     return int(b.column("height")[0].as_py()), int(b.column("width")[0].as_py())
 
 

@@ -206,14 +206,17 @@ def read_shard_metadata(path: str | Path) -> dict[str, Any]:
 
 def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, Any]:
     """``{key: depth H×W float32 metres}`` (or ``{key: (depth, confidence)}``) of a generation,
-    every shard listed in its manifest."""
+    every shard listed in its manifest (each held to its entry first: size, sha256, rows)."""
     from mde.format import Manifest
+    from mde.format.integrity import check_rows, check_shard
     from mde.format.rows import open_shard
 
     gen_dir = Path(gen_dir)
     out: dict[str, Any] = {}
     for e in Manifest.read(gen_dir).shards:
-        t = open_shard(gen_dir / e.file).read_all()
+        path = check_shard(gen_dir, e)
+        t = open_shard(path).read_all()
+        check_rows(path, e, t.num_rows)
         md = t.schema.metadata or {}
         enc = md.get(b"depth_encoding", b"raw").decode()
         cenc = md[b"confidence_encoding"].decode() if b"confidence_encoding" in md else None
