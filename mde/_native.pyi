@@ -24,6 +24,7 @@ __all__ = [
     "augment_preset",
     "augment_sample",
     "build_profile",
+    "check_shard",
     "crop_box",
     "load_stereo_calib",
     "parse_key",
@@ -39,6 +40,7 @@ __all__ = [
     "resize_depth",
     "resize_image",
     "shard_format_version",
+    "shard_hashes_computed",
     "verify_shard",
     "write_png",
 ]
@@ -161,6 +163,10 @@ def verify_shard(path: _Path) -> int:
     """Read a shard end to end; its row count."""
 def read_shard(path: _Path) -> list[dict[str, Any]]:
     """Every row of a shard as a dict of column values."""
+def check_shard(path: _Path, *, bytes: int | None = None, sha256: str | None = None) -> None:
+    """Hold a shard to its manifest entry: size, and sha256 once per file and process."""
+def shard_hashes_computed() -> int:
+    """How many shard sha256s this process has computed (the verify-once check)."""
 
 @final
 class PrepareWriter:

@@ -27,6 +27,9 @@ Test GT variants: ``mde prepare-kitti --annotated`` writes the test frames twice
 ``DATA/test`` (raw LiDAR, every frame of the test list, 697 for Eigen) and ``DATA/test-annotated``
 (the improved GT, only the frames that have it, 652 for Eigen; the others are listed in its
 manifest as ``missing_gt_keys``). :func:`gt_variant_splits` finds the variants a dataset holds.
+
+Each shard is held to its manifest entry (size, sha256 once per process, rows) before it is
+opened (:mod:`mde.format.integrity`): a difference is a :class:`~mde.errors.VerifyError` naming it.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ from pathlib import Path
 from typing import Any
 
 from mde.errors import InputError
-from mde.format import Manifest, find_split_dir
+from mde.format import Manifest, ShardEntry, find_split_dir
+from mde.format.integrity import check_rows, check_shard
 from mde.format.rows import decode_depth, decode_image, iter_shard_rows, open_shard, shard_metadata
 
 __all__ = [
@@ -112,6 +116,7 @@ class TestSetInfo:
     # Frames of the test list left out of this split because they have no GT of this kind
     # (manifest ``missing_gt_keys``; e.g. the 45 Eigen frames in ``test-annotated``).
     missing_gt_keys: tuple[str, ...] = ()
+    entries: tuple[ShardEntry, ...] = field(default=(), repr=False, compare=False)  # the manifest's
 
     @property
     def rows(self) -> int | None:
@@ -134,7 +139,7 @@ def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
     return find_split_dir(data_dir, split)
 
 
-def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None], Manifest]:
+def _listed_shards(split_dir: Path) -> tuple[list[Path], list[ShardEntry], Manifest]:
     manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
     shards = [split_dir / e.file for e in manifest.shards]
@@ -143,7 +148,7 @@ def _listed_shards(split_dir: Path) -> tuple[list[Path], list[int | None], Manif
     for s in shards:
         if not s.is_file():
             raise InputError(f"{s}: listed in {path} but missing")
-    return shards, [None if e.rows is None else int(e.rows) for e in manifest.shards], manifest
+    return shards, manifest.shards, manifest
 
 
 def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
@@ -163,8 +168,8 @@ def _check_schema(path: Path, reader: Any) -> None:
 def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     """Describe a prepared split without reading any rows."""
     split_dir = resolve_split_dir(data_dir, split)
-    shards, rows, manifest = _listed_shards(split_dir)
-    reader = open_shard(shards[0])
+    shards, entries, manifest = _listed_shards(split_dir)
+    reader = open_shard(check_shard(split_dir, entries[0]))
     _check_schema(shards[0], reader)
     meta = _schema_meta(shards[0], reader)
     version = meta.get("format_version")
@@ -182,9 +187,10 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
         depth_source=depth_source,
         format_version=int(version),
         shards=tuple(shards),
-        shard_rows=tuple(rows),
+        shard_rows=tuple(None if e.rows is None else int(e.rows) for e in entries),
         metadata=meta,
         missing_gt_keys=tuple(str(k) for k in manifest.meta.get("missing_gt_keys") or ()),
+        entries=tuple(entries),
     )
 
 
@@ -224,7 +230,8 @@ def iter_test_rows(
     or **None** where the shard stores NULL), plus ``shard`` (the file it came from).
     """
     info = read_test_info(data_dir, split)
-    for path, expected in zip(info.shards, info.shard_rows):
+    for path, entry in zip(info.shards, info.entries):
+        check_shard(info.split_dir, entry)
         reader = open_shard(path)
         _check_schema(path, reader)
         meta = _schema_meta(path, reader)
@@ -243,7 +250,4 @@ def iter_test_rows(
             row["shard"] = path
             seen += 1
             yield row
-        if expected is not None and seen != expected:
-            raise InputError(
-                f"{path}: manifest.json lists {expected} rows but the shard holds {seen}"
-            )
+        check_rows(path, entry, seen)
