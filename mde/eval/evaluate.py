@@ -119,6 +119,16 @@ class EvalResult:
         }
 
 
+def prediction_hw(key: str, pred: np.ndarray) -> np.ndarray:
+    """A prediction as an H×W array (a 1×H×W one squeezed); anything else is an InputError."""
+    pred = np.asarray(pred)
+    if pred.ndim == 3 and pred.shape[0] == 1:
+        pred = pred[0]
+    if pred.ndim != 2:
+        raise InputError(f"prediction for {key!r} has shape {pred.shape}; expected H×W")
+    return pred
+
+
 class _Scorer:
     """Accumulates every protocol for a stream of (key, prediction, gt) frames."""
 
@@ -147,11 +157,7 @@ class _Scorer:
         return self._masks[k]
 
     def add(self, key: str, pred: np.ndarray, gt: np.ndarray) -> None:
-        pred = np.asarray(pred)
-        if pred.ndim == 3 and pred.shape[0] == 1:
-            pred = pred[0]
-        if pred.ndim != 2:
-            raise InputError(f"prediction for {key!r} has shape {pred.shape}; expected H×W")
+        pred = prediction_hw(key, pred)
         h, w = gt.shape
         full = resize_bilinear(pred, (h, w))
         for p in self.protocols:

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError
-from mde.eval.evaluate import EvalResult, ProtocolResult, _describe, _Scorer, expand_protocols
+from mde.eval.evaluate import EvalResult, ProtocolResult, _describe, _Scorer, expand_protocols, prediction_hw
 from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH, MetricAccumulator, _pixel_sums, clamp_prediction
 from mde.eval.resize import resize_bilinear
 
@@ -223,11 +223,7 @@ class _MonodepthScorer:
         self.focals: set[tuple[int, float]] = set()
 
     def add(self, key: str, pred: np.ndarray, gt_disp: np.ndarray, kind: str) -> None:
-        pred = np.asarray(pred)
-        if pred.ndim == 3 and pred.shape[0] == 1:
-            pred = pred[0]
-        if pred.ndim != 2:
-            raise InputError(f"prediction for {key!r} has shape {pred.shape}; expected H×W")
+        pred = prediction_hw(key, pred)
         h, w = gt_disp.shape
         f = focal_for_width(w)
         self.focals.add((w, f))

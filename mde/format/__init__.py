@@ -9,6 +9,7 @@ names, split lookup), :mod:`~mde.format.manifest` (``manifest.json``), :mod:`~md
 
 from mde.format.atomic import (
                                json_text,
+                               read_json_or_empty,
                                remove_stale_temps,
                                sha256_file,
                                write_bytes_atomic,
@@ -29,7 +30,7 @@ from mde.format.naming import (
 from mde.format.rows import SplitRows, decode_row, iter_rows
 
 __all__ = [
-    "sha256_file", "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic", "json_text",
+    "sha256_file", "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic", "json_text", "read_json_or_empty",
     "remove_stale_temps",
     "Manifest", "ShardEntry", "ShardCheck", "manifest_path",
     "MANIFEST", "PREPARE_STATE", "part_name", "pseudo_name", "pseudo_prefix", "pseudo_world_tag", "find_split_dir",

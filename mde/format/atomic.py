@@ -22,7 +22,7 @@ from typing import Any
 from mde.errors import StorageError, StoragePermissionError
 
 __all__ = ["sha256_file", "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic",
-           "json_text", "storage_error", "remove_stale_temps", "STORAGE_ERRNOS"]
+           "json_text", "read_json_or_empty", "storage_error", "remove_stale_temps", "STORAGE_ERRNOS"]
 
 # errnos that say "the storage refused", not "mde has a bug": no space, over quota, read-only
 # file system, file too large; and the two permission ones.
@@ -85,7 +85,7 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 def remove_stale_temps(directory: str | Path) -> list[Path]:
     """Delete the temp files that writes killed mid-way left in ``directory`` (the
-    ``.NAME.XXXXXXXX.tmp`` files of :func:`write_bytes_atomic`; not recursive); returns them.
+    ``.NAME.<random>.tmp`` files of :func:`write_bytes_atomic`; not recursive); returns them.
 
     A SIGKILL between mkstemp and the rename leaves one behind (as big as the file: a checkpoint),
     and no later write reuses its random name. Call this only while holding the directory's run
@@ -109,6 +109,15 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 def json_text(obj: Any) -> str:
     """The one JSON layout of mde's files (manifests, run records): hashes of them depend on it."""
     return json.dumps(obj, indent=2) + "\n"
+
+
+def read_json_or_empty(path: str | Path) -> dict[str, Any]:
+    """A JSON record mde wrote, or ``{}`` when it is absent or unreadable (a step not done yet:
+    the callers check the fields they need)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:

@@ -154,8 +154,13 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown ModelConfig keys {unknown}; known keys are {sorted(known)}")
-        return cls(**d)
+        return from_known_keys(cls, d)
+
+
+def from_known_keys(cls: Any, d: dict[str, Any]) -> Any:
+    """``cls(**d)``, refusing keys ``cls`` does not have with a message that lists its keys."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}; known keys are {sorted(known)}")
+    return cls(**d)

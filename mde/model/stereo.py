@@ -35,7 +35,7 @@ from pydantic import StrictBool, StrictInt, StrictStr
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 from torch import Tensor, nn
 
-from mde.model.config import STRICT, VARIANTS, ModelConfig, Number, Variant
+from mde.model.config import STRICT, VARIANTS, ModelConfig, Number, Variant, from_known_keys
 from mde.model.decoder import LEVEL_WIDTHS, OUT_WIDTH, DepthDecoder, UpConv
 from mde.model.encoder import EfficientNetEncoder
 from mde.model.net import check_input
@@ -113,11 +113,7 @@ class StereoModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> StereoModelConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown StereoModelConfig keys {unknown}; known keys are {sorted(known)}")
-        return cls(**d)
+        return cast(StereoModelConfig, from_known_keys(cls, d))
 
 
 class DisparityHead(nn.Module):

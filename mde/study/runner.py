@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.format import write_json_atomic
+from mde.format import read_json_or_empty, write_json_atomic
 from mde.study.spec import StudySpec
 from mde.train.budget import generation_config, split_rows
 from mde.train.config import Config, config_hash
@@ -95,15 +95,6 @@ def model_keys(cfg: Config, data: Path) -> list[str]:
     return keys
 
 
-def read_json(p: Path) -> dict[str, Any]:
-    import json
-
-    try:
-        return json.loads(Path(p).read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 def _link(link: Path, target: Path) -> None:
     rel = os.path.relpath(target, link.parent)
     if link.is_symlink():
@@ -120,7 +111,7 @@ def _link(link: Path, target: Path) -> None:
 
 
 def _is_done(gdir: Path) -> bool:
-    d = read_json(gdir / "done.json")
+    d = read_json_or_empty(gdir / "done.json")
     return bool(d) and (gdir / CHECKPOINT).is_file() and (gdir / "metrics.json").is_file()
 
 
@@ -160,13 +151,13 @@ def run_study(job: StudyJob) -> dict[str, Any]:
         runs.append(r)
     seconds = time.perf_counter() - t0
     trained_now = sum(sum(r.trained) for r in runs)
-    before = read_json(out / STUDY_FILE)
+    before = read_json_or_empty(out / STUDY_FILE)
     # Wall time over every call that trained something (a call that only reports adds nothing).
     total = float(before.get("seconds_total", before.get("seconds_last_call", 0.0))) + (seconds if trained_now else 0.0)
     summary = write_report(spec, job.seeds, runs, out, data, command=job.command, seconds_total=total)
     summary["seconds"] = seconds
     summary["trained_now"] = trained_now
-    doc = read_json(out / STUDY_FILE)
+    doc = read_json_or_empty(out / STUDY_FILE)
     doc.update(seconds_last_call=round(seconds, 1), trained_by_last_call=trained_now, seconds_total=round(total, 1))
     write_json_atomic(out / STUDY_FILE, doc)
     return summary

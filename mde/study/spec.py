@@ -147,6 +147,11 @@ def derive_comparisons(spec: StudySpec) -> list[Comparison]:
 
 # --------------------------------------------------------------------------------------------
 
+# The demo's world (mde.train.demo): 2 labeled drives (16 left-camera frames with GT), 1 val,
+# 10 unlabeled (100 frames, 1 : 6.25), 4 unseen test drives.
+CPU_WORLD: dict[str, Any] = {"drives": 17, "frames": 10, "labeled_drives": 2, "val_drives": 1,
+                             "image_size": [64, 128], "seed": 0, "sides": ["l"]}
+
 STUDY_PRESETS: dict[str, dict[str, Any]] = {
     # The thesis's comparison (Tables 4.10-4.12) at full size, for a GPU: a plain chain and a
     # noisy chain of 2 students each, and the equal-budget noisy teacher. Needs --data.
@@ -168,8 +173,7 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
     "cpu-study": {
         "base": "cpu-study",
         "generations": 2,
-        "data": {"world": {"drives": 17, "frames": 10, "labeled_drives": 2, "val_drives": 1,
-                           "image_size": [64, 128], "seed": 0, "sides": ["l"]}},
+        "data": {"world": CPU_WORLD},
         "variants": {
             "plain": {"generations": 0, "set": {"iterate": {"teacher_noise": False}}},
             "noisy": {},
@@ -183,8 +187,7 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
     "cpu-levers": {
         "base": "cpu-study",
         "generations": 1,
-        "data": {"world": {"drives": 17, "frames": 10, "labeled_drives": 2, "val_drives": 1,
-                           "image_size": [64, 128], "seed": 0, "sides": ["l"]}},
+        "data": {"world": CPU_WORLD},
         "variants": {
             "thesis": {},
             "image-balance": {"set": {"iterate": {"student": {"loss": {"balance": "image"}}}}},

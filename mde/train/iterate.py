@@ -37,7 +37,7 @@ from typing import Any
 
 from mde import __version__
 from mde.errors import InputError, MissingInputError
-from mde.format import MANIFEST, manifest_path, remove_stale_temps, sha256_file, write_json_atomic
+from mde.format import MANIFEST, manifest_path, read_json_or_empty, remove_stale_temps, sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.budget import describe_rule, generation_config, split_rows
 from mde.train.config import Config, config_hash
@@ -77,13 +77,6 @@ def model_name(generation: int, teacher_noise: bool, teacher_budget: str = "own"
 def _say(msg: str) -> None:
     if ddp.is_main():
         log.info(f"[iterate] {msg}")
-
-
-def _read(p: Path) -> dict[str, Any]:
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return {}
 
 
 def _run_hash(cfg: Config) -> str:
@@ -138,7 +131,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
 
     # --- run.json: refuse a changed config; remember what was asked ---------------------------
     rhash = _run_hash(cfg)
-    run_info = _read(run / RUN_FILE)
+    run_info = read_json_or_empty(run / RUN_FILE)
     if run_info and run_info.get("run_hash") != rhash:
         from mde.train.loop import _changed_keys
 
@@ -181,10 +174,10 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         if g >= 1:
             pdir = gdir / "pseudo"
             teacher = run / f"gen{g - 1}" / CHECKPOINT
-            teacher_sha = _read(run / f"gen{g - 1}" / DONE).get("checkpoint_sha256")
+            teacher_sha = read_json_or_empty(run / f"gen{g - 1}" / DONE).get("checkpoint_sha256")
 
             def pseudo_done() -> bool:
-                d = _read(pdir / DONE)
+                d = read_json_or_empty(pdir / DONE)
                 man = verify_generation(pdir)
                 return bool(man and d.get("teacher_sha256") == teacher_sha
                             and d.get("manifest_sha256") == sha256_file(manifest_path(pdir)))
@@ -215,7 +208,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         fp = data_fingerprint(sources)
 
         def train_done() -> bool:
-            d = _read(gdir / DONE)
+            d = read_json_or_empty(gdir / DONE)
             ck = gdir / CHECKPOINT
             return bool(d and ck.is_file() and d.get("config_hash") == gcfg.hash()
                         and d.get("data_fingerprint") == fp and d.get("checkpoint_sha256") == sha256_file(ck))
@@ -239,11 +232,11 @@ def iterate(job: IterateJob) -> dict[str, Any]:
             ddp.barrier()
 
         # --- evaluation of generation g on the test split (rank 0) ---------------------------
-        ck_sha = _read(gdir / DONE).get("checkpoint_sha256")
+        ck_sha = read_json_or_empty(gdir / DONE).get("checkpoint_sha256")
         eval_splits = _eval_splits(data, cfg.iterate.eval_split)
 
         def eval_done() -> bool:
-            m = _read(gdir / METRICS)
+            m = read_json_or_empty(gdir / METRICS)
             return bool(m and m.get("checkpoint_sha256") == ck_sha and
                         m.get("protocols") == list(cfg.iterate.eval_protocols) and
                         _metric_splits(m) == eval_splits)
@@ -303,7 +296,7 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
     from mde.eval.tables import build_tables, format_markdown, tables_to_json
 
-    per_gen = [_metric_results(_read(run / f"gen{g}" / METRICS)) for g in range(G + 1)]
+    per_gen = [_metric_results(read_json_or_empty(run / f"gen{g}" / METRICS)) for g in range(G + 1)]
     results = [r for rs in per_gen for r in rs]
     tables = build_tables(results)
     gens = []

@@ -37,6 +37,7 @@ from mde.errors import InputError, RunInterrupted
 from mde.format import (
     Manifest,
     manifest_path,
+    read_json_or_empty,
     remove_stale_temps,
     sha256_file,
     write_json_atomic,
@@ -273,6 +274,9 @@ class Trainer:
         self.pseudo_sources = [i for i, s in enumerate(self.job.sources) if s.depth_from is not None]
         if isinstance(self.loader, PairedLoader):
             self.pseudo_sources = [1]  # the paired batch marks its pseudo-labelled rows source 1
+        # source id → pseudo-labelled?, built once rather than per step
+        self.pseudo_lut = np.zeros(max(len(self.job.sources), 2), dtype=bool)
+        self.pseudo_lut[self.pseudo_sources] = True
         if lo.pseudo_coverage == "top":
             return float(lo.pseudo_top)
         if lo.pseudo_coverage == "gt_rows" and self.pseudo_sources:
@@ -354,7 +358,7 @@ class Trainer:
     def _run_facts(self, resumed: bool) -> RunFacts:
         import torch
 
-        prev = _read_json(self.out / "train.json") if resumed else {}
+        prev = read_json_or_empty(self.out / "train.json") if resumed else {}
         return RunFacts(
             device=self.device, world_size=self.dist.world_size, amp_bf16=self.amp,
             channels_last=bool(self.channels_last), loader="mde.data.ShardLoader",
@@ -421,8 +425,7 @@ class Trainer:
         else:
             from mde.train.objective import batch_loss
 
-            src = torch.from_numpy(np.asarray(b["source"]).astype(np.int64))
-            is_pseudo = torch.isin(src, torch.tensor(self.pseudo_sources, dtype=torch.int64)).to(dev)
+            is_pseudo = torch.from_numpy(self.pseudo_lut[np.asarray(b["source"])]).to(dev)
             loss = batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction)
         self.state.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -536,8 +539,3 @@ class _ValSet:
 
 
 
-def _read_json(p: Path) -> dict[str, Any]:
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return {}

@@ -37,15 +37,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train": {"epochs": 10, "batch_size": 4, "log_every": 8, "threads": 1},
         "pseudo": {"batch_size": 16, "shard_rows": 64},
     },
-    # The CPU study (``mde study --config cpu-study``): the demo's model; 8 epochs (lr halved
-    # from epoch 5 on, every epoch) so 3 seeds fit about an hour on 2 cores.
-    "cpu-study": {
-        "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
-        "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
-        "optim": {"lr": 1e-3, "lr_decay_start": 5, "lr_decay_every": 1},
-        "train": {"epochs": 8, "batch_size": 4, "log_every": 16, "threads": 1},
-        "pseudo": {"batch_size": 16, "shard_rows": 64},
-    },
+
     "small": {
         "model": {"name": "effnet-b0-wasp"},
         "data": {"input_size": [128, 256], "val_limit": 32},
@@ -54,4 +46,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pseudo": {"batch_size": 16, "shard_rows": 128},
         "iterate": {"student": {"train": {"epochs": 30, "steps_per_epoch": 24}}},
     },
+}
+
+# The CPU study (``mde study --config cpu-study``): the demo's model and data settings; 8 epochs
+# (lr halved from epoch 5 on, every epoch) so 3 seeds fit ~45 min on 2 cores.
+PRESETS["cpu-study"] = {
+    **PRESETS["demo"],
+    "optim": {"lr": 1e-3, "lr_decay_start": 5, "lr_decay_every": 1},
+    "train": {"epochs": 8, "batch_size": 4, "log_every": 16, "threads": 1},
 }
