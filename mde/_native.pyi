@@ -21,6 +21,7 @@ __all__ = [
     "PseudoWriter",
     "ShardError",
     "__version__",
+    "augment_config",
     "augment_preset",
     "augment_sample",
     "build_profile",
@@ -84,6 +85,9 @@ class _AugmentConfig(TypedDict, total=False):
     crop_scale: list[float]
     rotate_p: float
     rotate_deg: float
+    crop_depth: Literal["keep", "scale"]
+    randaugment_n: int
+    randaugment_m: float
 
 class _AugmentParams(TypedDict):
     """The parameters one augmentation draw used."""
@@ -99,6 +103,8 @@ class _AugmentParams(TypedDict):
     crop_box: tuple[int, int, int, int] | None
     rotate: bool
     angle: float
+    depth_scale: float
+    randaugment: list[tuple[str, float]]
 
 class _BatchMeta(TypedDict):
     """``next_into``'s batch: the arrays went into the caller's buffers, ``n`` rows of them."""
@@ -197,8 +203,10 @@ class PrepareWriter:
 
 # ---- augmentation, loader and pseudo-label shards (docs/loader.md) -------------------------
 
+def augment_config(config: str | _AugmentConfig | dict[str, Any] | None) -> _AugmentConfig:
+    """A preset name or mapping (with an optional ``preset`` base) as the full, validated config."""
 def augment_preset(name: str) -> _AugmentConfig:
-    """The full config of an augmentation preset (none, default, student)."""
+    """The full config of an augmentation preset (none, default, student, student-strong)."""
 def augment_sample(
     image: npt.NDArray[np.uint8],
     depth: npt.NDArray[np.float32] | None,

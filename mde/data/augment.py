@@ -1,19 +1,30 @@
 """Augmentation presets and the per-sample augmentation used by the loader (implemented in Rust).
 
-Presets (SPEC §1.6; ``student`` is a [decision]):
+Presets (SPEC §1.6; ``student`` and ``student-strong`` are [decision]s):
 
-==========  ======  ===========================================================  ========  ==========
-preset      h-flip  colour block (all-or-nothing)                                crop      rotation
-==========  ======  ===========================================================  ========  ==========
-none        —       —                                                            —         —
-default     p 0.5   p 0.5: gamma, brightness, per-channel gain each U(0.9, 1.1)  —         U(±1°)
-student     p 0.5   p 0.5: gamma U(0.9, 1.1); brightness, gain, saturation       p 0.5,    U(±2.5°)
-                    U(0.8, 1.2)                                                  s U(0.8, 1)
-==========  ======  ===========================================================  ========  ==========
+==============  ======  ===========================================================  ========  ========  ============
+preset          h-flip  colour block (all-or-nothing)                                crop      rotation  RandAugment
+==============  ======  ===========================================================  ========  ========  ============
+none            —       —                                                            —         —         —
+default         p 0.5   p 0.5: gamma, brightness, per-channel gain each U(0.9, 1.1)  —         U(±1°)    —
+student         p 0.5   p 0.5: gamma U(0.9, 1.1); brightness, gain, saturation       p 0.5,    U(±2.5°)  —
+                        U(0.8, 1.2)                                                  s U(0.8,
+                                                                                     1), keep
+student-strong  p 0.5   as ``student``                                               as        U(±2.5°)  N 2, M 27
+                                                                                     student,
+                                                                                     depth × s
+==============  ======  ===========================================================  ========  ========  ============
 
 A config dict has the keys of ``preset("none")`` (``hflip_p``, ``color_p``, ``gamma``,
 ``brightness``, ``gain``, ``saturation``, ``crop_p``, ``crop_scale``, ``rotate_p``,
-``rotate_deg``) and may name a base with ``"preset"``: ``{"preset": "default", "rotate_p": 0}``.
+``rotate_deg``, ``crop_depth``, ``randaugment_n``, ``randaugment_m``) and may name a base with
+``"preset"``: ``{"preset": "default", "rotate_p": 0}``.
+
+``crop_depth``: a crop of side scale s stretched to the output size makes the scene look 1/s
+times closer; ``"scale"`` multiplies the depth target by s so depth stays consistent with the
+image (pinhole: depth × apparent size is unchanged), ``"keep"`` (the older presets) leaves it.
+``randaugment_n`` photometric RandAugment operations per sample (0 = off) at magnitude
+``randaugment_m`` on the 0–30 scale (docs/loader.md).
 """
 
 from __future__ import annotations
@@ -25,7 +36,7 @@ import numpy as np
 # The one Python list of preset names (``data.augment`` in the training config adds "auto" to
 # it). The presets themselves live in Rust (``AugmentConfig::PRESETS``), which the bindings do
 # not export as a list: tests/test_config.py checks this tuple against the native module.
-PRESETS = ("none", "default", "student")
+PRESETS = ("none", "default", "student", "student-strong")
 
 AugmentSpec = str | Mapping[str, Any] | None
 
@@ -48,6 +59,33 @@ def resolve(augment: AugmentSpec) -> str | dict[str, Any] | None:
     raise TypeError(f"augment must be a preset name or a dict, got {type(augment).__name__}")
 
 
+def config(augment: AugmentSpec) -> dict[str, Any]:
+    """The full configuration (every key) that ``augment`` describes, validated by the loader's
+    own parser: ``ValueError`` names an unknown key or a value out of range."""
+    from mde import _native
+
+    return _native.augment_config(resolve(augment))
+
+
+def canonical(augment: str | Mapping[str, Any]) -> str | dict[str, Any]:
+    """The one spelling of an augmentation for hashing: a preset name stays a name; a mapping
+    becomes ``{"preset": base, <keys that differ from the base>}`` in the loader's types (floats,
+    lists), or the base's name when nothing differs. So key order, ``1`` vs ``1.0``, tuples vs
+    lists and keys restating the base never change a config hash, and keys added to the loader
+    later (at their defaults) do not either."""
+    if isinstance(augment, str):
+        resolve(augment)
+        return augment
+    if not isinstance(augment, Mapping):
+        raise TypeError(f"augment must be a preset name or a mapping, got {type(augment).__name__}")
+    base = augment.get("preset", "none")
+    if not isinstance(base, str) or base not in PRESETS:
+        raise ValueError(f"augment: preset must be one of {PRESETS}, got {base!r}")
+    full, ref = config(augment), preset(base)
+    diff = {k: v for k, v in full.items() if v != ref[k]}
+    return {"preset": base, **diff} if diff else base
+
+
 def augment_sample(
     image: np.ndarray,
     depth: np.ndarray | None,
@@ -64,7 +102,8 @@ def augment_sample(
     Returns the image as (3, H, W) float32 in [0, 1] (not normalised), the depth (H, W) float32
     and the drawn parameters (``flip``, ``color``, ``gamma``, ``brightness``, ``gain``,
     ``saturation``, ``crop``, ``crop_scale``, ``crop_box`` = (top, left, height, width) or None,
-    ``rotate``, ``angle`` in degrees).
+    ``rotate``, ``angle`` in degrees, ``depth_scale`` (the factor applied to depth, 1 unless
+    ``crop_depth = "scale"`` and a crop), ``randaugment`` = [(operation, argument), …]).
     """
     from mde import _native
 

@@ -48,7 +48,7 @@ from pydantic import StrictBool, StrictInt, StrictStr, TypeAdapter, ValidationEr
 from pydantic.dataclasses import dataclass
 
 from mde.data.augment import PRESETS as AUGMENT_PRESETS
-from mde.errors import ConfigError
+from mde.errors import ConfigError, InputError
 from mde.model.config import STRICT, ModelConfig, Number
 from mde.train.presets import PRESETS
 
@@ -98,7 +98,9 @@ class ModelSection(ModelConfig):
 @dataclass(frozen=True, config=STRICT)
 class DataSection:
     input_size: list[StrictInt] | None = None  # [H, W]; None = the stored size of the training split
-    augment: StrictStr = "auto"  # auto = "default" when model.noise (input noise), else "none"
+    # auto = "default" when model.noise (input noise), else "none"; or a preset name, or a mapping
+    # of the loader's augmentation keys (mde.data.augment), stored canonically for the hash.
+    augment: StrictStr | dict[str, Any] = "auto"
     threads: StrictInt | None = None  # loader threads (None = available cores, at most 8)
     prefetch: StrictInt = 2
     val_split: StrictStr = "val"  # "" = no validation
@@ -109,7 +111,19 @@ class DataSection:
     # batch r times as large (Noisy Student), loss L_gt + loss.pseudo_weight · L_pseudo.
     unlabeled_ratio: StrictInt = 0
 
-    def resolved_augment(self, noise: bool) -> str:
+    @field_validator("augment")
+    @classmethod
+    def _canonical_augment(cls, v: str | dict[str, Any]) -> str | dict[str, Any]:
+        if isinstance(v, str):
+            return v  # names are checked in Config.validate
+        from mde.data.augment import canonical
+
+        try:
+            return canonical(v)
+        except InputError as e:  # the loader's parser; pydantic reports ValueErrors with the location
+            raise ValueError(str(e)) from None
+
+    def resolved_augment(self, noise: bool) -> str | dict[str, Any]:
         if self.augment == "auto":
             return "default" if noise else "none"
         return self.augment
@@ -283,8 +297,8 @@ class Config:
         if d.input_size is not None:
             if len(d.input_size) != 2 or any(int(s) < 32 or int(s) % 32 for s in d.input_size):
                 raise bad(f"data.input_size must be [H, W], multiples of 32, got {d.input_size}")
-        if d.augment not in AUGMENT_CHOICES:
-            raise bad(f"data.augment must be one of {AUGMENT_CHOICES}, got {d.augment!r}")
+        if isinstance(d.augment, str) and d.augment not in AUGMENT_CHOICES:
+            raise bad(f"data.augment must be one of {AUGMENT_CHOICES} or a mapping, got {d.augment!r}")
         if d.val_limit is not None and d.val_limit < 1:
             raise bad("data.val_limit must be ≥ 1 or null")
         if not d.pseudo_weight > 0:

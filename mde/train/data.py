@@ -73,7 +73,7 @@ class _NativeAdapter:
             it.close()  # stops the producer thread when the caller stops early
 
 
-def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str, seed: int, rank: int = 0,
+def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str | dict[str, Any], seed: int, rank: int = 0,
                 world_size: int = 1, shuffle: bool = True, drop_last: bool = True, threads: int | None = None,
                 prefetch: int = 2, output_size: tuple[int, int] | None = None) -> _NativeAdapter:
     from mde.data import ShardLoader, Source

@@ -37,7 +37,7 @@ pub fn config_dict<'py>(py: Python<'py>, cfg: &AugmentConfig) -> PyResult<Bound<
     py.import("json")?.call_method1("loads", (cfg.to_json(),))
 }
 
-/// The configuration of a preset as a dict (`none`, `default`, `student`).
+/// The configuration of a preset as a dict (`none`, `default`, `student`, `student-strong`).
 #[pyfunction]
 pub fn augment_preset<'py>(py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
     let c = AugmentConfig::preset(name).ok_or_else(|| {
@@ -65,7 +65,22 @@ fn params_dict<'py>(py: Python<'py>, p: &AugmentParams) -> PyResult<Bound<'py, P
     }
     d.set_item("rotate", p.angle != 0.0)?;
     d.set_item("angle", p.angle)?;
+    d.set_item("depth_scale", p.depth_scale)?;
+    let ops: Vec<(&str, f64)> = p.randaugment.iter().map(|o| (o.op.name(), o.arg)).collect();
+    d.set_item("randaugment", ops)?;
     Ok(d)
+}
+
+/// The full configuration an `augment=` argument describes (None, a preset name or a dict), as
+/// the loader resolves it: every key, validated.
+#[pyfunction]
+#[pyo3(name = "augment_config", signature = (config))]
+pub fn augment_config_dict<'py>(
+    py: Python<'py>,
+    config: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let cfg = augment_config(py, config)?;
+    config_dict(py, &cfg)
 }
 
 /// Augment one sample exactly as the loader would for `(seed, epoch, index)`:

@@ -19,7 +19,7 @@ use pyo3::prelude::*;
 #[pymodule]
 mod _native {
     #[pymodule_export]
-    use super::augment::{augment_preset, augment_sample};
+    use super::augment::{augment_config_dict, augment_preset, augment_sample};
     #[pymodule_export]
     use super::crop::crop_box;
     #[pymodule_export]

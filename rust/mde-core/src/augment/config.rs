@@ -27,6 +27,30 @@ pub struct AugmentConfig {
     pub rotate_p: f64,
     /// Largest rotation in degrees; the angle is uniform in `[-rotate_deg, rotate_deg]`.
     pub rotate_deg: f64,
+    /// What a crop-rescale does to the depth target (see [`CropDepth`]).
+    #[serde(default)]
+    pub crop_depth: CropDepth,
+    /// RandAugment: photometric operations drawn per sample (0 = off).
+    #[serde(default)]
+    pub randaugment_n: u32,
+    /// RandAugment magnitude on the 0–30 scale ([`super::randaugment`]).
+    #[serde(default)]
+    pub randaugment_m: f64,
+}
+
+/// The depth target under a crop-rescale. A crop box of side scale `s` stretched to the output
+/// size magnifies the scene by `1/s` (the apparent focal length grows by `1/s`), so an object
+/// of depth `Z` looks as large as one at `s·Z` did before.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CropDepth {
+    /// Depth values are moved unchanged: the target disagrees with the image geometry by the
+    /// factor `s` (the behaviour before this option existed, kept by the older presets).
+    #[default]
+    Keep,
+    /// Depth values are multiplied by the crop's side scale (the geometric mean of the box's
+    /// height and width ratios), so depth × apparent size is what it was before the crop.
+    Scale,
 }
 
 impl AugmentConfig {
@@ -43,6 +67,9 @@ impl AugmentConfig {
             crop_scale: [1.0, 1.0],
             rotate_p: 0.0,
             rotate_deg: 0.0,
+            crop_depth: CropDepth::Keep,
+            randaugment_n: 0,
+            randaugment_m: 0.0,
         }
     }
 
@@ -76,16 +103,30 @@ impl AugmentConfig {
         }
     }
 
+    /// The strongest input noise [decision]: `student` (saturation, crop-and-stretch,
+    /// rotation) with the depth target scaled under the crop, so metric depth stays consistent
+    /// with the stretched image, plus photometric RandAugment N = 2, M = 27 (Noisy Student's B7
+    /// values; M on the 0–30 scale of [`super::randaugment`]).
+    pub fn student_strong() -> Self {
+        Self {
+            crop_depth: CropDepth::Scale,
+            randaugment_n: 2,
+            randaugment_m: 27.0,
+            ..Self::student()
+        }
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "none" => Some(Self::none()),
             "default" => Some(Self::default_preset()),
             "student" => Some(Self::student()),
+            "student-strong" => Some(Self::student_strong()),
             _ => None,
         }
     }
 
-    pub const PRESETS: [&'static str; 3] = ["none", "default", "student"];
+    pub const PRESETS: [&'static str; 4] = ["none", "default", "student", "student-strong"];
 
     /// Parse a JSON object. An optional `"preset"` key names the base configuration (default
     /// `"none"`); the other keys override it. Unknown keys are errors.
@@ -103,7 +144,8 @@ impl AugmentConfig {
             })?,
             Some(other) => return Err(bad(format!("preset must be a string, got {other}"))),
         };
-        let mut merged = serde_json::to_value(&base).expect("config serialises");
+        let base = serde_json::to_value(&base).expect("config serialises");
+        let mut merged = base.clone();
         let m = merged.as_object_mut().expect("config is an object");
         for (k, val) in obj.iter() {
             if !m.contains_key(k) {
@@ -112,12 +154,21 @@ impl AugmentConfig {
                     m.keys().collect::<Vec<_>>()
                 )));
             }
+            // Each value on its own first, so that a type error names its key.
+            let mut one = base.clone();
+            one.as_object_mut()
+                .expect("config is an object")
+                .insert(k.clone(), val.clone());
+            serde_json::from_value::<Self>(one).map_err(|e| bad(format!("{k}: {e}")))?;
             m.insert(k.clone(), val.clone());
         }
         let cfg: Self = serde_json::from_value(merged).map_err(|e| bad(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
     }
+
+    /// The most RandAugment operations per sample.
+    pub const MAX_RANDAUGMENT_N: u32 = 16;
 
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("config serialises")
@@ -156,6 +207,19 @@ impl AugmentConfig {
         if !(0.0..=45.0).contains(&self.rotate_deg) {
             return bad(format!("rotate_deg = {} must be in [0, 45]", self.rotate_deg));
         }
+        if self.randaugment_n > Self::MAX_RANDAUGMENT_N {
+            return bad(format!(
+                "randaugment_n = {} must be in [0, {}]",
+                self.randaugment_n,
+                Self::MAX_RANDAUGMENT_N
+            ));
+        }
+        if !(0.0..=30.0).contains(&self.randaugment_m) {
+            return bad(format!(
+                "randaugment_m = {} must be in [0, 30]",
+                self.randaugment_m
+            ));
+        }
         Ok(())
     }
 }
@@ -174,5 +238,47 @@ mod tests {
         assert!(AugmentConfig::from_json(r#"{"preset": "wild"}"#).is_err());
         let s = AugmentConfig::student();
         assert_eq!(AugmentConfig::from_json(&s.to_json()).unwrap(), s);
+        let s = AugmentConfig::student_strong();
+        assert_eq!(AugmentConfig::from_json(&s.to_json()).unwrap(), s);
+        for name in AugmentConfig::PRESETS {
+            AugmentConfig::preset(name).unwrap().validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn new_keys_default_off_and_validate() {
+        // The keys added with the stronger noise are off in the older presets and parse from
+        // JSON that predates them.
+        for c in [
+            AugmentConfig::none(),
+            AugmentConfig::default_preset(),
+            AugmentConfig::student(),
+        ] {
+            assert_eq!(
+                (c.crop_depth, c.randaugment_n, c.randaugment_m),
+                (CropDepth::Keep, 0, 0.0)
+            );
+        }
+        let c = AugmentConfig::from_json(
+            r#"{"preset": "student", "crop_depth": "scale", "randaugment_n": 2, "randaugment_m": 9}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            (c.crop_depth, c.randaugment_n, c.randaugment_m),
+            (CropDepth::Scale, 2, 9.0)
+        );
+        let e = AugmentConfig::from_json(r#"{"crop_depth": "stretch"}"#).unwrap_err();
+        assert!(e.to_string().contains("crop_depth: unknown variant"), "{e}");
+        let e = AugmentConfig::from_json(r#"{"randaugment_n": 1.5}"#).unwrap_err();
+        assert!(e.to_string().contains("randaugment_n: "), "{e}");
+        assert!(AugmentConfig::from_json(r#"{"randaugment_m": 31}"#).is_err());
+        assert!(AugmentConfig::from_json(r#"{"randaugment_n": 17}"#).is_err());
+        assert!(AugmentConfig::from_json(r#"{"randaugment_n": -1}"#).is_err());
+        let old: AugmentConfig = serde_json::from_str(
+            r#"{"hflip_p":0.5,"color_p":0.5,"gamma":[0.9,1.1],"brightness":[0.9,1.1],"gain":[0.9,1.1],
+                "saturation":[1.0,1.0],"crop_p":0.0,"crop_scale":[1.0,1.0],"rotate_p":1.0,"rotate_deg":1.0}"#,
+        )
+        .unwrap();
+        assert_eq!(old, AugmentConfig::default_preset());
     }
 }

@@ -8,11 +8,14 @@
 //! 1. **crop-rescale** (or a plain resize when the output size differs from the stored size):
 //!    an integer box of side scale `s` of the frame, resized back to the output size, bilinear
 //!    for the image (antialiased when it shrinks) and sparse-aware nearest for depth (bit-identical
-//!    to [`crate::resize::resize_sparse`]);
+//!    to [`crate::resize::resize_sparse`]); with `crop_depth = "scale"` the depth values are
+//!    then multiplied by the crop's side scale ([`CropDepth`]), so that metric depth stays
+//!    consistent with the stretched image;
 //! 2. **rotation** by `angle` degrees about the output centre (counter-clockwise for a positive
 //!    angle): bilinear for the image, nearest for depth; pixels whose source falls outside the
 //!    frame become black / invalid (0) depth;
-//! 3. **horizontal flip** of image and depth together;
+//! 3. **RandAugment** (optional, `randaugment_n` operations): photometric operations on the
+//!    8-bit image ([`randaugment`]); then the **horizontal flip** of image and depth together;
 //! 4. **photometric** (the "colour" block, all-or-nothing with probability `color_p`), on
 //!    values in [0, 1]: `x ← clip(x^gamma · brightness · gain[c], 0, 1)` per channel (computed in
 //!    f64 on the 256 possible inputs, then rounded to f32), then optionally
@@ -25,25 +28,28 @@
 //!
 //! Modules follow that flow: [`config`] (what runs), [`params`] (what one sample gets),
 //! [`geometry`] and [`warp`] (steps 1–3; the sparse resize itself is [`crate::resize`]'s),
-//! [`photometric`] (steps 4–5), [`pipeline`] (the entry points), and `simd_x86` (the x86
-//! kernels of the warp and of depth's rotation).
+//! [`randaugment`] (step 3's photometric operations), [`photometric`] (steps 4–5),
+//! [`pipeline`] (the entry points), and `simd_x86` (the x86 kernels of the warp and of depth's
+//! rotation).
 
 mod config;
 mod geometry;
 mod params;
 mod photometric;
 mod pipeline;
+pub mod randaugment;
 #[cfg(target_arch = "x86_64")]
 mod simd_x86;
 mod warp;
 
-pub use config::AugmentConfig;
+pub use config::{AugmentConfig, CropDepth};
 pub use params::{AugmentParams, CropBox};
 pub use photometric::{Normalize, color_lut, normalize_planar};
 pub use pipeline::{
-    augment_depth, augment_depth_map, augment_depth_map_with, augment_depth_metres_with, augment_image,
-    augment_image_with,
+    ScaleDepth, augment_depth, augment_depth_map, augment_depth_map_with, augment_depth_metres_with,
+    augment_image, augment_image_with,
 };
+pub use randaugment::{RandAugmentOp, RandOp};
 
 #[cfg(test)]
 mod testing {

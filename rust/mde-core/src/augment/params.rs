@@ -2,7 +2,8 @@
 
 use rand_pcg::Pcg64;
 
-use super::AugmentConfig;
+use super::randaugment::{self, RandAugmentOp};
+use super::{AugmentConfig, CropDepth};
 pub use crate::resize::CropBox;
 use crate::rng::{range, unit};
 
@@ -22,6 +23,11 @@ pub struct AugmentParams {
     pub crop_scale: f64,
     /// Rotation in degrees (0 when no rotation).
     pub angle: f64,
+    /// Factor applied to the depth values (1 unless a crop was drawn with
+    /// `crop_depth = "scale"`; then the crop's side scale, see [`CropDepth::Scale`]).
+    pub depth_scale: f64,
+    /// The RandAugment operations, in the order they are applied (empty when off).
+    pub randaugment: Vec<RandAugmentOp>,
 }
 
 impl AugmentParams {
@@ -36,11 +42,15 @@ impl AugmentParams {
             crop: None,
             crop_scale: 1.0,
             angle: 0.0,
+            depth_scale: 1.0,
+            randaugment: Vec::new(),
         }
     }
 
     /// Draw the parameters for a frame of `height`×`width` stored pixels. Always consumes the
-    /// same number of draws in the same order (documented in docs/loader.md).
+    /// same number of draws in the same order (documented in docs/loader.md); the RandAugment
+    /// draws (two per operation) come after all the others, so switching RandAugment on
+    /// changes no other parameter.
     pub fn draw(cfg: &AugmentConfig, rng: &mut Pcg64, height: usize, width: usize) -> Self {
         let u_flip = unit(rng);
         let u_color = unit(rng);
@@ -76,10 +86,15 @@ impl AugmentParams {
                 width: cw,
             });
             p.crop_scale = scale;
+            if cfg.crop_depth == CropDepth::Scale {
+                // The box's own side ratios (rounded to whole pixels), not the drawn scale.
+                p.depth_scale = ((ch * cw) as f64 / (height * width) as f64).sqrt();
+            }
         }
         if u_rot < cfg.rotate_p {
             p.angle = angle;
         }
+        p.randaugment = randaugment::draw(rng, cfg.randaugment_n, cfg.randaugment_m);
         p
     }
 }
@@ -123,5 +138,36 @@ mod tests {
         // Different epoch → different draws.
         let c = AugmentParams::draw(&cfg, &mut sample_rng(1, 3, 3), 64, 128);
         assert_ne!(a, c);
+    }
+
+    #[test]
+    fn new_options_leave_the_other_draws_alone() {
+        // Depth scaling and RandAugment change nothing else that is drawn.
+        let base = AugmentConfig::student();
+        let strong = AugmentConfig::student_strong();
+        let mut scaled = 0;
+        for i in 0..500 {
+            let a = AugmentParams::draw(&base, &mut sample_rng(4, 1, i), 48, 160);
+            let b = AugmentParams::draw(&strong, &mut sample_rng(4, 1, i), 48, 160);
+            assert_eq!(a.depth_scale, 1.0);
+            assert!(a.randaugment.is_empty());
+            assert_eq!(b.randaugment.len(), 2);
+            let stripped = AugmentParams {
+                depth_scale: 1.0,
+                randaugment: Vec::new(),
+                ..b.clone()
+            };
+            assert_eq!(a, stripped);
+            match b.crop {
+                Some(c) => {
+                    scaled += 1;
+                    let want = ((c.height * c.width) as f64 / (48.0 * 160.0)).sqrt();
+                    assert_eq!(b.depth_scale, want);
+                    assert!((b.depth_scale - b.crop_scale).abs() < 0.02);
+                }
+                None => assert_eq!(b.depth_scale, 1.0),
+            }
+        }
+        assert!(scaled > 150, "{scaled}");
     }
 }
