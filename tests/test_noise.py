@@ -1,9 +1,10 @@
 """Stronger noise (issue 13 item 5): augmentation configs as mappings, crop-and-stretch with
-metric depth, RandAugment and the ``student-strong`` preset — and the
+metric depth, RandAugment, the ``student-strong`` preset and the dropout placement — and the
 proof that the thesis's paths did not move (golden values recorded before the change)."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from pathlib import Path
@@ -36,6 +37,9 @@ GOLDEN = {
     "thesis/gen1/batches": "5c2952a9c3c4f59ea7bfc61f78a051bba4ca2d5e6bd2598b42ad96b2c7960863",
     "thesis/gen1/loss": ["0x1.aba0620000000p+2", "0x1.c8ce500000000p+2", "0x1.9c840c0000000p+2",
                          "0x1.c03e020000000p+2", "0x1.ab1f180000000p+2", "0x1.c76ea20000000p+2"],
+    # B0 (noise on, rates [1, 1, 1]) at 64×128, one thread: a train-mode forward and the state dict.
+    "model/forward": "65612d1d84729b1642111f0362b6a1e4f10150353c3c3d7cdf0fa8a54f038275",
+    "model/state_dict": "18202cabb7698eb2ddc8f6028172056b0e5e11423d09e6fbd98b8372863f7876",
 }
 
 
@@ -89,6 +93,30 @@ def test_thesis_preset_batches_and_loss_are_byte_identical(split):
                               min_depth=lo.min_depth)
             losses.append(float(loss).hex())
         assert losses == GOLDEN[f"thesis/gen{g}/loss"]
+
+
+def test_default_dropout_placement_is_byte_identical():
+    from mde.model import create
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        m = create("effnet-b0-wasp", noise=True, wasp_rates=[1, 1, 1])
+        x = torch.randn(2, 3, 64, 128, generator=torch.Generator().manual_seed(5))
+        m.train()
+        torch.manual_seed(1)
+        with torch.no_grad():
+            y = m(x)
+    finally:
+        torch.set_num_threads(threads)
+    assert hashlib.sha256(y.numpy().tobytes()).hexdigest() == GOLDEN["model/forward"]
+    sd = hashlib.sha256()
+    for k, v in m.state_dict().items():
+        sd.update(k.encode())
+        sd.update(v.numpy().tobytes())
+    assert sd.hexdigest() == GOLDEN["model/state_dict"]
+    assert "dropout_at" not in m.config.to_dict()  # checkpoints written before the key stay identical
 
 
 # --- crop-and-stretch keeps metric depth -------------------------------------------------------
@@ -255,3 +283,73 @@ def test_augment_mapping_in_the_training_config(split):
             cfg(bad)
     with pytest.raises(ConfigError, match="data.augment must be one of .*student-strong.* or a mapping"):
         cfg("wild")
+
+
+# --- dropout placement ------------------------------------------------------------------------
+
+
+def _model(at: str):
+    from mde.model import create
+
+    torch.manual_seed(0)
+    return create("effnet-b0-wasp", noise=True, dropout=0.5, drop_path_rate=0.0, wasp_rates=[1, 1, 1],
+                  dropout_at=at)
+
+
+def test_dropout_placement_which_paths_bypass_it():
+    """Zero the tensor the dropout acts on (what dropout does to a dropped channel): with the
+    dropout on the WASP output, or after the s32 fusion, the depth still depends on the image
+    through the skips; on the last decoder features nothing gets past it."""
+    x1 = torch.randn(1, 3, 64, 128, generator=torch.Generator().manual_seed(1))
+    x2 = torch.randn(1, 3, 64, 128, generator=torch.Generator().manual_seed(2))
+    spread = {}
+    for at in ("wasp", "s32", "output"):
+        m = _model(at).eval()
+        target = m.decoder.wasp.fuse[-1] if at == "wasp" else m.decoder.drop
+        assert isinstance(target, torch.nn.Dropout)
+        handle = target.register_forward_hook(lambda mod, inp, out: torch.zeros_like(out))
+        with torch.no_grad():
+            spread[at] = float((m(x1) - m(x2)).abs().max())
+        handle.remove()
+    assert spread["wasp"] > 1e-3 and spread["s32"] > 1e-3, spread  # bypassed by the skips
+    assert spread["output"] == 0.0, spread  # on every path
+
+
+def test_dropout_placement_acts_in_train_mode_only():
+    x = torch.randn(2, 3, 64, 128, generator=torch.Generator().manual_seed(3))
+    for at in ("wasp", "s32", "output"):
+        m = _model(at)
+        calls = []
+        target = m.decoder.wasp.fuse[-1] if at == "wasp" else m.decoder.drop
+        target.register_forward_hook(lambda mod, inp, out: calls.append(not torch.equal(inp[0], out)))
+        m.train()
+        with torch.no_grad():
+            torch.manual_seed(10)
+            a = m(x)
+            torch.manual_seed(11)
+            b = m(x)
+        assert calls == [True, True], at  # the dropout at that place ran and dropped something
+        assert not torch.equal(a, b), at
+        m.eval()
+        with torch.no_grad():
+            assert torch.equal(m(x), m(x)), at
+        # Only one place drops: the others are p = 0 or identities.
+        if at != "wasp":
+            assert m.decoder.wasp.fuse[-1].p == 0.0
+        assert sum(isinstance(mod, torch.nn.Dropout) and mod.p > 0 for mod in m.decoder.modules()) == 1
+
+
+def test_dropout_at_config():
+    from mde.model import ModelConfig, create_from_config
+
+    base = load_config("thesis")
+    moved = load_config("thesis", ["model.dropout_at=output"])
+    assert "dropout_at" not in base.to_dict()["model"] and base.hash() == load_config(None).hash()
+    assert moved.hash() != base.hash() and moved.to_dict()["model"]["dropout_at"] == "output"
+    mc = moved.for_generation(1).model.model_config()
+    assert mc.to_dict()["dropout_at"] == "output"
+    assert ModelConfig.from_dict(mc.to_dict()).to_dict() == mc.to_dict()
+    assert create_from_config(mc.to_dict()).decoder.dropout_at == "output"
+    with pytest.raises(ConfigError, match="dropout_at must be one of"):
+        load_config(None, ["model.dropout_at=head"])
+    assert dataclasses.asdict(ModelConfig())["dropout_at"] == "wasp"

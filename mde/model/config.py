@@ -20,7 +20,7 @@ from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from mde.model.wasp import resolve_rates
 
-__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "Number", "STRICT"]
+__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "DROPOUT_PLACEMENTS", "Number", "STRICT"]
 
 
 def _yaml_number(value: Any) -> Any:
@@ -81,6 +81,12 @@ VARIANTS: dict[str, Variant] = {
 DEFAULT_DROP_PATH_RATE = 0.2
 
 _ACTIVATIONS = ("elu", "relu")
+# Where the decoder's dropout acts (docs/model.md, "Dropout placement"): "wasp" = on the WASP
+# output (the default, SPEC §1.6; the stride-32 skip and every finer skip bypass it), "s32" =
+# after the stride-32 fusion of the WASP output with its skip (finer skips still bypass it),
+# "output" = on the last decoder features before the output convs (nothing bypasses it, like
+# Noisy Student's dropout before the classifier).
+DROPOUT_PLACEMENTS = ("wasp", "s32", "output")
 
 
 def _check_rate(value: float | None, field: str) -> None:
@@ -92,8 +98,8 @@ def _check_rate(value: float | None, field: str) -> None:
 class ModelConfig:
     """What to build.
 
-    ``noise`` is the single switch for model noise (dropout after WASP + stochastic depth in
-    the encoder). ``dropout`` / ``drop_path_rate`` override the per-size defaults and are only
+    ``noise`` is the single switch for model noise (dropout in the decoder, after WASP unless
+    ``dropout_at`` says otherwise, + stochastic depth in the encoder). ``dropout`` / ``drop_path_rate`` override the per-size defaults and are only
     meaningful with ``noise=True``; passing them with ``noise=False`` is an error rather than
     silently ignored, so a "plain teacher" config cannot carry hidden noise.
     """
@@ -106,6 +112,8 @@ class ModelConfig:
     # Lists (JSON/YAML) become tuples, so the frozen config stays hashable.
     wasp_rates: StrictStr | tuple[StrictInt, ...] = "auto"
     activation: StrictStr = "elu"
+    # Added after checkpoints were first written: left out of to_dict() at its default.
+    dropout_at: StrictStr = "wasp"
 
     def __post_init__(self) -> None:
         self._check_values()
@@ -123,6 +131,8 @@ class ModelConfig:
         _check_rate(self.drop_path_rate, "drop_path_rate")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
+        if self.dropout_at not in DROPOUT_PLACEMENTS:
+            raise ValueError(f"dropout_at must be one of {DROPOUT_PLACEMENTS}, got {self.dropout_at!r}")
         resolve_rates(self.wasp_rates)  # validate now, not at the first forward
 
     @property
@@ -150,6 +160,8 @@ class ModelConfig:
         same function even if a preset's meaning changes later."""
         d = dataclasses.asdict(self)
         d["wasp_rates"] = list(self.rates)
+        if d["dropout_at"] == "wasp":  # older checkpoints and hashes have no such key
+            del d["dropout_at"]
         return d
 
     @classmethod

@@ -2,6 +2,12 @@
 
 Upsampling is nearest ×2 followed by a 3×3 conv (no transposed convs: checkerboard artefacts,
 thesis). The output is ``max_depth · sigmoid`` at input resolution.
+
+Dropout (the model noise) sits where ``dropout_at`` says: on the WASP output (default), after
+the stride-32 fusion of that output with the stride-32 skip, or on the stride-1 features before
+the output convs. Only the last is on every path from the encoder to the output: the skips
+concatenated after WASP (stride 32 right after it, then 16 … 2) carry the encoder's features
+around a dropout placed earlier (docs/model.md).
 """
 
 from __future__ import annotations
@@ -43,12 +49,20 @@ class DepthDecoder(nn.Module):
         activation: str = "elu",
         dropout: float = 0.0,
         max_depth: float = 80.0,
+        dropout_at: str = "wasp",
     ) -> None:
         super().__init__()
         if len(skip_channels) != 5:
             raise ValueError(f"expected 5 skip levels (strides 2..32), got {len(skip_channels)}")
+        if dropout_at not in ("wasp", "s32", "output"):
+            raise ValueError(f"dropout_at must be 'wasp', 's32' or 'output', got {dropout_at!r}")
         self.max_depth = float(max_depth)
-        self.wasp = WASP(head_channels, rates, WASP_WIDTH, activation, dropout)
+        self.dropout_at = dropout_at
+        # "wasp": WASP's own dropout (its fuse block); otherwise that one is p = 0 and `drop`
+        # acts after the stride-32 fusion ("s32") or on the stride-1 features ("output").
+        # Neither module has parameters: the state dict is the same for every placement.
+        self.wasp = WASP(head_channels, rates, WASP_WIDTH, activation, dropout if dropout_at == "wasp" else 0.0)
+        self.drop: nn.Module = nn.Identity() if dropout_at == "wasp" else nn.Dropout(dropout)
         self.iconv32 = conv_bn_act(WASP_WIDTH + skip_channels[4], WASP_WIDTH, activation)
         ups, iconvs = [], []
         prev = WASP_WIDTH
@@ -79,11 +93,14 @@ class DepthDecoder(nn.Module):
         iconv) and 1 (after the last upconv, before the output convs). The disparity decoder
         (:mod:`mde.model.stereo`) attaches its heads to these."""
         x = self.iconv32(torch.cat([self.wasp(head), feats[4]], dim=1))
+        if self.dropout_at == "s32":
+            x = self.drop(x)
         out = [x]
         for up, iconv, skip in zip(self.ups, self.iconvs, reversed(feats[:4])):
             x = iconv(torch.cat([up(x), skip], dim=1))
             out.append(x)
-        out.append(self.up1(x))
+        x = self.up1(x)
+        out.append(self.drop(x) if self.dropout_at == "output" else x)
         return out
 
     def forward(self, feats: Sequence[Tensor], head: Tensor) -> Tensor:

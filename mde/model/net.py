@@ -47,6 +47,7 @@ class DepthModel(nn.Module):
             activation=config.activation,
             dropout=config.effective_dropout,
             max_depth=config.max_depth,
+            dropout_at=config.dropout_at,
         )
 
     @property

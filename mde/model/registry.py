@@ -49,7 +49,8 @@ def create(
     """Build a freshly initialised model (never downloads weights).
 
     ``kwargs`` are further ``ModelConfig`` fields: ``dropout``, ``drop_path_rate`` (both need
-    ``noise=True``), ``wasp_rates`` ("auto" | "compact" | "paper" | ints), ``activation``.
+    ``noise=True``), ``wasp_rates`` ("auto" | "compact" | "paper" | ints), ``activation``,
+    ``dropout_at`` ("wasp" | "s32" | "output": where the decoder's dropout acts).
     ``checkpoint`` loads a local encoder state dict (e.g. timm ImageNet weights); it is not part
     of the config because a trained checkpoint overrides it anyway.
 

@@ -6,7 +6,7 @@ never silently train with a default. Paths are *not* part of a config (they are 
 so the same config trained in two directories hashes, and checkpoints, identically.
 
     model:  the ``mde.model.ModelConfig`` fields (name, noise, max_depth, dropout, drop_path_rate,
-            wasp_rates, activation)
+            wasp_rates, activation, dropout_at)
     data:   input_size, augment, threads, prefetch, val_split, val_limit, pseudo_weight
     optim:  lr, betas, eps, weight_decay, lr_decay_start, lr_decay_every, lr_decay_factor
     loss:   form, lam, alpha, min_depth
@@ -227,6 +227,7 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("loss", "pseudo_weight"): 1.0,
     ("loss", "pseudo_coverage"): "full",
     ("loss", "pseudo_top"): 0.0,
+    ("model", "dropout_at"): "wasp",
 }
 
 
