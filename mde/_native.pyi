@@ -6,6 +6,7 @@ from typing import Any, Literal, TypedDict, final
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import NotRequired
 
 # The native module raises mde's own exception classes; these are the same objects.
 from mde.errors import KittiFormatError as KittiFormatError
@@ -115,6 +116,7 @@ class _BatchMeta(TypedDict):
     source: npt.NDArray[np.int32]
     batch: int
     n: int
+    confidence: NotRequired[npt.NDArray[np.float32]]
 
 class _Batch(TypedDict):
     """One loader batch: images N×3×H×W float32, depth N×1×H×W float32 metres (0 = invalid)."""
@@ -126,6 +128,8 @@ class _Batch(TypedDict):
     seed_index: npt.NDArray[np.int64]
     source: npt.NDArray[np.int32]
     batch: int
+    # Only from a loader made with confidence=True: N×1×H×W weights in [0, 1].
+    confidence: NotRequired[npt.NDArray[np.float32]]
 
 def read_calib(path: _Path) -> dict[str, list[float] | str]:
     """A KITTI calibration text file as ``{key: numbers or text}``."""
@@ -239,6 +243,7 @@ class Loader:
         weights: list[float] | None = None,
         output_size: tuple[int, int] | None = None,
         cache_mb: int = 256,
+        confidence: bool = False,
     ) -> Loader: ...
     def key(self, row: int) -> str: ...
     def epoch_indices(self, epoch: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
