@@ -100,7 +100,7 @@ def read_pseudo_native(w: Path):
 
 
 def read_pseudo_py(w: Path):
-    from mde.train.pseudo_io import read_pseudo
+    from mde.format.pseudo import read_pseudo
 
     out = read_pseudo(w / "gen_l")
     yield digest(*[out[k] for k in sorted(out)])

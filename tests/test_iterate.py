@@ -216,7 +216,7 @@ def torchrun(nproc: int, args: list[str], **env_extra: str) -> subprocess.Comple
 
 
 def test_ddp_two_processes_pseudo_labels_equal_one_process(reference_run, tiny_data, tmp_path):
-    from mde.train.pseudo_io import read_pseudo
+    from mde.format.pseudo import read_pseudo
 
     teacher = reference_run / "gen0" / "checkpoint.safetensors"
     args = ["pseudo-label", "--teacher", str(teacher), "--data", str(tiny_data), "--batch-size", "4",

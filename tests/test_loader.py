@@ -400,6 +400,61 @@ def test_pseudo_label_join(tmp_path):
     assert set(np.unique(b["depth"][0])) <= set(np.unique(q.astype(np.float32)))
 
 
+def _conf_of(units: np.ndarray) -> np.ndarray:
+    """A confidence that is a function of the stored depth, so a pixel's confidence names its
+    source pixel's depth (issue 13 item 1)."""
+    return ((units.astype(np.int64) * 7919 + 13) % 256).astype(np.uint8)
+
+
+@pytest.mark.parametrize("half", [False, True], ids=["stored-size", "resized"])
+def test_confidence_follows_depth_pixel_for_pixel(tmp_path, half):
+    lab, unl, gen = tmp_path / "labeled", tmp_path / "unlabeled", tmp_path / "pseudo"
+    write_split(lab, 8, H, W, shard_rows=8)
+    ukeys = write_split(unl, 16, H, W, shard_rows=8, depth=False, first=100, side="r")
+    rng = np.random.default_rng(1)
+    pseudo = (1.0 + rng.random((16, H, W)) * 70).astype(np.float32)
+    pseudo[:, :5] = 0  # invalid top rows, as a coverage-masked label would have
+    if half:
+        pseudo = pseudo[:, ::2, ::2].copy()
+    units = np.where(pseudo > 0, np.clip(np.floor(pseudo.astype(np.float64) * 256 + 0.5), 1, 65535), 0)
+    write_pseudo_split(gen, ukeys, pseudo, confidence=_conf_of(units), shard_rows=7, batch_rows=3,
+                       compression="none" if half else "zstd")  # raw and zstd confidence cells
+    kw = dict(augment="student", seed=3, output_size=(24, 40), normalize="none")
+    srcs = [Source(lab), Source(unl, depth_from=gen)]
+    plain, withc = ShardLoader(srcs, 4, **kw), ShardLoader(srcs, 4, confidence=True, **kw)
+    n_pseudo = 0
+    for epoch in range(2):
+        plain.set_epoch(epoch)
+        withc.set_epoch(epoch)
+        for a, b in zip(plain, withc, strict=True):
+            # delivering confidences changes nothing else
+            assert a["keys"] == b["keys"] and "confidence" not in a
+            assert np.array_equal(a["image"], b["image"]) and np.array_equal(a["depth"], b["depth"])
+            c = b["confidence"]
+            assert c.shape == b["depth"].shape and c.dtype == np.float32
+            for j in range(len(b["keys"])):
+                if int(b["source"][j]) == 0:
+                    assert (c[j] == 1).all()  # GT is trusted everywhere
+                    continue
+                n_pseudo += 1
+                u = np.round(b["depth"][j, 0].astype(np.float64) * 256).astype(np.int64)
+                valid = u > 0
+                assert valid.any() and (c[j, 0][~valid] == 0).all()
+                want = _conf_of(u[valid]).astype(np.float32) / np.float32(255)
+                assert np.array_equal(c[j, 0][valid], want)
+    assert n_pseudo == 32
+    # into caller buffers, the confidence comes along as its own array
+    bufs = [(np.zeros((4, 3, 24, 40), np.float32), np.zeros((4, 1, 24, 40), np.float32))]
+    withc.set_epoch(0)
+    for b, r in zip(withc.iter(buffers=bufs), ShardLoader(srcs, 4, confidence=True, **kw), strict=True):
+        assert np.array_equal(b["confidence"], r["confidence"]) and np.array_equal(b["depth"], r["depth"])
+    # a generation without confidences is refused when they are asked for, naming its shard
+    bare = tmp_path / "bare"
+    write_pseudo_split(bare, ukeys, pseudo)
+    with pytest.raises(InputError, match="pseudo-00000-of-00001-00000.arrow: .*no confidence column"):
+        ShardLoader([Source(unl, depth_from=bare)], 4, confidence=True)
+
+
 def test_mixing_weights(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     write_split(a, 8, H, W)

@@ -119,3 +119,112 @@ def test_config_keys_validate_and_keep_old_hashes():
     with pytest.raises(ConfigError, match="loss.balance"):
         load_config("thesis", ["loss.balance=mean"])
     assert load_config("thesis", ["loss.pseudo_coverage=top", "loss.pseudo_top=0.3"]).loss.pseudo_top == 0.3
+
+
+# --- confidence (issue 13 item 1) -------------------------------------------------------------
+
+def conf_batch():
+    """Image 0: GT (2 pixels); image 1: a dense pseudo-label whose confidences are 0, 1/15, …, 1
+    along its 16 pixels in row-major order."""
+    pred, gt, pseudo = two_images()
+    conf = torch.ones(2, 1, 4, 4)
+    conf[1, 0] = torch.arange(16, dtype=torch.float32).view(4, 4) / 15
+    return pred, gt, pseudo, conf
+
+
+def test_threshold_drops_exactly_the_pixels_below_it():
+    from mde.train.objective import confidence_mask
+
+    pred, gt, pseudo, conf = conf_batch()
+    valid = gt > 0
+    m = confidence_mask(conf, valid, pseudo, "threshold", threshold=0.5, keep=1.0)
+    # pseudo image: pixels 8..15 have confidence ≥ 0.5 (7.5/15), 0..7 are dropped; GT untouched
+    assert m[1, 0].flatten().tolist() == [False] * 8 + [True] * 8
+    assert bool(m[0].all())
+    # a confidence exactly at the threshold stays
+    m = confidence_mask(conf, valid, pseudo, "threshold", threshold=3 / 15, keep=1.0)
+    assert int(m[1].sum()) == 13
+    # in the loss: the pooled SILog over GT + the kept half of the pseudo-label
+    got = float(batch_loss(pred, gt, pseudo, lo(confidence="threshold", confidence_threshold=0.5,
+                                                confidence_keep=0.8), confidence=conf))
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    mask[1, 0] = torch.arange(16).view(4, 4) >= 8
+    want = float(silog_loss(pred, gt, form="thesis", lam=0.5, alpha=10.0, min_depth=0.0, mask=mask))
+    assert got == pytest.approx(want, rel=1e-7)
+
+
+def test_keep_keeps_the_top_fraction_of_each_image_valid_pixels():
+    from mde.train.objective import confidence_mask
+
+    pred, gt, pseudo, conf = conf_batch()
+    valid = gt > 0
+    m = confidence_mask(conf, valid, pseudo, "keep", threshold=0.5, keep=0.75)
+    assert m[1, 0].flatten().tolist() == [False] * 4 + [True] * 12  # 12 of 16
+    # counted among valid pixels only: with the top half of the map invalid, ⌈0.5·8⌉ = 4 of the 8 left
+    v2 = valid.clone()
+    v2[1, 0, :2] = False
+    m = confidence_mask(conf, v2, pseudo, "keep", threshold=0.5, keep=0.5)
+    assert (m[1, 0] & v2[1, 0]).flatten().tolist() == [False] * 12 + [True] * 4
+    # ties at the cut are all kept
+    flat = torch.full((2, 1, 4, 4), 0.5)
+    assert bool(confidence_mask(flat, valid, pseudo, "keep", threshold=0.5, keep=0.1)[1].all())
+
+
+def test_weight_mode_is_a_weighted_silog():
+    from mde.train.objective import weighted_silog
+
+    pred, gt, pseudo, conf = conf_batch()
+    kw = dict(form="thesis", lam=0.5, alpha=10.0, min_depth=0.0)
+    # all weights 1 = the plain SILog; 0/1 weights = a mask
+    ones = torch.ones_like(gt)
+    assert float(weighted_silog(pred, gt, ones, **kw)[0]) == pytest.approx(float(silog_loss(pred, gt, **kw)), rel=1e-6)
+    half = (torch.arange(16).view(1, 1, 4, 4) >= 8).float().expand(2, 1, 4, 4)
+    assert float(weighted_silog(pred, gt, half, **kw)[0]) == pytest.approx(
+        float(silog_loss(pred, gt, mask=half.bool(), **kw)), rel=1e-6)
+    # by hand: GT pixels weight 1 (errors .2, 0), pseudo pixel i weight i/15 (error −.1 for i < 8, +.1 after)
+    w = [1.0, 1.0] + [i / 15 for i in range(16)]
+    e = [0.2, 0.0] + [-0.1] * 8 + [0.1] * 8
+    sw = sum(w)
+    md = sum(a * b for a, b in zip(w, e)) / sw
+    md2 = sum(a * b * b for a, b in zip(w, e)) / sw
+    got = float(batch_loss(pred, gt, pseudo, lo(confidence="weight", confidence_threshold=0.5, confidence_keep=0.8),
+                           confidence=conf))
+    assert got == pytest.approx(md2 - 0.5 * md * md, rel=1e-6)
+    # per image: the GT image's SILog and the pseudo image's weighted one, averaged
+    wp, ep = w[2:], e[2:]
+    s = sum(wp)
+    v1 = sum(a * b * b for a, b in zip(wp, ep)) / s - 0.5 * (sum(a * b for a, b in zip(wp, ep)) / s) ** 2
+    got = float(batch_loss(pred, gt, pseudo, lo(balance="image", confidence="weight", confidence_threshold=0.5,
+                                                confidence_keep=0.8), confidence=conf))
+    assert got == pytest.approx((0.015 + v1) / 2, rel=1e-6)
+
+
+def test_confidence_needs_the_map_and_does_nothing_without_pseudo_labels():
+    pred, gt, pseudo, conf = conf_batch()
+    with pytest.raises(ValueError, match="confidence map"):
+        batch_loss(pred, gt, pseudo, lo(confidence="keep", confidence_threshold=0.5, confidence_keep=0.8))
+    only_gt = torch.tensor([False, False])
+    a = batch_loss(pred, gt, only_gt, lo(confidence="weight", confidence_threshold=0.5, confidence_keep=0.8))
+    assert torch.equal(a, batch_loss(pred, gt, only_gt, lo()))
+
+
+def test_confidence_config_keys_validate_and_keep_old_hashes():
+    from mde.errors import ConfigError
+    from mde.train.config import load_config
+
+    base = load_config("thesis")
+    assert not {"confidence", "confidence_threshold", "confidence_keep"} & set(base.to_dict()["loss"])
+    assert "mc_passes" not in base.to_dict()["pseudo"]
+    c = load_config("thesis", ["loss.confidence=keep", "pseudo.confidence=flip"])
+    assert c.loss.confidence == "keep" and c.hash() != base.hash()
+    assert load_config("thesis", ["pseudo.confidence=mc_dropout", "pseudo.mc_passes=4"]).pseudo.mc_passes == 4
+    for bad, match in ((["loss.confidence=top"], "loss.confidence"), (["loss.confidence_keep=0"], "confidence_keep"),
+                       (["loss.confidence_threshold=1.5"], "confidence_threshold"),
+                       (["pseudo.mc_passes=1"], "mc_passes"), (["pseudo.confidence=ensemble"], "pseudo.confidence")):
+        with pytest.raises(ConfigError, match=match):
+            load_config("thesis", bad)
+    # a student that reads confidences needs a generation that stores them
+    with pytest.raises(ConfigError, match="pseudo.confidence"):
+        load_config({"iterate": {"student": {"loss": {"confidence": "keep"}}}})
+    ok = load_config({"iterate": {"student": {"loss": {"confidence": "keep"}}}, "pseudo": {"confidence": "flip"}})
+    assert ok.pseudo.confidence == "flip"

@@ -76,7 +76,9 @@ def test_roundtrip_with_pyarrow(tmp_path, compression):
     # The Rust reader and the numpy helpers agree.
     back = _native.read_pseudo(str(p))
     assert [k for k, _ in back] == keys and all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(back))
-    from mde.train.pseudo_io import decode_depth, encode_depth, quantize_depth
+    from pseudo_reference import encode_depth
+
+    from mde.format.pseudo import decode_depth, quantize_depth
 
     enc = schema.metadata[b"depth_encoding"].decode()
     assert all(np.array_equal(decode_depth(c, H, W, enc), q[i]) for i, c in enumerate(raw))
@@ -90,7 +92,7 @@ def test_roundtrip_with_pyarrow(tmp_path, compression):
 def test_older_depth_encodings_still_read(tmp_path, encoding):
     """Files from before the current encoding: no depth_encoding key (plain uint16 maps) and
     row-delta byte planes. Both readers decode them."""
-    from mde.train.pseudo_io import read_pseudo
+    from mde.format.pseudo import read_pseudo
 
     q = (np.arange(H * W, dtype=np.int64).reshape(H, W) * 2654435761 % 65536).astype("<u2")
     if encoding is None:
@@ -147,7 +149,7 @@ def test_abort_and_drop_leave_no_file(tmp_path):
 
 def test_uint16_input_equals_metres(tmp_path):
     """Maps already in KITTI units (uint16) give the same shard content as metres."""
-    from mde.train.pseudo_io import quantize_depth
+    from mde.format.pseudo import quantize_depth
 
     d = depth_maps(3)
     for name, arr in (("f", d), ("q", quantize_depth(d)), ("strided", quantize_depth(d)[:, :, ::-1].copy()[:, :, ::-1])):
@@ -199,7 +201,7 @@ def test_bad_arguments(tmp_path):
         _native.PseudoWriter(str(tmp_path / "no" / "dir.arrow"), H, W)
     # Non-contiguous input is fine (quantised as a view): it stores what its contiguous copy does,
     # the maps in the view's order and layout, not the buffer's.
-    from mde.train.pseudo_io import quantize_depth
+    from mde.format.pseudo import quantize_depth
 
     d = depth_maps(4, seed=1)
     views = {"reversed": d[::-1], "every_other_row": np.repeat(d, 2, axis=1)[:, ::2],

@@ -248,8 +248,11 @@ def test_lever_variants_share_one_teacher_per_seed(tiny_data: Path):
 
     spec = load_study("cpu-levers", data=tiny_data, overrides=["data.input_size=null"])
     keys = {v.name: model_keys(v.config(spec.base, 0), tiny_data) for v in spec.variants}
-    levers = [n for n in keys if n != "equal-budget"]
+    budget = [n for n in keys if n == "equal-budget" or n.startswith("budget-teacher")]
+    levers = [n for n in keys if n not in budget]
     assert len({keys[n][0] for n in levers}) == 1
-    assert len({keys[n][1] for n in levers}) == len(levers)
+    assert len({keys[n][0] for n in budget}) == 1  # the converged-teacher chains reuse the control
+    students = [n for n in keys if len(keys[n]) > 1]
+    assert len({keys[n][1] for n in students}) == len(students)
     assert keys["equal-budget"][0] != keys["thesis"][0]
     assert [c.label for c in spec.resolved_comparisons()][0] == "Student-1 (thesis) − Noisy-Teacher"

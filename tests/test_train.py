@@ -289,7 +289,7 @@ def _pseudo(teacher, data, out, **kw):
 def test_pseudo_labels_read_back_equal_teacher_predictions(teacher, tiny_data, tmp_path, monkeypatch):
     from mde.eval.predictor import load_predictor
     from mde.format import iter_rows, sha256_file
-    from mde.train.pseudo_io import read_pseudo, read_shard_metadata
+    from mde.format.pseudo import read_pseudo, read_shard_metadata
 
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     out = tmp_path / "gen1"
@@ -367,7 +367,9 @@ def test_pseudo_resumes_per_shard(teacher, tiny_data, tmp_path, monkeypatch):
 
 def test_pseudo_writer_matches_rust_quantisation(tmp_path):
     from mde import _native
-    from mde.train.pseudo_io import PyPseudoWriter, quantize_depth, read_pseudo
+    from pseudo_reference import PyPseudoWriter
+
+    from mde.format.pseudo import quantize_depth, read_pseudo
 
     d = np.array([[0.0, -1.0, np.nan, np.inf, 1e-6, 1 / 512, 3 / 512, 80.0, 300.0]], np.float32)
     assert quantize_depth(d).tolist() == [[0, 0, 0, 0, 1, 1, 2, 20480, 65535]]

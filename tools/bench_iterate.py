@@ -108,8 +108,8 @@ def bench_pseudo(tmp: Path, frames: int, model: str, size: tuple[int, int], batc
     from PIL import Image
 
     from mde.data.synth import key_of, synth_frame, write_split
+    from mde.format.pseudo import read_pseudo
     from mde.train.pseudo import PseudoJob, pseudo_label
-    from mde.train.pseudo_io import read_pseudo
 
     h, w = size
     data = tmp / "data"
@@ -189,7 +189,7 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
     from PIL import Image
 
     from mde import _native
-    from mde.train.pseudo_io import open_writer, quantize_depth, read_pseudo
+    from mde.format.pseudo import quantize_depth, read_pseudo
 
     n = len(maps)
     keys = [f"2011_09_26/2011_09_26_drive_9001_sync {i:010d} l" for i in range(n)]
@@ -211,7 +211,7 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
         path = d / "pseudo-00000-of-00001-00000.arrow"
 
         def write(src):
-            w = open_writer(path, 256, 512, compression=comp, metadata={"mde": "{}"})
+            w = _native.PseudoWriter(str(path), 256, 512, compression=comp, metadata={"mde": "{}"})
             for i in range(0, n, 16):
                 w.write(keys[i : i + 16], src[i : i + 16])
             w.finish()

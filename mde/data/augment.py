@@ -64,7 +64,7 @@ def config(augment: AugmentSpec) -> dict[str, Any]:
     own parser: ``ValueError`` names an unknown key or a value out of range."""
     from mde import _native
 
-    return _native.augment_config(resolve(augment))
+    return dict(_native.augment_config(resolve(augment)))
 
 
 def canonical(augment: str | Mapping[str, Any]) -> str | dict[str, Any]:

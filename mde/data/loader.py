@@ -102,6 +102,9 @@ class ShardLoader:
     global sample ids (row in the union of the sources, in source order), ``seed_index`` int64
     (B,) the index that seeded the augmentation (``index`` unless a row is drawn more than once
     in an epoch), ``source`` int32 (B,) source number and ``batch`` (its number in the epoch).
+    With ``confidence=True`` also ``confidence`` float32 (B, 1, H, W): a pseudo-label's stored
+    confidence under the same geometry as its depth (0 where it has none), 1 on a GT row, 0 on a
+    row without depth; every pseudo-label generation must then have a confidence column.
     """
 
     def __init__(
@@ -121,6 +124,7 @@ class ShardLoader:
         weights: Sequence[float] | None = None,
         output_size: tuple[int, int] | None = None,
         cache_mb: int = 256,
+        confidence: bool = False,
     ) -> None:
         from mde import _native
 
@@ -151,6 +155,7 @@ class ShardLoader:
             weights=None if weights is None else [float(w) for w in weights],
             output_size=None if output_size is None else (int(output_size[0]), int(output_size[1])),
             cache_mb=int(cache_mb),
+            confidence=bool(confidence),
         )
         self._epoch = 0
         self._resume = 0  # start batch of the next __iter__ (from load_state_dict)
@@ -297,6 +302,8 @@ class EpochIterator(Iterator[dict[str, Any]]):
             n = meta["n"]
             b = {"image": img[:n], "depth": dep[:n], "keys": meta["keys"], "index": meta["index"],
                  "seed_index": meta["seed_index"], "source": meta["source"], "batch": meta["batch"]}
+            if "confidence" in meta:
+                b["confidence"] = meta["confidence"]
             self._k += 1
         if self._loader._token == self._token:
             self._loader._consumed = b["batch"] + 1

@@ -132,9 +132,11 @@ def write_pseudo_split(
     batch_rows: int = 16,
     compression: Literal["zstd", "lz4", "none"] = "zstd",
     metadata: dict | None = None,
+    confidence: np.ndarray | None = None,
 ) -> list[Path]:
     """Write a pseudo-label generation (``PseudoWriter`` shards + manifest.json) for ``keys``
-    with ``depth`` float32 (N, H, W) metres."""
+    with ``depth`` float32 (N, H, W) metres (and ``confidence`` (N, H, W) float32 in [0, 1] or
+    uint8)."""
     from mde import _native
     from mde.format import Manifest, ShardEntry, pseudo_name, sha256_file
 
@@ -153,7 +155,8 @@ def write_pseudo_split(
         try:
             for b0 in range(start, min(n, start + shard_rows), batch_rows):
                 b1 = min(n, start + shard_rows, b0 + batch_rows)
-                wr.write(list(keys[b0:b1]), np.ascontiguousarray(depth[b0:b1], np.float32))
+                wr.write(list(keys[b0:b1]), np.ascontiguousarray(depth[b0:b1], np.float32),
+                         None if confidence is None else np.ascontiguousarray(confidence[b0:b1]))
             rows = wr.finish()
         except BaseException:
             wr.abort()

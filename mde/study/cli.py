@@ -61,6 +61,9 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
                    help="prepared dataset (replaces the study's data section)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override on the base config of every variant (repeatable)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="seeds trained at once, each in its own process (default 1). On a CPU with "
+                        "one torch thread per run (the cpu-* presets), --jobs 2 uses 2 cores")
     p.add_argument("--device", default=None)
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None)
 
@@ -72,8 +75,10 @@ def run_study_command(a: argparse.Namespace) -> int:
 
     spec = load_study(a.config, data=a.data, overrides=a.set or None)
     seeds = _seeds(a.seeds)
+    if a.jobs < 1:
+        raise InputError(f"--jobs {a.jobs}: give 1 or more")
     with hold(a.out, "mde study"):
-        s = run_study(StudyJob(spec=spec, seeds=seeds, out=a.out, device=a.device, progress=a.progress,
+        s = run_study(StudyJob(spec=spec, seeds=seeds, out=a.out, device=a.device, progress=a.progress, jobs=a.jobs,
                                callbacks=getattr(a, "callbacks", None) or Callbacks(), command=_command(a)))
     print(s["markdown"])
     print(f"summary: {s['summary_md']}; study.json: {s['study_json']}; plots: {', '.join(s['plots'])}\n"

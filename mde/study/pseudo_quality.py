@@ -36,16 +36,41 @@ def _exact_depth(world: Path, key: str, shape: tuple[int, int]) -> np.ndarray | 
     return d[np.ix_(rows, cols)]
 
 
-def pseudo_label_quality(pseudo_dir: Path, world: Path) -> dict[str, Any]:
-    """AbsRel and RMSE of a pseudo-label generation against the exact depth (pixels with
-    0 < exact ≤ 80 m), over the frame and per row band."""
-    from mde.train.pseudo_io import read_pseudo
+def _selection(pred: np.ndarray, conf: np.ndarray, select: tuple[str, float, float]) -> np.ndarray:
+    """Per-pixel weights of a student's ``loss.confidence`` (mode, threshold, keep) on one label:
+    0/1 for threshold and keep (as mde.train.objective selects), the confidence for weight."""
+    mode, threshold, keep = select
+    valid = pred > 0
+    if mode == "threshold":
+        return (valid & (conf >= threshold)).astype(np.float64)
+    if mode == "keep":
+        c = conf[valid]
+        if not c.size:
+            return np.zeros(pred.shape)
+        k = max(1, int(np.ceil(keep * c.size)))
+        cut = np.sort(c)[c.size - k]
+        return (valid & (conf >= cut)).astype(np.float64)
+    if mode == "weight":
+        return np.where(valid, conf, 0.0).astype(np.float64)
+    raise ValueError(f"unknown confidence mode {mode!r}")
 
-    labels = read_pseudo(pseudo_dir)
+
+def pseudo_label_quality(pseudo_dir: Path, world: Path, select: tuple[str, float, float] | None = None
+                         ) -> dict[str, Any]:
+    """AbsRel and RMSE of a pseudo-label generation against the exact depth (pixels with
+    0 < exact ≤ 80 m), over the frame and per row band; with ``select`` (a student's
+    loss.confidence mode, threshold, keep) also over the pixels it keeps (weighted by the
+    confidence for ``weight``), so filtering's effect on label quality shows apart from its
+    effect on the student."""
+    from mde.format.pseudo import read_pseudo
+
+    labels = read_pseudo(pseudo_dir, confidence=select is not None)
     err = {name: [0.0, 0.0, 0] for name, _, _ in BANDS}
     total = [0.0, 0.0, 0]
+    kept = [0.0, 0.0, 0.0, 0]  # weighted |rel| sum, weighted sq sum, weight sum, valid pixels
     n_images = 0
-    for key, pred in labels.items():
+    for key, item in labels.items():
+        pred, conf = item if isinstance(item, tuple) else (item, None)
         exact = _exact_depth(world, key, pred.shape)
         if exact is None:
             continue
@@ -64,12 +89,24 @@ def pseudo_label_quality(pseudo_dir: Path, world: Path) -> dict[str, Any]:
         total[0] += float(rel[valid].sum())
         total[1] += float(sq[valid].sum())
         total[2] += int(valid.sum())
+        if select is not None and conf is not None:
+            wgt = _selection(pred, conf, select) * valid
+            kept[0] += float((wgt * rel).sum())
+            kept[1] += float((wgt * sq).sum())
+            kept[2] += float(wgt.sum())
+            kept[3] += int(valid.sum())
 
     def fmt(a: list[float]) -> dict[str, float | int | None]:
         n = int(a[2])
         return {"abs_rel": a[0] / n if n else None, "rmse": float(np.sqrt(a[1] / n)) if n else None, "pixels": n}
 
-    return {"images": n_images, "all": fmt(total), "bands": {name: fmt(v) for name, v in err.items()}}
+    out: dict[str, Any] = {"images": n_images, "all": fmt(total), "bands": {name: fmt(v) for name, v in err.items()}}
+    if select is not None:
+        w = kept[2]
+        out["kept"] = {"mode": select[0], "abs_rel": kept[0] / w if w else None,
+                       "rmse": float(np.sqrt(kept[1] / w)) if w else None,
+                       "share": w / kept[3] if kept[3] else None}
+    return out
 
 
 def _valid_pixels_per_image(split_dir: Path, limit: int = 256) -> float:
@@ -85,7 +122,7 @@ def loss_pixel_shares(data: Path, pseudo_dir: Path) -> dict[str, float]:
     """The share of a student's pooled loss pixels that are GT: per epoch, labeled images × GT
     pixels each against unlabeled images × pseudo-label pixels each."""
     from mde.format import Manifest
-    from mde.train.pseudo_io import read_pseudo
+    from mde.format.pseudo import read_pseudo
 
     n_lab = Manifest.read(data / "labeled").total_rows()
     n_unl = Manifest.read(data / "unlabeled").total_rows()

@@ -176,7 +176,10 @@ def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
         for g in range(1, len(r.keys)):
             pdir = r.run_dir / f"gen{g}" / "pseudo"
             if (pdir / "manifest.json").is_file() and not any(x["model"] == r.keys[g] for x in rows):
-                q = pseudo_label_quality(pdir, out / "world")
+                gl = spec.variant(r.variant).config(spec.base, r.seed).for_generation(g).loss
+                select = None if gl.confidence == "off" else (gl.confidence, float(gl.confidence_threshold),
+                                                              float(gl.confidence_keep))
+                q = pseudo_label_quality(pdir, out / "world", select)
                 q.update(variant=r.variant, seed=r.seed, generation=g, model=r.keys[g],
                          shares=loss_pixel_shares(data, pdir))
                 rows.append(q)
@@ -186,13 +189,17 @@ def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
              "AbsRel of each generation's pseudo-labels (made by generation g − 1) against the synthetic "
              "world's exact depth (0 < d ≤ 80 m), over the frame and by row band; the GT share is that of "
              "a student's pooled loss pixels per epoch (labeled images × GT pixels against unlabeled "
-             "images × pseudo-label pixels).", "",
-             "| variant | seed | gen | all | " + " | ".join(b for b, _, _ in BANDS) + " | GT share of loss pixels |",
-             "|---|---:|---:|---:|" + "---:|" * len(BANDS) + "---:|"]
+             "images × pseudo-label pixels). *kept*: over the pixels the student's loss.confidence keeps "
+             "(threshold, keep; weighted by the confidence for weight), with their share of the valid pixels.", "",
+             "| variant | seed | gen | all | " + " | ".join(b for b, _, _ in BANDS)
+             + " | kept (share) | GT share of loss pixels |",
+             "|---|---:|---:|---:|" + "---:|" * len(BANDS) + "---:|---:|"]
     for q in sorted(rows, key=lambda x: (x["variant"], x["generation"], x["seed"])):
         bands = " | ".join(_fmt(q["bands"][b]["abs_rel"]) for b, _, _ in BANDS)
+        k = q.get("kept")
+        kept = "—" if not k or k["abs_rel"] is None else f"{_fmt(k['abs_rel'])} ({100 * k['share']:.0f} %)"
         lines.append(f"| {q['variant']} | {q['seed']} | {q['generation']} | {_fmt(q['all']['abs_rel'])} | {bands} | "
-                     f"{100 * q['shares']['gt_share_of_loss_pixels']:.1f} % |")
+                     f"{kept} | {100 * q['shares']['gt_share_of_loss_pixels']:.1f} % |")
     sh = rows[0]["shares"]
     lines += ["", f"Per epoch a student sees {sh['labeled_images']} labeled images with "
                   f"{sh['gt_pixels_per_image']:.0f} GT pixels each and {sh['unlabeled_images']} pseudo-labelled "

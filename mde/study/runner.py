@@ -51,6 +51,7 @@ class StudyJob:
     progress: bool | None = None
     callbacks: Callbacks = field(default_factory=Callbacks)
     command: str | None = None  # the command line, for the report's header
+    jobs: int = 1  # seeds run at once, each in its own process
 
 
 @dataclass
@@ -115,40 +116,82 @@ def _is_done(gdir: Path) -> bool:
     return bool(d) and (gdir / CHECKPOINT).is_file() and (gdir / "metrics.json").is_file()
 
 
-def run_study(job: StudyJob) -> dict[str, Any]:
-    from mde.study.report import write_report
+def _run_one(job: StudyJob, data: Path, v: Any, seed: int, label: str) -> StudyRun:
     from mde.train.iterate import IterateJob, iterate
+
+    out = Path(job.out)
+    cfg = v.config(job.spec.base, seed)
+    keys = model_keys(cfg, data)
+    run_dir = out / "runs" / v.name / f"seed{seed}-{config_hash(cfg.hashed_dict())[:8]}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    done_before = []
+    for g, k in enumerate(keys):
+        target = out / "models" / k
+        target.mkdir(parents=True, exist_ok=True)
+        _link(run_dir / f"gen{g}", target)
+        done_before.append(_is_done(target))
+    r = StudyRun(v.name, seed, run_dir, keys)
+    if all(done_before) and (run_dir / "results.json").is_file():
+        log.info(f"[study] {label} {v.name} seed {seed}: done, kept")
+        r.trained = [False] * len(keys)
+        return r
+    shared = [g for g, d in enumerate(done_before) if d]
+    log.info(f"[study] {label} {v.name} seed {seed}: iterate, {v.generations} generation(s)"
+             + (f" (generations {shared} already trained, shared or resumed)" if shared else ""))
+    iterate(IterateJob(config=cfg, data=data, out=run_dir, device=job.device, progress=job.progress,
+                       callbacks=job.callbacks))
+    r.trained = [not d for d in done_before]
+    return r
+
+
+def _run_seed(job: StudyJob, data: Path, seed: int, first: int, total: int) -> list[StudyRun]:
+    """Every variant of one seed, in order (its variants share that seed's teacher)."""
+    return [_run_one(job, data, v, seed, f"{first + i}/{total}") for i, v in enumerate(job.spec.variants)]
+
+
+def _run_seed_in_child(job: StudyJob, data: Path, seed: int, first: int, total: int,
+                       level: int) -> list[StudyRun]:
+    from mde.log import setup_logging
+
+    setup_logging().setLevel(level)  # a spawned child starts with no handler: the parent's level
+    return _run_seed(job, data, seed, first, total)
+
+
+def run_study(job: StudyJob) -> dict[str, Any]:
+    """Run (or resume) every variant × seed, then write the report. With ``jobs > 1`` the seeds
+    run in that many child processes at once (seeds share no model, so they never write the
+    same directory); each child's training then uses its config's thread count."""
+    from mde.study.report import write_report
 
     spec, out = job.spec, Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     progress = True if job.progress is None else job.progress
     data = prepare_data(spec, out, progress)
-    runs: list[StudyRun] = []
-    plan = [(v, s) for s in job.seeds for v in spec.variants]
-    for i, (v, seed) in enumerate(plan, 1):
-        cfg = v.config(spec.base, seed)
-        keys = model_keys(cfg, data)
-        run_dir = out / "runs" / v.name / f"seed{seed}-{config_hash(cfg.hashed_dict())[:8]}"
-        run_dir.mkdir(parents=True, exist_ok=True)
-        done_before = []
-        for g, k in enumerate(keys):
-            target = out / "models" / k
-            target.mkdir(parents=True, exist_ok=True)
-            _link(run_dir / f"gen{g}", target)
-            done_before.append(_is_done(target))
-        r = StudyRun(v.name, seed, run_dir, keys)
-        if all(done_before) and (run_dir / "results.json").is_file():
-            log.info(f"[study] {i}/{len(plan)} {v.name} seed {seed}: done, kept")
-            r.trained = [False] * len(keys)
-        else:
-            shared = [g for g, d in enumerate(done_before) if d]
-            log.info(f"[study] {i}/{len(plan)} {v.name} seed {seed}: iterate, {v.generations} generation(s)"
-                     + (f" (generations {shared} already trained, shared or resumed)" if shared else ""))
-            iterate(IterateJob(config=cfg, data=data, out=run_dir, device=job.device, progress=job.progress,
-                               callbacks=job.callbacks))
-            r.trained = [not d for d in done_before]
-        runs.append(r)
+    n_var = len(spec.variants)
+    n_runs = n_var * len(job.seeds)
+    firsts = {s: 1 + i * n_var for i, s in enumerate(job.seeds)}
+    jobs = min(max(1, job.jobs), len(job.seeds))
+    by_seed: dict[int, list[StudyRun]] = {}
+    if jobs == 1:
+        for s in job.seeds:
+            by_seed[s] = _run_seed(job, data, s, firsts[s], n_runs)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        if job.callbacks.on_step is not None or job.callbacks.on_shard_written is not None:
+            raise ValueError("study: callbacks observe one process; run with jobs=1 to use them")
+        # Progress bars of parallel children would interleave; each logs its runs instead.
+        child = StudyJob(spec=spec, seeds=job.seeds, out=out, device=job.device, progress=False,
+                         command=job.command)
+        level = logging.getLogger("mde").getEffectiveLevel()
+        # spawn, not fork: the parent may hold torch and native thread pools.
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+            futs = {s: ex.submit(_run_seed_in_child, child, data, s, firsts[s], n_runs, level) for s in job.seeds}
+            for s, f in futs.items():
+                by_seed[s] = f.result()
+    runs = [r for s in job.seeds for r in by_seed[s]]
     seconds = time.perf_counter() - t0
     trained_now = sum(sum(r.trained) for r in runs)
     before = read_json_or_empty(out / STUDY_FILE)

@@ -194,21 +194,53 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
             "gt-rows": {"set": {"iterate": {"student": {"loss": {"pseudo_coverage": "gt_rows"}}}}},
             "separate-batches": {"set": {"iterate": {"student": {
                 "data": {"unlabeled_ratio": 3}, "loss": {"balance": "source", "pseudo_weight": 1.0}}}}},
+            "strong-noise": {"set": {"iterate": {"student": {"data": {"augment": "student-strong"}}}}},
+            # Confidence (item 1): the teacher's labels carry a per-pixel confidence; the student
+            # keeps the most confident 80 % of each label (Cho et al.) or weights pixels by it.
+            "conf-keep": {"set": {"pseudo": {"confidence": "flip"},
+                                  "iterate": {"student": {"loss": {"confidence": "keep", "confidence_keep": 0.8}}}}},
+            "conf-weight": {"set": {"pseudo": {"confidence": "flip"},
+                                    "iterate": {"student": {"loss": {"confidence": "weight"}}}}},
+            "mc-keep": {"set": {"pseudo": {"confidence": "mc_dropout"},
+                                "iterate": {"student": {"loss": {"confidence": "keep", "confidence_keep": 0.8}}}}},
             "equal-budget": {"generations": 0, "set": {"iterate": {"teacher_budget": "student"}}},
+            # A converged teacher: the equal-budget teacher (shared with the variant above) labels
+            # for a student, so the student learns from labels as good as the control's own
+            # predictions. The thesis's teacher trained 50 epochs to convergence; at 32 steps the
+            # CPU world's teacher is far from it, and its labels show it.
+            "budget-teacher": {"set": {"iterate": {"teacher_budget": "student"}}},
+            "budget-teacher-plus": {"set": {"iterate": {"teacher_budget": "student", "student": {
+                "loss": {"pseudo_coverage": "gt_rows", "balance": "image"}}}}},
         },
         "rows": {"thesis/gen0": "Noisy-Teacher", "thesis/gen1": "Student-1 (thesis)",
                  "image-balance/gen1": "Student-1 (per-image loss)", "gt-rows/gen1": "Student-1 (GT rows only)",
                  "separate-batches/gen1": "Student-1 (separate batches, r = 3)",
-                 "equal-budget/gen0": "Noisy-Teacher (equal budget)"},
+                 "strong-noise/gen1": "Student-1 (student-strong noise)",
+                 "conf-keep/gen1": "Student-1 (flip confidence, keep 80 %)",
+                 "conf-weight/gen1": "Student-1 (flip confidence, weighted)",
+                 "mc-keep/gen1": "Student-1 (MC-dropout confidence, keep 80 %)",
+                 "equal-budget/gen0": "Noisy-Teacher (equal budget)",
+                 "budget-teacher/gen1": "Student-1 of the equal-budget teacher",
+                 "budget-teacher-plus/gen1": "Student-1 of the equal-budget teacher (GT rows, per-image loss)"},
         "comparisons": [
             {"a": "thesis/gen1", "b": "thesis/gen0", "label": "Student-1 (thesis) − Noisy-Teacher"},
             {"a": "thesis/gen1", "b": "equal-budget/gen0", "label": "Student-1 (thesis) − equal-budget teacher"},
             {"a": "image-balance/gen1", "b": "thesis/gen1", "label": "per-image loss − thesis"},
             {"a": "gt-rows/gen1", "b": "thesis/gen1", "label": "GT rows only − thesis"},
             {"a": "separate-batches/gen1", "b": "thesis/gen1", "label": "separate batches − thesis"},
+            {"a": "strong-noise/gen1", "b": "thesis/gen1", "label": "student-strong noise − thesis"},
+            {"a": "conf-keep/gen1", "b": "thesis/gen1", "label": "flip confidence, keep 80 % − thesis"},
+            {"a": "conf-weight/gen1", "b": "thesis/gen1", "label": "flip confidence, weighted − thesis"},
+            {"a": "mc-keep/gen1", "b": "thesis/gen1", "label": "MC-dropout confidence, keep 80 % − thesis"},
             {"a": "image-balance/gen1", "b": "equal-budget/gen0", "label": "per-image loss − equal-budget teacher"},
             {"a": "separate-batches/gen1", "b": "equal-budget/gen0",
              "label": "separate batches − equal-budget teacher"},
+            {"a": "budget-teacher/gen1", "b": "equal-budget/gen0",
+             "label": "Student-1 of the equal-budget teacher − that teacher"},
+            {"a": "budget-teacher-plus/gen1", "b": "equal-budget/gen0",
+             "label": "Student-1 of the equal-budget teacher (GT rows, per-image) − that teacher"},
+            {"a": "budget-teacher-plus/gen1", "b": "budget-teacher/gen1",
+             "label": "GT rows + per-image loss, from the equal-budget teacher"},
         ],
     },
 }

@@ -170,8 +170,10 @@ def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="unlabeled", help="split to label (default unlabeled)")
     p.add_argument("--generation", type=int, default=None, help="generation number (default teacher's + 1)")
     _add_config(p, "thesis")
-    p.add_argument("--confidence", action="store_true", default=None,
-                   help="also store per-pixel flip-consistency confidence (= --set pseudo.confidence=true)")
+    p.add_argument("--confidence", nargs="?", const=True, default=None, choices=[True, "flip", "mc_dropout"],
+                   metavar="{flip,mc_dropout}",
+                   help="also store a per-pixel confidence: flip consistency (the default kind) or the agreement "
+                        "of pseudo.mc_passes passes with the teacher's dropout on (= --set pseudo.confidence=KIND)")
     p.add_argument("--batch-size", type=int, default=None, help="= --set pseudo.batch_size=N (default 8)")
     p.add_argument("--shard-rows", type=int, default=None,
                    help="rows per shard file (= --set pseudo.shard_rows=N, default 512)")
@@ -207,7 +209,8 @@ def pseudo_job(a: argparse.Namespace, cfg):  # (Namespace, Config) -> PseudoJob
     p, t = cfg.pseudo, cfg.train
     return PseudoJob(
         teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
-        batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, compression=p.compression,
+        batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, mc_passes=p.mc_passes,
+        compression=p.compression,
         device=t.device, amp=a.bf16, threads=t.threads, progress=t.progress, overwrite=a.overwrite,
         on_shard_written=_callbacks(a).on_shard_written,
     )

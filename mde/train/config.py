@@ -9,10 +9,11 @@ so the same config trained in two directories hashes, and checkpoints, identical
             wasp_rates, activation, dropout_at)
     data:   input_size, augment, threads, prefetch, val_split, val_limit, pseudo_weight
     optim:  lr, betas, eps, weight_decay, lr_decay_start, lr_decay_every, lr_decay_factor
-    loss:   form, lam, alpha, min_depth
+    loss:   form, lam, alpha, min_depth, balance, pseudo_weight, pseudo_coverage, pseudo_top,
+            confidence, confidence_threshold, confidence_keep
     train:  epochs, batch_size, steps_per_epoch, seed, checkpoint_every, keep_epochs, device,
             amp, channels_last, deterministic, threads, sync_bn, log_every, progress
-    pseudo: batch_size, shard_rows, confidence, compression
+    pseudo: batch_size, shard_rows, confidence, mc_passes, compression
     iterate: generations, teacher_noise, student_noise, eval_split, eval_protocols, student
 
 The defaults are the thesis schedule (SPEC §1.5): Adam (0.9, 0.999), ε 1e-8, no weight decay,
@@ -152,6 +153,12 @@ class LossSection:
     pseudo_weight: Number = 1.0  # weight of pseudo-labelled images (image) or of L_pseudo (source)
     pseudo_coverage: Literal["full", "gt_rows", "top"] = "full"
     pseudo_top: Number = 0.0  # coverage "top": fraction of rows left out of pseudo-labels
+    # What a pseudo-label's stored confidence does (issue 13 item 1; needs pseudo.confidence):
+    # "off" (thesis), "threshold" (drop pixels below confidence_threshold), "keep" (keep the
+    # confidence_keep most confident valid pixels of each image), "weight" (weight each pixel).
+    confidence: Literal["off", "threshold", "keep", "weight"] = "off"
+    confidence_threshold: Number = 0.5
+    confidence_keep: Number = 0.8
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -180,7 +187,10 @@ class TrainSection:
 class PseudoSection:
     batch_size: StrictInt = 8
     shard_rows: StrictInt = 512
-    confidence: StrictBool = False  # per-pixel flip-consistency confidence column
+    # The per-pixel confidence column: false (none), true or "flip" (flip consistency),
+    # "mc_dropout" (agreement of mc_passes passes with the teacher's dropout on).
+    confidence: StrictBool | Literal["flip", "mc_dropout"] = False
+    mc_passes: StrictInt = 8
     compression: Compression = "zstd"
 
 
@@ -228,6 +238,10 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("loss", "pseudo_coverage"): "full",
     ("loss", "pseudo_top"): 0.0,
     ("model", "dropout_at"): "wasp",
+    ("loss", "confidence"): "off",
+    ("loss", "confidence_threshold"): 0.5,
+    ("loss", "confidence_keep"): 0.8,
+    ("pseudo", "mc_passes"): 8,
 }
 
 
@@ -314,6 +328,12 @@ class Config:
             raise bad("loss.pseudo_weight must be ≥ 0")
         if not 0 <= lo.pseudo_top < 1 or (lo.pseudo_coverage == "top") != (lo.pseudo_top > 0):
             raise bad("loss.pseudo_top must be in (0, 1) with loss.pseudo_coverage = top, and 0 otherwise")
+        if not 0 <= lo.confidence_threshold <= 1:
+            raise bad(f"loss.confidence_threshold must be in [0, 1], got {lo.confidence_threshold}")
+        if not 0 < lo.confidence_keep <= 1:
+            raise bad(f"loss.confidence_keep must be in (0, 1], got {lo.confidence_keep}")
+        if p.mc_passes < 2:
+            raise bad(f"pseudo.mc_passes must be ≥ 2 (an ensemble), got {p.mc_passes}")
         if not (o.lr > 0 and o.eps > 0 and o.weight_decay >= 0):
             raise bad("optim.lr and optim.eps must be > 0, optim.weight_decay ≥ 0")
         if len(o.betas) != 2 or not all(0 <= b < 1 for b in o.betas):
@@ -340,6 +360,9 @@ class Config:
             student = build(deep_merge(self.to_dict(), it.student), where=f"{where}: iterate.student")
             student = dataclasses.replace(student, iterate=dataclasses.replace(student.iterate, student={}))
             student.validate(f"{where}: iterate.student")
+            if student.loss.confidence != "off" and not self.pseudo.confidence:
+                raise bad(f"iterate.student: loss.confidence = {student.loss.confidence} reads the pseudo-labels' "
+                          "confidence: set pseudo.confidence = flip or mc_dropout")
 
 
 # Each section's default factory is its class.

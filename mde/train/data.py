@@ -75,7 +75,8 @@ class _NativeAdapter:
 
 def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str | dict[str, Any], seed: int, rank: int = 0,
                 world_size: int = 1, shuffle: bool = True, drop_last: bool = True, threads: int | None = None,
-                prefetch: int = 2, output_size: tuple[int, int] | None = None) -> _NativeAdapter:
+                prefetch: int = 2, output_size: tuple[int, int] | None = None,
+                confidence: bool = False) -> _NativeAdapter:
     from mde.data import ShardLoader, Source
 
     for s in sources:
@@ -87,7 +88,7 @@ def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str | di
             for s in sources]
     ld = ShardLoader(srcs, batch_size, augment=augment, seed=seed, rank=rank, world_size=world_size,
                      shuffle=shuffle, drop_last=drop_last, threads=threads, prefetch=prefetch,
-                     normalize="imagenet", output_size=output_size)
+                     normalize="imagenet", output_size=output_size, confidence=confidence)
     return _NativeAdapter(ld)
 
 
@@ -131,7 +132,7 @@ class PairedLoader:
 
 def _concat(a: dict[str, Any], u: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {k: np.concatenate([np.asarray(a[k]), np.asarray(u[k])])
-                           for k in ("image", "depth", "index", "seed_index")}
+                           for k in ("image", "depth", "index", "seed_index", "confidence") if k in a}
     out["source"] = np.concatenate([np.zeros(len(a["keys"]), np.int32), np.ones(len(u["keys"]), np.int32)])
     out["keys"] = list(a["keys"]) + list(u["keys"])
     out["batch"] = u["batch"]

@@ -190,7 +190,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
                 p = cfg.pseudo
                 res = pseudo_label(PseudoJob(
                     teacher=teacher, data=data, out=pdir, split="unlabeled", generation=g,
-                    batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence,
+                    batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, mc_passes=p.mc_passes,
                     compression=p.compression, device=cfg.train.device, threads=gcfg.train.threads,
                     progress=cfg.train.progress,
                     overwrite=True, on_shard_written=job.callbacks.on_shard_written,

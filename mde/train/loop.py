@@ -250,9 +250,13 @@ class Trainer:
                 sources, batch, augment=cfg.data.resolved_augment(cfg.model.noise), seed=seed,
                 rank=self.dist.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
                 prefetch=cfg.data.prefetch, output_size=self.size if cfg.data.input_size else None,
+                confidence=self.wants_confidence,
             )
 
         pseudo = [s for s in self.job.sources if s.depth_from is not None]
+        # The loader delivers confidence maps only when the loss reads them (and there are
+        # pseudo-labels to have them): the thesis's batches stay as they were.
+        self.wants_confidence = cfg.loss.confidence != "off" and bool(pseudo)
         if cfg.data.unlabeled_ratio > 0 and pseudo:
             labeled = [s for s in self.job.sources if s.depth_from is None]
             if not labeled:
@@ -420,13 +424,16 @@ class Trainer:
             raise InputError(f"loader produced {tuple(x.shape[-2:])} batches, expected {self.size}")
         with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
             pred = self.net(x)
-        if lo.balance == "pooled" and self.top_fraction == 0:  # the thesis's loss, exactly as before
+        if lo.balance == "pooled" and self.top_fraction == 0 and not self.wants_confidence:
+            # the thesis's loss, exactly as before
             loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
         else:
             from mde.train.objective import batch_loss
 
             is_pseudo = torch.from_numpy(self.pseudo_lut[np.asarray(b["source"])]).to(dev)
-            loss = batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction)
+            conf = b.get("confidence")
+            c = None if conf is None else torch.from_numpy(np.asarray(conf)).to(dev, non_blocking=True)
+            loss = batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction, c)
         self.state.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         return float(loss.detach())

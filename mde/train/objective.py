@@ -20,6 +20,16 @@ carry a few percent of the loss. Two levers, both off by default so ``thesis`` s
     ``top``: a fixed top fraction ``loss.pseudo_top`` of the rows is left out.
 The masks are in output coordinates; under geometric augmentation (scale, crop) they are the
 un-augmented rows, an approximation the docs state.
+
+``loss.confidence`` (item 1; the loader delivers each pseudo-label's stored confidence under
+the same geometry as its depth, and 1 on GT rows)
+    ``off`` (thesis): confidence is not read.
+    ``threshold``: pseudo-label pixels with confidence < ``loss.confidence_threshold`` are left out.
+    ``keep``: of each pseudo-labelled image's valid (and covered) pixels, the most confident
+    ``loss.confidence_keep`` fraction is kept (density control, as Cho et al. keep ~80 %): the
+    pixels at or above the ⌈q·n⌉-th largest confidence, so ties at the cut are all kept.
+    ``weight``: every pixel enters the SILog with weight = its confidence (GT pixels 1):
+    mean and mean square of the log error are weighted means.
 """
 
 from __future__ import annotations
@@ -33,7 +43,8 @@ from torch import Tensor
 
 from mde.model.loss import PRED_MIN, SQRT_EPS, silog_loss
 
-__all__ = ["batch_loss", "per_image_silog", "coverage_mask", "gt_top_row_fraction"]
+__all__ = ["batch_loss", "per_image_silog", "weighted_silog", "confidence_mask", "coverage_mask",
+           "gt_top_row_fraction"]
 
 
 def per_image_silog(pred: Tensor, gt: Tensor, *, form: str, lam: float, alpha: float, min_depth: float,
@@ -56,6 +67,45 @@ def per_image_silog(pred: Tensor, gt: Tensor, *, form: str, lam: float, alpha: f
         value = alpha * torch.sqrt(value.clamp_min(SQRT_EPS))
     has = n > 0
     return value * has.to(value.dtype), has
+
+
+def weighted_silog(pred: Tensor, gt: Tensor, weight: Tensor, *, form: str, lam: float, alpha: float,
+                   min_depth: float, per_image: bool = False) -> tuple[Tensor, Tensor]:
+    """SILog with per-pixel weights (0 = left out): (value, whether any weight is positive),
+    pooled over the batch or, with ``per_image``, one per image."""
+    pred32, gt32 = pred.float(), gt.float()
+    valid = (gt32 > min_depth) & torch.isfinite(gt32)
+    w = torch.where(valid, weight.float(), torch.zeros_like(gt32))
+    g = torch.log(torch.where(valid, gt32, torch.ones_like(gt32))) - torch.log(pred32.clamp_min(PRED_MIN))
+    dims = tuple(range(1, g.dim())) if per_image else tuple(range(g.dim()))
+    total = w.sum(dim=dims)
+    t_safe = total.clamp_min(1e-12)
+    mean_d = (w * g).sum(dim=dims) / t_safe
+    mean_d2 = (w * g * g).sum(dim=dims) / t_safe
+    value = mean_d2 - lam * mean_d * mean_d
+    if form == "bts":
+        value = alpha * torch.sqrt(value.clamp_min(SQRT_EPS))
+    has = total > 0
+    return value * has.to(value.dtype), has
+
+
+def confidence_mask(conf: Tensor, valid: Tensor, is_pseudo: Tensor, mode: str, *, threshold: float,
+                    keep: float) -> Tensor:
+    """N×1×H×W bool: the pixels ``loss.confidence`` = ``threshold`` or ``keep`` leaves in (GT
+    images keep every pixel). ``valid`` marks the pixels that would count without it."""
+    if mode == "threshold":
+        kept = conf >= threshold
+    elif mode == "keep":
+        kept = torch.zeros_like(valid)
+        for i in range(conf.shape[0]):
+            c = conf[i][valid[i]]
+            if c.numel():
+                k = max(1, int(np.ceil(keep * c.numel())))
+                cut = torch.topk(c.float(), k).values[-1]
+                kept[i] = conf[i] >= cut
+    else:
+        raise ValueError(f"confidence_mask: mode must be threshold or keep, got {mode!r}")
+    return torch.where(is_pseudo.view(-1, 1, 1, 1), kept, torch.ones_like(kept))
 
 
 def coverage_mask(shape: tuple[int, ...], top_fraction: float, device: Any = None) -> Tensor:
@@ -82,29 +132,59 @@ def gt_top_row_fraction(split_dir: Path, quantile: float = 0.05, limit: int = 51
     return float(np.quantile(tops, quantile)) if tops else 0.0
 
 
-def batch_loss(pred: Tensor, gt: Tensor, is_pseudo: Tensor, lo: Any, top_fraction: float = 0.0) -> Tensor:
+def batch_loss(pred: Tensor, gt: Tensor, is_pseudo: Tensor, lo: Any, top_fraction: float = 0.0,
+               confidence: Tensor | None = None) -> Tensor:
     """The training loss of a batch under ``lo`` (the config's loss section). ``is_pseudo`` is a
-    bool per image; ``top_fraction`` the rows left out of pseudo-labels (coverage)."""
+    bool per image; ``top_fraction`` the rows left out of pseudo-labels (coverage);
+    ``confidence`` the loader's N×1×H×W confidence map (needed unless loss.confidence is off)."""
     kw = dict(form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
     if gt.dim() == pred.dim() - 1:
         gt = gt.unsqueeze(1)
+    mode = getattr(lo, "confidence", "off")
     mask = None
     if top_fraction > 0 and bool(is_pseudo.any()):
         cover = coverage_mask(tuple(pred.shape), top_fraction, pred.device)
         keep_all = torch.ones_like(cover)
         mask = torch.where(is_pseudo.view(-1, 1, 1, 1), cover, keep_all)
+    pixel_w = None
+    if mode != "off" and bool(is_pseudo.any()):
+        if confidence is None:
+            raise ValueError(f"loss.confidence = {mode} needs the loader's confidence map")
+        conf = confidence.to(pred.device).float()
+        if conf.dim() == pred.dim() - 1:
+            conf = conf.unsqueeze(1)
+        if mode == "weight":
+            w = torch.where(is_pseudo.view(-1, 1, 1, 1), conf, torch.ones_like(conf))
+            pixel_w = w if mask is None else w * mask.to(w.dtype)
+        else:
+            valid = (gt > lo.min_depth) & torch.isfinite(gt)
+            if mask is not None:
+                valid = valid & mask
+            kept = confidence_mask(conf, valid, is_pseudo, mode, threshold=float(lo.confidence_threshold),
+                                   keep=float(lo.confidence_keep))
+            mask = kept if mask is None else mask & kept
+
+    def pooled(p: Tensor, g: Tensor, m: Tensor | None, pw: Tensor | None) -> Tensor:
+        if pw is not None:
+            return weighted_silog(p, g, pw, **kw)[0]
+        return silog_loss(p, g, mask=m, **kw)
+
     if lo.balance == "pooled":
-        return silog_loss(pred, gt, mask=mask, **kw)
+        return pooled(pred, gt, mask, pixel_w)
     w_p = float(lo.pseudo_weight)
     if lo.balance == "image":
-        values, has = per_image_silog(pred, gt, mask=mask, **kw)
+        if pixel_w is not None:
+            values, has = weighted_silog(pred, gt, pixel_w, per_image=True, **kw)
+        else:
+            values, has = per_image_silog(pred, gt, mask=mask, **kw)
         weights = torch.where(is_pseudo, torch.full_like(values, w_p), torch.ones_like(values)) * has.to(values.dtype)
         return (values * weights).sum() / weights.sum().clamp_min(1e-12)
     if lo.balance == "source":
         total = pred.sum() * 0.0  # keeps the graph when a source is absent
-        for sel, w in ((~is_pseudo, 1.0), (is_pseudo, w_p)):
+        for sel, scale in ((~is_pseudo, 1.0), (is_pseudo, w_p)):
             if bool(sel.any()):
                 m = None if mask is None else mask[sel]
-                total = total + w * silog_loss(pred[sel], gt[sel], mask=m, **kw)
+                pw = None if pixel_w is None else pixel_w[sel]
+                total = total + scale * pooled(pred[sel], gt[sel], m, pw)
         return total
     raise ValueError(f"loss.balance must be pooled, image or source, got {lo.balance!r}")

@@ -55,7 +55,6 @@ from mde.format.rows import shard_keys
 from mde.train import ddp
 from mde.train.config import canonical_json, config_hash
 from mde.train.data import normalize_images
-from mde.train.pseudo_io import open_writer
 from mde.train.runtime import Progress, StopFlag, resolve_device, setup_torch
 
 __all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFIDENCE_FORMULA", "verify_generation"]
@@ -63,6 +62,25 @@ __all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFID
 PROGRESS = ".progress"
 DEPTH_SCALE = 256
 CONFIDENCE_FORMULA = "clip(1 - 4*|d - flip(f(flip(x)))| / d, 0, 1)"
+MC_CONFIDENCE_FORMULA = "clip(1 - 4*std_k(f_k(x)) / mean_k(f_k(x)), 0, 1) over {k} passes with dropout on"
+
+
+def confidence_kind(confidence: bool | str) -> str | None:
+    """``pseudo.confidence`` as None, ``"flip"`` or ``"mc_dropout"``."""
+    if confidence is True or confidence == "flip":
+        return "flip"
+    if confidence is False or confidence is None:
+        return None
+    if confidence == "mc_dropout":
+        return "mc_dropout"
+    raise InputError(f"pseudo.confidence must be false, true, flip or mc_dropout, got {confidence!r}")
+
+
+def _confidence_formula(job: PseudoJob) -> str | None:
+    kind = confidence_kind(job.confidence)
+    if kind == "mc_dropout":
+        return MC_CONFIDENCE_FORMULA.format(k=job.mc_passes)
+    return CONFIDENCE_FORMULA if kind == "flip" else None
 
 
 @dataclass
@@ -74,7 +92,9 @@ class PseudoJob:
     generation: int | None = None  # default: the teacher's generation + 1
     batch_size: int = 8
     shard_rows: int = 512
-    confidence: bool = False
+    # False, True / "flip" (flip consistency) or "mc_dropout" (mc_passes passes, dropout on)
+    confidence: bool | str = False
+    mc_passes: int = 8
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     device: str = "auto"
     amp: bool = False
@@ -103,6 +123,31 @@ def _split_dir(data: Path, split: str) -> Path:
     if not Path(data).is_dir():
         raise MissingInputError(f"--data {data}: no such directory")
     return find_split_dir(data, split)
+
+
+def open_writer(path: Path, height: int, width: int, *, compression: Literal["zstd", "lz4", "none"],
+                metadata: dict[str, str]) -> Any:
+    """The writer of one shard (Rust: quantises, encodes and writes; temp file, fsync, rename)."""
+    from mde import _native
+
+    return _native.PseudoWriter(str(path), height, width, compression=compression, metadata=metadata)
+
+
+def _label_confidence(job: PseudoJob) -> Any:
+    """The confidence entry of the labelling config: True for flip (as before mc_dropout existed,
+    so earlier generations keep their fingerprint), the kind and passes for mc_dropout."""
+    kind = confidence_kind(job.confidence)
+    if kind == "mc_dropout":
+        return {"kind": "mc_dropout", "passes": int(job.mc_passes)}
+    return kind == "flip"
+
+
+def _is_stochastic(m: Any) -> bool:
+    import torch.nn as nn
+
+    if isinstance(m, nn.modules.dropout._DropoutNd):
+        return m.p > 0
+    return type(m).__name__ == "DropPath" and float(getattr(m, "drop_prob", 0.0)) > 0
 
 
 def _source_epoch() -> int:
@@ -193,7 +238,7 @@ class PseudoLabeler:
         self.stored = tuple(rows.manifest.stored_size or rows.image(0).shape[:2])
         self.keys_hash = config_hash(rows.keys)
         self.label_cfg = {"split_keys_sha256": self.keys_hash, "input_size": list(self.in_size),
-                          "stored_size": list(self.stored), "confidence": job.confidence, "depth_scale": DEPTH_SCALE,
+                          "stored_size": list(self.stored), "confidence": _label_confidence(job), "depth_scale": DEPTH_SCALE,
                           "precision": "bf16" if job.amp else "fp32"}
         self.fingerprint = config_hash([ck.get("data_fingerprint", ""), self.ck_sha, canonical_json(self.label_cfg)])
 
@@ -283,7 +328,7 @@ class PseudoLabeler:
             "checkpoint_sha256": self.ck_sha, "config_hash": str(ck.get("config_hash", "")),
             "fingerprint": self.fingerprint, "time": _source_epoch(), "rank": self.rank, "world_size": self.world,
             "depth_scale": DEPTH_SCALE, "height": int(self.stored[0]), "width": int(self.stored[1]),
-            "mde_version": __version__, "confidence": CONFIDENCE_FORMULA if job.confidence else None,
+            "mde_version": __version__, "confidence": _confidence_formula(job),
         }
 
     # --- labelling ----------------------------------------------------------------------------
@@ -322,9 +367,12 @@ class PseudoLabeler:
         with torch.inference_mode():
             d = self._predict(x)
             conf = None
-            if self.job.confidence:
+            kind = confidence_kind(self.job.confidence)
+            if kind == "flip":
                 d2 = torch.flip(self._predict(torch.flip(x, dims=[3])), dims=[2])
                 conf = (1.0 - 4.0 * (d - d2).abs() / d.clamp_min(1e-3)).clamp(0.0, 1.0)
+            elif kind == "mc_dropout":
+                conf = self._mc_confidence(x, int(sel[0]))
             d_np = d.cpu().numpy()
             c_np = None if conf is None else conf.cpu().numpy()
         tc = time.perf_counter()
@@ -334,6 +382,30 @@ class PseudoLabeler:
         timings["read"] += tb - ta
         timings["model"] += tc - tb
         timings["write"] += td - tc
+
+    def _mc_confidence(self, x: Any, first_row: int) -> Any:
+        """Agreement of ``mc_passes`` passes with the teacher's stochastic layers (dropout,
+        stochastic depth) switched on and batch norm left in eval mode. The label itself stays
+        the deterministic pass; the passes draw from a generator seeded by the batch's first
+        row, so a resumed or re-run labelling writes the same confidences."""
+        import torch
+
+        stochastic = [m for m in self.model.modules() if _is_stochastic(m)]
+        if not stochastic:
+            raise InputError(f"{self.job.teacher}: pseudo.confidence = mc_dropout needs a teacher with dropout or "
+                             "stochastic depth (a noisy teacher: iterate.teacher_noise = true, model.dropout > 0)")
+        cuda = [torch.device(self.device).index or 0] if self.device.startswith("cuda") else []
+        with torch.random.fork_rng(devices=cuda):
+            torch.manual_seed(1_000_003 * (first_row + 1))
+            try:
+                for m in stochastic:
+                    m.train()
+                ys = torch.stack([self._predict(x) for _ in range(int(self.job.mc_passes))])
+            finally:
+                for m in stochastic:
+                    m.eval()
+        mean, std = ys.mean(0), ys.std(0)
+        return (1.0 - 4.0 * std / mean.clamp_min(1e-3)).clamp(0.0, 1.0)
 
     def _predict(self, x: Any) -> Any:
         """Depth at the stored size: the teacher runs at its training size."""
@@ -390,7 +462,7 @@ class PseudoLabeler:
             "config_hash": self.meta_base["config_hash"], "fingerprint": self.fingerprint, "labeling": self.label_cfg,
             "depth_source": "pseudo", "depth_scale": DEPTH_SCALE, "stored_size": list(self.stored),
             "options": {"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
-            "confidence": CONFIDENCE_FORMULA if job.confidence else None,
+            "confidence": _confidence_formula(job),
             "plan": {"rows": len(self.rows), "n_shards": len(entries), "keys_sha256": self.keys_hash},
         }
         Manifest(shards=[ShardEntry.from_dict(e) for e in entries], rows=sum(e["rows"] for e in entries),

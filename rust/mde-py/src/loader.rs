@@ -65,6 +65,9 @@ fn batch_dict<'py>(py: Python<'py>, b: Batch, pool: &Arc<BufferPool>) -> PyResul
     let d = PyDict::new(py);
     d.set_item("image", pooled_array(py, b.image, (n, 3, h, w), pool)?)?;
     d.set_item("depth", pooled_array(py, b.depth, (n, 1, h, w), pool)?)?;
+    if let Some(c) = b.confidence {
+        d.set_item("confidence", pooled_array(py, c, (n, 1, h, w), pool)?)?;
+    }
     meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
     Ok(d)
 }
@@ -97,7 +100,7 @@ impl Loader {
     #[new]
     #[pyo3(signature = (sources, batch_size, *, seed = 0, rank = 0, world_size = 1, shuffle = true,
                         drop_last = true, threads = 2, prefetch = 2, normalize = None, augment = None,
-                        weights = None, output_size = None, cache_mb = 256))]
+                        weights = None, output_size = None, cache_mb = 256, confidence = false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -115,6 +118,7 @@ impl Loader {
         weights: Option<Vec<f64>>,
         output_size: Option<(usize, usize)>,
         cache_mb: usize,
+        confidence: bool,
     ) -> PyResult<Self> {
         let opts = LoaderOptions {
             batch_size,
@@ -130,6 +134,7 @@ impl Loader {
             shares: weights,
             output_size,
             cache_bytes: cache_mb << 20,
+            confidence,
         };
         let specs: Vec<SourceSpec> = sources
             .into_iter()
@@ -312,6 +317,10 @@ impl LoaderIterator {
         self.buffers.give(b.depth);
         let d = PyDict::new(py);
         d.set_item("n", n)?;
+        if let Some(c) = b.confidence {
+            // Not copied into a caller buffer: shared like load_batch's arrays.
+            d.set_item("confidence", pooled_array(py, c, (n, 1, h, w), &self.buffers)?)?;
+        }
         meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
         Ok(Some(d))
     }

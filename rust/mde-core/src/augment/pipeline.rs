@@ -264,6 +264,35 @@ fn depth_metres(
     Ok(())
 }
 
+/// A pseudo-label's depth and confidence through the same geometry, from the packed map of
+/// the loader (`depth << 8 | confidence`, 0 where depth is invalid): depth into `depth` in
+/// metres, scaled as [`augment_depth_metres_with`] scales it and equal to its output, the
+/// confidence into `conf` as c / 255 (0 where depth is invalid). The confidence is never
+/// scaled: `crop_depth = "scale"` changes what a depth means, not how sure the teacher was.
+#[allow(clippy::too_many_arguments)]
+pub fn augment_depth_confidence_with(
+    packed: &[u32],
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    p: &AugmentParams,
+    depth: &mut [f32],
+    conf: &mut [f32],
+    scratch: &mut Vec<u32>,
+) -> Result<()> {
+    check_len("confidence output", conf.len(), oh * ow)?;
+    let geo = depth_crop(packed, h, w, oh, ow, p, depth.len(), scratch)?;
+    rotate_flip_into(geo, oh, ow, p.angle, p.flip, depth, |v| {
+        (v >> 8) as u16 as f32 / 256.0
+    });
+    scale_all(depth, p);
+    rotate_flip_into(geo, oh, ow, p.angle, p.flip, conf, |v| {
+        if v == 0 { 0.0 } else { (v & 0xff) as f32 / 255.0 }
+    });
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::testing::frame;
@@ -332,6 +361,71 @@ mod tests {
                     let mut got = vec![-1f32; h * w];
                     depth_metres(&src, h, w, h, w, &p, &mut got, &mut Vec::new(), simd).unwrap();
                     assert_eq!(got, want, "{h}x{w} {p:?} simd {simd}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn packed_confidence_follows_depth_and_leaves_it_unchanged() {
+        // Depth through the packed path equals the loader's depth path bit for bit (with
+        // output resizes, crops, rotations, flips and depth scaling), and each output pixel's
+        // confidence is its depth's source pixel's: here a function of the depth value.
+        let conf_of = |d: u16| ((d as u32 * 7919 + 13) % 256) as u8;
+        let mut st = sample_rng(11, 0, 0);
+        let configs = [AugmentConfig::student(), AugmentConfig::student_strong()];
+        for ((h, w, oh, ow), base) in [(5, 8, 5, 8), (17, 23, 12, 16), (37, 64, 40, 70)]
+            .into_iter()
+            .flat_map(|s| configs.iter().map(move |c| (s, c)))
+        {
+            let cfg = AugmentConfig {
+                rotate_deg: 10.0,
+                ..base.clone()
+            };
+            let depth: Vec<u16> = (0..h * w)
+                .map(|_| {
+                    if unit(&mut st) < 0.5 {
+                        1 + below(&mut st, 60000) as u16
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let packed: Vec<u32> = depth
+                .iter()
+                .map(|&d| {
+                    if d == 0 {
+                        0
+                    } else {
+                        (d as u32) << 8 | conf_of(d) as u32
+                    }
+                })
+                .collect();
+            for i in 0..30 {
+                let p = AugmentParams::draw(&cfg, &mut sample_rng(11, 1, i), h, w);
+                let mut want = vec![0f32; oh * ow];
+                augment_depth_metres_with(&depth, h, w, oh, ow, &p, &mut want, &mut Vec::new()).unwrap();
+                let (mut got, mut conf) = (vec![-1f32; oh * ow], vec![-1f32; oh * ow]);
+                augment_depth_confidence_with(
+                    &packed,
+                    h,
+                    w,
+                    oh,
+                    ow,
+                    &p,
+                    &mut got,
+                    &mut conf,
+                    &mut Vec::new(),
+                )
+                .unwrap();
+                assert_eq!(got, want, "{h}x{w} → {oh}x{ow} {p:?}");
+                for (&d, &c) in got.iter().zip(&conf) {
+                    if d == 0.0 {
+                        assert_eq!(c, 0.0);
+                    } else {
+                        let units = (d as f64 / p.depth_scale * 256.0).round() as u16;
+                        assert_eq!(c, conf_of(units) as f32 / 255.0, "{p:?}");
+                    }
                 }
             }
         }

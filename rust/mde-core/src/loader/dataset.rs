@@ -273,6 +273,25 @@ impl Dataset {
     pub fn key(&self, row: u64) -> &str {
         self.meta.key(row as usize)
     }
+    /// An error naming the first pseudo-label shard without a `confidence` column, for a
+    /// loader asked to deliver confidences.
+    pub fn check_confidence(&self) -> Result<()> {
+        for s in &self.sources {
+            if let Some(j) = &s.depth_from
+                && let Some(&f) = j
+                    .files
+                    .iter()
+                    .find(|&&f| !self.files[f].has[Col::Confidence as usize])
+            {
+                return Err(CoreError::Invalid(format!(
+                    "{}: this pseudo-label shard has no confidence column, which the confidence \
+                     controls need (label the generation with pseudo.confidence = flip or mc_dropout)",
+                    self.files[f].path.display()
+                )));
+            }
+        }
+        Ok(())
+    }
     /// Stored (height, width) of a row.
     pub fn size(&self, row: u64) -> (usize, usize) {
         let [h, w] = self.meta.sizes[row as usize];

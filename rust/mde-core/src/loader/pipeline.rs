@@ -11,10 +11,11 @@ use super::buffer_pool::BufferPool;
 use super::cache::Runtime;
 use super::dataset::{Dataset, SourceSpec};
 use super::epoch_iter::EpochIter;
-use super::read::SCRATCH;
+use super::read::{RowDepth, SCRATCH};
 use super::sampler::{self, Draw};
 use crate::augment::{
-    AugmentConfig, AugmentParams, Normalize, augment_depth_metres_with, augment_image_with,
+    AugmentConfig, AugmentParams, Normalize, augment_depth_confidence_with, augment_depth_metres_with,
+    augment_image_with,
 };
 use crate::error::{CoreError, Result};
 use crate::parallel::ProcessPool;
@@ -40,6 +41,9 @@ pub struct LoaderOptions {
     pub output_size: Option<(usize, usize)>,
     /// Byte budget for decoded columns of compressed shards.
     pub cache_bytes: usize,
+    /// Also deliver each sample's confidence map ([`Batch::confidence`]); every pseudo-label
+    /// generation must then have a confidence column.
+    pub confidence: bool,
 }
 
 impl Default for LoaderOptions {
@@ -58,6 +62,7 @@ impl Default for LoaderOptions {
             shares: None,
             output_size: None,
             cache_bytes: 256 << 20,
+            confidence: false,
         }
     }
 }
@@ -71,6 +76,10 @@ pub struct Batch {
     pub width: usize,
     pub image: Vec<f32>,
     pub depth: Vec<f32>,
+    /// With [`LoaderOptions::confidence`], (n, 1, H, W) weights in [0, 1]: a pseudo-label's
+    /// confidence (0 where it has no depth), 1 on every pixel of a GT row, 0 on a row without
+    /// depth. The same geometry as `depth`, pixel for pixel.
+    pub confidence: Option<Vec<f32>>,
     pub keys: Vec<String>,
     pub rows: Vec<i64>,
     pub seed_index: Vec<i64>,
@@ -124,6 +133,9 @@ impl Loader {
             ));
         }
         let ds = Dataset::open(specs)?;
+        if opts.confidence {
+            ds.check_confidence()?;
+        }
         let out = match opts.output_size {
             Some((h, w)) if h > 0 && w > 0 => (h, w),
             Some((h, w)) => return inv(format!("output_size {h}x{w} must be positive")),
@@ -159,8 +171,10 @@ impl Loader {
             pool,
             shared: Arc::new(Shared {
                 ds,
-                // Image and depth buffers of every batch that can be in flight at once.
-                buffers: Arc::new(BufferPool::new(2 * (opts.prefetch + opts.threads + 4))),
+                // Image, depth (and confidence) buffers of every batch that can be in flight at once.
+                buffers: Arc::new(BufferPool::new(
+                    (2 + opts.confidence as usize) * (opts.prefetch + opts.threads + 4),
+                )),
                 opts,
                 out,
                 counts,
@@ -182,6 +196,9 @@ impl Loader {
     pub fn recycle(&self, b: Batch) {
         self.shared.buffers.give(b.image);
         self.shared.buffers.give(b.depth);
+        if let Some(c) = b.confidence {
+            self.shared.buffers.give(c);
+        }
     }
     pub fn options(&self) -> &LoaderOptions {
         &self.shared.opts
@@ -345,11 +362,20 @@ impl Shared {
         let n = draws.len();
         let mut image = self.buffers.take(n * 3 * plane);
         let mut depth = self.buffers.take(n * plane);
-        image
-            .par_chunks_mut(3 * plane)
-            .zip(depth.par_chunks_mut(plane))
-            .zip(draws.par_iter())
-            .try_for_each(|((img, dep), d)| self.load_sample(rt, epoch, *d, img, dep))?;
+        let mut confidence = self.opts.confidence.then(|| self.buffers.take(n * plane));
+        match confidence.as_mut() {
+            None => image
+                .par_chunks_mut(3 * plane)
+                .zip(depth.par_chunks_mut(plane))
+                .zip(draws.par_iter())
+                .try_for_each(|((img, dep), d)| self.load_sample(rt, epoch, *d, img, dep, None))?,
+            Some(conf) => image
+                .par_chunks_mut(3 * plane)
+                .zip(depth.par_chunks_mut(plane))
+                .zip(conf.par_chunks_mut(plane))
+                .zip(draws.par_iter())
+                .try_for_each(|(((img, dep), c), d)| self.load_sample(rt, epoch, *d, img, dep, Some(c)))?,
+        }
         Ok(Batch {
             number,
             len: n,
@@ -357,6 +383,7 @@ impl Shared {
             width: ow,
             image,
             depth,
+            confidence,
             keys: draws.iter().map(|d| self.ds.key(d.row).to_string()).collect(),
             rows: draws.iter().map(|d| d.row as i64).collect(),
             seed_index: draws.iter().map(|d| d.seed_index as i64).collect(),
@@ -364,7 +391,15 @@ impl Shared {
         })
     }
 
-    fn load_sample(&self, rt: &Runtime, epoch: u64, d: Draw, img: &mut [f32], dep: &mut [f32]) -> Result<()> {
+    fn load_sample(
+        &self,
+        rt: &Runtime,
+        epoch: u64,
+        d: Draw,
+        img: &mut [f32],
+        dep: &mut [f32],
+        conf: Option<&mut [f32]>,
+    ) -> Result<()> {
         let (h, w) = self.ds.size(d.row);
         let (oh, ow) = self.out;
         let p = AugmentParams::draw(
@@ -379,7 +414,7 @@ impl Shared {
         };
         // No rayon call happens while the scratch is borrowed, so a worker never re-enters here.
         SCRATCH.with_borrow_mut(|s| {
-            let has_depth = self.ds.read_row(rt, d.row, s)?;
+            let row_depth = self.ds.read_row(rt, d.row, s, conf.is_some())?;
             augment_image_with(
                 &s.image,
                 h,
@@ -392,10 +427,24 @@ impl Shared {
                 &mut s.geo,
             )
             .map_err(ctx)?;
-            if has_depth {
-                augment_depth_metres_with(&s.depth, h, w, oh, ow, &p, dep, &mut s.dgeo).map_err(ctx)?;
-            } else {
-                dep.fill(0.0); // no ground truth: all invalid (the buffer may be a reused one)
+            match (row_depth, conf) {
+                (RowDepth::Packed, Some(c)) => {
+                    augment_depth_confidence_with(&s.packed, h, w, oh, ow, &p, dep, c, &mut s.pgeo)
+                        .map_err(ctx)?;
+                }
+                (RowDepth::Packed, None) => unreachable!("packed depth is read only with confidence"),
+                (RowDepth::Depth, c) => {
+                    augment_depth_metres_with(&s.depth, h, w, oh, ow, &p, dep, &mut s.dgeo).map_err(ctx)?;
+                    if let Some(c) = c {
+                        c.fill(1.0); // GT is trusted on every pixel
+                    }
+                }
+                (RowDepth::None, c) => {
+                    dep.fill(0.0); // no ground truth: all invalid (the buffer may be a reused one)
+                    if let Some(c) = c {
+                        c.fill(0.0);
+                    }
+                }
             }
             Ok(())
         })

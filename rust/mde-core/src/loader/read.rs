@@ -9,7 +9,7 @@ use super::dataset::{Dataset, locate_in};
 use super::ipc_rows::{CellBuf, Col, VarCol, read_var_row, sherr};
 use crate::error::Result;
 use crate::resize::{SparseResize, resize_sparse};
-use crate::shard::codec::DepthEncoding;
+use crate::shard::codec::{DepthEncoding, unzstd};
 
 /// Per-thread buffers reused from sample to sample (no large allocation, no page faults).
 #[derive(Default)]
@@ -22,6 +22,24 @@ pub(super) struct Scratch {
     planes: Vec<u8>,
     pub geo: Vec<u8>,
     pub dgeo: Vec<u16>,
+    /// A pseudo-label's confidence map (H·W bytes) before packing.
+    conf: Vec<u8>,
+    /// Depth and confidence packed per pixel, `depth << 8 | confidence` (0 where depth is
+    /// invalid), so every geometric step picks the same source pixel for both: the sparse
+    /// resize and the rotation choose by position and validity only, never by value.
+    pub packed: Vec<u32>,
+    pub pgeo: Vec<u32>,
+}
+
+/// What [`Dataset::read_row`] put in the scratch buffers besides the image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum RowDepth {
+    /// No depth (an unlabeled row without a generation): all invalid.
+    None,
+    /// GT or pseudo-label depth in `Scratch::depth`.
+    Depth,
+    /// A pseudo-label with its confidence, in `Scratch::packed`.
+    Packed,
 }
 
 thread_local! {
@@ -91,9 +109,47 @@ impl Dataset {
         Ok(true)
     }
 
+    /// The confidence cell at (file, batch, row), `len` bytes, into `s.conf`.
+    fn read_confidence(
+        &self,
+        rt: &Runtime,
+        (file, batch, row): (usize, usize, usize),
+        len: usize,
+        s: &mut Scratch,
+        key: &str,
+    ) -> Result<()> {
+        let path = &self.files[file].path;
+        let cell = if self.files[file].confidence_zstd {
+            &mut s.encoded
+        } else {
+            &mut s.conf
+        };
+        if !self.read_var(rt, file, batch, row, Col::Confidence, cell)? {
+            return Err(sherr(path, format!("{key}: confidence is null")));
+        }
+        if self.files[file].confidence_zstd {
+            unzstd(&s.encoded, len, &mut s.conf)
+                .map_err(|e| sherr(path, format!("{key}: confidence: {e}")))?;
+        }
+        if s.conf.len() != len {
+            return Err(sherr(
+                path,
+                format!("{key}: confidence has {} values, expected {len}", s.conf.len()),
+            ));
+        }
+        Ok(())
+    }
+
     /// The stored image (H·W·3) and depth (H·W KITTI units) of a global row, into the scratch
-    /// buffers. Returns whether the row has depth.
-    pub(super) fn read_row(&self, rt: &Runtime, row: u64, s: &mut Scratch) -> Result<bool> {
+    /// buffers; with `confidence`, a pseudo-label row's depth and confidence go packed into
+    /// `Scratch::packed` instead.
+    pub(super) fn read_row(
+        &self,
+        rt: &Runtime,
+        row: u64,
+        s: &mut Scratch,
+        confidence: bool,
+    ) -> Result<RowDepth> {
         let loc = self.locate(row);
         let (h, w) = self.size(row);
         let sf = &self.files[loc.file];
@@ -125,14 +181,29 @@ impl Dataset {
                         format!("{}: depth has {} values for {ph}x{pw}", key(), s.depth.len()),
                     ));
                 }
+                if confidence {
+                    self.read_confidence(rt, (pf, pb, pr), ph * pw, s, key())?;
+                    s.packed.clear();
+                    s.packed.extend(
+                        s.depth.iter().zip(&s.conf).map(
+                            |(&d, &c)| {
+                                if d == 0 { 0 } else { (d as u32) << 8 | c as u32 }
+                            },
+                        ),
+                    );
+                    if (ph, pw) != (h, w) {
+                        s.packed = resize_sparse(&s.packed, pw, ph, w, h, SparseResize::Nearest)?;
+                    }
+                    return Ok(RowDepth::Packed);
+                }
                 if (ph, pw) != (h, w) {
                     s.depth = resize_sparse(&s.depth, pw, ph, w, h, SparseResize::Nearest)?;
                 }
-                Ok(true)
+                Ok(RowDepth::Depth)
             }
             None if sf.has[Col::Depth as usize] => {
                 if !self.read_depth(rt, (loc.file, loc.batch, loc.row), (h, w), s, key())? {
-                    return Ok(false);
+                    return Ok(RowDepth::None);
                 }
                 if s.depth.len() != h * w {
                     return Err(sherr(
@@ -140,9 +211,9 @@ impl Dataset {
                         format!("{}: depth has {} values, expected {h}x{w}", key(), s.depth.len()),
                     ));
                 }
-                Ok(true)
+                Ok(RowDepth::Depth)
             }
-            None => Ok(false),
+            None => Ok(RowDepth::None),
         }
     }
 }

@@ -74,8 +74,8 @@ fn column_plan(schema: &Schema, path: &Path) -> Result<Plan> {
                 (0, DataType::Utf8) => Kind::Var { wide: false },
                 (0, DataType::LargeUtf8) => Kind::Var { wide: true },
                 (1 | 2, DataType::Int32) => Kind::Fixed { width: 4 },
-                (3 | 4, DataType::Binary) => Kind::Var { wide: false },
-                (3 | 4, DataType::LargeBinary) => Kind::Var { wide: true },
+                (3..=5, DataType::Binary) => Kind::Var { wide: false },
+                (3..=5, DataType::LargeBinary) => Kind::Var { wide: true },
                 (_, dt) => {
                     return Err(sherr(
                         path,
@@ -162,6 +162,13 @@ pub(crate) fn parse_shard(path: &Path) -> Result<ShardFile> {
             .map(String::as_str),
     )
     .map_err(|e| sherr(path, e))?;
+    let confidence_zstd = crate::shard::codec::confidence_is_zstd(
+        schema
+            .metadata()
+            .get(crate::shard::schema::CONFIDENCE_ENCODING_KEY)
+            .map(String::as_str),
+    )
+    .map_err(|e| sherr(path, e))?;
     let blocks = footer
         .recordBatches()
         .ok_or_else(|| sherr(path, "footer lists no record batches"))?;
@@ -197,6 +204,7 @@ pub(crate) fn parse_shard(path: &Path) -> Result<ShardFile> {
         starts,
         has,
         depth_encoding,
+        confidence_zstd,
     })
 }
 

@@ -57,9 +57,11 @@ pub(crate) enum Col {
     Width = 2,
     Image = 3,
     Depth = 4,
+    /// A pseudo-label's per-pixel confidence (H·W uint8, raw or one zstd frame).
+    Confidence = 5,
 }
-pub(crate) const NCOL: usize = 5;
-pub(crate) const COL_NAMES: [&str; NCOL] = ["key", "height", "width", "image", "depth"];
+pub(crate) const NCOL: usize = 6;
+pub(crate) const COL_NAMES: [&str; NCOL] = ["key", "height", "width", "image", "depth", "confidence"];
 
 impl Col {
     pub(crate) fn name(self) -> &'static str {
@@ -110,6 +112,8 @@ pub(crate) struct ShardFile {
     pub has: [bool; NCOL],
     /// The layout of the `depth` cells (raw uint16 in prepared shards).
     pub depth_encoding: DepthEncoding,
+    /// Whether `confidence` cells are zstd frames (the shard's `confidence_encoding`).
+    pub confidence_zstd: bool,
 }
 
 impl ShardFile {
