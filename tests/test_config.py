@@ -313,3 +313,11 @@ def test_augment_presets_are_named_once():
     assert listed and tuple(json.loads(f"[{listed.group(1)}]")) == PRESETS
     with pytest.raises(InputError, match="augment must be one of"):
         _native.augment_sample(np.zeros((4, 4, 3), np.uint8), None, "no-such-preset", 0, 0, 0)
+
+
+def test_thesis_plus_is_the_thesis_with_a_converged_teacher():
+    """thesis-plus (issue 13) differs from thesis in the teacher's budget only; thesis stays the thesis."""
+    a, b = load_config("thesis").to_dict(), load_config("thesis-plus").to_dict()
+    assert b["iterate"].pop("teacher_budget") == "student"
+    assert a == b
+    assert load_config("thesis-plus").training_dict() == load_config("thesis").training_dict()

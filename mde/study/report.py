@@ -46,6 +46,23 @@ def collect(runs: list[StudyRun]) -> dict[str, dict[str, Any]]:
     return tables
 
 
+def _distinct(models: list[str], runs: list[StudyRun]) -> list[str]:
+    """``models`` without those whose content keys (one per seed) repeat an earlier model's."""
+    keys: dict[str, dict[int, str]] = {}
+    for r in runs:
+        for g, k in enumerate(r.keys):
+            keys.setdefault(f"{r.variant}/gen{g}", {})[r.seed] = k
+    seen: set[tuple[tuple[int, str], ...]] = set()
+    out = []
+    for m in models:
+        sig = tuple(sorted(keys.get(m, {}).items()))
+        if sig and sig in seen:
+            continue
+        seen.add(sig)
+        out.append(m)
+    return out
+
+
 def _fmt(x: float | None, digits: int = 3) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -66,6 +83,7 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
     tables = collect(runs)
     comps = spec.resolved_comparisons()
     models = spec.models()
+    shown = _distinct(models, runs)
     machine = {"platform": platform.platform(), "python": platform.python_version(),
                "cpus": len(os.sched_getaffinity(0)), "processor": platform.processor() or platform.machine()}
     try:
@@ -86,7 +104,9 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
              f"seeds {', '.join(map(str, seeds))}; base model `{spec.base.model.name}`; data `{data}`. "
              "Differences are paired by seed (A − B of the same seed); the interval is the 95 % t interval of "
              "their mean over seeds. For AbsRel, SqRel, RMSE and RMSElog a negative difference means A is better; "
-             "for δ1-δ3 a positive one.", ""]
+             "for δ1-δ3 a positive one."
+             + (" A model that several variants share (the same content key for every seed, e.g. one teacher) is "
+                "listed once." if len(shown) < len(models) else ""), ""]
     doc_tables = []
     for tid, t in tables.items():
         cap = _caption(spec, seeds, t)
@@ -95,7 +115,7 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
                   "| model | n | " + " | ".join(HEAD[m] for m in SHOWN) + " |",
                   "|---|---:|" + "---:|" * len(SHOWN)]
         summ: dict[str, dict[str, Any]] = {}
-        for m in models:
+        for m in shown:
             per_seed = t["models"].get(m, {})
             if not per_seed:
                 continue
@@ -105,7 +125,7 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
                          + " | ".join(f"{s[k].mean:.3f} ± {s[k].std:.3f}" for k in SHOWN) + " |")
         lines += ["", "Per seed (AbsRel / RMSE / δ1):", "",
                   "| model | " + " | ".join(f"seed {sd}" for sd in seeds) + " |", "|---|" + "---:|" * len(seeds)]
-        for m in models:
+        for m in shown:
             per_seed = t["models"].get(m, {})
             if per_seed:
                 cells = [" / ".join(_fmt(per_seed[sd].get(k)) for k in ("abs_rel", "rmse", "a1")) if sd in per_seed

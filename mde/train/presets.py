@@ -13,6 +13,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "thesis": {},
     # Table 4.12, upper half: the plain teacher ("without injecting any noise").
     "thesis-plain-teacher": {"iterate": {"teacher_noise": False}},
+    # The thesis with the one issue-13 lever that the 3-seed CPU study found to matter
+    # (docs/results/cpu-levers.md): a converged teacher. The teacher trains as many steps as
+    # Student-1 takes (on the labeled frames only), so its labels are as good as the equal-budget
+    # control's own predictions; the student then matches that control (+0.003 to +0.011
+    # AbsRel) instead of trailing it by 0.09-0.12. The loss, coverage, batch and confidence
+    # levers changed AbsRel by less than the seed spread and are left at the thesis's values.
+    "thesis-plus": {"iterate": {"teacher_budget": "student"}},
     # The demo presets: B0 at low resolution, a few hundred CPU steps in all. The schedule keeps
     # the thesis's shape (constant, then halved) compressed into the short run. One torch thread:
     # on a busy 2-core machine two OpenMP threads wait on each other (measured 0.3 s/step with
