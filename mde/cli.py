@@ -97,6 +97,9 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=_size, default=(256, 512), help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
     p.add_argument("--labeled-ratio", default="1:6", help="labeled : unlabeled frames (default 1:6, the thesis's ratio)")
     p.add_argument("--seed", type=int, default=0, help="seed of the labeled/unlabeled/val partition (default 0)")
+    p.add_argument("--subset", type=float, default=None, metavar="FRACTION",
+                   help="prepare a seeded FRACTION of the train list's frames, both cameras of a frame together "
+                        "(e.g. 0.333: the thesis's third of Monodepth's split); uses --seed")
     p.add_argument("--train-gt", choices=["auto", "raw", "annotated"], default="auto",
                    help="labels for labeled/val: annotated PNGs or projected raw lidar (camera z); auto = annotated when --annotated is given")
     p.add_argument("--test-gt", choices=["auto", "both", "raw", "annotated"], default="auto",
@@ -123,7 +126,7 @@ def _run_prepare(a: argparse.Namespace) -> int:
 
     cfg = PrepareConfig(
         raw=a.raw, out=a.out, annotated=a.annotated, train_split=a.train_split, test_split=a.test_split,
-        image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed, train_gt=a.train_gt,
+        image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed, subset=a.subset, train_gt=a.train_gt,
         test_gt=a.test_gt, val=a.val, labeled_drives=a.labeled_drives, val_drives=a.val_drives,
         sides=("l", "r") if a.cameras == "both" else ("l",), compression=a.compression,
         compression_level=a.compression_level, shard_rows=a.shard_rows, workers=a.workers, skip_missing=a.skip_missing,

@@ -13,6 +13,7 @@ import pytest
 
 from mde import _native
 from mde.cli import main
+from mde.errors import InputError
 from mde.kitti.prepare import PrepareConfig, prepare
 from mde.kitti.splits import partition_frames, resolve_split
 from mde.format import Manifest, iter_rows
@@ -180,6 +181,50 @@ def test_bundled_splits_match_shared_lists(shared_splits):
     ours = resolve_split("eigen-bts").keys
     ref = resolve_split(shared_splits / "bts" / "eigen_train_files_with_gt.txt").keys
     assert ours == ref
+
+
+def test_monodepth_split_and_seeded_subset(shared_splits):
+    """Issue 14: Monodepth's KITTI split (stereo pair lines of JPEG paths) read as frames, and the
+    thesis's seeded third of it with both cameras of a frame kept together."""
+    from mde.kitti.splits import subset_frames, with_sides
+
+    train, val = resolve_split("monodepth"), resolve_split("monodepth-val")
+    assert len(train.keys) == 29_000 and len(val.keys) == 1_159
+    assert len(set(train.keys)) == 29_000 and not set(train.keys) & set(val.keys)
+    # the bundled lists are the published pair lists, parsed directly (their first path names the frame)
+    assert resolve_split(shared_splits / "monodepth" / "kitti_train_files.txt").keys == train.keys
+    assert resolve_split(shared_splits / "monodepth" / "kitti_val_files.txt").keys == val.keys
+    third = subset_frames(train.keys, 1 / 3, seed=0)
+    assert len(third) == 9_667 and set(third) <= set(train.keys)
+    assert third == subset_frames(train.keys, 1 / 3, seed=0) and third != subset_frames(train.keys, 1 / 3, seed=1)
+    both = with_sides([k.rsplit(" ", 1)[0] for k in train.keys[:50]], ("l", "r"))
+    kept = subset_frames(both, 0.5, seed=3)
+    frames = {k.rsplit(" ", 1)[0] for k in kept}
+    assert len(frames) == 25 and len(kept) == 50  # a frame keeps both cameras
+    # the subset is not the labeled/unlabeled permutation of the same seed
+    p = partition_frames(train.keys, ratio=(1, 2), seed=0)
+    assert {k.rsplit(" ", 1)[0] for k in p.labeled} != {k.rsplit(" ", 1)[0] for k in third}
+    with pytest.raises(InputError, match="--subset"):
+        subset_frames(train.keys, 0.0)
+
+
+def test_prepare_monodepth_pairs_with_subset(kitti_raw, tmp_path):
+    pairs = tmp_path / "pairs.txt"
+    d = "2011_09_26/2011_09_26_drive_0001_sync"
+    pairs.write_text("".join(f"{d}/image_02/data/{f:010d}.jpg {d}/image_03/data/{f:010d}.jpg\n" for f in (5, 6)))
+    test = tmp_path / "test.txt"
+    test.write_text("2011_09_26/2011_09_26_drive_0009_sync 0 l\n")
+    out = tmp_path / "prep"
+    code = main(["prepare-kitti", "--raw", str(kitti_raw), "--train-split", str(pairs), "--test-split", str(test),
+                 "--out", str(out), "--labeled-ratio", "1:0", "--no-val", "--no-progress", "--subset", "0.5",
+                 "--image-size", "64x128"])
+    assert code == 0
+    keys = [r["key"] for r in iter_rows(out / "labeled")]
+    assert len(keys) == 2 and {k[-1] for k in keys} == {"l", "r"} and len({k[:-2] for k in keys}) == 1
+    man = json.loads((out / "labeled" / "manifest.json").read_text())
+    assert man["options"]["subset"] == 0.5
+    # without --subset the option is absent, so datasets prepared before it keep their options
+    assert "subset" not in PrepareConfig(raw=kitti_raw, out=out).fingerprint_options()
 
 
 def test_prepare_real_sample(kitti_raw, kitti_annotated, tmp_path):

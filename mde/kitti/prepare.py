@@ -18,7 +18,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -36,7 +36,7 @@ from mde.format import (
     write_json_atomic,
     write_lines_atomic,
 )
-from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split
+from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split, subset_frames
 from mde.runlock import hold
 
 log = logging.getLogger(__name__)
@@ -55,6 +55,7 @@ class PrepareConfig:
     image_size: tuple[int, int] | None = (256, 512)
     labeled_ratio: str = "1:6"
     seed: int = 0
+    subset: float | None = None  # a seeded fraction of the train list's frames (None = all)
     train_gt: str = "auto"  # annotated when --annotated is given, else raw
     test_gt: str = "auto"  # both when --annotated is given, else raw; or raw, annotated
     val: bool = True
@@ -77,6 +78,8 @@ class PrepareConfig:
         d = asdict(self)
         for k in ("out", "workers", "progress", "skip_missing"):
             d.pop(k)
+        if d["subset"] is None:
+            d.pop("subset")  # added later: datasets prepared before it keep their options and resume
         d["test_gt"] = resolve_test_gt(self)
         return json.loads(json.dumps(d, default=str))
 
@@ -137,7 +140,10 @@ def _annotated_file(root: Path, key: str) -> Path | None:
 
 
 def plan(cfg: PrepareConfig) -> tuple[list[SplitPlan], dict[str, Any]]:
-    train = resolve_split(cfg.train_split)
+    train_list = resolve_split(cfg.train_split)
+    train = train_list
+    if cfg.subset is not None:
+        train = replace(train_list, keys=subset_frames(train_list.keys, cfg.subset, cfg.seed))
     test = resolve_split(cfg.test_split)
     ratio = parse_ratio(cfg.labeled_ratio)
     train_depth, test_kinds = _depth_names(cfg)
@@ -180,7 +186,8 @@ def plan(cfg: PrepareConfig) -> tuple[list[SplitPlan], dict[str, Any]]:
         else:
             plans.append(SplitPlan(name, test_keys, depth, None, gt_kind=kind))
     info = {
-        "train_split": _split_info(train),
+        "train_split": {**_split_info(train_list),
+                        **({"subset": cfg.subset, "subset_lines": len(train.keys)} if cfg.subset is not None else {})},
         "test_split": _split_info(test),
         "counts": {p.name: len(p.keys) for p in plans},
         "test_gt": {p.name: {"kind": p.gt_kind, "depth_source": p.depth, "rows": len(p.keys),

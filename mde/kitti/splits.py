@@ -17,6 +17,10 @@ NAMED_SPLITS: dict[str, Path] = {
     "eigen-bts": _HERE / "eigen_bts_train.txt",
     "eigen": _HERE / "eigen_test.txt",
     "eigen-benchmark": _HERE / "eigen_benchmark_test.txt",
+    # Monodepth's KITTI split (stereo pairs; its train list leaves out the scenes of the 200
+    # KITTI 2015 training images it tests on): one frame per pair, both cameras prepared.
+    "monodepth": _HERE / "monodepth_train.txt",
+    "monodepth-val": _HERE / "monodepth_val.txt",
 }
 
 
@@ -61,6 +65,21 @@ def frame_of(key: str) -> str:
 
 def with_sides(frames: list[str], sides: tuple[str, ...]) -> list[str]:
     return [f"{f} {s}" for f in frames for s in sides]
+
+
+def subset_frames(keys: list[str], fraction: float, seed: int = 0) -> list[str]:
+    """A seeded subset of ``fraction`` of the *frames* of ``keys`` (both cameras of a frame stay
+    together), in the order of ``keys``: the thesis trains Modified Monodepth on about 1/3 of
+    Monodepth's split. ``round(fraction · frames)`` frames, at least one."""
+    if not 0 < fraction <= 1:
+        raise SplitError(f"--subset must be in (0, 1], got {fraction}")
+    frames = sorted({frame_of(k) for k in keys})
+    n = max(1, int(np.floor(len(frames) * fraction + 0.5)))
+    # Its own stream (the partition draws from default_rng(seed) too): the subset and the
+    # labeled/unlabeled cut must not be the same permutation.
+    order = np.random.default_rng([seed, 0x5B5E7]).permutation(len(frames))
+    keep = {frames[i] for i in order[:n]}
+    return [k for k in keys if frame_of(k) in keep]
 
 
 @dataclass

@@ -58,19 +58,23 @@ impl FrameRef {
         if parts.is_empty() {
             return Err("empty line".into());
         }
-        if parts[0].ends_with(".png") {
-            let p: Vec<&str> = parts[0].split('/').collect();
+        // An image path: BTS lists name PNGs; Monodepth's stereo lists name the JPEGs it
+        // converted KITTI to ("left right" pairs: the first path names the frame).
+        if let Some(stem) = parts[0]
+            .strip_suffix(".png")
+            .or_else(|| parts[0].strip_suffix(".jpg"))
+        {
+            let p: Vec<&str> = stem.split('/').collect();
             if p.len() != 5 || p[3] != "data" {
                 return Err(format!(
-                    "expected <date>/<drive>/image_0c/data/<frame>.png, got {:?}",
+                    "expected <date>/<drive>/image_0c/data/<frame>.png (or .jpg), got {:?}",
                     parts[0]
                 ));
             }
             let side = Side::parse(p[2]).ok_or_else(|| format!("unknown camera folder {:?}", p[2]))?;
-            let frame = p[4].trim_end_matches(".png");
-            let frame = frame
+            let frame = p[4]
                 .parse::<u32>()
-                .map_err(|_| format!("bad frame number {frame:?}"))?;
+                .map_err(|_| format!("bad frame number {:?}", p[4]))?;
             return Ok(FrameRef {
                 drive: format!("{}/{}", p[0], p[1]),
                 frame,
@@ -172,6 +176,14 @@ mod tests {
         )
         .unwrap();
         assert_eq!(b.key(), "2011_09_26/2011_09_26_drive_0057_sync 0000000116 r");
+        // Monodepth's stereo pair lines (JPEG paths, left then right)
+        let m = FrameRef::parse_line(
+            "2011_09_30/2011_09_30_drive_0028_sync/image_02/data/0000001562.jpg \
+             2011_09_30/2011_09_30_drive_0028_sync/image_03/data/0000001562.jpg",
+        )
+        .unwrap();
+        assert_eq!(m.key(), "2011_09_30/2011_09_30_drive_0028_sync 0000001562 l");
+        assert!(FrameRef::parse_line("2011_09_26/d/image_02/data/x.jpg").is_err());
         assert!(FrameRef::parse_line("2011_09_26/d 12 x").is_err());
         assert!(FrameRef::parse_line("2011_09_26/d twelve l").is_err());
     }
