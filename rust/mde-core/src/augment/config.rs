@@ -116,17 +116,50 @@ impl AugmentConfig {
         }
     }
 
+    /// Monodepth's stereo-pair augmentation (Godard et al. 2017, its training code): flip p 0.5
+    /// (a flip-swap in the loader's pair mode), and with p 0.5 gamma U(0.8, 1.2), brightness
+    /// U(0.5, 2.0) and per-channel gain U(0.8, 1.2), clip [0, 1]; no saturation, crop or
+    /// rotation (either would break the pair's epipolar geometry unless shared). The colour
+    /// block's order (x^gamma · brightness · gain, then clip) is Monodepth's.
+    pub fn monodepth() -> Self {
+        Self {
+            hflip_p: 0.5,
+            color_p: 0.5,
+            gamma: [0.8, 1.2],
+            brightness: [0.5, 2.0],
+            gain: [0.8, 1.2],
+            ..Self::none()
+        }
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "none" => Some(Self::none()),
             "default" => Some(Self::default_preset()),
             "student" => Some(Self::student()),
             "student-strong" => Some(Self::student_strong()),
+            "monodepth" => Some(Self::monodepth()),
             _ => None,
         }
     }
 
-    pub const PRESETS: [&'static str; 4] = ["none", "default", "student", "student-strong"];
+    pub const PRESETS: [&'static str; 5] = ["none", "default", "student", "student-strong", "monodepth"];
+
+    /// What the loader's pair mode allows: the photometric block (one draw for both views) and
+    /// the flip (a flip-swap), not a crop or a rotation, which would have to move both views
+    /// identically to keep the rows epipolar (kept out rather than half supported).
+    pub fn validate_pairs(&self) -> Result<()> {
+        for (n, p) in [("crop_p", self.crop_p), ("rotate_p", self.rotate_p)] {
+            if p > 0.0 {
+                return Err(CoreError::Invalid(format!(
+                    "augmentation config: {n} = {p}, but stereo pairs (pairs = true) allow only the \
+                     photometric block and the horizontal flip (a flip-swap); set {n} = 0 or use the \
+                     \"monodepth\" preset"
+                )));
+            }
+        }
+        Ok(())
+    }
 
     /// Parse a JSON object. An optional `"preset"` key names the base configuration (default
     /// `"none"`); the other keys override it. Unknown keys are errors.
@@ -242,6 +275,23 @@ mod tests {
         assert_eq!(AugmentConfig::from_json(&s.to_json()).unwrap(), s);
         for name in AugmentConfig::PRESETS {
             AugmentConfig::preset(name).unwrap().validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn monodepth_preset_and_pair_mode() {
+        let m = AugmentConfig::preset("monodepth").unwrap();
+        assert_eq!((m.hflip_p, m.color_p), (0.5, 0.5));
+        assert_eq!((m.gamma, m.brightness, m.gain), ([0.8, 1.2], [0.5, 2.0], [0.8, 1.2]));
+        assert_eq!((m.saturation, m.crop_p, m.rotate_p, m.randaugment_n), ([1.0, 1.0], 0.0, 0.0, 0));
+        m.validate_pairs().unwrap();
+        AugmentConfig::none().validate_pairs().unwrap();
+        for (c, key) in [
+            (AugmentConfig::student(), "crop_p"),
+            (AugmentConfig::default_preset(), "rotate_p"),
+        ] {
+            let e = c.validate_pairs().unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains("stereo pairs"), "{e}");
         }
     }
 

@@ -22,17 +22,20 @@
 //!
 //! * `ipc_rows`: random access into one Arrow IPC shard, one cell at a time;
 //! * `dataset`: the sources, their manifests and shards, the row index and the key join;
+//! * `pairs`: stereo pairs, the `l` and `r` rows of a frame joined by key within a source;
 //! * `cache`: the per-process pool, open files and decoded columns;
 //! * `read`: one sample's image and depth through those caches;
 //! * `sampler`: an epoch's order and each rank's share of it;
-//! * `pipeline`: the [`Loader`], its producer and the decoding of a batch;
+//! * `pipeline`: the [`Loader`] and its producer; `decode`: the decoding of a batch;
 //! * `buffer_pool`, `epoch_iter`: batch buffers recycled, and the consumer's iterator.
 
 mod buffer_pool;
 mod cache;
 mod dataset;
+mod decode;
 mod epoch_iter;
 mod ipc_rows;
+mod pairs;
 mod pipeline;
 mod read;
 mod sampler;

@@ -1,25 +1,20 @@
-//! The loader: options, the producer thread that keeps batches in flight on the loader's pool,
-//! and the decoding of one batch (read, augment, normalise every sample into its slot).
+//! The loader: options, and the producer thread that keeps batches in flight on the loader's
+//! pool (the decoding of one batch is `decode`'s).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crossbeam_channel::{Sender, bounded};
-use rayon::prelude::*;
 
 use super::buffer_pool::BufferPool;
 use super::cache::Runtime;
 use super::dataset::{Dataset, SourceSpec};
 use super::epoch_iter::EpochIter;
-use super::read::{RowDepth, SCRATCH};
-use super::sampler::{self, Draw};
-use crate::augment::{
-    AugmentConfig, AugmentParams, Normalize, augment_depth_confidence_with, augment_depth_metres_with,
-    augment_image_with,
-};
+use super::pairs::PairIndex;
+use super::sampler::{self, Draw, Space};
+use crate::augment::{AugmentConfig, Normalize};
 use crate::error::{CoreError, Result};
 use crate::parallel::ProcessPool;
-use crate::rng::sample_rng;
 
 #[derive(Debug, Clone)]
 pub struct LoaderOptions {
@@ -44,6 +39,10 @@ pub struct LoaderOptions {
     /// Also deliver each sample's confidence map ([`Batch::confidence`]); every pseudo-label
     /// generation must then have a confidence column.
     pub confidence: bool,
+    /// Stereo pairs: a sample is a frame with both an `l` and an `r` row in the same source
+    /// (`image` the left view, [`Batch::image_right`] the right), sampled as rows are otherwise.
+    /// Only the photometric block (one draw for both views) and the flip (a flip-swap) run.
+    pub pairs: bool,
 }
 
 impl Default for LoaderOptions {
@@ -63,6 +62,7 @@ impl Default for LoaderOptions {
             output_size: None,
             cache_bytes: 256 << 20,
             confidence: false,
+            pairs: false,
         }
     }
 }
@@ -80,19 +80,29 @@ pub struct Batch {
     /// confidence (0 where it has no depth), 1 on every pixel of a GT row, 0 on a row without
     /// depth. The same geometry as `depth`, pixel for pixel.
     pub confidence: Option<Vec<f32>>,
+    /// With [`LoaderOptions::pairs`], the right views (n, 3, H, W) and their depth (n, 1, H, W)
+    /// under the same draw; `image`/`depth` are then the left views.
+    pub image_right: Option<Vec<f32>>,
+    pub depth_right: Option<Vec<f32>>,
+    /// Keys of the samples (of the left rows, in pair mode).
     pub keys: Vec<String>,
+    /// Global sample ids: rows, or in pair mode pairs.
     pub rows: Vec<i64>,
     pub seed_index: Vec<i64>,
     pub source: Vec<i32>,
 }
 
-struct Shared {
-    ds: Dataset,
-    opts: LoaderOptions,
-    out: (usize, usize),
+pub(super) struct Shared {
+    pub(super) ds: Dataset,
+    pub(super) opts: LoaderOptions,
+    pub(super) out: (usize, usize),
+    /// The pair index in pair mode.
+    pub(super) pairs: Option<PairIndex>,
+    /// What the sampler draws from: rows, or pairs.
+    space: Space,
     /// Samples each source contributes per epoch.
     counts: Vec<u64>,
-    buffers: Arc<BufferPool>,
+    pub(super) buffers: Arc<BufferPool>,
 }
 
 pub struct Loader {
@@ -125,6 +135,12 @@ impl Loader {
             return inv("threads must be >= 1".into());
         }
         opts.augment.validate()?;
+        if opts.pairs {
+            opts.augment.validate_pairs()?;
+            if opts.confidence {
+                return inv("confidence maps are not delivered with stereo pairs (pairs = true)".into());
+            }
+        }
         if let Some(n) = opts.normalize
             && (n.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) || n.mean.iter().any(|m| !m.is_finite()))
         {
@@ -165,18 +181,28 @@ impl Loader {
                 }
             }
         };
-        let counts = sampler::epoch_counts(&ds, &opts)?;
+        let pairs = opts.pairs.then(|| PairIndex::build(&ds));
+        let space = match &pairs {
+            Some(p) => {
+                p.check(&ds)?;
+                Space::pairs(&ds, p)
+            }
+            None => Space::rows(&ds),
+        };
+        let counts = sampler::epoch_counts(&ds, &space, &opts)?;
         let pool = ProcessPool::new("mde-loader", opts.threads);
         Ok(Self {
             pool,
             shared: Arc::new(Shared {
                 ds,
-                // Image, depth (and confidence) buffers of every batch that can be in flight at once.
+                // Image, depth (confidence, right views) buffers of every batch that can be in flight at once.
                 buffers: Arc::new(BufferPool::new(
-                    (2 + opts.confidence as usize) * (opts.prefetch + opts.threads + 4),
+                    (2 + opts.confidence as usize + 2 * opts.pairs as usize) * (opts.prefetch + opts.threads + 4),
                 )),
                 opts,
                 out,
+                pairs,
+                space,
                 counts,
             }),
             runtime: Mutex::new(None),
@@ -196,8 +222,8 @@ impl Loader {
     pub fn recycle(&self, b: Batch) {
         self.shared.buffers.give(b.image);
         self.shared.buffers.give(b.depth);
-        if let Some(c) = b.confidence {
-            self.shared.buffers.give(c);
+        for v in [b.confidence, b.image_right, b.depth_right].into_iter().flatten() {
+            self.shared.buffers.give(v);
         }
     }
     pub fn options(&self) -> &LoaderOptions {
@@ -206,6 +232,22 @@ impl Loader {
     /// Output (height, width).
     pub fn output_size(&self) -> (usize, usize) {
         self.shared.out
+    }
+    /// Stereo pairs indexed (`None` without [`LoaderOptions::pairs`]).
+    pub fn num_pairs(&self) -> Option<u64> {
+        self.shared.pairs.as_ref().map(|p| p.len() as u64)
+    }
+    /// Rows left out of pair mode for want of a partner (0 without pairs).
+    pub fn unpaired(&self) -> u64 {
+        self.shared.pairs.as_ref().map_or(0, |p| p.unpaired.iter().sum())
+    }
+    /// Global sample ids: rows, or pairs in pair mode.
+    pub fn num_ids(&self) -> u64 {
+        self.shared.space.total
+    }
+    /// The stored rows of sample `id`: (row, None), or in pair mode (left row, Some(right row)).
+    pub fn sample_rows(&self, id: u64) -> (u64, Option<u64>) {
+        self.shared.rows_of(id)
     }
     /// Samples per epoch over all ranks, before the rank truncation.
     pub fn epoch_len(&self) -> u64 {
@@ -231,7 +273,7 @@ impl Loader {
     /// The epoch's order over all ranks (a pure function of seed and epoch).
     pub fn global_order(&self, epoch: u64) -> Vec<Draw> {
         let sh = &self.shared;
-        sampler::global_order(&sh.ds, &sh.counts, &sh.opts, epoch)
+        sampler::global_order(&sh.space, &sh.counts, &sh.opts, epoch)
     }
 
     /// This rank's draws for an epoch: `order[rank::world_size]`, truncated to `num_samples`.
@@ -356,99 +398,6 @@ impl Shared {
         }
     }
 
-    fn make_batch(&self, rt: &Runtime, epoch: u64, number: usize, draws: &[Draw]) -> Result<Batch> {
-        let (oh, ow) = self.out;
-        let plane = oh * ow;
-        let n = draws.len();
-        let mut image = self.buffers.take(n * 3 * plane);
-        let mut depth = self.buffers.take(n * plane);
-        let mut confidence = self.opts.confidence.then(|| self.buffers.take(n * plane));
-        match confidence.as_mut() {
-            None => image
-                .par_chunks_mut(3 * plane)
-                .zip(depth.par_chunks_mut(plane))
-                .zip(draws.par_iter())
-                .try_for_each(|((img, dep), d)| self.load_sample(rt, epoch, *d, img, dep, None))?,
-            Some(conf) => image
-                .par_chunks_mut(3 * plane)
-                .zip(depth.par_chunks_mut(plane))
-                .zip(conf.par_chunks_mut(plane))
-                .zip(draws.par_iter())
-                .try_for_each(|(((img, dep), c), d)| self.load_sample(rt, epoch, *d, img, dep, Some(c)))?,
-        }
-        Ok(Batch {
-            number,
-            len: n,
-            height: oh,
-            width: ow,
-            image,
-            depth,
-            confidence,
-            keys: draws.iter().map(|d| self.ds.key(d.row).to_string()).collect(),
-            rows: draws.iter().map(|d| d.row as i64).collect(),
-            seed_index: draws.iter().map(|d| d.seed_index as i64).collect(),
-            source: draws.iter().map(|d| self.ds.source_of(d.row) as i32).collect(),
-        })
-    }
-
-    fn load_sample(
-        &self,
-        rt: &Runtime,
-        epoch: u64,
-        d: Draw,
-        img: &mut [f32],
-        dep: &mut [f32],
-        conf: Option<&mut [f32]>,
-    ) -> Result<()> {
-        let (h, w) = self.ds.size(d.row);
-        let (oh, ow) = self.out;
-        let p = AugmentParams::draw(
-            &self.opts.augment,
-            &mut sample_rng(self.opts.seed, epoch, d.seed_index),
-            h,
-            w,
-        );
-        let ctx = |e: CoreError| match e {
-            CoreError::Invalid(m) => CoreError::Invalid(format!("{}: {m}", self.ds.key(d.row))),
-            other => other,
-        };
-        // No rayon call happens while the scratch is borrowed, so a worker never re-enters here.
-        SCRATCH.with_borrow_mut(|s| {
-            let row_depth = self.ds.read_row(rt, d.row, s, conf.is_some())?;
-            augment_image_with(
-                &s.image,
-                h,
-                w,
-                oh,
-                ow,
-                &p,
-                self.opts.normalize.as_ref(),
-                img,
-                &mut s.geo,
-            )
-            .map_err(ctx)?;
-            match (row_depth, conf) {
-                (RowDepth::Packed, Some(c)) => {
-                    augment_depth_confidence_with(&s.packed, h, w, oh, ow, &p, dep, c, &mut s.pgeo)
-                        .map_err(ctx)?;
-                }
-                (RowDepth::Packed, None) => unreachable!("packed depth is read only with confidence"),
-                (RowDepth::Depth, c) => {
-                    augment_depth_metres_with(&s.depth, h, w, oh, ow, &p, dep, &mut s.dgeo).map_err(ctx)?;
-                    if let Some(c) = c {
-                        c.fill(1.0); // GT is trusted on every pixel
-                    }
-                }
-                (RowDepth::None, c) => {
-                    dep.fill(0.0); // no ground truth: all invalid (the buffer may be a reused one)
-                    if let Some(c) = c {
-                        c.fill(0.0);
-                    }
-                }
-            }
-            Ok(())
-        })
-    }
 }
 
 #[cfg(test)]

@@ -1,17 +1,70 @@
-//! Which rows an epoch visits, in what order, on which rank: a pure function of the dataset,
-//! the options, the seed and the epoch.
+//! Which samples an epoch visits, in what order, on which rank: a pure function of the
+//! sample space (rows, or stereo pairs), the options, the seed and the epoch.
 
 use super::dataset::Dataset;
+use super::pairs::PairIndex;
 use super::pipeline::LoaderOptions;
 use crate::error::{CoreError, Result};
 use crate::rng::{STREAM_EPOCH, STREAM_SOURCE, below, keyed_rng};
 
-/// One sample of an epoch: the global row and the index that seeds its augmentation
-/// (`row + repeat·num_rows` for the `repeat`-th draw of an oversampled row, else `row`).
+/// One sample of an epoch: the global sample id (a row, or in pair mode a pair) and the index
+/// that seeds its augmentation (`row + repeat·total` for the `repeat`-th draw of an
+/// oversampled sample, else `row`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Draw {
     pub row: u64,
     pub seed_index: u64,
+}
+
+/// One source's run of sample ids.
+#[derive(Debug, Clone)]
+pub(super) struct Span {
+    pub first: u64,
+    pub len: u64,
+    pub weight: f64,
+}
+
+/// What an epoch samples from: each source's ids (rows, or pairs) and what one is called in
+/// errors. The sampler sees only this, so pairs are sampled exactly as rows are.
+#[derive(Debug, Clone)]
+pub(super) struct Space {
+    pub spans: Vec<Span>,
+    pub total: u64,
+    pub noun: &'static str,
+}
+
+impl Space {
+    pub fn rows(ds: &Dataset) -> Self {
+        let spans: Vec<Span> = ds
+            .sources
+            .iter()
+            .map(|s| Span {
+                first: s.first,
+                len: s.rows,
+                weight: s.weight,
+            })
+            .collect();
+        Self {
+            spans,
+            total: ds.num_rows(),
+            noun: "rows",
+        }
+    }
+
+    pub fn pairs(ds: &Dataset, p: &PairIndex) -> Self {
+        let spans: Vec<Span> = (0..ds.num_sources())
+            .map(|s| Span {
+                first: p.first[s],
+                len: p.count[s],
+                weight: ds.sources[s].weight,
+            })
+            .collect();
+        Self {
+            spans,
+            total: p.len() as u64,
+            noun: "stereo pairs",
+        }
+    }
 }
 
 fn permute<T>(v: &mut [T], seed: u64, epoch: u64, index: u64, stream: u64) {
@@ -48,9 +101,9 @@ fn apportion(total: u64, masses: &[f64]) -> Vec<u64> {
 
 /// Samples each source contributes per epoch: its rows when every source has the same weight
 /// and no shares are given, else the epoch's length apportioned by share (or rows × weight).
-pub(super) fn epoch_counts(ds: &Dataset, opts: &LoaderOptions) -> Result<Vec<u64>> {
+pub(super) fn epoch_counts(ds: &Dataset, sp: &Space, opts: &LoaderOptions) -> Result<Vec<u64>> {
     let inv = |m: String| Err(CoreError::Invalid(m));
-    let total = ds.num_rows();
+    let total = sp.total;
     let masses: Vec<f64> = match &opts.shares {
         Some(sh) => {
             if sh.len() != ds.num_sources() {
@@ -61,21 +114,25 @@ pub(super) fn epoch_counts(ds: &Dataset, opts: &LoaderOptions) -> Result<Vec<u64
             }
             sh.clone()
         }
-        None => ds.sources.iter().map(|s| s.weight * s.rows as f64).collect(),
+        None => sp.spans.iter().map(|s| s.weight * s.len as f64).collect(),
     };
     let counts = if masses.iter().sum::<f64>() > 0.0 {
-        let same = ds.sources.iter().all(|s| s.weight == ds.sources[0].weight) && opts.shares.is_none();
+        let same = sp.spans.iter().all(|s| s.weight == sp.spans[0].weight) && opts.shares.is_none();
         if same {
-            ds.sources.iter().map(|s| s.rows).collect()
+            sp.spans.iter().map(|s| s.len).collect()
         } else {
             apportion(total, &masses)
         }
     } else {
         return inv("every source has weight 0".into());
     };
-    for (i, s) in ds.sources.iter().enumerate() {
-        if counts[i] > 0 && s.rows == 0 {
-            return inv(format!("{} has no rows but a non-zero weight", s.path.display()));
+    for (i, s) in sp.spans.iter().enumerate() {
+        if counts[i] > 0 && s.len == 0 {
+            return inv(format!(
+                "{} has no {} but a non-zero weight",
+                ds.source_path(i).display(),
+                sp.noun
+            ));
         }
     }
     Ok(counts)
@@ -83,23 +140,23 @@ pub(super) fn epoch_counts(ds: &Dataset, opts: &LoaderOptions) -> Result<Vec<u64
 
 /// The epoch's order over all ranks: each source's rows (permuted and cycled when it is over-
 /// or undersampled), then the whole list permuted.
-pub(super) fn global_order(ds: &Dataset, counts: &[u64], opts: &LoaderOptions, epoch: u64) -> Vec<Draw> {
-    let total = ds.num_rows();
+pub(super) fn global_order(sp: &Space, counts: &[u64], opts: &LoaderOptions, epoch: u64) -> Vec<Draw> {
+    let total = sp.total;
     let mut out = Vec::with_capacity(counts.iter().sum::<u64>() as usize);
-    for (si, s) in ds.sources.iter().enumerate() {
+    for (si, s) in sp.spans.iter().enumerate() {
         let c = counts[si];
-        if c == s.rows {
-            out.extend((s.first..s.first + s.rows).map(|row| Draw { row, seed_index: row }));
+        if c == s.len {
+            out.extend((s.first..s.first + s.len).map(|row| Draw { row, seed_index: row }));
         } else if c > 0 {
-            let mut perm: Vec<u64> = (0..s.rows).collect();
+            let mut perm: Vec<u64> = (0..s.len).collect();
             if opts.shuffle {
                 permute(&mut perm, opts.seed, epoch, si as u64, STREAM_SOURCE);
             }
             for k in 0..c {
-                let row = s.first + perm[(k % s.rows) as usize];
+                let row = s.first + perm[(k % s.len) as usize];
                 out.push(Draw {
                     row,
-                    seed_index: row + (k / s.rows) * total,
+                    seed_index: row + (k / s.len) * total,
                 });
             }
         }

@@ -77,3 +77,48 @@ pub(crate) fn source(path: &Path) -> SourceSpec {
         weight: 1.0,
     }
 }
+
+/// A split of 6x8 rows with the given keys, one shard, batches of 4. Row i's image is
+/// asymmetric (`(7i + 3x + c) % 256` at column x, channel c) and its depth `100i + x + 1`, so
+/// a flip and a swap of two rows are both visible.
+pub(crate) fn write_keyed_split(dir: &Path, keys: &[String]) {
+    std::fs::create_dir_all(dir).unwrap();
+    let (h, w) = (6usize, 8usize);
+    let p = dir.join("part-00000.arrow");
+    let mut wr = ShardWriter::create(&p, sample_schema(true, HashMap::new()), Compression::None).unwrap();
+    let rows: Vec<Sample> = keys
+        .iter()
+        .enumerate()
+        .map(|(i, k)| {
+            let (stem, side) = k.rsplit_once(' ').unwrap_or((k, ""));
+            Sample {
+                key: k.clone(),
+                drive: "d".into(),
+                frame: stem.rsplit(' ').next().and_then(|f| f.parse().ok()).unwrap_or(0),
+                side: side.into(),
+                height: h as i32,
+                width: w as i32,
+                native_height: h as i32,
+                native_width: w as i32,
+                fx: 1.0,
+                fy: 1.0,
+                cx: 1.0,
+                cy: 1.0,
+                image: (0..h * w * 3)
+                    .map(|j| ((7 * i + 3 * ((j / 3) % w) + j % 3) % 256) as u8)
+                    .collect(),
+                depth: Some((0..h * w).map(|j| (100 * i + j % w + 1) as u16).collect()),
+            }
+        })
+        .collect();
+    for b in rows.chunks(4) {
+        wr.write_samples(b).unwrap();
+    }
+    let n = wr.finish().unwrap();
+    let bytes = std::fs::metadata(&p).unwrap().len();
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::json!({"shards": [{"file": "part-00000.arrow", "rows": n, "bytes": bytes}]}).to_string(),
+    )
+    .unwrap();
+}
