@@ -117,6 +117,9 @@ class _BatchMeta(TypedDict):
     batch: int
     n: int
     confidence: NotRequired[npt.NDArray[np.float32]]
+    # Only with pairs=True: the right views (the caller's buffers hold the left ones).
+    image_right: NotRequired[npt.NDArray[np.float32]]
+    depth_right: NotRequired[npt.NDArray[np.float32]]
 
 class _Batch(TypedDict):
     """One loader batch: images N×3×H×W float32, depth N×1×H×W float32 metres (0 = invalid)."""
@@ -130,6 +133,9 @@ class _Batch(TypedDict):
     batch: int
     # Only from a loader made with confidence=True: N×1×H×W weights in [0, 1].
     confidence: NotRequired[npt.NDArray[np.float32]]
+    # Only with pairs=True: the right views under the pair's draw (image/depth are the left).
+    image_right: NotRequired[npt.NDArray[np.float32]]
+    depth_right: NotRequired[npt.NDArray[np.float32]]
 
 def read_calib(path: _Path) -> dict[str, list[float] | str]:
     """A KITTI calibration text file as ``{key: numbers or text}``."""
@@ -244,6 +250,7 @@ class Loader:
         output_size: tuple[int, int] | None = None,
         cache_mb: int = 256,
         confidence: bool = False,
+        pairs: bool = False,
     ) -> Loader: ...
     def key(self, row: int) -> str: ...
     def epoch_indices(self, epoch: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
@@ -261,6 +268,10 @@ class Loader:
     def num_batches(self) -> int: ...
     @property
     def source_counts(self) -> list[int]: ...
+    @property
+    def num_pairs(self) -> int | None: ...
+    @property
+    def unpaired(self) -> int: ...
     @property
     def augment(self) -> _AugmentConfig: ...
 @final

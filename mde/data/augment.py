@@ -13,7 +13,12 @@ student         p 0.5   p 0.5: gamma U(0.9, 1.1); brightness, gain, saturation  
 student-strong  p 0.5   as ``student``                                               as        U(±2.5°)  N 2, M 27
                                                                                      student,
                                                                                      depth × s
+monodepth       p 0.5   p 0.5: gamma U(0.8, 1.2), brightness U(0.5, 2.0), per-       —         —         —
+                        channel gain U(0.8, 1.2)
 ==============  ======  ===========================================================  ========  ========  ============
+
+``monodepth`` is Monodepth's stereo-pair augmentation, for ``ShardLoader(..., pairs=True)``
+(there the flip is a flip-swap of the two views; crop and rotation are refused).
 
 A config dict has the keys of ``preset("none")`` (``hflip_p``, ``color_p``, ``gamma``,
 ``brightness``, ``gain``, ``saturation``, ``crop_p``, ``crop_scale``, ``rotate_p``,
@@ -36,7 +41,7 @@ import numpy as np
 # The one Python list of preset names (``data.augment`` in the training config adds "auto" to
 # it). The presets themselves live in Rust (``AugmentConfig::PRESETS``), which the bindings do
 # not export as a list: tests/test_config.py checks this tuple against the native module.
-PRESETS = ("none", "default", "student", "student-strong")
+PRESETS = ("none", "default", "student", "student-strong", "monodepth")
 
 AugmentSpec = str | Mapping[str, Any] | None
 

@@ -105,6 +105,14 @@ class ShardLoader:
     With ``confidence=True`` also ``confidence`` float32 (B, 1, H, W): a pseudo-label's stored
     confidence under the same geometry as its depth (0 where it has none), 1 on a GT row, 0 on a
     row without depth; every pseudo-label generation must then have a confidence column.
+
+    With ``pairs=True`` a sample is a stereo pair: a frame with both an ``l`` and an ``r`` row in
+    the same source (joined by key; rows without a partner are left out, see ``unpaired``).
+    ``image``/``depth`` are then the left views and ``image_right``/``depth_right`` the right
+    ones, ``keys`` the left keys, ``index`` the pair ids (``key(index)`` gives the left key).
+    One augmentation draw per pair: the photometric block on both views alike and the flip as
+    a flip-swap (left ← flip(right), right ← flip(left)); a crop or rotation is refused (use
+    ``augment="monodepth"``), and so is ``confidence``.
     """
 
     def __init__(
@@ -125,6 +133,7 @@ class ShardLoader:
         output_size: tuple[int, int] | None = None,
         cache_mb: int = 256,
         confidence: bool = False,
+        pairs: bool = False,
     ) -> None:
         from mde import _native
 
@@ -156,7 +165,9 @@ class ShardLoader:
             output_size=None if output_size is None else (int(output_size[0]), int(output_size[1])),
             cache_mb=int(cache_mb),
             confidence=bool(confidence),
+            pairs=bool(pairs),
         )
+        self.pairs = bool(pairs)
         self._epoch = 0
         self._resume = 0  # start batch of the next __iter__ (from load_state_dict)
         self._consumed = 0  # batches handed out in the current epoch by the latest iterator
@@ -181,6 +192,16 @@ class ShardLoader:
     def num_rows(self) -> int:
         """Rows in the union of the sources."""
         return self._native.num_rows
+
+    @property
+    def num_pairs(self) -> int | None:
+        """Stereo pairs indexed (``None`` unless ``pairs=True``)."""
+        return self._native.num_pairs
+
+    @property
+    def unpaired(self) -> int:
+        """Rows left out of pair mode for want of a partner in their source (0 without pairs)."""
+        return self._native.unpaired
 
     @property
     def source_counts(self) -> list[int]:
@@ -302,8 +323,9 @@ class EpochIterator(Iterator[dict[str, Any]]):
             n = meta["n"]
             b = {"image": img[:n], "depth": dep[:n], "keys": meta["keys"], "index": meta["index"],
                  "seed_index": meta["seed_index"], "source": meta["source"], "batch": meta["batch"]}
-            if "confidence" in meta:
-                b["confidence"] = meta["confidence"]
+            for k in ("confidence", "image_right", "depth_right"):
+                if k in meta:  # not copied into the buffers: arrays of their own
+                    b[k] = meta[k]
             self._k += 1
         if self._loader._token == self._token:
             self._loader._consumed = b["batch"] + 1

@@ -68,8 +68,27 @@ fn batch_dict<'py>(py: Python<'py>, b: Batch, pool: &Arc<BufferPool>) -> PyResul
     if let Some(c) = b.confidence {
         d.set_item("confidence", pooled_array(py, c, (n, 1, h, w), pool)?)?;
     }
+    right_items(py, &d, b.image_right, b.depth_right, (n, h, w), pool)?;
     meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
     Ok(d)
+}
+
+/// A pair batch's right views, `image_right` (n, 3, H, W) and `depth_right` (n, 1, H, W).
+fn right_items(
+    py: Python<'_>,
+    d: &Bound<'_, PyDict>,
+    image: Option<Vec<f32>>,
+    depth: Option<Vec<f32>>,
+    (n, h, w): (usize, usize, usize),
+    pool: &Arc<BufferPool>,
+) -> PyResult<()> {
+    if let Some(v) = image {
+        d.set_item("image_right", pooled_array(py, v, (n, 3, h, w), pool)?)?;
+    }
+    if let Some(v) = depth {
+        d.set_item("depth_right", pooled_array(py, v, (n, 1, h, w), pool)?)?;
+    }
+    Ok(())
 }
 
 fn meta_items(
@@ -100,7 +119,8 @@ impl Loader {
     #[new]
     #[pyo3(signature = (sources, batch_size, *, seed = 0, rank = 0, world_size = 1, shuffle = true,
                         drop_last = true, threads = 2, prefetch = 2, normalize = None, augment = None,
-                        weights = None, output_size = None, cache_mb = 256, confidence = false))]
+                        weights = None, output_size = None, cache_mb = 256, confidence = false,
+                        pairs = false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -119,6 +139,7 @@ impl Loader {
         output_size: Option<(usize, usize)>,
         cache_mb: usize,
         confidence: bool,
+        pairs: bool,
     ) -> PyResult<Self> {
         let opts = LoaderOptions {
             batch_size,
@@ -135,6 +156,7 @@ impl Loader {
             output_size,
             cache_bytes: cache_mb << 20,
             confidence,
+            pairs,
         };
         let specs: Vec<SourceSpec> = sources
             .into_iter()
@@ -170,6 +192,16 @@ impl Loader {
     fn num_rows(&self) -> u64 {
         self.inner.dataset().num_rows()
     }
+    /// Stereo pairs indexed (None unless pairs = True).
+    #[getter]
+    fn num_pairs(&self) -> Option<u64> {
+        self.inner.num_pairs()
+    }
+    /// Rows left out of pair mode for want of a partner (0 unless pairs = True).
+    #[getter]
+    fn unpaired(&self) -> u64 {
+        self.inner.unpaired()
+    }
     #[getter]
     fn output_size(&self) -> (usize, usize) {
         self.inner.output_size()
@@ -184,12 +216,13 @@ impl Loader {
         config_dict(py, &self.inner.options().augment)
     }
 
-    /// The key of a global row.
+    /// The key of a global sample id (a row; in pair mode a pair, whose left key it is).
     fn key(&self, row: u64) -> PyResult<String> {
-        if row >= self.inner.dataset().num_rows() {
-            return Err(bad(format!("row {row} out of range")));
+        if row >= self.inner.num_ids() {
+            return Err(bad(format!("sample {row} out of range")));
         }
-        Ok(self.inner.dataset().key(row).to_string())
+        let (stored, _) = self.inner.sample_rows(row);
+        Ok(self.inner.dataset().key(stored).to_string())
     }
 
     /// This rank's (rows, seed indices) for an epoch, in iteration order.
@@ -321,6 +354,8 @@ impl LoaderIterator {
             // Not copied into a caller buffer: shared like load_batch's arrays.
             d.set_item("confidence", pooled_array(py, c, (n, 1, h, w), &self.buffers)?)?;
         }
+        // The right views of a pair batch, shared the same way (the buffers hold the left).
+        right_items(py, &d, b.image_right, b.depth_right, (n, h, w), &self.buffers)?;
         meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
         Ok(Some(d))
     }

@@ -91,11 +91,6 @@ impl PairIndex {
     pub fn len(&self) -> usize {
         self.rows.len()
     }
-
-    /// The source of pair `i`.
-    pub fn source_of(&self, i: u64) -> usize {
-        self.first.partition_point(|&f| f <= i) - 1
-    }
 }
 
 #[cfg(test)]
@@ -138,7 +133,8 @@ mod tests {
             let (sl, sr) = (stem_side(ds.key(l)).unwrap(), stem_side(ds.key(r)).unwrap());
             assert_eq!((sl.0, sl.1, sr.1), (sr.0, 0, 1), "pair {i}");
             assert_eq!(ds.source_of(l), ds.source_of(r));
-            assert_eq!(ds.source_of(l), p.source_of(i as u64));
+            let s = ds.source_of(l);
+            assert!((p.first[s]..p.first[s] + p.count[s]).contains(&(i as u64)));
         }
         // In the order of the left rows; the first left of frame 1 wins over its duplicate.
         assert_eq!(p.rows[..4], [[1, 0], [3, 2], [5, 4], [7, 6]]);
