@@ -601,3 +601,160 @@ def test_fork_safety(split):
     assert json.loads(data) == {"inherited": "refused", "same_loader": True, "new_loader": True}
     assert keys_of(list(loader)) == expected  # and the parent's loader still works
 
+
+
+# --- stereo pairs (pairs=True) ----------------------------------------------------------------------
+
+
+def write_pair_split(d: Path, lefts: range, rights: range, **kw) -> Path:
+    """One split holding the left rows of frames ``lefts`` then the right rows of ``rights``
+    (the right camera's frames drawn with another seed, so the views differ)."""
+    import shutil
+
+    d.mkdir(parents=True)
+    shards = []
+    for side, frames, seed in (("l", lefts, 0), ("r", rights, 1)):
+        tmp = d.parent / f"{d.name}-{side}"
+        write_split(tmp, len(frames), H, W, first=frames.start, side=side, seed=seed, **kw)
+        for e in json.loads((tmp / "manifest.json").read_text())["shards"]:
+            name = f"part-{len(shards):05d}.arrow"
+            shutil.copy(tmp / e["file"], d / name)
+            shards.append({"file": name, "rows": e["rows"], "bytes": e["bytes"]})
+        shutil.rmtree(tmp)
+    (d / "manifest.json").write_text(json.dumps({"shards": shards, "complete": True}))
+    return d
+
+
+@pytest.fixture(scope="module")
+def pair_split(tmp_path_factory) -> Path:
+    # Frames 2..21 have both cameras (20 pairs); left 0, 1 and right 22 have no partner.
+    d = tmp_path_factory.mktemp("pairs") / "stereo"
+    return write_pair_split(d, range(0, 22), range(2, 23), shard_rows=8, batch_rows=3, null_depth_every=7)
+
+
+def right_key(k: str) -> str:
+    assert k.endswith(" l"), k
+    return k[:-1] + "r"
+
+
+def np_depth(dep: np.ndarray | None, flip: bool) -> np.ndarray:
+    if dep is None:
+        return np.zeros((H, W), np.float32)
+    return (dep[:, ::-1] if flip else dep) / np.float32(256)
+
+
+@pytest.mark.parametrize("augment", ["none", "monodepth", {"preset": "monodepth", "color_p": 0.8}])
+def test_pairs_match_numpy_oracle(pair_split, augment):
+    src = read_split(pair_split)
+    loader = ShardLoader(pair_split, 6, augment=augment, seed=4, pairs=True, drop_last=False)
+    loader.set_epoch(1)
+    assert loader.num_pairs == 20 and loader.unpaired == 3 and loader.num_rows == 43
+    assert loader.epoch_len == 20 and len(loader) == 4
+    seen, flips, colours = [], 0, 0
+    for b in loader:
+        assert b["image"].shape == b["image_right"].shape == (len(b["keys"]), 3, H, W)
+        assert b["depth"].shape == b["depth_right"].shape == (len(b["keys"]), 1, H, W)
+        for j, k in enumerate(b["keys"]):
+            assert loader.key(int(b["index"][j])) == k and b["source"][j] == 0
+            (li, ld), (ri, rd) = src[k], src[right_key(k)]
+            # One draw per pair, from the pair's seed_index (and the left row's stored size).
+            _, _, p = augment_sample(li, None, augment, 4, 1, int(b["seed_index"][j]))
+            assert (p["crop"], p["rotate"], p["saturation"]) == (False, False, 1.0)
+            if p["flip"]:  # the flip-swap: left ← flip(right), right ← flip(left)
+                (li, ld), (ri, rd) = (ri[:, ::-1], rd), (li[:, ::-1], ld)
+            assert np.array_equal(b["image"][j], np_normalize(np_color(np.ascontiguousarray(li), p)))
+            assert np.array_equal(b["image_right"][j], np_normalize(np_color(np.ascontiguousarray(ri), p)))
+            assert np.array_equal(b["depth"][j, 0], np_depth(ld, p["flip"]))
+            assert np.array_equal(b["depth_right"][j, 0], np_depth(rd, p["flip"]))
+            seen.append(k)
+            flips += p["flip"]
+            colours += p["color"]
+    assert sorted(seen) == [key_of(i) for i in range(2, 22)]
+    if augment == "none":
+        assert flips == colours == 0
+    else:
+        assert 0 < flips < 20 and 0 < colours < 20  # both branches of the flip-swap checked
+        # Monodepth's colour: gamma, then brightness, then gain, then clip (one LUT per channel).
+        cfg = loader.augment
+        assert (cfg["gamma"], cfg["brightness"], cfg["gain"]) == ([0.8, 1.2], [0.5, 2.0], [0.8, 1.2])
+
+
+def test_pairs_rank_sharding_disjoint_and_covering(pair_split):
+    whole = ShardLoader(pair_split, 1, seed=3, pairs=True, drop_last=False, augment="monodepth")
+    whole.set_epoch(2)
+    perm = whole.epoch_indices()
+    assert sorted(perm.tolist()) == list(range(20))
+    ref = {int(i): (b["image"][0], b["image_right"][0]) for b in whole for i in b["index"]}
+    for world in (2, 3):
+        per_rank = 20 // world
+        seen = []
+        for rank in range(world):
+            l = ShardLoader(pair_split, 4, seed=3, rank=rank, world_size=world, drop_last=False, pairs=True,
+                            augment="monodepth")
+            l.set_epoch(2)
+            assert l.num_samples == per_rank
+            idx = []
+            for b in l:
+                for j, i in enumerate(b["index"]):
+                    # A pair's augmentation does not depend on the world size.
+                    assert np.array_equal(b["image"][j], ref[int(i)][0])
+                    assert np.array_equal(b["image_right"][j], ref[int(i)][1])
+                    idx.append(int(i))
+            assert idx == perm[rank::world][:per_rank].tolist()
+            seen.append(set(idx))
+        assert sum(len(s) for s in seen) == len(set.union(*seen)) == per_rank * world
+        assert set.union(*seen) == set(perm[: per_rank * world].tolist())
+
+
+def test_pairs_same_seed_identical_batches(pair_split):
+    def run(**kw):
+        return list(ShardLoader(pair_split, 4, augment="monodepth", seed=5, pairs=True, **kw))
+
+    a, b = run(threads=1, prefetch=0), run(threads=2, prefetch=3)
+    assert len(a) == 5 and keys_of(a) == keys_of(b)
+    views = ("image", "image_right", "depth", "depth_right")
+    for x, y in zip(a, b, strict=True):
+        assert all(np.array_equal(x[v], y[v]) for v in views)
+    # Resume from a start batch, and caller buffers: the same batches.
+    l = ShardLoader(pair_split, 4, augment="monodepth", seed=5, pairs=True)
+    for x, y in zip(l.iter(start_batch=2), a[2:], strict=True):
+        assert x["keys"] == y["keys"] and all(np.array_equal(x[v], y[v]) for v in views)
+    bufs = [(np.zeros((4, 3, H, W), np.float32), np.zeros((4, 1, H, W), np.float32))]
+    for x, y in zip(l.iter(0, buffers=bufs), a, strict=True):
+        assert x["keys"] == y["keys"] and all(np.array_equal(x[v], y[v]) for v in views)
+    c = list(ShardLoader(pair_split, 4, augment="monodepth", seed=6, pairs=True))
+    assert keys_of(c) != keys_of(a) and sorted(keys_of(c)) == sorted(keys_of(a))
+
+
+def test_pairs_unpaired_rows_left_out_or_refused(tmp_path, pair_split):
+    # Only the frames with both cameras are samples; the rest is counted.
+    l = ShardLoader(pair_split, 4, pairs=True, shuffle=False, drop_last=False)
+    assert keys_of(list(l)) == [key_of(i) for i in range(2, 22)] and l.unpaired == 3
+    # Row mode over the same split: every row, no right views.
+    rows = ShardLoader(pair_split, 43, shuffle=False)
+    b = rows.load_batch(0)
+    assert len(b["keys"]) == 43 and "image_right" not in b and rows.num_pairs is None and rows.unpaired == 0
+    # A split of one camera has no pair at all; next to a stereo split it is refused by name.
+    mono = tmp_path / "mono"
+    write_split(mono, 5, H, W)
+    with pytest.raises(InputError, match=r"no stereo pair in the sources \(5 rows"):
+        ShardLoader(mono, 2, pairs=True)
+    with pytest.raises(InputError, match=r"mono has 5 rows but no stereo pair"):
+        ShardLoader([pair_split, mono], 2, pairs=True)
+    # Pairs never join across sources: the left rows here, the right rows there.
+    lonly, ronly = tmp_path / "lonly", tmp_path / "ronly"
+    write_split(lonly, 4, H, W, side="l")
+    write_split(ronly, 4, H, W, side="r")
+    with pytest.raises(InputError, match="no stereo pair"):
+        ShardLoader([lonly, ronly], 2, pairs=True)
+
+
+def test_pairs_refuse_crop_rotation_and_confidence(pair_split):
+    for aug, key in (("student", "crop_p"), ("default", "rotate_p"), ({"preset": "monodepth", "rotate_p": 0.3}, "rotate_p"),
+                     ({"preset": "monodepth", "crop_p": 0.5}, "crop_p")):
+        with pytest.raises(InputError, match=f"{key} = .*stereo pairs"):
+            ShardLoader(pair_split, 2, pairs=True, augment=aug)
+    with pytest.raises(InputError, match="confidence maps are not delivered with stereo pairs"):
+        ShardLoader(pair_split, 2, pairs=True, confidence=True)
+    # The same configs are fine without pairs.
+    ShardLoader(pair_split, 2, augment="student")
