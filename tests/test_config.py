@@ -212,7 +212,8 @@ def test_strict_types_and_error_locations():
         "pseudo.compression=gzip": "pseudo.compression: expected 'zstd', 'lz4' or 'none'",
         "iterate.student=3": "iterate.student: expected a mapping, got 3",
         "model.name=effnet-b9-wasp": "model: unknown model 'effnet-b9-wasp'",
-        "data.augment=wild": r"data.augment must be one of \('auto', 'none', 'default', 'student', 'student-strong'\) "
+        "data.augment=wild": r"data.augment must be one of \('auto', 'none', 'default', 'student', 'student-strong', "
+                             r"'monodepth'\) "
                              r"or a mapping",
     }
     for item, msg in bad.items():
