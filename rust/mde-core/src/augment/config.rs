@@ -282,8 +282,14 @@ mod tests {
     fn monodepth_preset_and_pair_mode() {
         let m = AugmentConfig::preset("monodepth").unwrap();
         assert_eq!((m.hflip_p, m.color_p), (0.5, 0.5));
-        assert_eq!((m.gamma, m.brightness, m.gain), ([0.8, 1.2], [0.5, 2.0], [0.8, 1.2]));
-        assert_eq!((m.saturation, m.crop_p, m.rotate_p, m.randaugment_n), ([1.0, 1.0], 0.0, 0.0, 0));
+        assert_eq!(
+            (m.gamma, m.brightness, m.gain),
+            ([0.8, 1.2], [0.5, 2.0], [0.8, 1.2])
+        );
+        assert_eq!(
+            (m.saturation, m.crop_p, m.rotate_p, m.randaugment_n),
+            ([1.0, 1.0], 0.0, 0.0, 0)
+        );
         m.validate_pairs().unwrap();
         AugmentConfig::none().validate_pairs().unwrap();
         for (c, key) in [

@@ -25,7 +25,13 @@ impl Shared {
         }
     }
 
-    pub(super) fn make_batch(&self, rt: &Runtime, epoch: u64, number: usize, draws: &[Draw]) -> Result<Batch> {
+    pub(super) fn make_batch(
+        &self,
+        rt: &Runtime,
+        epoch: u64,
+        number: usize,
+        draws: &[Draw],
+    ) -> Result<Batch> {
         let (oh, ow) = self.out;
         let plane = oh * ow;
         let n = draws.len();
@@ -43,7 +49,9 @@ impl Shared {
                 .zip(image_r.par_chunks_mut(3 * plane))
                 .zip(depth_r.par_chunks_mut(plane))
                 .zip(draws.par_iter())
-                .try_for_each(|((((il, dl), ir), dr), d)| self.load_pair(rt, epoch, *d, (il, dl), (ir, dr)))?,
+                .try_for_each(|((((il, dl), ir), dr), d)| {
+                    self.load_pair(rt, epoch, *d, (il, dl), (ir, dr))
+                })?,
             (None, None) => image
                 .par_chunks_mut(3 * plane)
                 .zip(depth.par_chunks_mut(plane))

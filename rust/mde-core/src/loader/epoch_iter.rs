@@ -12,6 +12,9 @@ use super::pipeline::Batch;
 use crate::error::{CoreError, Result};
 
 /// What `EpochIter::next_timeout` found.
+// A batch's metadata (its buffers live on the heap) is moved once per batch, by value; boxing
+// it would add an allocation per batch to save a few hundred bytes of stack.
+#[allow(clippy::large_enum_variant)]
 pub enum Next {
     Batch(Result<Batch>),
     /// Nothing yet; call again (lets the caller check for signals).

@@ -120,10 +120,21 @@ mod tests {
             ka.push(format!("d {f:010} r"));
             ka.push(format!("d {f:010} l"));
         }
-        ka.extend(["d 0000000004 l", "d 0000000005 r", "d 0000000001 l", "d 0000000006"].map(String::from));
+        ka.extend(
+            [
+                "d 0000000004 l",
+                "d 0000000005 r",
+                "d 0000000001 l",
+                "d 0000000006",
+            ]
+            .map(String::from),
+        );
         write_keyed_split(&a, &ka);
         // b: frame 0 both sides (also in a: not joined across sources), frame 9 left only.
-        write_keyed_split(&b, &["d 0000000000 l", "d 0000000000 r", "d 0000000009 l"].map(String::from));
+        write_keyed_split(
+            &b,
+            &["d 0000000000 l", "d 0000000000 r", "d 0000000009 l"].map(String::from),
+        );
         let ds = Dataset::open(&[source(&a), source(&b)]).unwrap();
         let p = PairIndex::build(&ds);
         assert_eq!(p.count, vec![4, 1]);
@@ -204,9 +215,16 @@ mod tests {
             let (ir, dr) = (b.image_right.as_ref().unwrap(), b.depth_right.as_ref().unwrap());
             for k in 0..6 {
                 assert_eq!(b.keys[k], format!("d {k:010} l"));
-                assert_eq!(l.sample_rows(b.rows[k] as u64), (2 * k as u64, Some(2 * k as u64 + 1)));
+                assert_eq!(
+                    l.sample_rows(b.rows[k] as u64),
+                    (2 * k as u64, Some(2 * k as u64 + 1))
+                );
                 // Stored rows 2k (left) and 2k + 1 (right).
-                let (to_l, to_r) = if flipped { (2 * k + 1, 2 * k) } else { (2 * k, 2 * k + 1) };
+                let (to_l, to_r) = if flipped {
+                    (2 * k + 1, 2 * k)
+                } else {
+                    (2 * k, 2 * k + 1)
+                };
                 for y in 0..h {
                     for x in 0..w {
                         let sx = if flipped { w - 1 - x } else { x };
@@ -234,7 +252,11 @@ mod tests {
         for (k, d) in draws.iter().enumerate() {
             let p = AugmentParams::draw(&l.options().augment, &mut sample_rng(0, 0, d.seed_index), h, w);
             assert!(p.color);
-            let (to_l, to_r) = if p.flip { (2 * k + 1, 2 * k) } else { (2 * k, 2 * k + 1) };
+            let (to_l, to_r) = if p.flip {
+                (2 * k + 1, 2 * k)
+            } else {
+                (2 * k, 2 * k + 1)
+            };
             for c in 0..3 {
                 let lut = color_lut(&p, c);
                 for x in 0..w {

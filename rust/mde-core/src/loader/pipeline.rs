@@ -197,7 +197,8 @@ impl Loader {
                 ds,
                 // Image, depth (confidence, right views) buffers of every batch that can be in flight at once.
                 buffers: Arc::new(BufferPool::new(
-                    (2 + opts.confidence as usize + 2 * opts.pairs as usize) * (opts.prefetch + opts.threads + 4),
+                    (2 + opts.confidence as usize + 2 * opts.pairs as usize)
+                        * (opts.prefetch + opts.threads + 4),
                 )),
                 opts,
                 out,
@@ -397,7 +398,6 @@ impl Shared {
             inflight -= 1;
         }
     }
-
 }
 
 #[cfg(test)]
