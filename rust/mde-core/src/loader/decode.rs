@@ -15,6 +15,7 @@ use crate::error::{CoreError, Result};
 use crate::rng::sample_rng;
 
 impl Shared {
+    /// The stored rows of sample `id`: the row itself, or a pair's (left, right) rows.
     pub(super) fn rows_of(&self, id: u64) -> (u64, Option<u64>) {
         match &self.pairs {
             None => (id, None),
@@ -43,6 +44,7 @@ impl Shared {
             .is_some()
             .then(|| (self.buffers.take(n * 3 * plane), self.buffers.take(n * plane)));
         match (confidence.as_mut(), right.as_mut()) {
+            // Confidence is refused with pairs at construction, so a pair batch has none.
             (_, Some((image_r, depth_r))) => image
                 .par_chunks_mut(3 * plane)
                 .zip(depth.par_chunks_mut(plane))
