@@ -39,6 +39,16 @@ def shared_splits() -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory) -> Path:
+    """Synthetic world → prepared dataset at 32x64: 16 labeled, 24 unlabeled, 8 val, 6 test
+    images; the training, iterate, study, checkpoint, run-lock and confidence tests' data."""
+    from mde.train.demo import make_dataset
+
+    return make_dataset(tmp_path_factory.getbasetemp() / "mde-train-tiny", drives=6, frames=6,
+                        image_size=(32, 64), seed=1)
+
+
+@pytest.fixture(scope="session")
 def synthetic_world(tmp_path_factory) -> Path:
     """A small synthetic KITTI-format world shared by the data tests (3 drives × 3 frames)."""
     from mde.synthetic import make_synthetic

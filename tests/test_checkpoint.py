@@ -30,14 +30,6 @@ TINY = ["data.input_size=null", "train.epochs=1", "train.steps_per_epoch=2", "da
         "iterate.student.train.epochs=1", "iterate.student.train.steps_per_epoch=2", "iterate.eval_protocols=[garg]"]
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from mde.train.demo import make_dataset
-
-    base = tmp_path_factory.getbasetemp() / "mde-train-tiny"  # the same world as tests/test_train.py
-    return make_dataset(base, drives=6, frames=6, image_size=(32, 64), seed=1)
-
-
 # --- fixtures: the old writer, a crafted pickle -------------------------------------------------
 
 

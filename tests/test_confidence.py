@@ -19,14 +19,6 @@ SETS = ["data.input_size=null", "train.epochs=1", "train.steps_per_epoch=3", "da
         "pseudo.shard_rows=8", "iterate.eval_protocols=[garg]", "pseudo.mc_passes=3"]
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from mde.train.demo import make_dataset
-
-    base = tmp_path_factory.getbasetemp() / "mde-train-tiny"  # the same world as tests/test_train.py
-    return make_dataset(base, drives=6, frames=6, image_size=(32, 64), seed=1)
-
-
 def sets(*extra: str) -> list[str]:
     return sum((["--set", s] for s in SETS + list(extra)), [])
 

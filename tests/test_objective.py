@@ -94,12 +94,8 @@ def test_top_coverage_drops_exactly_the_top_rows_of_pseudo_labels():
         float(batch_loss(pred, gt_top, torch.tensor([False, False]), cfg)))
 
 
-def test_gt_top_row_fraction_on_a_split(tmp_path_factory):
-    from mde.train.demo import make_dataset
-
-    # the same world as tests/test_train.py (built once per session)
-    data = make_dataset(tmp_path_factory.getbasetemp() / "mde-train-tiny", drives=6, frames=6, image_size=(32, 64), seed=1)
-    frac = gt_top_row_fraction(data / "labeled")
+def test_gt_top_row_fraction_on_a_split(tiny_data):
+    frac = gt_top_row_fraction(tiny_data / "labeled")
     # The synthetic velodyne, like KITTI's, sees nothing in the top of the frame.
     assert 0.05 < frac < 0.7
 

@@ -249,14 +249,6 @@ TINY = ["data.input_size=null", "train.epochs=2", "train.steps_per_epoch=3", "da
         "pseudo.batch_size=4", "pseudo.shard_rows=8", "train.progress=false", "train.log_every=1"]
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from mde.train.demo import make_dataset
-
-    base = tmp_path_factory.getbasetemp() / "mde-train-tiny"  # the same world as tests/test_train.py
-    return make_dataset(base, drives=6, frames=6, image_size=(32, 64), seed=1)
-
-
 def _train_argv(data: Path, out: Path, *extra: str) -> list[str]:
     return ["train", "--data", str(data), "--out", str(out), "--config", "tiny",
             *sum((["--set", s] for s in TINY), []), *extra]

@@ -112,14 +112,6 @@ def tiny_spec(data: Path) -> dict:
     }
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from mde.train.demo import make_dataset
-
-    base = tmp_path_factory.getbasetemp() / "mde-train-tiny"  # the same world as tests/test_train.py
-    return make_dataset(base, drives=6, frames=6, image_size=(32, 64), seed=1)
-
-
 def env() -> dict[str, str]:
     e = dict(os.environ)
     e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")

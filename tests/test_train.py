@@ -36,16 +36,6 @@ def tiny_cfg(*extra: str) -> Config:
     return load_config("tiny", TINY + list(extra))
 
 
-@pytest.fixture(scope="session")
-def tiny_data(tmp_path_factory) -> Path:
-    """Synthetic world → prepared dataset at 32x64: 16 labeled, 24 unlabeled, 8 val, 6 test images.
-    Shared with tests/test_iterate.py through the session's base temp dir."""
-    from mde.train.demo import make_dataset
-
-    base = tmp_path_factory.getbasetemp() / "mde-train-tiny"
-    return make_dataset(base, drives=6, frames=6, image_size=(32, 64), seed=1)
-
-
 # --- configs ------------------------------------------------------------------------------------
 
 

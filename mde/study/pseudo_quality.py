@@ -38,21 +38,19 @@ def _exact_depth(world: Path, key: str, shape: tuple[int, int]) -> np.ndarray | 
 
 def _selection(pred: np.ndarray, conf: np.ndarray, select: tuple[str, float, float]) -> np.ndarray:
     """Per-pixel weights of a student's ``loss.confidence`` (mode, threshold, keep) on one label:
-    0/1 for threshold and keep (as mde.train.objective selects), the confidence for weight."""
+    the pixels mde.train.objective.confidence_mask keeps (threshold, keep), or the confidence
+    (weight)."""
     mode, threshold, keep = select
     valid = pred > 0
-    if mode == "threshold":
-        return (valid & (conf >= threshold)).astype(np.float64)
-    if mode == "keep":
-        c = conf[valid]
-        if not c.size:
-            return np.zeros(pred.shape)
-        k = max(1, int(np.ceil(keep * c.size)))
-        cut = np.sort(c)[c.size - k]
-        return (valid & (conf >= cut)).astype(np.float64)
     if mode == "weight":
         return np.where(valid, conf, 0.0).astype(np.float64)
-    raise ValueError(f"unknown confidence mode {mode!r}")
+    import torch
+
+    from mde.train.objective import confidence_mask
+
+    c, v = torch.from_numpy(conf)[None, None], torch.from_numpy(valid)[None, None]
+    kept = confidence_mask(c, v, torch.tensor([True]), mode, threshold=threshold, keep=keep)[0, 0].numpy()
+    return (valid & kept).astype(np.float64)
 
 
 def pseudo_label_quality(pseudo_dir: Path, world: Path, select: tuple[str, float, float] | None = None

@@ -264,8 +264,20 @@ fn depth_metres(
     Ok(())
 }
 
+/// One pixel of the packed depth-and-confidence map that [`augment_depth_confidence_with`]
+/// reads: `depth << 8 | confidence`, 0 where depth is invalid, so the map's validity is the
+/// depth's.
+#[inline]
+pub fn pack_depth_confidence(depth: u16, confidence: u8) -> u32 {
+    if depth == 0 {
+        0
+    } else {
+        (depth as u32) << 8 | confidence as u32
+    }
+}
+
 /// A pseudo-label's depth and confidence through the same geometry, from the packed map of
-/// the loader (`depth << 8 | confidence`, 0 where depth is invalid): depth into `depth` in
+/// the loader ([`pack_depth_confidence`]): depth into `depth` in
 /// metres, scaled as [`augment_depth_metres_with`] scales it and equal to its output, the
 /// confidence into `conf` as c / 255 (0 where depth is invalid). The confidence is never
 /// scaled: `crop_depth = "scale"` changes what a depth means, not how sure the teacher was.
@@ -318,6 +330,19 @@ mod tests {
         }
     }
 
+    /// `n` KITTI-unit depths, each valid (1..=60000) with probability `p_valid`.
+    fn sparse_depth(st: &mut rand_pcg::Pcg64, n: usize, p_valid: f64) -> Vec<u16> {
+        (0..n)
+            .map(|_| {
+                if unit(st) < p_valid {
+                    1 + below(st, 60000) as u16
+                } else {
+                    0
+                }
+            })
+            .collect()
+    }
+
     #[test]
     fn metres_depth_path_equals_generic() {
         // The loader's u16 → metres path (AVX2 rotation where available) against the generic
@@ -333,15 +358,7 @@ mod tests {
                 rotate_deg: 10.0,
                 ..base.clone()
             };
-            let src: Vec<u16> = (0..h * w)
-                .map(|_| {
-                    if unit(&mut st) < 0.4 {
-                        1 + below(&mut st, 60000) as u16
-                    } else {
-                        0
-                    }
-                })
-                .collect();
+            let src = sparse_depth(&mut st, h * w, 0.4);
             for i in 0..40 {
                 let p = AugmentParams::draw(&cfg, &mut sample_rng(9, 1, i), h, w);
                 let mut want = vec![0f32; h * w];
@@ -382,24 +399,10 @@ mod tests {
                 rotate_deg: 10.0,
                 ..base.clone()
             };
-            let depth: Vec<u16> = (0..h * w)
-                .map(|_| {
-                    if unit(&mut st) < 0.5 {
-                        1 + below(&mut st, 60000) as u16
-                    } else {
-                        0
-                    }
-                })
-                .collect();
+            let depth = sparse_depth(&mut st, h * w, 0.5);
             let packed: Vec<u32> = depth
                 .iter()
-                .map(|&d| {
-                    if d == 0 {
-                        0
-                    } else {
-                        (d as u32) << 8 | conf_of(d) as u32
-                    }
-                })
+                .map(|&d| pack_depth_confidence(d, conf_of(d)))
                 .collect();
             for i in 0..30 {
                 let p = AugmentParams::draw(&cfg, &mut sample_rng(11, 1, i), h, w);

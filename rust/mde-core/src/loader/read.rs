@@ -7,6 +7,7 @@ use std::sync::Arc;
 use super::cache::Runtime;
 use super::dataset::{Dataset, locate_in};
 use super::ipc_rows::{CellBuf, Col, VarCol, read_var_row, sherr};
+use crate::augment::pack_depth_confidence;
 use crate::error::Result;
 use crate::resize::{SparseResize, resize_sparse};
 use crate::shard::codec::{DepthEncoding, unzstd};
@@ -185,11 +186,10 @@ impl Dataset {
                     self.read_confidence(rt, (pf, pb, pr), ph * pw, s, key())?;
                     s.packed.clear();
                     s.packed.extend(
-                        s.depth.iter().zip(&s.conf).map(
-                            |(&d, &c)| {
-                                if d == 0 { 0 } else { (d as u32) << 8 | c as u32 }
-                            },
-                        ),
+                        s.depth
+                            .iter()
+                            .zip(&s.conf)
+                            .map(|(&d, &c)| pack_depth_confidence(d, c)),
                     );
                     if (ph, pw) != (h, w) {
                         s.packed = resize_sparse(&s.packed, pw, ph, w, h, SparseResize::Nearest)?;

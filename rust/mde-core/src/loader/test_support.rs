@@ -6,6 +6,33 @@ use std::path::Path;
 use super::{LoaderOptions, SourceSpec};
 use crate::shard::{Compression, Sample, ShardWriter, sample_schema};
 
+/// A row of an `h`×`w` frame with unit intrinsics: the fields the loader reads, the rest fixed.
+pub(crate) fn sample(
+    key: String,
+    frame: i32,
+    (h, w): (usize, usize),
+    image: Vec<u8>,
+    depth: Option<Vec<u16>>,
+) -> Sample {
+    let side = key.rsplit_once(' ').map_or("", |(_, s)| s).to_string();
+    Sample {
+        key,
+        drive: "d".into(),
+        frame,
+        side,
+        height: h as i32,
+        width: w as i32,
+        native_height: h as i32,
+        native_width: w as i32,
+        fx: 1.0,
+        fy: 1.0,
+        cx: 1.0,
+        cy: 1.0,
+        image,
+        depth,
+    }
+}
+
 /// `n` rows of 6x8 images in shards of `per_shard` rows and batches of `per_batch`, with a
 /// manifest. Row i's image bytes are `i % 256`; its depth `i + 1`, null for every fifth row.
 pub(crate) fn write_split(
@@ -17,7 +44,7 @@ pub(crate) fn write_split(
     depth: bool,
 ) {
     std::fs::create_dir_all(dir).unwrap();
-    let (h, w) = (6, 8);
+    let (h, w) = (6usize, 8usize);
     let mut entries = Vec::new();
     for (si, chunk) in (0..n).collect::<Vec<_>>().chunks(per_shard).enumerate() {
         let name = format!("part-{si:05}.arrow");
@@ -26,25 +53,15 @@ pub(crate) fn write_split(
         for b in chunk.chunks(per_batch) {
             let rows: Vec<Sample> = b
                 .iter()
-                .map(|&i| Sample {
-                    key: format!("d {i:010} l"),
-                    drive: "d".into(),
-                    frame: i as i32,
-                    side: "l".into(),
-                    height: h,
-                    width: w,
-                    native_height: h,
-                    native_width: w,
-                    fx: 1.0,
-                    fy: 1.0,
-                    cx: 1.0,
-                    cy: 1.0,
-                    image: vec![(i % 256) as u8; (h * w * 3) as usize],
-                    depth: if !depth || i % 5 == 4 {
-                        None
-                    } else {
-                        Some(vec![(i + 1) as u16; (h * w) as usize])
-                    },
+                .map(|&i| {
+                    let depth = (depth && i % 5 != 4).then(|| vec![(i + 1) as u16; h * w]);
+                    sample(
+                        format!("d {i:010} l"),
+                        i as i32,
+                        (h, w),
+                        vec![(i % 256) as u8; h * w * 3],
+                        depth,
+                    )
                 })
                 .collect();
             wr.write_samples(&rows).unwrap();
@@ -90,25 +107,13 @@ pub(crate) fn write_keyed_split(dir: &Path, keys: &[String]) {
         .iter()
         .enumerate()
         .map(|(i, k)| {
-            let (stem, side) = k.rsplit_once(' ').unwrap_or((k, ""));
-            Sample {
-                key: k.clone(),
-                drive: "d".into(),
-                frame: stem.rsplit(' ').next().and_then(|f| f.parse().ok()).unwrap_or(0),
-                side: side.into(),
-                height: h as i32,
-                width: w as i32,
-                native_height: h as i32,
-                native_width: w as i32,
-                fx: 1.0,
-                fy: 1.0,
-                cx: 1.0,
-                cy: 1.0,
-                image: (0..h * w * 3)
-                    .map(|j| ((7 * i + 3 * ((j / 3) % w) + j % 3) % 256) as u8)
-                    .collect(),
-                depth: Some((0..h * w).map(|j| (100 * i + j % w + 1) as u16).collect()),
-            }
+            let stem = k.rsplit_once(' ').map_or(k.as_str(), |(s, _)| s);
+            let frame = stem.rsplit(' ').next().and_then(|f| f.parse().ok()).unwrap_or(0);
+            let image = (0..h * w * 3)
+                .map(|j| ((7 * i + 3 * ((j / 3) % w) + j % 3) % 256) as u8)
+                .collect();
+            let depth = (0..h * w).map(|j| (100 * i + j % w + 1) as u16).collect();
+            sample(k.clone(), frame, (h, w), image, Some(depth))
         })
         .collect();
     for b in rows.chunks(4) {

@@ -12,6 +12,7 @@ use arrow_ipc::reader::FileReader;
 use arrow_schema::{DataType, Field, Schema};
 
 use super::*;
+use crate::loader::test_support::sample;
 use crate::pseudo::PseudoWriter;
 use crate::shard::{Compression, Sample, ShardWriter, sample_schema};
 
@@ -23,21 +24,12 @@ fn prepared(path: &Path, c: Compression, n: usize, per_batch: usize, depth: bool
     let (h, w) = (7usize, 11usize);
     let mut wr = ShardWriter::create(path, sample_schema(depth, HashMap::new()), c).unwrap();
     let rows: Vec<Sample> = (0..n)
-        .map(|i| Sample {
-            key: format!("drive_{i:03} {i:010} {}", if i % 2 == 0 { "l" } else { "r" }),
-            drive: "drive".into(),
-            frame: i as i32,
-            side: "l".into(),
-            height: h as i32,
-            width: w as i32,
-            native_height: h as i32,
-            native_width: w as i32,
-            fx: 1.0,
-            fy: 1.0,
-            cx: 0.5,
-            cy: 0.5,
-            image: (0..h * w * 3).map(|j| (i * 31 + j * 7) as u8).collect(),
-            depth: (depth && i % 3 != 2).then(|| (0..h * w).map(|j| (i * 1000 + j * 13) as u16).collect()),
+        .map(|i| {
+            let key = format!("drive_{i:03} {i:010} {}", if i % 2 == 0 { "l" } else { "r" });
+            let image = (0..h * w * 3).map(|j| (i * 31 + j * 7) as u8).collect();
+            let depth =
+                (depth && i % 3 != 2).then(|| (0..h * w).map(|j| (i * 1000 + j * 13) as u16).collect());
+            sample(key, i as i32, (h, w), image, depth)
         })
         .collect();
     for b in rows.chunks(per_batch) {
