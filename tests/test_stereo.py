@@ -687,8 +687,7 @@ def test_table_4_5_layout_and_cli(stereo_root, tmp_path):
         run_evaluate(bad)
 
 
-def test_checkpoint_of_a_stereo_model_is_scored_as_disparity(stereo_root, tmp_path):
-    from mde.eval.evaluate import evaluate
+def test_checkpoint_of_a_stereo_model_is_scored_as_disparity(stereo_root):
     from mde.eval.predictor import load_predictor
     from mde.eval.stereo2015 import evaluate_stereo2015
     from mde.model import create
@@ -709,5 +708,4 @@ def test_checkpoint_of_a_stereo_model_is_scored_as_disparity(stereo_root, tmp_pa
         pred_disp_px=_torch_resize(disp, (375, 1242)) * 1242)
     assert math.isclose(pr.metrics["abs_rel"], want["abs_rel"], rel_tol=1e-6)
     assert math.isclose(pr.metrics["d1_all"], want["d1_all"], rel_tol=1e-6, abs_tol=1e-9)
-    with pytest.raises(InputError, match="disparity model"):
-        evaluate(predictor, tmp_path)
+    # on a prepared split it is scored as depth f·B/disparity (tests/test_stereo_train.py)

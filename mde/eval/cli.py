@@ -79,7 +79,9 @@ def _add_stereo_calib(p: argparse.ArgumentParser | Any) -> None:
                    help="focal length in pixels for depth = F*B/disparity (KITTI 2015 has no "
                         "calibration in the image folders; 721.5377 for 1242-wide frames)")
     p.add_argument("--baseline", type=float, metavar="B",
-                   help="stereo baseline in metres for depth = F*B/disparity (about 0.54 for KITTI)")
+                   help="stereo baseline in metres for depth = F*B/disparity (about 0.54 for KITTI); with "
+                        "--data, the baseline of a disparity model's depth (default: each date's, from "
+                        "the raw calibration the data was prepared from)")
     p.add_argument("--stereo-calib", type=Path, metavar="PATH",
                    help="calib_cam_to_cam-style file, or a folder of <id>.txt files, to read F and "
                         "B from P_rect_02/P_rect_03 instead of --focal/--baseline")
@@ -247,7 +249,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
                 median_scaling=args.median_scaling, min_depth=args.min_depth,
                 max_depth=args.max_depth, batch_size=args.batch_size,
                 keep_per_image=args.per_image, name=name, train_data=tdata,
-                progress=args.progress, limit=args.limit,
+                progress=args.progress, limit=args.limit, baseline=args.baseline,
             )
         if args.stereo2015 is not None:
             from mde.eval.stereo2015 import evaluate_stereo2015

@@ -259,18 +259,17 @@ def evaluate(
     train_data: str | None = None,
     progress: bool = False,
     limit: int | None = None,
+    baseline: float | None = None,
 ) -> EvalResult:
     """Evaluate one prediction source on ``data_dir/<split>``.
 
     ``source`` is a Predictor (its ``flip`` setting applies), a PredictionStore (``--predictions``),
     or a callable mapping a list of row dicts to a list of depth maps. ``limit`` scores only the
-    first N rows that have GT (smoke tests).
+    first N rows that have GT (smoke tests). A disparity model's prediction becomes depth
+    ``(fx/W)·B/d`` on the GT grid (:mod:`mde.eval.stereo_depth`), with ``baseline`` or, if it
+    is None, the baseline of each row's date from the raw calibration.
     """
     protocols = expand_protocols(protocols)
-    if getattr(source, "kind", "depth") == "disparity":
-        raise InputError(f"{getattr(source, 'checkpoint', None) or 'source'}: a disparity model "
-                         "(stereo objective); score it on KITTI 2015 with --stereo2015, the Eigen "
-                         "split needs depth")
     info: TestSetInfo = read_test_info(data_dir, split)
     label, tdata, generation, kind, path, sha, flip = _describe(source)
     scorer = _Scorer(protocols, median_scaling=median_scaling, min_depth=min_depth,
@@ -279,6 +278,8 @@ def evaluate(
     if kind == "predictions":
         def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
             return [source.get(r["key"]) for r in rows]
+    elif hasattr(source, "predict_batch") and getattr(source, "kind", "depth") == "disparity":
+        predict = _disparity_as_depth(source, info, baseline)
     elif hasattr(source, "predict_batch"):
         def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
             return list(source.predict_batch([r["image"] for r in rows]))
@@ -354,6 +355,23 @@ def evaluate(
         excluded_null=excluded_null,
         protocols=scorer.results(info.depth_source, flip),
     )
+
+
+def _disparity_as_depth(source: Any, info: TestSetInfo, baseline: float | None) -> Any:
+    """The rows → depth maps function of a disparity model (see :mod:`mde.eval.stereo_depth`)."""
+    from mde.eval.stereo_depth import disparity_to_depth, row_date, split_baselines
+
+    baselines: dict[str, float] = {}  # per date, read when a date first appears
+
+    def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
+        new = [r["key"] for r in rows if row_date(r["key"]) not in baselines]
+        if new:
+            baselines.update(split_baselines(info.split_dir, new, baseline))
+        disps = source.predict_batch([r["image"] for r in rows])
+        return [disparity_to_depth(d, float(r["fx"]) / float(r["width"]), baselines[row_date(r["key"])],
+                                   size=r["depth"].shape) for r, d in zip(rows, disps)]
+
+    return predict
 
 
 def evaluate_gt_variants(

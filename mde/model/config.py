@@ -13,6 +13,7 @@ layer that has a config.
 from __future__ import annotations
 
 import dataclasses
+import re
 from typing import Annotated, Any
 
 from pydantic import BeforeValidator, ConfigDict, Strict, StrictBool, StrictInt, StrictStr
@@ -20,7 +21,8 @@ from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from mde.model.wasp import resolve_rates
 
-__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "DROPOUT_PLACEMENTS", "Number", "STRICT"]
+__all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "DROPOUT_PLACEMENTS", "Number", "STRICT",
+           "STEREO_NAME", "stereo_variant"]
 
 
 def _yaml_number(value: Any) -> Any:
@@ -77,6 +79,19 @@ VARIANTS: dict[str, Variant] = {
     )
 }
 
+# The disparity models of the stereo objective (mde.model.stereo): the name pattern lives here,
+# without torch, so the training config can tell a stereo model from a depth model.
+STEREO_NAME = re.compile(r"^monodepth-effnet-(b[0-7])(-wasp)?$")
+
+
+def stereo_variant(name: str) -> tuple[Variant, str] | None:
+    """``(encoder variant, decoder "monodepth" | "wasp")`` of a stereo model name, else None."""
+    m = STEREO_NAME.match(name)
+    if m is None:
+        return None
+    return VARIANTS[f"effnet-{m.group(1)}-wasp"], "wasp" if m.group(2) else "monodepth"
+
+
 # Noisy Student's stochastic-depth rate; timm spreads it linearly over the blocks.
 DEFAULT_DROP_PATH_RATE = 0.2
 
@@ -122,9 +137,12 @@ class ModelConfig:
                 "dropout/drop_path_rate were given but noise=False; set noise=True to use them"
             )
 
-    def _check_values(self) -> None:
+    def _check_name(self) -> None:
         if self.name not in VARIANTS:
             raise ValueError(f"unknown model {self.name!r}; choose one of {sorted(VARIANTS)}")
+
+    def _check_values(self) -> None:
+        self._check_name()
         if not self.max_depth > 0:
             raise ValueError(f"max_depth must be > 0, got {self.max_depth!r}")
         _check_rate(self.dropout, "dropout")

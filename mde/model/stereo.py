@@ -25,7 +25,6 @@ coarse disparities into the finer levels, so its decoder stays the depth decoder
 from __future__ import annotations
 
 import dataclasses
-import re
 from collections.abc import Sequence
 from typing import Any, cast
 
@@ -35,7 +34,7 @@ from pydantic import StrictBool, StrictInt, StrictStr
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 from torch import Tensor, nn
 
-from mde.model.config import STRICT, VARIANTS, ModelConfig, Number, Variant, from_known_keys
+from mde.model.config import STRICT, VARIANTS, ModelConfig, Number, Variant, from_known_keys, stereo_variant
 from mde.model.decoder import LEVEL_WIDTHS, OUT_WIDTH, DepthDecoder, UpConv
 from mde.model.encoder import EfficientNetEncoder
 from mde.model.net import check_input
@@ -57,17 +56,16 @@ MAX_DISPARITY = 0.3  # Monodepth: disparity = 0.3 · sigmoid, a fraction of the 
 DECODERS = ("monodepth", "wasp")
 MONODEPTH_WIDTHS = (512, 256, 128, 64, 32, 16)  # strides 32, 16, 8, 4, 2, 1
 
-_NAME = re.compile(r"^monodepth-effnet-(b[0-7])(-wasp)?$")
 STEREO_MODELS: tuple[str, ...] = tuple(
     f"monodepth-effnet-{v.key}{suffix}" for suffix in ("", "-wasp") for v in VARIANTS.values()
 )
 
 
 def _parse(name: str) -> tuple[Variant, str]:
-    m = _NAME.match(name)
-    if m is None:
+    parsed = stereo_variant(name)
+    if parsed is None:
         raise ValueError(f"unknown stereo model {name!r}; choose one of {list(STEREO_MODELS)}")
-    return VARIANTS[f"effnet-{m.group(1)}-wasp"], "wasp" if m.group(2) else "monodepth"
+    return parsed
 
 
 @pydantic_dataclass(frozen=True, config=STRICT)

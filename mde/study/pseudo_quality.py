@@ -16,13 +16,15 @@ import numpy as np
 
 from mde.format import iter_rows
 
-__all__ = ["pseudo_label_quality", "loss_pixel_shares", "BANDS"]
+__all__ = ["pseudo_label_quality", "loss_pixel_shares", "exact_depth", "BANDS"]
 
 BANDS = (("top third", 0.0, 1 / 3), ("middle third", 1 / 3, 2 / 3), ("bottom third", 2 / 3, 1.0))
 CAP = 80.0
 
 
-def _exact_depth(world: Path, key: str, shape: tuple[int, int]) -> np.ndarray | None:
+def exact_depth(world: Path, key: str, shape: tuple[int, int]) -> np.ndarray | None:
+    """The synthetic world's exact depth of row ``key`` on an ``shape`` grid (None if the world
+    has no dense depth for it)."""
     drive_path, frame, side = key.split(" ")
     cam = "image_02" if side == "l" else "image_03"
     f = Path(world) / drive_path / "dense_depth" / cam / f"{int(frame):010d}.npy"
@@ -69,7 +71,7 @@ def pseudo_label_quality(pseudo_dir: Path, world: Path, select: tuple[str, float
     n_images = 0
     for key, item in labels.items():
         pred, conf = item if isinstance(item, tuple) else (item, None)
-        exact = _exact_depth(world, key, pred.shape)
+        exact = exact_depth(world, key, pred.shape)
         if exact is None:
             continue
         n_images += 1

@@ -17,12 +17,19 @@ __all__ = [
 ]
 
 CONFIG_HELP = ("YAML/TOML config file, or a preset name: thesis (default: B7, noisy teacher), "
-               "thesis-plain-teacher, tiny, small")
+               "thesis-plain-teacher, thesis-plus, tiny, small, demo, cpu-study, modified-monodepth, "
+               "modified-monodepth-aspp (the stereo objective, thesis Table 4.5)")
 
 TRAIN_DESCRIPTION = """\
-Supervised training on prepared shards (thesis schedule by default: Adam, lr 1e-4 halved every
-10 epochs from epoch 30, 50 epochs, batch 4). Trains on DATA/labeled, plus DATA/unlabeled with
-depth from --pseudo GEN_DIR when given. Validates on DATA/val each epoch.
+Training on prepared shards (thesis schedule by default: Adam, lr 1e-4 halved every 10 epochs
+from epoch 30, 50 epochs, batch 4). Supervised (the default): on DATA/labeled, plus
+DATA/unlabeled with depth from --pseudo GEN_DIR when given. Validates on DATA/val each epoch.
+
+Stereo (--set train.objective=stereo, or the presets modified-monodepth and
+modified-monodepth-aspp, thesis Table 4.5): Monodepth's self-supervision from the stereo pairs
+of every train split (prepare both cameras; e.g. --train-split monodepth --subset 0.333); a
+monodepth-effnet-bN[-wasp] disparity model; val depth = fx*B/disparity with each date's
+baseline from the raw calibration. Score it with `mde evaluate --stereo2015 DIR --table45`.
 
 Writes OUT/checkpoint.safetensors (a model file `mde evaluate --checkpoint` reads, and the resume
 state), OUT/history.jsonl, OUT/scalars.csv, OUT/config.json. Checkpoints are written every
@@ -32,6 +39,7 @@ saved step. DDP: torchrun --standalone --nproc-per-node=G -m mde.cli train ...
 Examples:
   mde train --data data/prepared --out runs/teacher --config thesis --set model.noise=true
   mde train --data data/prepared --out runs/t --config tiny --set train.epochs=3 --resume
+  mde train --data data/monodepth --out runs/stereo-b7 --config modified-monodepth-aspp
 """
 
 PSEUDO_DESCRIPTION = """\
@@ -115,7 +123,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     _add_config(p, "thesis")
     p.add_argument("--pseudo", type=Path, action="append", default=[], metavar="GEN_DIR",
                    help="also train on DATA/unlabeled with depth from this pseudo-label generation")
-    p.add_argument("--split", default="labeled", help="labeled split name (default labeled)")
+    p.add_argument("--split", action="append", default=None, metavar="NAME",
+                   help="training split of DATA (repeatable; default labeled, or with train.objective = stereo "
+                        "every train split there is: labeled and unlabeled, whose depth it does not read)")
     p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.safetensors (a complete one is left as is)")
     p.add_argument("--name", default=None, help="row label for tables (default Teacher / Student-g)")
     p.add_argument("--generation", type=int, default=None, help="generation number stored in the checkpoint "
@@ -134,7 +144,10 @@ def run_train(a: argparse.Namespace) -> int:
         print(dump_yaml(cfg), end="")
         return EXIT_OK
     data = _need_dir(a.data, "--data")
-    sources = [SourceSpec(data / a.split)]
+    stereo = cfg.train.objective == "stereo"
+    splits = a.split or (["labeled"] if not stereo else
+                         [s for s in ("labeled", "unlabeled") if (data / s / "manifest.json").is_file()] or ["labeled"])
+    sources = [SourceSpec(data / sp) for sp in splits]
     for pd in a.pseudo:
         _need_dir(pd, "--pseudo")
         if not (Path(pd) / "manifest.json").is_file():
@@ -144,10 +157,11 @@ def run_train(a: argparse.Namespace) -> int:
         if not (s.path / "manifest.json").is_file():
             raise MissingInputError(f"{s.path}: no prepared split here (no manifest.json)")
     gen = a.generation if a.generation is not None else (1 if a.pseudo else 0)
-    name = a.name or default_name(gen)
+    name = a.name or (f"Stereo {cfg.model.name}" if stereo else default_name(gen))
+    train_data = "stereo pairs" if stereo else "GT" if not a.pseudo else "unl. + GT"
     with hold(a.out, "mde train"):
         res = train(TrainJob(config=cfg, sources=sources, out=a.out, val_data=data, name=name, generation=gen,
-                             train_data="GT" if not a.pseudo else "unl. + GT", resume=a.resume,
+                             train_data=train_data, resume=a.resume,
                              on_step=_callbacks(a).on_step))
     state = "already complete" if res.already_complete else f"{res.steps} steps, {res.epochs} epochs"
     print(f"{name}: {state}; checkpoint {res.checkpoint} (sha256 {res.sha256[:12]})")

@@ -50,7 +50,7 @@ from pydantic.dataclasses import dataclass
 
 from mde.data.augment import PRESETS as AUGMENT_PRESETS
 from mde.errors import ConfigError, InputError
-from mde.model.config import STRICT, ModelConfig, Number
+from mde.model.config import STRICT, VARIANTS, ModelConfig, Number, Variant, stereo_variant
 from mde.train.presets import PRESETS
 
 __all__ = [
@@ -81,18 +81,49 @@ Compression = Literal["zstd", "lz4", "none"]
 @dataclass(frozen=True, config=STRICT)
 class ModelSection(ModelConfig):
     """The model's own config, as given: it may carry noise rates while ``noise`` is off (a
-    student overlay or ``for_generation`` turns noise on); ``model_config()`` drops them."""
+    student overlay or ``for_generation`` turns noise on); ``model_config()`` drops them.
+
+    ``name`` may also be a disparity model of the stereo objective (``monodepth-effnet-bN``,
+    ``monodepth-effnet-bN-wasp``; ``train.objective = stereo``): the encoder and noise keys mean
+    the same there, ``max_depth`` and ``dropout_at`` do not apply and must stay at their defaults.
+    """
 
     def __post_init__(self) -> None:
         self._check_values()
 
-    def model_config(self) -> ModelConfig:
-        """The ``mde.model.ModelConfig`` this section describes."""
+    def _check_name(self) -> None:
+        if not self.is_stereo:
+            if self.name not in VARIANTS:
+                raise ValueError(f"unknown model {self.name!r}; choose a depth model {sorted(VARIANTS)} or, "
+                                 "with train.objective = stereo, monodepth-effnet-b0 … b7 (optionally -wasp)")
+            return
+        if self.max_depth != 80.0 or self.dropout_at != "wasp":
+            raise ValueError(f"{self.name} predicts disparity: model.max_depth and model.dropout_at do not apply "
+                             "(leave them at 80.0 and wasp)")
+
+    @property
+    def is_stereo(self) -> bool:
+        """A disparity model of the stereo objective."""
+        return stereo_variant(self.name) is not None
+
+    @property
+    def variant(self) -> Variant:
+        parsed = stereo_variant(self.name)
+        return VARIANTS[self.name] if parsed is None else parsed[0]
+
+    def model_config(self) -> Any:  # ModelConfig | mde.model.stereo.StereoModelConfig
+        """The ``mde.model`` config this section describes (a ``StereoModelConfig`` for a
+        disparity model; imported then, as it needs torch)."""
         d = dataclasses.asdict(self)
         if not self.noise:
             # A plain model carries no noise rates; keep configs that set them for students valid.
             d["dropout"] = None
             d["drop_path_rate"] = None
+        if self.is_stereo:
+            from mde.model.stereo import StereoModelConfig
+
+            del d["max_depth"], d["dropout_at"]
+            return StereoModelConfig(**d)
         return ModelConfig(**d)
 
 
@@ -124,8 +155,10 @@ class DataSection:
         except InputError as e:  # the loader's parser; pydantic reports ValueErrors with the location
             raise ValueError(str(e)) from None
 
-    def resolved_augment(self, noise: bool) -> str | dict[str, Any]:
+    def resolved_augment(self, noise: bool, objective: str = "supervised") -> str | dict[str, Any]:
         if self.augment == "auto":
+            if objective == "stereo":  # Monodepth's recipe: flip-swap and its colour block, noise or not
+                return "monodepth"
             return "default" if noise else "none"
         return self.augment
 
@@ -181,6 +214,10 @@ class TrainSection:
     # over its own training set (the thesis: a student over 7× the frames takes ~7× the steps);
     # "steps" = every student takes the teacher's number of steps.
     budget: Literal["epochs", "steps"] = "epochs"
+    # What the model learns from (issue 14): "supervised" = depth GT / pseudo-labels with the
+    # SILog loss (the thesis's pipeline); "stereo" = Monodepth's self-supervision from stereo
+    # pairs (mde.stereo.stereo_loss; a monodepth-effnet-* model; no depth is read).
+    objective: Literal["supervised", "stereo"] = "supervised"
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -242,6 +279,7 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("loss", "confidence_threshold"): 0.5,
     ("loss", "confidence_keep"): 0.8,
     ("pseudo", "mc_passes"): 8,
+    ("train", "objective"): "supervised",
 }
 
 
@@ -346,6 +384,7 @@ class Config:
             raise bad("train.steps_per_epoch must be ≥ 1 or null")
         if t.checkpoint_every < 0 or t.log_every < 1:
             raise bad("train.checkpoint_every must be ≥ 0 and train.log_every ≥ 1")
+        self._validate_objective(bad)
         if p.batch_size < 1 or p.shard_rows < 1:
             raise bad("pseudo.batch_size and pseudo.shard_rows must be ≥ 1")
         if it.generations < 0:
@@ -363,6 +402,25 @@ class Config:
             if student.loss.confidence != "off" and not self.pseudo.confidence:
                 raise bad(f"iterate.student: loss.confidence = {student.loss.confidence} reads the pseudo-labels' "
                           "confidence: set pseudo.confidence = flip or mc_dropout")
+
+
+    def _validate_objective(self, bad: Any) -> None:
+        """The model must predict what the objective trains; the supervised loss's levers have
+        no meaning under the stereo loss, so setting one is an error rather than ignored."""
+        m, lo, d = self.model, self.loss, self.data
+        if self.train.objective == "supervised":
+            if m.is_stereo:
+                raise bad(f"model.name {m.name} predicts disparity: set train.objective = stereo, or choose a "
+                          "depth model (effnet-bN-wasp)")
+            return
+        if not m.is_stereo:
+            raise bad(f"train.objective = stereo trains a disparity model: set model.name to monodepth-effnet-bN "
+                      f"or monodepth-effnet-bN-wasp (got {m.name})")
+        supervised = {"loss.balance": (lo.balance, "pooled"), "loss.pseudo_coverage": (lo.pseudo_coverage, "full"),
+                      "loss.confidence": (lo.confidence, "off"), "data.unlabeled_ratio": (d.unlabeled_ratio, 0)}
+        set_ = [k for k, (v, default) in supervised.items() if v != default]
+        if set_:
+            raise bad(f"{', '.join(set_)}: supervised-loss options have no meaning with train.objective = stereo")
 
 
 # Each section's default factory is its class.

@@ -76,7 +76,9 @@ class _NativeAdapter:
 def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str | dict[str, Any], seed: int, rank: int = 0,
                 world_size: int = 1, shuffle: bool = True, drop_last: bool = True, threads: int | None = None,
                 prefetch: int = 2, output_size: tuple[int, int] | None = None,
-                confidence: bool = False) -> _NativeAdapter:
+                confidence: bool = False, pairs: bool = False, normalize: str = "imagenet") -> _NativeAdapter:
+    """The Rust loader over ``sources``; ``pairs=True`` yields stereo pairs (``image_right``),
+    ``normalize="none"`` RGB in [0, 1] (what the stereo loss compares)."""
     from mde.data import ShardLoader, Source
 
     for s in sources:
@@ -88,7 +90,7 @@ def make_loader(sources: list[SourceSpec], batch_size: int, *, augment: str | di
             for s in sources]
     ld = ShardLoader(srcs, batch_size, augment=augment, seed=seed, rank=rank, world_size=world_size,
                      shuffle=shuffle, drop_last=drop_last, threads=threads, prefetch=prefetch,
-                     normalize="imagenet", output_size=output_size, confidence=confidence)
+                     normalize=normalize, output_size=output_size, confidence=confidence, pairs=pairs)
     return _NativeAdapter(ld)
 
 

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from mde import __version__
-from mde.errors import InputError, MissingInputError
+from mde.errors import ConfigError, InputError, MissingInputError
 from mde.format import MANIFEST, manifest_path, read_json_or_empty, remove_stale_temps, sha256_file, write_json_atomic
 from mde.train import ddp
 from mde.train.budget import describe_rule, generation_config, split_rows
@@ -113,6 +113,9 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         if job.progress is not None:
             ov["train"]["progress"] = job.progress
         cfg = cfg.replace(ov, where="iterate options")
+    if cfg.train.objective != "supervised":
+        raise ConfigError(f"train.objective = {cfg.train.objective}: mde iterate trains depth models on GT and "
+                          "pseudo-labels; train a stereo model with `mde train` (e.g. --config modified-monodepth)")
     G = cfg.iterate.generations if job.generations is None else int(job.generations)
     if G < 0:
         raise InputError("--generations must be ≥ 0")

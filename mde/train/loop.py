@@ -46,7 +46,15 @@ from mde.format import (
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, config_hash, lr_factor
-from mde.train.data import PairedLoader, SourceSpec, make_loader, normalize_images, split_size
+from mde.train.data import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    PairedLoader,
+    SourceSpec,
+    make_loader,
+    normalize_images,
+    split_size,
+)
 from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
 from mde.train.scalars import Scalars
 from mde.train.state import RunFacts, RunSpec, TrainState
@@ -58,6 +66,8 @@ __all__ = ["TrainJob", "TrainResult", "TrainState", "Trainer", "train", "resolve
 
 CHECKPOINT = ckpt_io.FILE_NAME
 HISTORY = "history.jsonl"
+# The stereo objective's loss parts recorded per epoch (mde.stereo.StereoLossTerms, unweighted)
+STEREO_TERMS = ("appearance", "smoothness", "lr_consistency")
 
 
 @dataclass
@@ -139,6 +149,9 @@ class Trainer:
         self.out = Path(job.out)
         self.ck_path = self.out / CHECKPOINT
         self.stop = StopFlag()
+        # train.objective = stereo: Monodepth's self-supervision from stereo pairs (issue 14)
+        self.stereo = self.cfg.train.objective == "stereo"
+        self._terms: dict[str, float] = {}  # the parts of the last step's loss (stereo)
 
     def run(self) -> TrainResult:
         done = self.build()
@@ -247,13 +260,18 @@ class Trainer:
 
         def loader(sources: list[SourceSpec], batch: int, seed: int) -> Any:
             return make_loader(
-                sources, batch, augment=cfg.data.resolved_augment(cfg.model.noise), seed=seed,
+                sources, batch, augment=cfg.data.resolved_augment(cfg.model.noise, cfg.train.objective), seed=seed,
                 rank=self.dist.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
                 prefetch=cfg.data.prefetch, output_size=self.size if cfg.data.input_size else None,
                 confidence=self.wants_confidence,
+                # stereo: both views of a frame per sample, RGB in [0, 1] for the photometric loss
+                pairs=self.stereo, normalize="none" if self.stereo else "imagenet",
             )
 
         pseudo = [s for s in self.job.sources if s.depth_from is not None]
+        if self.stereo and pseudo:
+            raise InputError(f"train.objective = stereo learns from stereo pairs, not depth: drop the pseudo-label "
+                             f"source {pseudo[0].depth_from}")
         # The loader delivers confidence maps only when the loss reads them (and there are
         # pseudo-labels to have them): the thesis's batches stay as they were.
         self.wants_confidence = cfg.loss.confidence != "off" and bool(pseudo)
@@ -344,7 +362,16 @@ class Trainer:
         d = self.cfg.data
         if self.main and self.job.val_data is not None and d.val_split:
             if manifest_path(Path(self.job.val_data) / d.val_split).is_file():
-                return _ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
+                val = _ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
+                if self.stereo and len(val):
+                    from mde.eval.stereo_depth import split_baselines
+
+                    try:
+                        val.baselines = split_baselines(Path(self.job.val_data) / d.val_split, val.keys)
+                    except InputError as e:
+                        raise InputError(f"validating a disparity model: {e}; or train without validation "
+                                         "(--set data.val_split=\"\")") from None
+                return val
         return None
 
     def _write_config(self) -> None:
@@ -395,6 +422,8 @@ class Trainer:
             s.optimizer.step()
             s.loss_sum += lv
             s.loss_n += 1
+            for k, v in self._terms.items():
+                s.term_sums[k] = s.term_sums.get(k, 0.0) + v
         else:
             s.skipped += 1
         s.batch += 1
@@ -413,30 +442,54 @@ class Trainer:
     def _forward_backward(self, b: dict[str, Any]) -> float:
         import torch
 
-        from mde.model import silog_loss
-
-        dev, lo = self.device, self.cfg.loss
-        x = torch.from_numpy(np.asarray(b["image"])).to(dev, non_blocking=True)
-        y = torch.from_numpy(np.asarray(b["depth"])).to(dev, non_blocking=True)
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
+        x = torch.from_numpy(np.asarray(b["image"])).to(self.device, non_blocking=True)
         if tuple(x.shape[-2:]) != tuple(self.size):
             raise InputError(f"loader produced {tuple(x.shape[-2:])} batches, expected {self.size}")
-        with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
-            pred = self.net(x)
-        if lo.balance == "pooled" and self.top_fraction == 0 and not self.wants_confidence:
-            # the thesis's loss, exactly as before
-            loss = silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
-        else:
-            from mde.train.objective import batch_loss
-
-            is_pseudo = torch.from_numpy(self.pseudo_lut[np.asarray(b["source"])]).to(dev)
-            conf = b.get("confidence")
-            c = None if conf is None else torch.from_numpy(np.asarray(conf)).to(dev, non_blocking=True)
-            loss = batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction, c)
+        loss = self._stereo_loss(b, x) if self.stereo else self._supervised_loss(b, x)
         self.state.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         return float(loss.detach())
+
+    def _forward(self, x: Any) -> Any:
+        import torch
+
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(device_type=self.device.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
+            return self.net(x)
+
+    def _supervised_loss(self, b: dict[str, Any], x: Any) -> Any:
+        import torch
+
+        from mde.model import silog_loss
+
+        dev, lo = self.device, self.cfg.loss
+        y = torch.from_numpy(np.asarray(b["depth"])).to(dev, non_blocking=True)
+        pred = self._forward(x)
+        if lo.balance == "pooled" and self.top_fraction == 0 and not self.wants_confidence:
+            # the thesis's loss, exactly as before
+            return silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
+        from mde.train.objective import batch_loss
+
+        is_pseudo = torch.from_numpy(self.pseudo_lut[np.asarray(b["source"])]).to(dev)
+        conf = b.get("confidence")
+        c = None if conf is None else torch.from_numpy(np.asarray(conf)).to(dev, non_blocking=True)
+        return batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction, c)
+
+    def _stereo_loss(self, b: dict[str, Any], left: Any) -> Any:
+        """Monodepth's loss of the pair (``left`` and ``image_right`` in [0, 1]); the network
+        sees the left view ImageNet-normalised, as the predictor feeds it."""
+        import torch
+
+        from mde.stereo import stereo_loss
+
+        right = torch.from_numpy(np.asarray(b["image_right"])).to(self.device, non_blocking=True)
+        mean = torch.tensor(IMAGENET_MEAN, device=left.device).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, device=left.device).view(1, 3, 1, 1)
+        terms = stereo_loss(self._forward((left - mean) / std), left, right)
+        self._terms = {k: float(v.detach()) for k, v in
+                       zip(STEREO_TERMS, (terms.appearance, terms.smoothness, terms.lr))}
+        return terms.total
 
     def _log_step(self, loss: float, lr: float) -> None:
         s, t = self.state, self.cfg.train
@@ -453,6 +506,9 @@ class Trainer:
             "generation": job.generation, "name": job.name, "epoch": s.epoch + 1,
             "loss": tot[0] / tot[1] if tot[1] else float("nan"), "lr": lr, "steps": s.step, "skipped": s.skipped,
         }
+        if self.stereo:  # the loss's parts, each an epoch mean like the loss (every rank calls the reduce)
+            parts = ddp.all_reduce_sum([s.term_sums.get(k, 0.0) for k in STEREO_TERMS])
+            rec.update({k: v / tot[1] if tot[1] else float("nan") for k, v in zip(STEREO_TERMS, parts)})
         if self.val is not None and len(self.val):
             rec.update({f"val_{k}": v for k, v in self.validate().items()})
         self.facts.epoch_seconds.append(round(time.perf_counter() - started, 3))
@@ -471,6 +527,8 @@ class Trainer:
         if epoch in self.cfg.train.keep_epochs:
             shutil.copyfile(self.ck_path, self.out / f"epoch-{epoch:03d}.safetensors")
         msg = f"{self.job.name}: epoch {epoch}/{epochs} loss {rec['loss']:.4f} lr {lr:.3g}"
+        if "appearance" in rec:
+            msg += f" (photometric {rec['appearance']:.4f})"
         if "val_abs_rel" in rec:
             msg += (f" | val AbsRel {rec['val_abs_rel']:.3f} RMSE {rec['val_rmse']:.3f} "
                     f"δ1 {rec['val_a1']:.3f} ({rec['val_n']} img)")
@@ -495,7 +553,15 @@ class Trainer:
                 if tuple(x.shape[-2:]) != self.size:
                     x = F.interpolate(x, size=self.size, mode="bilinear", align_corners=False, antialias=True)
                 with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
-                    y = model(x).float()[:, 0].cpu().numpy()
+                    out = model(x)
+                if self.stereo:  # the left disparity → depth (fx/W)·B/d on the GT grid
+                    from mde.eval.stereo_depth import disparity_to_depth, row_date
+
+                    disp = out[0][:, 0].float().cpu().numpy()
+                    y = [disparity_to_depth(d, val.fx_over_w[i + j], val.baselines[row_date(val.keys[i + j])],
+                                            size=val.depths[i + j].shape) for j, d in enumerate(disp)]
+                else:
+                    y = list(out.float()[:, 0].cpu().numpy())
                 frames += list(zip(val.keys[i : i + batch], y, val.depths[i : i + batch]))
         model.train(was_training)
         res = score_frames(frames, protocols=("none",))["none"]
@@ -532,12 +598,15 @@ class _ValSet:
         self.keys: list[str] = []
         self.images: list[np.ndarray] = []
         self.depths: list[np.ndarray] = []
+        self.fx_over_w: list[float] = []  # a disparity model's depth is (fx/W)·B/d
+        self.baselines: dict[str, float] = {}  # per date; filled for a disparity model
         for row in iter_test_rows(data_dir, split):
             if row["depth"] is None:
                 continue
             self.keys.append(row["key"])
             self.images.append(np.array(row["image"]))
             self.depths.append(np.array(row["depth"]))
+            self.fx_over_w.append(float(row["fx"]) / float(row["width"]))
             if limit is not None and len(self.keys) >= limit:
                 break
 

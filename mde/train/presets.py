@@ -55,6 +55,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+# Thesis Table 4.5 (issue 14): Modified Monodepth, trained self-supervised on stereo pairs with
+# Monodepth's loss and augmentation. Monodepth's schedule is the thesis's defaults already (Adam
+# 1e-4, halved after epochs 30 and 40, 50 epochs; batch 4, the thesis's choice over Monodepth's
+# 8), at 256×512 from the prepared size; no pretrained weights. "Eff." is the EfficientNet-B7
+# encoder with Monodepth's decoder, "Eff.&ASPP" the same encoder with mde's WASP decoder.
+PRESETS["modified-monodepth"] = {"model": {"name": "monodepth-effnet-b7"}, "train": {"objective": "stereo"}}
+PRESETS["modified-monodepth-aspp"] = {"model": {"name": "monodepth-effnet-b7-wasp"}, "train": {"objective": "stereo"}}
+
 # The CPU study (``mde study --config cpu-study``): the demo's model and data settings; 8 epochs
 # (lr halved from epoch 5 on, every epoch) so 3 seeds fit ~45 min on 2 cores.
 PRESETS["cpu-study"] = {

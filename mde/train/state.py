@@ -44,6 +44,9 @@ class TrainState:
     loss_sum: float = 0.0  # this epoch, this rank: summed finite losses, their count, skipped steps
     loss_n: int = 0
     skipped: int = 0
+    # this epoch, this rank: summed parts of the loss (the stereo objective's appearance,
+    # smoothness and left-right terms), recorded in the epoch's history as their means
+    term_sums: dict[str, float] = field(default_factory=dict)
     history: list[dict[str, Any]] = field(default_factory=list)
 
     def to_checkpoint(self, spec: RunSpec, *, complete: bool, rng: list[dict[str, Any]]) -> dict[str, Any]:
@@ -59,6 +62,8 @@ class TrainState:
             "epoch_loss": [self.loss_sum, self.loss_n, self.skipped],
             "steps_per_epoch": spec.steps_per_epoch, "world_size": spec.world_size,
             "history": self.history, "complete": complete, "rng": rng,
+            # only when there are terms: a supervised checkpoint's bytes stay as they were
+            **({"epoch_terms": dict(self.term_sums)} if self.term_sums else {}),
         }
 
     @classmethod
@@ -74,6 +79,7 @@ class TrainState:
         ckpt_io.set_rng_state(rngs[rank % len(rngs)])
         return cls(model, optimizer, scheduler, epoch=int(ck["epoch"]), batch=int(ck["batch"]),
                    step=int(ck["step"]), loss_sum=loss_sum, loss_n=loss_n, skipped=skipped,
+                   term_sums={k: float(v) for k, v in ck.get("epoch_terms", {}).items()},
                    history=list(ck.get("history", [])))
 
     def finish_epoch(self, record: dict[str, Any]) -> None:
@@ -81,6 +87,7 @@ class TrainState:
         self.epoch += 1
         self.batch = 0
         self.loss_sum, self.loss_n, self.skipped = 0.0, 0, 0
+        self.term_sums = {}
 
 
 @dataclass

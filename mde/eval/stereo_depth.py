@@ -1,0 +1,72 @@
+"""Depth from a disparity model on prepared KITTI-raw rows (validation, ``mde evaluate --data``).
+
+A disparity model (``train.objective = stereo``) predicts the left view's disparity ``d`` as a
+fraction of the image width. On a row of stored width ``W`` with focal length ``fx`` at that
+size (both stored in the row) the disparity is ``d·W`` pixels and the depth
+
+    Z = fx · B / (d · W) = (fx / W) · B / d,
+
+where ``fx / W`` does not change when the image is resized, so the prediction may be resized
+to the GT grid first (bilinear, as disparity: Monodepth's order) and converted there.
+
+``B`` is the stereo baseline of the row's recording date: ``(P_rect_02[0,3] − P_rect_03[0,3]) /
+P_rect_02[0,0]`` of the ``calib_cam_to_cam.txt`` under the raw root the dataset was prepared
+from (its manifest's ``source_root``; 0.532–0.537 m on KITTI's dates, where Monodepth's KITTI
+2015 scoring uses 0.54 for every frame), or one value given by the caller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from mde.errors import MissingInputError
+from mde.eval.resize import resize_bilinear
+from mde.format import Manifest
+
+__all__ = ["row_date", "split_baselines", "disparity_to_depth", "MIN_DISPARITY"]
+
+# A disparity below this (a fraction of the width) is treated as this: depth stays finite and
+# the evaluator's clamp to max_depth decides (1e-6 of 1242 px is ~300 km at KITTI's f·B).
+MIN_DISPARITY = 1e-6
+
+
+def row_date(key: str) -> str:
+    """``2011_09_26`` of a row key ``2011_09_26/<drive> <frame> <side>``."""
+    return key.split("/", 1)[0]
+
+
+def split_baselines(split_dir: str | Path, keys: Iterable[str], baseline: float | None = None) -> dict[str, float]:
+    """Baseline (metres) per recording date of ``keys``: ``baseline`` for all of them when
+    given, else read from the raw calibration the split was prepared from."""
+    dates = sorted({row_date(k) for k in keys})
+    if baseline is not None:
+        if not baseline > 0:
+            raise ValueError(f"baseline must be > 0 metres, got {baseline}")
+        return {d: float(baseline) for d in dates}
+    from mde.eval.stereo2015 import read_stereo_calibration
+
+    man = Manifest.read(split_dir)
+    root = man.meta.get("source_root") or man.options.get("raw")
+    out = {}
+    for d in dates:
+        calib = Path(str(root)) / d / "calib_cam_to_cam.txt" if root else None
+        if calib is None or not calib.is_file():
+            where = calib if calib is not None else f"{split_dir}/manifest.json (no source_root)"
+            raise MissingInputError(
+                f"{where}: not found; a disparity model's depth needs the stereo baseline of {d}. "
+                "Give it directly (mde evaluate --baseline METRES), or make the raw root available again")
+        out[d] = read_stereo_calibration(calib)[1]
+    return out
+
+
+def disparity_to_depth(disparity: np.ndarray, fx_over_width: float, baseline: float,
+                       size: tuple[int, int] | None = None) -> np.ndarray:
+    """Depth in metres of a disparity map (a fraction of the width), resized to ``size``
+    (H, W) first when given."""
+    d = np.asarray(disparity, np.float64)
+    if size is not None and d.shape != tuple(size):
+        d = resize_bilinear(d, size)
+    return (float(fx_over_width) * float(baseline) / np.maximum(d, MIN_DISPARITY)).astype(np.float32)
