@@ -17,7 +17,8 @@ pytest.importorskip("torch")
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tools" / "gpu_check.py"
 KEYS = {"train_loader_samples_s", "train_synthetic_samples_s", "train_compile_samples_s", "train_compile_warmup_s",
-        "pseudo_label_frames_s", "pseudo_label_bf16_frames_s", "iterate_smoke_ok", "device", "torch_version",
+        "pseudo_label_frames_s", "pseudo_label_bf16_frames_s", "iterate_smoke_ok", "train_stereo_samples_s",
+        "train_stereo_monodepth_samples_s", "device", "torch_version",
         "errors", "sections", "loader_efficiency", "dry_run", "environment", "settings", "total_s"}
 
 
@@ -36,17 +37,18 @@ def test_dry_run_runs_every_section_and_ends_with_one_json_line(synthetic_world,
     assert KEYS <= set(doc), KEYS - set(doc)
     assert doc["errors"] == {}, doc["errors"]
     assert doc["dry_run"] is True and doc["device"] == "cpu" and doc["torch_version"]
-    for k in ("train_loader_samples_s", "train_synthetic_samples_s", "train_compile_samples_s", "pseudo_label_frames_s"):
+    for k in ("train_loader_samples_s", "train_synthetic_samples_s", "train_compile_samples_s", "pseudo_label_frames_s",
+              "train_stereo_samples_s", "train_stereo_monodepth_samples_s"):
         assert isinstance(doc[k], float) and doc[k] > 0, (k, doc[k])
     assert doc["pseudo_label_bf16_frames_s"] is None  # CUDA only
     assert doc["iterate_smoke_ok"] is True
     smoke = doc["sections"]["iterate_smoke"]
     assert [t["gt_variant"] for t in smoke["tables"]] == ["annotated", "velo_x"]  # both test GTs
     assert list(doc["sections"]) == ["data", "train_synthetic", "train_loader", "pseudo_label", "iterate_smoke",
-                                     "train_compile"]
+                                     "train_stereo", "train_compile"]
     # one readable line per section above the JSON
     lines = p.stdout.strip().splitlines()
-    assert len(lines) == 7 and all(line.split()[0] in doc["sections"] for line in lines[:-1])
+    assert len(lines) == 8 and all(line.split()[0] in doc["sections"] for line in lines[:-1])
 
 
 def test_a_failing_hanging_or_crashing_section_leaves_the_others(synthetic_world, tmp_path):

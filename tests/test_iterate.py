@@ -232,17 +232,23 @@ def test_ddp_two_processes_pseudo_labels_equal_one_process(reference_run, tiny_d
     assert man2["fingerprint"] == read_json(tmp_path / "w1" / "manifest.json")["fingerprint"]
 
 
-def test_ddp_training_two_processes(tiny_data, tmp_path):
+@pytest.mark.parametrize("objective", ["supervised", "stereo"])
+def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
     out = tmp_path / "ddp"
     args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", "tiny", "--no-progress",
             "--set", "data.input_size=null", "--set", "train.epochs=1", "--set", "train.steps_per_epoch=2",
             "--set", "data.val_limit=2"]
+    if objective == "stereo":  # every parameter of the disparity model gets a gradient (DDP checks)
+        args += ["--set", "train.objective=stereo", "--set", "model.name=monodepth-effnet-b0-wasp"]
     p = torchrun(2, args)
     assert p.returncode == 0, p.stderr[-4000:]
     info = read_json(out / "train.json")
     assert info["world_size"] == 2
     hist = [json.loads(x) for x in (out / "history.jsonl").read_text().splitlines()]
     assert len(hist) == 1 and hist[0]["steps"] == 2 and np.isfinite(hist[0]["loss"])
+    if objective == "stereo":  # the parts are reduced over the ranks like the loss
+        assert hist[0]["loss"] == pytest.approx(hist[0]["appearance"] + 0.1 * hist[0]["smoothness"]
+                                                + hist[0]["lr_consistency"], rel=1e-4)
     from mde.eval.predictor import load_predictor
 
     assert load_predictor(out / "checkpoint.safetensors").input_size == (32, 64)

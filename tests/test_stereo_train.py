@@ -229,10 +229,13 @@ def test_stereo_refuses_pseudo_labels_and_pair_breaking_augmentation(tiny_data, 
 
 def test_evaluate_cli_scores_a_disparity_checkpoint_on_the_eigen_style_split(tiny_data, tmp_path, capsys):
     out = tmp_path / "st"
-    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", "tiny", "--split", "labeled"]
+    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", "tiny", "--split", "labeled",
+            "--objective", "stereo"]  # the flag stands for --set train.objective=stereo
     for s in STEREO + ["train.epochs=1", "train.steps_per_epoch=2"]:
-        args += ["--set", s]
+        if s != "train.objective=stereo":
+            args += ["--set", s]
     assert mde_main(args) == 0
+    assert json.loads((out / "config.json").read_text())["config"]["train"]["objective"] == "stereo"
     assert [Path(s["path"]).name for s in json.loads((out / "config.json").read_text())["sources"]] == ["labeled"]
     capsys.readouterr()
     assert mde_main(["evaluate", "--checkpoint", str(out / "checkpoint.safetensors"), "--data", str(tiny_data),

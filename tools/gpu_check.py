@@ -17,6 +17,9 @@ so one failure (a poisoned CUDA context included) still leaves the others to rep
 ``iterate_smoke``   ``mde iterate`` (the CLI, in the worker) for 2 generations on the GPU (B0, a few
                     steps per model), checked for a complete run with finite figures on both test GT
                     variants; the teacher's train.json says whether bf16 and channels_last were on.
+``train_stereo``    the stereo objective's training samples/s (thesis Table 4.5; tools/bench_stereo.py):
+                    monodepth-effnet-B7-wasp and monodepth-effnet-B7 at 256×512 on an in-memory
+                    pair (bf16 + channels_last, Monodepth's loss, Adam).
 ``train_compile``   ``train_synthetic`` with ``torch.compile`` (compile time reported apart); run
                     last, so the time budget cuts it first.
 
@@ -24,6 +27,7 @@ Not covered: NCCL and SyncBatchNorm (DDP needs two GPUs; NCCL refuses two ranks 
 
 The last stdout line is one JSON object: ``train_loader_samples_s``, ``train_synthetic_samples_s``,
 ``train_compile_samples_s``, ``train_compile_warmup_s``, ``pseudo_label_frames_s``,
+``train_stereo_samples_s`` (the -wasp model), ``train_stereo_monodepth_samples_s``,
 ``pseudo_label_bf16_frames_s``, ``iterate_smoke_ok``, ``device``, ``torch_version``, ``errors``
 (section → message, empty when all ran) and ``sections`` (every section's details).
 
@@ -51,7 +55,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 # train_compile last: its compile time is the least predictable, so the time budget cuts it first.
-SECTIONS = ("data", "train_synthetic", "train_loader", "pseudo_label", "iterate_smoke", "train_compile")
+SECTIONS = ("data", "train_synthetic", "train_loader", "pseudo_label", "iterate_smoke", "train_stereo",
+            "train_compile")
 RESULT_TAG = "GPU_CHECK_SECTION "  # the worker's result line of a section starts with this
 START_TAG = "GPU_CHECK_START "  # ... and the line saying it starts one
 ENV_TAG = "GPU_CHECK_ENV "  # ... and the line describing its torch and device
@@ -73,13 +78,13 @@ def settings(a: argparse.Namespace) -> dict[str, Any]:
              "warmup": 1, "drives": 4, "frames": 3, "pseudo_batch": 4, "pseudo_min_s": 0, "smoke_model": "effnet-b0-wasp",
              "smoke_steps": 1, "smoke_epochs": 1, "smoke_batch": 2, "compile_backend": "eager", "threads": 1,
              "timeouts": {"data": 150, "train_synthetic": 60, "train_loader": 60, "train_compile": 90,
-                          "pseudo_label": 60, "iterate_smoke": 180}}
+                          "pseudo_label": 60, "iterate_smoke": 180, "train_stereo": 90}}
     else:
         s = {"device": "cuda", "model": a.model, "size": [256, 512], "batch": a.batch, "steps": 30,
              "warmup": 5, "drives": 8, "frames": 12, "pseudo_batch": 8, "pseudo_min_s": 5, "smoke_model": "effnet-b0-wasp",
              "smoke_steps": 4, "smoke_epochs": 2, "smoke_batch": 4, "compile_backend": "inductor", "threads": None,
              "timeouts": {"data": 120, "train_synthetic": 90, "train_loader": 90, "train_compile": 210,
-                          "pseudo_label": 90, "iterate_smoke": 180}}
+                          "pseudo_label": 90, "iterate_smoke": 180, "train_stereo": 120}}
     if a.steps:
         s["steps"] = a.steps
     s["world"] = str(a.world) if a.world else None
@@ -217,6 +222,23 @@ def section_train_synthetic(s: dict[str, Any], work: Path, compile_model: bool =
     r = _timed_steps(step, itertools.repeat((x, y)), dev, s["warmup"], s["steps"])
     return {**r, "model": s["model"], "batch": s["batch"], "size": s["size"], "bf16": amp, "channels_last": cl,
             "compile": s["compile_backend"] if compile_model else None, "device": dev, **_mem(dev)}
+
+
+def section_train_stereo(s: dict[str, Any], work: Path) -> dict[str, Any]:
+    sys.path.insert(0, str(ROOT / "tools"))
+    import bench_stereo
+
+    dev = _setup(s)
+    cuda = dev.startswith("cuda")
+    variant = s["model"].split("-")[1]  # effnet-b7-wasp → b7
+    hw = (int(s["size"][0]), int(s["size"][1]))
+    out: dict[str, Any] = {"batch": s["batch"], "size": s["size"], "bf16": cuda, "channels_last": cuda, "device": dev}
+    for key, name in (("samples_s", f"monodepth-effnet-{variant}-wasp"),
+                      ("monodepth_samples_s", f"monodepth-effnet-{variant}")):
+        out[key] = bench_stereo.samples_per_s(name, s["batch"], hw, __import__("torch").device(dev), cuda, cuda,
+                                              s["warmup"], s["steps"])
+        out[key.replace("samples_s", "model")] = name
+    return {**out, **_mem(dev)}
 
 
 def section_train_compile(s: dict[str, Any], work: Path) -> dict[str, Any]:
@@ -552,6 +574,11 @@ def summary_line(name: str, r: dict[str, Any]) -> str:
         return f"{name:<16} FAILED ({r.get('seconds', 0):.0f} s): {r.get('error')}"
     if name == "data":
         return f"{name:<16} ok ({r['seconds']:.0f} s): {r['rows']}"
+    if name == "train_stereo":
+        def f(v: float | None) -> str:
+            return "OOM" if v is None else f"{v:.1f}"
+        return (f"{name:<16} {f(r['samples_s'])} samples/s {r['model']}, {f(r['monodepth_samples_s'])} "
+                f"{r['monodepth_model']} (b{r['batch']} {r['size'][0]}x{r['size'][1]}, bf16 {'on' if r['bf16'] else 'off'})")
     if name.startswith("train_"):
         extra = f", warm-up (incl. compile) {r['warmup_s']:.0f} s" if r.get("compile") else ""
         mem = f", peak {r['peak_memory_gib']:.1f} GiB" if "peak_memory_gib" in r else ""
@@ -616,6 +643,8 @@ def main(argv: list[str] | None = None) -> int:
         "train_compile_samples_s": get("train_compile", "samples_s"),
         "train_compile_warmup_s": get("train_compile", "warmup_s"),
         "pseudo_label_frames_s": get("pseudo_label", "frames_s"),
+        "train_stereo_samples_s": get("train_stereo", "samples_s"),
+        "train_stereo_monodepth_samples_s": get("train_stereo", "monodepth_samples_s"),
         "pseudo_label_bf16_frames_s": get("pseudo_label", "bf16_frames_s"),
         "iterate_smoke_ok": bool(get("iterate_smoke", "ok")),
         "loader_efficiency": None,

@@ -72,6 +72,7 @@ PSEUDO_FLAGS = {**RUN_FLAGS, "threads": "train.threads", "batch_size": "pseudo.b
                 "shard_rows": "pseudo.shard_rows", "confidence": "pseudo.confidence",
                 "compression": "pseudo.compression"}
 ITERATE_FLAGS = {**RUN_FLAGS, "generations": "iterate.generations"}
+TRAIN_FLAGS = {**RUN_FLAGS, "objective": "train.objective"}
 
 
 def _add_config(p: argparse.ArgumentParser, default: str | None = None) -> None:
@@ -130,6 +131,10 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default=None, help="row label for tables (default Teacher / Student-g)")
     p.add_argument("--generation", type=int, default=None, help="generation number stored in the checkpoint "
                    "(default 0, or 1 with --pseudo)")
+    p.add_argument("--objective", choices=("supervised", "stereo"), default=None,
+                   help="= --set train.objective=...: supervised (default; depth GT and pseudo-labels) or stereo "
+                        "(Monodepth's self-supervision from stereo pairs; needs a monodepth-effnet-bN[-wasp] model, "
+                        "as in --config modified-monodepth-aspp)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as YAML and exit")
 
 
@@ -139,7 +144,7 @@ def run_train(a: argparse.Namespace) -> int:
     from mde.train.data import SourceSpec
     from mde.train.loop import TrainJob, train
 
-    cfg = build_config(a)
+    cfg = build_config(a, TRAIN_FLAGS)
     if a.print_config:
         print(dump_yaml(cfg), end="")
         return EXIT_OK

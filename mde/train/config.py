@@ -415,7 +415,8 @@ class Config:
             return
         if not m.is_stereo:
             raise bad(f"train.objective = stereo trains a disparity model: set model.name to monodepth-effnet-bN "
-                      f"or monodepth-effnet-bN-wasp (got {m.name})")
+                      f"or monodepth-effnet-bN-wasp (got {m.name}), or use --config modified-monodepth-aspp "
+                      "(thesis Table 4.5)")
         supervised = {"loss.balance": (lo.balance, "pooled"), "loss.pseudo_coverage": (lo.pseudo_coverage, "full"),
                       "loss.confidence": (lo.confidence, "off"), "data.unlabeled_ratio": (d.unlabeled_ratio, 0)}
         set_ = [k for k, (v, default) in supervised.items() if v != default]
