@@ -156,8 +156,8 @@ def _interval(vals: list[float]) -> tuple[float, float]:
     return s.mean, half
 
 
-def report(results: list[dict[str, Any]], seeds: list[int], steps: int, cmd: str, size: tuple[int, int],
-           counts: dict[str, int], wall: float) -> tuple[str, dict[str, Any]]:
+def report(results: list[dict[str, Any]], seeds: list[int], epochs: int, steps: int, cmd: str,
+           size: tuple[int, int], counts: dict[str, int], wall: float) -> tuple[str, dict[str, Any]]:
     from mde.study.stats import paired_difference
 
     by = {(r["model"], r["seed"]): r for r in results}
@@ -178,15 +178,18 @@ def report(results: list[dict[str, Any]], seeds: list[int], steps: int, cmd: str
         "",
         f"Command: `{cmd}`",
         "",
-        f"**Setup.** {len(seeds)} seeds ({', '.join(map(str, seeds))}); budget rule: equal steps, "
-        f"{steps} steps of batch 4 for every model; B0 at {size[0]}×{size[1]}; the same training frames "
+        f"**Setup.** {len(seeds)} seeds ({', '.join(map(str, seeds))}); budget rule: equal epochs, {epochs} "
+        f"of at most {steps} steps of batch 4 (an epoch ends early when the data runs out: "
+        + ", ".join(f"{MODELS[k][0]} {sorted({r['steps'] for r in results if r['model'] == k})[0]} steps"
+                    for k in MODELS)
+        + f"); B0 at {size[0]}×{size[1]}; the same training frames "
         f"for all ({counts.get('labeled', 0)} rows, {counts.get('labeled', 0) // 2} stereo pairs, from every "
         "train drive of the world but one, which is val). Stereo models read no "
         "depth; their depth is f·B/disparity with the world's calibrated baseline (no median scaling). "
         "Test: the 4 unseen drives. Each cell is the mean over seeds ± the half-width of its 95 % t interval. "
         f"Wall time {wall / 60:.1f} min on 2 cores (two models at a time, one torch thread each).",
         "",
-        f"| model | train data | exact AbsRel | exact RMSE | exact δ1 | Spearman | annotated AbsRel | "
+        "| model | train data | exact AbsRel | exact RMSE | exact δ1 | Spearman | annotated AbsRel | "
         "annotated RMSE | raw AbsRel | raw RMSE |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -221,7 +224,7 @@ def report(results: list[dict[str, Any]], seeds: list[int], steps: int, cmd: str
     lines += [
         "",
         "**Photometric loss** per epoch (the appearance term summed over 4 scales × 2 views, mean over the "
-        f"epoch's steps and over seeds; {steps // n_ep} steps per epoch):",
+        "epoch's steps and over seeds):",
         "",
         "| model | " + " | ".join(f"epoch {e}" for e in marks) + " |",
         "|---|" + "---|" * len(marks),
@@ -245,24 +248,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--jobs", type=int, default=2, help="models trained at once (one torch thread each)")
     p.add_argument("--md", type=Path, default=None, help="markdown report (default OUT/stereo-cpu.md)")
+    p.add_argument("--report-only", action="store_true", help="rewrite the report from OUT/results.json")
     a = p.parse_args(argv)
+    args = [x for x in (argv if argv is not None else sys.argv[1:]) if x != "--report-only"]
+    cmd = "PYTHONPATH=. .venv/bin/python tools/stereo_cpu.py " + " ".join(shlex.quote(x) for x in args)
     seeds = [int(s) for s in a.seeds.split(",")]
     size = tuple(int(v) for v in a.size.lower().split("x"))
     t0 = time.perf_counter()
-    data = make_data(a.out, size, a.drives, a.frames)  # type: ignore[arg-type]
-    counts = json.loads((data / "prepare.json").read_text())["counts"]
-    _log(f"data ready in {time.perf_counter() - t0:.0f} s: {counts}")
-    jobs = [(k, s) for s in seeds for k in MODELS]
-    with ProcessPoolExecutor(max_workers=a.jobs, mp_context=mp.get_context("spawn")) as ex:
-        futs = [ex.submit(run_one, k, s, a.out, data, size, a.epochs, a.steps_per_epoch) for k, s in jobs]
-        results = [f.result() for f in futs]
-    wall = time.perf_counter() - t0
-    cmd = "PYTHONPATH=. .venv/bin/python tools/stereo_cpu.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
-    md, extra = report(results, seeds, a.epochs * a.steps_per_epoch, cmd, size, counts, wall)  # type: ignore[arg-type]
+    if a.report_only:
+        prev = json.loads((a.out / "results.json").read_text())
+        results, wall = prev["results"], float(prev["wall_s"])
+        counts = json.loads((a.out / "data" / "prepare.json").read_text())["counts"]
+    else:
+        data = make_data(a.out, size, a.drives, a.frames)  # type: ignore[arg-type]
+        counts = json.loads((data / "prepare.json").read_text())["counts"]
+        _log(f"data ready in {time.perf_counter() - t0:.0f} s: {counts}")
+        jobs = [(k, s) for s in seeds for k in MODELS]
+        with ProcessPoolExecutor(max_workers=a.jobs, mp_context=mp.get_context("spawn")) as ex:
+            futs = [ex.submit(run_one, k, s, a.out, data, size, a.epochs, a.steps_per_epoch) for k, s in jobs]
+            results = [f.result() for f in futs]
+        wall = time.perf_counter() - t0
+    md, extra = report(results, seeds, a.epochs, a.steps_per_epoch, cmd, size, counts, wall)  # type: ignore[arg-type]
     md_path = a.md or a.out / "stereo-cpu.md"
     md_path.parent.mkdir(parents=True, exist_ok=True)
     md_path.write_text(md)
-    summary = {"bench": "stereo_cpu", "seeds": seeds, "steps": a.epochs * a.steps_per_epoch, "size": list(size),
+    summary = {"bench": "stereo_cpu", "seeds": seeds, "epochs": a.epochs, "steps_per_epoch": a.steps_per_epoch,
+               "size": list(size),
                "wall_s": round(wall, 1), "results": results, **extra}
     (a.out / "results.json").write_text(json.dumps(summary, indent=1))
     print(md)

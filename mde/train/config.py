@@ -6,13 +6,15 @@ never silently train with a default. Paths are *not* part of a config (they are 
 so the same config trained in two directories hashes, and checkpoints, identically.
 
     model:  the ``mde.model.ModelConfig`` fields (name, noise, max_depth, dropout, drop_path_rate,
-            wasp_rates, activation, dropout_at)
+            wasp_rates, activation, dropout_at); a stereo disparity model's name with the stereo
+            objective
     data:   input_size, augment, threads, prefetch, val_split, val_limit, pseudo_weight
     optim:  lr, betas, eps, weight_decay, lr_decay_start, lr_decay_every, lr_decay_factor
     loss:   form, lam, alpha, min_depth, balance, pseudo_weight, pseudo_coverage, pseudo_top,
             confidence, confidence_threshold, confidence_keep
     train:  epochs, batch_size, steps_per_epoch, seed, checkpoint_every, keep_epochs, device,
-            amp, channels_last, deterministic, threads, sync_bn, log_every, progress
+            amp, channels_last, deterministic, threads, sync_bn, log_every, progress, budget,
+            objective (supervised | stereo)
     pseudo: batch_size, shard_rows, confidence, mc_passes, compression
     iterate: generations, teacher_noise, student_noise, eval_split, eval_protocols, student
 

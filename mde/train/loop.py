@@ -1,4 +1,6 @@
-"""Supervised training on prepared shards (``mde train``; each generation of ``mde iterate``).
+"""Training on prepared shards (``mde train``; each generation of ``mde iterate``): supervised
+on depth GT and pseudo-labels (the thesis), or with ``train.objective = stereo`` self-supervised
+on stereo pairs with Monodepth's loss (thesis Table 4.5; the loss parts join the history).
 
 One call of :func:`train` trains one model into an output directory::
 
