@@ -242,3 +242,39 @@ def test_evaluate_cli_scores_a_disparity_checkpoint_on_the_eigen_style_split(tin
                      "--baseline", "0.54", "--gt", "raw"]) == 0
     text = capsys.readouterr().out
     assert "Stereo monodepth-effnet-b0-wasp" in text and "stereo pairs" in text
+
+
+def test_flip_of_a_disparity_model_is_monodepths_edge_blended_post_processing():
+    """Left 5 % of the width from the mirrored image's disparity, right 5 % from the plain one,
+    their mean in the middle, linear in between: checked by hand on a model whose output is
+    known for an image and its mirror."""
+    from mde.eval.predictor import Predictor, monodepth_post_process
+
+    w = 100
+
+    class Fake(torch.nn.Module):
+        prediction_kind = "disparity"
+
+        def forward(self, x):  # disparity 0.1 for a plain image, 0.2 for a mirrored one
+            mirrored = (x[:, 0, 0, 0] > x[:, 0, 0, -1]).to(x.dtype)
+            c = 2 if self.prediction_kind == "disparity" else 1
+            d = (0.1 + 0.1 * mirrored).view(-1, 1, 1, 1).expand(x.shape[0], c, x.shape[2], x.shape[3])
+            return [d.clone()]
+
+    img = np.zeros((32, w, 3), np.uint8)
+    img[:, :, 0] = np.linspace(0, 255, w).astype(np.uint8)  # brighter to the right, so a mirror is told apart
+    pred = Predictor(Fake(), (32, w), flip=True)
+    out = pred.predict(img)
+    u = np.linspace(0, 1, w)
+    w_left = 1 - np.clip(20 * (u - 0.05), 0, 1)
+    w_right = w_left[::-1]
+    want = w_left * 0.2 + w_right * 0.1 + (1 - w_left - w_right) * 0.15
+    assert np.allclose(out[0], want, atol=1e-6)
+    assert np.allclose(out[0, :5], 0.2) and np.allclose(out[0, -5:], 0.1) and np.allclose(out[0, 40:60], 0.15)
+    # two equal predictions stay what they are
+    t = torch.rand(2, 8, w)
+    assert torch.allclose(monodepth_post_process(t, t), t, atol=1e-6)
+    # a depth model's flip is still the plain mean (unchanged)
+    Fake.prediction_kind = "depth"
+    depth = Predictor(Fake(), (32, w), flip=True)
+    assert np.allclose(depth.predict(img), 0.5 * (0.1 + 0.2), atol=1e-6)

@@ -133,8 +133,10 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                       help="scale each prediction by median(GT)/median(pred) before scoring; only "
                            "for relative-depth models (off by default, wrong for metric models)")
     data.add_argument("--flip", action="store_true",
-                      help="flip post-processing: average with the mirrored image's prediction "
-                           "(not part of the reference protocol; stated in every table caption)")
+                      help="flip post-processing: average with the mirrored image's prediction; for a "
+                           "disparity model Monodepth's post-processing (the mirrored prediction at the left "
+                           "border, the plain one at the right, their mean between); not part of the "
+                           "reference protocol; stated in every table caption")
     data.add_argument("--max-depth", type=float, default=80.0, metavar="M",
                       help="depth cap in metres: GT must be < M, predictions clamped to M "
                            "(default: 80)")

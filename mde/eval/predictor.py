@@ -22,7 +22,9 @@ width; :attr:`Predictor.kind`).
 on ``[0, 1]`` floats), normalises with ImageNet mean/std, runs the model in eval mode under
 ``torch.inference_mode()`` and returns the depth **at input size** (the evaluator resizes it to
 the GT grid). ``flip=True`` averages with the prediction of the mirrored image, mirrored back —
-off by default, as the protocol (SPEC §3) has no flip post-processing.
+off by default, as the protocol (SPEC §3) has no flip post-processing. For a disparity model it
+is Monodepth's post-processing instead (:func:`monodepth_post_process`): the mirrored image's
+disparity at the left border, the plain one at the right border, their mean in between.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ __all__ = [
     "Predictor",
     "load_checkpoint",
     "load_predictor",
+    "monodepth_post_process",
     "default_name",
     "default_train_data",
 ]
@@ -146,7 +149,10 @@ class Predictor:
             if flip:
                 n = x.shape[0]
                 y = self._forward(torch.cat([x, torch.flip(x, dims=[3])]))
-                y = 0.5 * (y[:n] + torch.flip(y[n:], dims=[2]))
+                if self.kind == "disparity":
+                    y = monodepth_post_process(y[:n], torch.flip(y[n:], dims=[2]))
+                else:
+                    y = 0.5 * (y[:n] + torch.flip(y[n:], dims=[2]))
             else:
                 y = self._forward(x)
         return y.cpu().numpy().astype(np.float32, copy=False)
@@ -154,6 +160,25 @@ class Predictor:
     def predict(self, image: np.ndarray, flip: bool | None = None) -> np.ndarray:
         """``h × w`` float32 depth in metres for one frame."""
         return self.predict_batch([image], flip=flip)[0]
+
+
+def monodepth_post_process(disp: Any, disp_flipped_back: Any) -> Any:
+    """Monodepth's test-time blend of a left disparity ``disp`` (N×H×W) with the disparity of
+    the mirrored image, mirrored back. Near the left border the plain prediction sees the
+    occlusion that stereo training leaves there (the right camera cannot see it) and the mirrored
+    one does not, and the other way round at the right border; so the result takes the mirrored
+    one over the left 5 % of the width, the plain one over the right 5 %, their mean in the
+    middle, with linear ramps 5 % wide in between (the paper's description; weights from the
+    normalised column position u in [0, 1]: w_left = 1 − clip(20·(u − 0.05), 0, 1), w_right =
+    w_left mirrored)."""
+    import torch
+
+    w = disp.shape[-1]
+    u = torch.linspace(0.0, 1.0, w, device=disp.device, dtype=disp.dtype)
+    w_left = 1.0 - (20.0 * (u - 0.05)).clamp(0.0, 1.0)
+    w_right = torch.flip(w_left, dims=[0])
+    mean = 0.5 * (disp + disp_flipped_back)
+    return w_left * disp_flipped_back + w_right * disp + (1.0 - w_left - w_right) * mean
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
