@@ -127,6 +127,16 @@ def test_missing_calibration_names_the_file(tiny_data, tmp_path):
     with pytest.raises(MissingInputError, match=r"gone/2011_09_26/calib_cam_to_cam.txt.*--baseline"):
         split_baselines(data / "val", ["2011_09_26/d 1 l"])
 
+    # training stops before its first step, and says how to go on without validation
+    from mde.train.data import SourceSpec
+    from mde.train.loop import TrainJob, train
+
+    shutil.copytree(tiny_data / "labeled", data / "labeled")
+    cfg = load_config("tiny", STEREO + ["train.epochs=1", "train.steps_per_epoch=1"])
+    with pytest.raises(InputError, match=r"validating a disparity model: .*calib_cam_to_cam.txt.*data.val_split=''"):
+        train(TrainJob(config=cfg, sources=[SourceSpec(data / "labeled")], out=tmp_path / "run", val_data=data))
+    assert not (tmp_path / "run" / "checkpoint.safetensors").exists()
+
 
 # --- training -----------------------------------------------------------------------------------
 
@@ -278,3 +288,25 @@ def test_flip_of_a_disparity_model_is_monodepths_edge_blended_post_processing():
     Fake.prediction_kind = "depth"
     depth = Predictor(Fake(), (32, w), flip=True)
     assert np.allclose(depth.predict(img), 0.5 * (0.1 + 0.2), atol=1e-6)
+
+
+def test_smoothness_axes_reach_the_loss_and_belong_to_the_stereo_objective(tiny_data, tmp_path, monkeypatch):
+    import mde.stereo
+    from mde.train.data import SourceSpec
+    from mde.train.loop import TrainJob, train
+
+    with pytest.raises(ConfigError, match="smoothness_axes belongs to the stereo loss"):
+        load_config("tiny", ["loss.smoothness_axes=x"])
+    assert "smoothness_axes" not in load_config("tiny", STEREO).to_dict()["loss"]  # omitted at its default
+    seen = []
+    real = mde.stereo.stereo_loss
+
+    def spy(disps, left, right, config=None):
+        seen.append(config.smoothness_axes)
+        return real(disps, left, right, config)
+
+    monkeypatch.setattr(mde.stereo, "stereo_loss", spy)
+    cfg = load_config("tiny", STEREO + ["train.epochs=1", "train.steps_per_epoch=1", "loss.smoothness_axes=x",
+                                        "data.val_split=''"])
+    train(TrainJob(config=cfg, sources=[SourceSpec(tiny_data / "labeled")], out=tmp_path / "x"))
+    assert seen == ["x"]  # Monodepth's released code: the x gradient only

@@ -194,6 +194,9 @@ class LossSection:
     confidence: Literal["off", "threshold", "keep", "weight"] = "off"
     confidence_threshold: Number = 0.5
     confidence_keep: Number = 0.8
+    # The stereo objective's edge-aware smoothness: "xy" = Monodepth's paper (both gradients),
+    # "x" = Monodepth's released code, which only ever used the x term (mde.stereo.loss).
+    smoothness_axes: Literal["xy", "x"] = "xy"
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -282,6 +285,7 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("loss", "confidence_keep"): 0.8,
     ("pseudo", "mc_passes"): 8,
     ("train", "objective"): "supervised",
+    ("loss", "smoothness_axes"): "xy",
 }
 
 
@@ -414,6 +418,9 @@ class Config:
             if m.is_stereo:
                 raise bad(f"model.name {m.name} predicts disparity: set train.objective = stereo, or choose a "
                           "depth model (effnet-bN-wasp)")
+            if lo.smoothness_axes != "xy":
+                raise bad("loss.smoothness_axes belongs to the stereo loss: it has no meaning with "
+                          "train.objective = supervised")
             return
         if not m.is_stereo:
             raise bad(f"train.objective = stereo trains a disparity model: set model.name to monodepth-effnet-bN "

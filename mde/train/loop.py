@@ -153,6 +153,7 @@ class Trainer:
         self.stop = StopFlag()
         # train.objective = stereo: Monodepth's self-supervision from stereo pairs (issue 14)
         self.stereo = self.cfg.train.objective == "stereo"
+        self.stereo_config = _stereo_loss_config(self.cfg) if self.stereo else None
         self._terms: dict[str, float] = {}  # the parts of the last step's loss (stereo)
 
     def run(self) -> TrainResult:
@@ -372,7 +373,7 @@ class Trainer:
                         val.baselines = split_baselines(Path(self.job.val_data) / d.val_split, val.keys)
                     except InputError as e:
                         raise InputError(f"validating a disparity model: {e}; or train without validation "
-                                         "(--set data.val_split=\"\")") from None
+                                         "(--set \"data.val_split=''\")") from None
                 return val
         return None
 
@@ -488,7 +489,7 @@ class Trainer:
         right = torch.from_numpy(np.asarray(b["image_right"])).to(self.device, non_blocking=True)
         mean = torch.tensor(IMAGENET_MEAN, device=left.device).view(1, 3, 1, 1)
         std = torch.tensor(IMAGENET_STD, device=left.device).view(1, 3, 1, 1)
-        terms = stereo_loss(self._forward((left - mean) / std), left, right)
+        terms = stereo_loss(self._forward((left - mean) / std), left, right, self.stereo_config)
         self._terms = {k: float(v.detach()) for k, v in
                        zip(STEREO_TERMS, (terms.appearance, terms.smoothness, terms.lr))}
         return terms.total
@@ -589,6 +590,13 @@ class Trainer:
         write_lines_atomic(self.out / HISTORY, [json.dumps(r, sort_keys=True) for r in history])
 
 # --- helpers ------------------------------------------------------------------------------------
+
+
+def _stereo_loss_config(cfg: Config) -> Any:
+    """Monodepth's loss constants, with the config's choice of smoothness axes."""
+    from mde.stereo import StereoLossConfig
+
+    return StereoLossConfig(smoothness_axes=cfg.loss.smoothness_axes)
 
 
 class _ValSet:
