@@ -113,9 +113,10 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         if job.progress is not None:
             ov["train"]["progress"] = job.progress
         cfg = cfg.replace(ov, where="iterate options")
-    if cfg.train.objective != "supervised":
-        raise ConfigError(f"train.objective = {cfg.train.objective}: mde iterate trains depth models on GT and "
-                          "pseudo-labels; train a stereo model with `mde train` (e.g. --config modified-monodepth)")
+    student_objective = (cfg.iterate.student.get("train") or {}).get("objective", cfg.train.objective)
+    if "stereo" in (cfg.train.objective, student_objective):
+        raise ConfigError("train.objective = stereo: mde iterate trains depth models on GT and pseudo-labels; "
+                          "train a stereo model with `mde train` (e.g. --config modified-monodepth)")
     G = cfg.iterate.generations if job.generations is None else int(job.generations)
     if G < 0:
         raise InputError("--generations must be ≥ 0")
