@@ -88,25 +88,20 @@ def score_exact(ckpt: Path, data: Path, world: Path) -> dict[str, float]:
     from mde.eval.metrics import compute_metrics
     from mde.eval.predictor import load_predictor
     from mde.eval.resize import resize_bilinear
-    from mde.eval.stereo_depth import disparity_to_depth, row_date, split_baselines
+    from mde.eval.stereo_depth import depth_predictor
     from mde.study.pseudo_quality import exact_depth
 
     pred = load_predictor(ckpt)
-    rows, ranks, baselines = [], [], {}
+    to_depth = depth_predictor(pred, data / "test") if pred.kind == "disparity" else None
+    rows, ranks = [], []
     for row in iter_test_rows(data, "test"):
         if not row["key"].endswith(" l"):
             continue
         shape = (int(row["height"]), int(row["width"]))
         ex = exact_depth(world, row["key"], shape)
         assert ex is not None, row["key"]
-        out = pred.predict(row["image"])
-        if pred.kind == "disparity":
-            date = row_date(row["key"])
-            if date not in baselines:
-                baselines.update(split_baselines(data / "test", [row["key"]]))
-            z = disparity_to_depth(out, float(row["fx"]) / float(row["width"]), baselines[date], size=shape)
-        else:
-            z = resize_bilinear(out, shape)
+        # the test GT is stored at the native size, so the GT grid is the exact depth's
+        z = to_depth([row])[0] if to_depth is not None else resize_bilinear(pred.predict(row["image"]), shape)
         m = compute_metrics(z, np.nan_to_num(ex, nan=0.0, posinf=0.0))
         assert m is not None
         rows.append(m)
@@ -220,7 +215,7 @@ def report(results: list[dict[str, Any]], seeds: list[int], epochs: int, steps: 
         lines.append("| " + " | ".join(row) + " |")
     # the photometric loss curve (Σ over 4 scales × 2 views of α·DSSIM + (1−α)·L1), mean over seeds
     n_ep = len(by[("stereo-wasp", seeds[0])]["photometric"])
-    marks = sorted({1, 2, max(1, n_ep // 4), max(1, n_ep // 2), max(1, 3 * n_ep // 4), n_ep})
+    marks = sorted({e for e in (1, 2, n_ep // 4, n_ep // 2, 3 * n_ep // 4, n_ep) if 1 <= e <= n_ep})
     lines += [
         "",
         "**Photometric loss** per epoch (the appearance term summed over 4 scales × 2 views, mean over the "

@@ -279,7 +279,12 @@ def evaluate(
         def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
             return [source.get(r["key"]) for r in rows]
     elif hasattr(source, "predict_batch") and getattr(source, "kind", "depth") == "disparity":
-        predict = _disparity_as_depth(source, info, baseline)
+        from mde.eval.stereo_depth import depth_predictor
+
+        to_depth = depth_predictor(source, info.split_dir, baseline)
+
+        def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
+            return to_depth(rows)
     elif hasattr(source, "predict_batch"):
         def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
             return list(source.predict_batch([r["image"] for r in rows]))
@@ -355,23 +360,6 @@ def evaluate(
         excluded_null=excluded_null,
         protocols=scorer.results(info.depth_source, flip),
     )
-
-
-def _disparity_as_depth(source: Any, info: TestSetInfo, baseline: float | None) -> Any:
-    """The rows → depth maps function of a disparity model (see :mod:`mde.eval.stereo_depth`)."""
-    from mde.eval.stereo_depth import disparity_to_depth, row_date, split_baselines
-
-    baselines: dict[str, float] = {}  # per date, read when a date first appears
-
-    def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
-        new = [r["key"] for r in rows if row_date(r["key"]) not in baselines]
-        if new:
-            baselines.update(split_baselines(info.split_dir, new, baseline))
-        disps = source.predict_batch([r["image"] for r in rows])
-        return [disparity_to_depth(d, float(r["fx"]) / float(r["width"]), baselines[row_date(r["key"])],
-                                   size=r["depth"].shape) for r, d in zip(rows, disps)]
-
-    return predict
 
 
 def evaluate_gt_variants(

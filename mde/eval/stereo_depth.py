@@ -17,8 +17,9 @@ from (its manifest's ``source_root``; 0.532–0.537 m on KITTI's dates, where Mo
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,7 @@ from mde.errors import MissingInputError
 from mde.eval.resize import resize_bilinear
 from mde.format import Manifest
 
-__all__ = ["row_date", "split_baselines", "disparity_to_depth", "MIN_DISPARITY"]
+__all__ = ["row_date", "split_baselines", "disparity_to_depth", "depth_predictor", "MIN_DISPARITY"]
 
 # A disparity below this (a fraction of the width) is treated as this: depth stays finite and
 # the evaluator's clamp to max_depth decides (1e-6 of 1242 px is ~300 km at KITTI's f·B).
@@ -70,3 +71,21 @@ def disparity_to_depth(disparity: np.ndarray, fx_over_width: float, baseline: fl
     if size is not None and d.shape != tuple(size):
         d = resize_bilinear(d, size)
     return (float(fx_over_width) * float(baseline) / np.maximum(d, MIN_DISPARITY)).astype(np.float32)
+
+
+def depth_predictor(source: Any, split_dir: str | Path,
+                    baseline: float | None = None) -> Callable[[list[dict[str, Any]]], list[np.ndarray]]:
+    """``rows → depth maps`` of a disparity predictor on the rows of ``split_dir`` (each row's
+    ``image``, ``fx``, ``width``, ``key`` and GT grid ``depth``): the disparity resized to the GT
+    grid and converted with the baseline of the row's date (read when a date first appears)."""
+    baselines: dict[str, float] = {}
+
+    def predict(rows: list[dict[str, Any]]) -> list[np.ndarray]:
+        new = [r["key"] for r in rows if row_date(r["key"]) not in baselines]
+        if new:
+            baselines.update(split_baselines(split_dir, new, baseline))
+        disps = source.predict_batch([r["image"] for r in rows])
+        return [disparity_to_depth(d, float(r["fx"]) / float(r["width"]), baselines[row_date(r["key"])],
+                                   size=r["depth"].shape) for r, d in zip(rows, disps)]
+
+    return predict

@@ -155,6 +155,7 @@ class Trainer:
         self.stereo = self.cfg.train.objective == "stereo"
         self.stereo_config = _stereo_loss_config(self.cfg) if self.stereo else None
         self._terms: dict[str, float] = {}  # the parts of the last step's loss (stereo)
+        self._imagenet: tuple[Any, Any] | None = None  # (mean, std) on the device (stereo)
 
     def run(self) -> TrainResult:
         done = self.build()
@@ -487,11 +488,13 @@ class Trainer:
         from mde.stereo import stereo_loss
 
         right = torch.from_numpy(np.asarray(b["image_right"])).to(self.device, non_blocking=True)
-        mean = torch.tensor(IMAGENET_MEAN, device=left.device).view(1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD, device=left.device).view(1, 3, 1, 1)
+        if self._imagenet is None:  # on the device once, not per step
+            self._imagenet = (torch.tensor(IMAGENET_MEAN, device=left.device).view(1, 3, 1, 1),
+                              torch.tensor(IMAGENET_STD, device=left.device).view(1, 3, 1, 1))
+        mean, std = self._imagenet
         terms = stereo_loss(self._forward((left - mean) / std), left, right, self.stereo_config)
-        self._terms = {k: float(v.detach()) for k, v in
-                       zip(STEREO_TERMS, (terms.appearance, terms.smoothness, terms.lr))}
+        parts = torch.stack([terms.appearance, terms.smoothness, terms.lr]).detach().tolist()  # one copy
+        self._terms = dict(zip(STEREO_TERMS, parts))
         return terms.total
 
     def _log_step(self, loss: float, lr: float) -> None:
