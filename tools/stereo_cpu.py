@@ -181,6 +181,9 @@ def report(results: list[dict[str, Any]], seeds: list[int], epochs: int, steps: 
         f"for all ({counts.get('labeled', 0)} rows, {counts.get('labeled', 0) // 2} stereo pairs, from every "
         "train drive of the world but one, which is val). Stereo models read no "
         "depth; their depth is f·B/disparity with the world's calibrated baseline (no median scaling). "
+        "Every model trains at lr 1e-3 (the demo's, not the thesis's 1e-4), halved from 60 % of the epochs; "
+        "the stereo models with Monodepth's augmentation (flip-swap, colour block), the lidar model without "
+        "augmentation (a plain model's `auto`) and without noise. "
         "Test: the 4 unseen drives. Each cell is the mean over seeds ± the half-width of its 95 % t interval. "
         f"Wall time {wall / 60:.1f} min on 2 cores (two models at a time, one torch thread each).",
         "",

@@ -7,7 +7,8 @@ and per view:
 * **appearance**: ``α · mean((1 − SSIM(I, Ĩ)) / 2) + (1 − α) · mean(|I − Ĩ|)``, α = 0.85, SSIM over
   3×3 windows (valid positions only, so the SSIM map is (h−2)×(w−2)); Ĩ is the *other* view
   sampled with the disparity, bilinear and horizontal only:
-  ``Ĩ_l(x) = I_r(x − d_l(x)·w)`` and ``Ĩ_r(x) = I_l(x + d_r(x)·w)``, border pixels replicated;
+  ``Ĩ_l(x) = I_r(x − d_l(x)·w)`` and ``Ĩ_r(x) = I_l(x + d_r(x)·w)``; a position beyond the
+  border reads the border pixel (mde's choice: Monodepth's bilinear sampler reads zeros there);
 * **edge-aware smoothness**: ``mean(|∂_x d| · exp(−mean_c |∂_x I|))`` (+ the same along y),
   weighted ``0.1 / 2^s``;
 * **left-right consistency**: ``mean(|d_l − d_r sampled with d_l|)`` and the mirrored term for

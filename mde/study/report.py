@@ -46,6 +46,24 @@ def collect(runs: list[StudyRun]) -> dict[str, dict[str, Any]]:
     return tables
 
 
+def model_steps(runs: list[StudyRun]) -> dict[str, dict[int, int]]:
+    """The optimiser steps each model took (its history's last record), per seed."""
+    out: dict[str, dict[int, int]] = {}
+    for r in runs:
+        for g in range(len(r.keys)):
+            h = r.run_dir / f"gen{g}" / "history.jsonl"
+            if h.is_file():
+                lines = h.read_text().splitlines()
+                if lines:
+                    out.setdefault(f"{r.variant}/gen{g}", {})[r.seed] = int(json.loads(lines[-1])["steps"])
+    return out
+
+
+def _steps_cell(per_seed: dict[int, int]) -> str:
+    v = sorted(set(per_seed.values()))
+    return "-" if not v else str(v[0]) if len(v) == 1 else f"{v[0]}–{v[-1]}"
+
+
 def _distinct(models: list[str], runs: list[StudyRun]) -> list[str]:
     """``models`` without those whose content keys (one per seed) repeat an earlier model's."""
     keys: dict[str, dict[int, str]] = {}
@@ -81,6 +99,13 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
     from mde.study.plots import plot_study
 
     tables = collect(runs)
+    if spec.world is not None:
+        from mde.study.exact import collect_exact
+
+        exact = collect_exact(runs, data, out / "world")
+        if exact is not None:
+            tables["exact|full frame|per-image"] = exact
+    steps = model_steps(runs)
     comps = spec.resolved_comparisons()
     models = spec.models()
     shown = _distinct(models, runs)
@@ -111,9 +136,9 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
     for tid, t in tables.items():
         cap = _caption(spec, seeds, t)
         lines += [f"## GT `{t['gt_variant']}`, protocol `{t['protocol']}` ({t['averaging']})", "", f"*{cap}*", "",
-                  "Mean ± standard deviation over seeds:", "",
-                  "| model | n | " + " | ".join(HEAD[m] for m in SHOWN) + " |",
-                  "|---|---:|" + "---:|" * len(SHOWN)]
+                  "Mean ± standard deviation over seeds; *steps*: the optimiser steps the model took:", "",
+                  "| model | n | steps | " + " | ".join(HEAD[m] for m in SHOWN) + " |",
+                  "|---|---:|---:|" + "---:|" * len(SHOWN)]
         summ: dict[str, dict[str, Any]] = {}
         for m in shown:
             per_seed = t["models"].get(m, {})
@@ -121,7 +146,7 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
                 continue
             s = {k: summarize([per_seed[sd][k] for sd in sorted(per_seed)]) for k in SHOWN}
             summ[m] = {k: v.to_dict() for k, v in s.items()}
-            lines.append(f"| {spec.row_name(m)} | {len(per_seed)} | "
+            lines.append(f"| {spec.row_name(m)} | {len(per_seed)} | {_steps_cell(steps.get(m, {}))} | "
                          + " | ".join(f"{s[k].mean:.3f} ± {s[k].std:.3f}" for k in SHOWN) + " |")
         lines += ["", "Per seed (AbsRel / RMSE / δ1):", "",
                   "| model | " + " | ".join(f"seed {sd}" for sd in seeds) + " |", "|---|" + "---:|" * len(seeds)]
@@ -177,7 +202,7 @@ def write_report(spec: StudySpec, seeds: list[int], runs: list[StudyRun], out: P
         "machine": machine, "command": command, "seconds_total": seconds_total,
         "runs": [{"variant": r.variant, "seed": r.seed, "run_dir": str(r.run_dir), "models": r.keys,
                   "trained": r.trained} for r in runs],
-        "rows": {m: spec.row_name(m) for m in models},
+        "rows": {m: spec.row_name(m) for m in models}, "steps": {m: steps.get(m, {}) for m in models},
         "tables": doc_tables, "plots": plot_paths, "pseudo_labels": quality,
     }
     write_json_atomic(out / "study.json", doc)
@@ -195,12 +220,13 @@ def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
     for r in runs:
         for g in range(1, len(r.keys)):
             pdir = r.run_dir / f"gen{g}" / "pseudo"
-            if (pdir / "manifest.json").is_file() and not any(x["model"] == r.keys[g] for x in rows):
+            # one label set per teacher (students of one teacher read the same labels)
+            if (pdir / "manifest.json").is_file() and not any(x["teacher"] == r.keys[g - 1] for x in rows):
                 gl = spec.variant(r.variant).config(spec.base, r.seed).for_generation(g).loss
                 select = None if gl.confidence == "off" else (gl.confidence, float(gl.confidence_threshold),
                                                               float(gl.confidence_keep))
                 q = pseudo_label_quality(pdir, out / "world", select)
-                q.update(variant=r.variant, seed=r.seed, generation=g, model=r.keys[g],
+                q.update(variant=r.variant, seed=r.seed, generation=g, model=r.keys[g], teacher=r.keys[g - 1],
                          shares=loss_pixel_shares(data, pdir))
                 rows.append(q)
     if not rows:
@@ -220,6 +246,7 @@ def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
         kept = "—" if not k or k["abs_rel"] is None else f"{_fmt(k['abs_rel'])} ({100 * k['share']:.0f} %)"
         lines.append(f"| {q['variant']} | {q['seed']} | {q['generation']} | {_fmt(q['all']['abs_rel'])} | {bands} | "
                      f"{kept} | {100 * q['shares']['gt_share_of_loss_pixels']:.1f} % |")
+    lines += _pseudo_summary(spec, rows)
     sh = rows[0]["shares"]
     lines += ["", f"Per epoch a student sees {sh['labeled_images']} labeled images with "
                   f"{sh['gt_pixels_per_image']:.0f} GT pixels each and {sh['unlabeled_images']} pseudo-labelled "
@@ -227,6 +254,48 @@ def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
                   f"{100 * sh['gt_share_of_images']:.1f} % of the images but "
                   f"{100 * sh['gt_share_of_loss_pixels']:.1f} % of the loss pixels.", ""]
     return lines, rows
+
+
+def _pseudo_summary(spec: StudySpec, rows: list[dict[str, Any]]) -> list[str]:
+    """Each label set's AbsRel per band over seeds (mean [95 % interval]) and its paired
+    difference from the first label set (the study's first variant's teacher)."""
+    from mde.study.pseudo_quality import BANDS
+
+    cols = ["all", *(b for b, _, _ in BANDS)]
+    sets: dict[tuple[str, int], dict[str, dict[int, float]]] = {}
+    for q in rows:
+        per = sets.setdefault((q["variant"], q["generation"]), {c: {} for c in cols})
+        for c in cols:
+            v = (q["all"] if c == "all" else q["bands"][c])["abs_rel"]
+            if v is not None:
+                per[c][q["seed"]] = v
+    if not sets:
+        return []
+
+    def cell(d: Any) -> str:
+        ci = f" [{d.low:+.3f}, {d.high:+.3f}]" if d.low is not None else ""
+        return f"{d.mean:+.3f}{ci}{' *' if d.excludes_zero else ''}"
+
+    def name(v: str, g: int) -> str:
+        return f"labels of {spec.row_name(f'{v}/gen{g - 1}')}"
+
+    out = ["", "Pseudo-label AbsRel per label set, mean [95 % interval] over seeds; differences from the first "
+               "set paired by seed (* = the interval excludes 0):", "",
+           "| labels | seeds | " + " | ".join(cols) + " |", "|---|---:|" + "---:|" * len(cols)]
+    for (v, g), per in sets.items():
+        cells = []
+        for c in cols:
+            vals = list(per[c].values())
+            sm = summarize(vals) if vals else None
+            half = paired_difference(per[c], {k: 0.0 for k in per[c]}) if len(vals) > 1 else None
+            cells.append("-" if sm is None else f"{sm.mean:.3f}" + (
+                f" [{half.low:.3f}, {half.high:.3f}]" if half is not None and half.low is not None else ""))
+        out.append(f"| {name(v, g)} | {len(per['all'])} | " + " | ".join(cells) + " |")
+    (v0, g0), ref = next(iter(sets.items()))
+    for (v, g), per in list(sets.items())[1:]:
+        diffs = [cell(paired_difference(per[c], ref[c])) if set(per[c]) & set(ref[c]) else "-" for c in cols]
+        out.append(f"| {name(v, g)} − {name(v0, g0)} | | " + " | ".join(diffs) + " |")
+    return out
 
 
 def chains(spec: StudySpec) -> dict[str, list[str]]:

@@ -72,7 +72,7 @@ def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:
     assert w is not None
     return make_dataset(out, drives=w.drives, frames=w.frames, image_size=w.image_size, seed=w.seed,
                         progress=progress, labeled_drives=w.labeled_drives, val_drives=w.val_drives,
-                        sides=w.sides)
+                        sides=w.sides, partition=w.partition)
 
 
 def model_keys(cfg: Config, data: Path) -> list[str]:
@@ -89,6 +89,8 @@ def model_keys(cfg: Config, data: Path) -> list[str]:
         gcfg, _ = generation_config(cfg, g, rows)
         item: dict[str, Any] = {"generation": g, "train": gcfg.hash(), "labeled": fp_lab, "eval": evals,
                                 "name": model_name(g, it.teacher_noise, it.teacher_budget)}
+        if g == 0 and gcfg.train.objective == "hybrid":  # its stereo terms read the unlabeled frames too
+            item["unlabeled"] = fp_unl
         if g >= 1:
             item.update(parent=keys[-1], unlabeled=fp_unl, pseudo=cfg.hashed_dict(("pseudo",))["pseudo"],
                         pseudo_weight=gcfg.data.pseudo_weight)

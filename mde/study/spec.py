@@ -51,10 +51,13 @@ class WorldSpec:
     val_drives: int = 1
     seed: int = 0
     sides: tuple[str, ...] = ("l", "r")
+    # "drive": labeled, val and unlabeled frames from different drives; "frame": the thesis's
+    # layout (prepare-kitti's default), a seeded 1 : 1 : 6 partition of the train drives' frames
+    partition: str = "drive"
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldSpec:
-        known = {"drives", "frames", "labeled_drives", "image_size", "val_drives", "seed", "sides"}
+        known = {"drives", "frames", "labeled_drives", "image_size", "val_drives", "seed", "sides", "partition"}
         bad = sorted(set(d) - known)
         if bad:
             raise ConfigError(f"study data.world: unknown keys {bad}; valid keys are {sorted(known)}")
@@ -62,9 +65,14 @@ class WorldSpec:
             return cls(drives=int(d["drives"]), frames=int(d["frames"]), labeled_drives=int(d["labeled_drives"]),
                        image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
                        val_drives=int(d.get("val_drives", 1)), seed=int(d.get("seed", 0)),
-                       sides=tuple(str(x) for x in d.get("sides", ("l", "r"))))
+                       sides=tuple(str(x) for x in d.get("sides", ("l", "r"))),
+                       partition=str(d.get("partition", "drive")))
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise ConfigError(f"study data.world: needs drives, frames, labeled_drives, image_size [H, W] ({e})") from None
+
+    def __post_init__(self) -> None:
+        if self.partition not in ("drive", "frame"):
+            raise ConfigError(f"study data.world.partition must be drive or frame, got {self.partition!r}")
 
 
 @dataclass(frozen=True)
@@ -244,6 +252,59 @@ STUDY_PRESETS: dict[str, dict[str, Any]] = {
         ],
     },
 }
+
+
+# Issue 21: stereo-hybrid teachers and students against every equal-budget control, on a world
+# with both cameras (the stereo terms need the right view; the lidar models see both cameras'
+# rows too, as on KITTI). Under the thesis's budget rule a pair objective draws a frame's two
+# rows as one sample, so a hybrid teacher (labeled + unlabeled frames) and its students take
+# 232 steps, the lidar student 464 and the lidar teacher 64: every student is compared with a
+# control of its own step count (the `-eb` variants), and the hybrid teacher is its students'
+# equal-budget control by construction.
+HYBRID_WORLD: dict[str, Any] = {**CPU_WORLD, "sides": ["l", "r"]}
+_HYB = {"train": {"objective": "hybrid"}}
+
+
+def _hybrid_study(world: dict[str, Any], levers: bool) -> dict[str, Any]:
+    variants: dict[str, Any] = {
+        "lidar": {},
+        "lidar-eb": {"generations": 0, "set": {"iterate": {"teacher_budget": "student"}}},
+        "hybrid": {"set": _HYB},
+        # the single-model controls: a hybrid model with the lidar student's steps, and a lidar
+        # teacher with a hybrid student's steps (teacher_budget reads the student overlay's budget)
+        "hybrid-single": {"generations": 0, "set": {**_HYB, "iterate": {
+            "teacher_budget": "student", "student": {"train": {"objective": "supervised"}}}}},
+        "lidar-eb-hybrid": {"generations": 0, "set": {"iterate": {
+            "teacher_budget": "student", "student": _HYB}}},
+    }
+    rows = {"lidar/gen0": "Noisy-Teacher (lidar)", "lidar/gen1": "Student-1 (lidar)",
+            "lidar-eb/gen0": "Noisy-Teacher (lidar, Student-1's steps)",
+            "hybrid/gen0": "Noisy-Teacher (hybrid)", "hybrid/gen1": "Student-1 (hybrid)",
+            "hybrid-single/gen0": "Hybrid single model (lidar Student-1's steps)",
+            "lidar-eb-hybrid/gen0": "Noisy-Teacher (lidar, hybrid Student-1's steps)"}
+    comps = [("lidar/gen1", "lidar/gen0"), ("lidar/gen1", "lidar-eb/gen0"), ("lidar/gen1", "hybrid-single/gen0"),
+             ("hybrid/gen0", "lidar/gen0"), ("hybrid/gen1", "hybrid/gen0"), ("hybrid/gen1", "lidar-eb-hybrid/gen0"),
+             ("hybrid-single/gen0", "lidar-eb/gen0")]
+    if levers:
+        variants.update({
+            "hybrid-drop": {"set": {**_HYB, "iterate": {"student": {"loss": {"pseudo_drop_top": 0.1}}}}},
+            "hybrid-cutmix": {"set": {**_HYB, "iterate": {"student": {
+                "data": {"augment": {"preset": "monodepth", "cutmix": True}}}}}},
+            "hybrid-sep": {"set": {**_HYB, "iterate": {"student": {
+                "data": {"unlabeled_ratio": 3}, "loss": {"balance": "source"}}}}},
+        })
+        rows.update({"hybrid-drop/gen1": "Student-1 (hybrid, drop top 10 % loss)",
+                     "hybrid-cutmix/gen1": "Student-1 (hybrid, CutMix)",
+                     "hybrid-sep/gen1": "Student-1 (hybrid, separate batches r = 3, weight 3)"})
+        for v in ("hybrid-drop", "hybrid-cutmix", "hybrid-sep"):
+            comps += [(f"{v}/gen1", "hybrid/gen0"), (f"{v}/gen1", "lidar-eb-hybrid/gen0"),
+                      (f"{v}/gen1", "hybrid/gen1")]
+    return {"base": "cpu-study", "generations": 1, "data": {"world": world}, "variants": variants, "rows": rows,
+            "comparisons": [{"a": a, "b": b, "label": f"{rows[a]} − {rows[b]}"} for a, b in comps]}
+
+
+STUDY_PRESETS["cpu-hybrid"] = _hybrid_study(HYBRID_WORLD, levers=True)
+STUDY_PRESETS["cpu-hybrid-frame"] = _hybrid_study({**HYBRID_WORLD, "partition": "frame"}, levers=False)
 
 
 def load_study(source: str | Path | dict[str, Any], *, data: Path | None = None,

@@ -12,6 +12,13 @@ the confound apart (issue 12):
   steps match (to within one of its epochs) and its lr schedule stretches with them, so the
   schedule has the student's shape in steps.
 
+A student with separate batches (``data.unlabeled_ratio`` r > 0: every step a labeled batch and
+a pseudo-labelled batch r times as large) takes the steps a uniformly mixed student of the same
+rule would, its epochs stretched the same way (Noisy Student trains the same steps either way).
+A pair objective (stereo, hybrid) draws a frame's two camera rows as one sample, and a hybrid
+teacher's own set includes the unlabeled frames it learns from by their stereo terms
+(``data.stereo_splits``), so under the thesis's rule it takes about a student's steps.
+
 Step counts use the single-process batch count (``rows // batch_size`` with drop_last, capped by
 ``train.steps_per_epoch``); under DDP each rank's count is the same up to rounding.
 """
@@ -59,20 +66,57 @@ def epoch_batches(rows: int, batch_size: int, cap: int | None) -> int:
     return min(n, cap) if cap else n
 
 
+def _pairs(gcfg: Config) -> bool:
+    """The objective's samples are stereo pairs: one per frame of both cameras."""
+    return gcfg.train.objective in ("stereo", "hybrid")
+
+
+def _samples(gcfg: Config, rows: int) -> int:
+    # A prepared frame is an l and an r row; a pair objective draws the two as one sample.
+    return rows // 2 if _pairs(gcfg) else rows
+
+
+def _teacher_rows(gcfg: Config, rows: TrainRows) -> int:
+    """A teacher's rows: the labeled split, plus the unlabeled frames a hybrid teacher learns
+    from by their stereo terms alone (``data.stereo_splits``)."""
+    n = rows.labeled
+    if gcfg.train.objective == "hybrid":
+        splits = gcfg.data.stereo_splits
+        if (splits is None and rows.unlabeled > 0) or (splits is not None and "unlabeled" in splits):
+            n += rows.unlabeled
+    return n
+
+
 def _own_budget(gcfg: Config, rows: int, unlabeled: int = 0) -> Budget:
     """A student with separate batches (``data.unlabeled_ratio`` r > 0) steps through its
     pseudo-labelled rows ``r × batch_size`` at a time; otherwise a model steps through its rows."""
     t, r = gcfg.train, gcfg.data.unlabeled_ratio
     if r > 0 and unlabeled > 0:
-        return Budget(t.epochs, epoch_batches(unlabeled, t.batch_size * r, t.steps_per_epoch))
-    return Budget(t.epochs, epoch_batches(rows, t.batch_size, t.steps_per_epoch))
+        return Budget(t.epochs, epoch_batches(_samples(gcfg, unlabeled), t.batch_size * r, t.steps_per_epoch))
+    return Budget(t.epochs, epoch_batches(_samples(gcfg, rows), t.batch_size, t.steps_per_epoch))
+
+
+def _stretch(gcfg: Config, target_steps: int, own: Budget, where: str) -> tuple[Config, Budget]:
+    """``gcfg`` with its epochs (and lr schedule, by the same factor) stretched so that it takes
+    ``target_steps`` to within one of its epochs."""
+    if own.batches_per_epoch < 1:
+        raise InputError(f"{where}: the training set is smaller than one batch")
+    epochs = max(1, round(target_steps / own.batches_per_epoch))
+    if epochs == own.epochs:
+        return gcfg, own
+    f = epochs / own.epochs
+    o = gcfg.optim
+    gcfg = gcfg.replace({"train": {"epochs": epochs},
+                         "optim": {"lr_decay_start": round(o.lr_decay_start * f),
+                                   "lr_decay_every": max(1, round(o.lr_decay_every * f))}}, where=where)
+    return gcfg, Budget(epochs, own.batches_per_epoch)
 
 
 def generation_config(cfg: Config, generation: int, rows: TrainRows) -> tuple[Config, Budget]:
     """Generation ``generation``'s training config with the budget rule applied, and its budget."""
-    train_rows = rows.labeled if generation == 0 else rows.labeled + rows.unlabeled
     if generation == 0:
         gcfg = cfg.for_generation(0)
+        train_rows = _teacher_rows(gcfg, rows)
         if cfg.iterate.teacher_budget == "student":
             if rows.unlabeled < 1:
                 raise InputError("iterate.teacher_budget = student needs the unlabeled split "
@@ -81,20 +125,26 @@ def generation_config(cfg: Config, generation: int, rows: TrainRows) -> tuple[Co
             own = _own_budget(gcfg, train_rows)
             if own.batches_per_epoch < 1:
                 raise InputError(f"the labeled split ({rows.labeled} rows) is smaller than one batch")
-            epochs = max(1, round(target / own.batches_per_epoch))
-            f = epochs / own.epochs
-            o = gcfg.optim
-            gcfg = gcfg.replace({"train": {"epochs": epochs},
-                                 "optim": {"lr_decay_start": round(o.lr_decay_start * f),
-                                           "lr_decay_every": max(1, round(o.lr_decay_every * f))}},
-                                where="iterate.teacher_budget = student")
+            return _stretch(gcfg, target, own, "iterate.teacher_budget = student")
         return gcfg, _own_budget(gcfg, train_rows)
+    train_rows = rows.labeled + rows.unlabeled
     gcfg = cfg.for_generation(generation)
     if gcfg.train.budget == "steps":
-        teacher = _own_budget(cfg.for_generation(0), rows.labeled)
+        t0 = cfg.for_generation(0)
+        teacher = _own_budget(t0, _teacher_rows(t0, rows))
         gcfg = gcfg.replace({"train": {"epochs": teacher.epochs, "steps_per_epoch": teacher.batches_per_epoch}},
                             where="train.budget = steps")
-    return gcfg, _own_budget(gcfg, train_rows, rows.unlabeled)
+        target = teacher.steps
+    else:
+        t = gcfg.train  # a uniformly mixed student's steps
+        target = t.epochs * epoch_batches(_samples(gcfg, train_rows), t.batch_size, t.steps_per_epoch)
+    own = _own_budget(gcfg, train_rows, rows.unlabeled)
+    if gcfg.data.unlabeled_ratio > 0 and rows.unlabeled > 0:
+        # Separate batches step through the pseudo-labelled rows r × batch at a time; they take
+        # the steps a uniformly mixed student of the same rule takes (Noisy Student trains the same
+        # steps), so the lever is not measured on a fraction of the others' budget.
+        return _stretch(gcfg, target, own, "data.unlabeled_ratio (separate batches, the same steps)")
+    return gcfg, own
 
 
 def describe_rule(cfg: Config) -> str:

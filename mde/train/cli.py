@@ -18,7 +18,7 @@ __all__ = [
 
 CONFIG_HELP = ("YAML/TOML config file, or a preset name: thesis (default: B7, noisy teacher), "
                "thesis-plain-teacher, thesis-plus, tiny, small, demo, cpu-study, modified-monodepth, "
-               "modified-monodepth-aspp (the stereo objective, thesis Table 4.5)")
+               "modified-monodepth-aspp (the stereo objective, thesis Table 4.5), thesis-hybrid (lidar + stereo)")
 
 TRAIN_DESCRIPTION = """\
 Training on prepared shards (thesis schedule by default: Adam, lr 1e-4 halved every 10 epochs
@@ -30,6 +30,12 @@ modified-monodepth-aspp, thesis Table 4.5): Monodepth's self-supervision from th
 of every train split (prepare both cameras; e.g. --train-split monodepth --subset 0.333); a
 monodepth-effnet-bN[-wasp] disparity model; val depth = fx*B/disparity with each date's
 baseline from the raw calibration. Score it with `mde evaluate --stereo2015 DIR --table45`.
+
+Hybrid (--objective hybrid, or --config thesis-hybrid): a depth model (effnet-bN-wasp) on SILog
+of its depth target plus loss.photometric_weight x the stereo photometric term of the disparity
+its depth implies (fx*B/Z, left view from the right one) and loss.smoothness_weight x edge-aware
+smoothness; frames of data.stereo_splits (default DATA/unlabeled) add the stereo terms only.
+Prepare both cameras. `mde train --print-config` lists every key with its default.
 
 Writes OUT/checkpoint.safetensors (a model file `mde evaluate --checkpoint` reads, and the resume
 state), OUT/history.jsonl, OUT/scalars.csv, OUT/config.json. Checkpoints are written every
@@ -131,11 +137,13 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default=None, help="row label for tables (default Teacher / Student-g)")
     p.add_argument("--generation", type=int, default=None, help="generation number stored in the checkpoint "
                    "(default 0, or 1 with --pseudo)")
-    p.add_argument("--objective", choices=("supervised", "stereo"), default=None,
-                   help="= --set train.objective=...: supervised (default; depth GT and pseudo-labels) or stereo "
+    p.add_argument("--objective", choices=("supervised", "stereo", "hybrid"), default=None,
+                   help="= --set train.objective=...: supervised (default; depth GT and pseudo-labels), stereo "
                         "(Monodepth's self-supervision from stereo pairs; needs a monodepth-effnet-bN[-wasp] model, "
-                        "as in --config modified-monodepth-aspp)")
-    p.add_argument("--print-config", action="store_true", help="print the resolved config as YAML and exit")
+                        "as in --config modified-monodepth-aspp) or hybrid (a depth model on its depth target plus "
+                        "the stereo photometric terms; both cameras prepared)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved config as YAML, every key with its value (defaults included), and exit")
 
 
 def run_train(a: argparse.Namespace) -> int:
@@ -143,6 +151,7 @@ def run_train(a: argparse.Namespace) -> int:
     from mde.train.config import dump_yaml
     from mde.train.data import SourceSpec
     from mde.train.loop import TrainJob, train
+    from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
 
     cfg = build_config(a, TRAIN_FLAGS)
     if a.print_config:
@@ -161,9 +170,10 @@ def run_train(a: argparse.Namespace) -> int:
     for s in sources:
         if not (s.path / "manifest.json").is_file():
             raise MissingInputError(f"{s.path}: no prepared split here (no manifest.json)")
+    sources = with_stereo_sources(cfg, data, sources)
     gen = a.generation if a.generation is not None else (1 if a.pseudo else 0)
     name = a.name or (f"Stereo {cfg.model.name}" if stereo else default_name(gen))
-    train_data = "stereo pairs" if stereo else "GT" if not a.pseudo else "unl. + GT"
+    train_data = "stereo pairs" if stereo else train_data_label(cfg, 1 if a.pseudo else 0)
     with hold(a.out, "mde train"):
         res = train(TrainJob(config=cfg, sources=sources, out=a.out, val_data=data, name=name, generation=gen,
                              train_data=train_data, resume=a.resume,

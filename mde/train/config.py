@@ -8,13 +8,15 @@ so the same config trained in two directories hashes, and checkpoints, identical
     model:  the ``mde.model.ModelConfig`` fields (name, noise, max_depth, dropout, drop_path_rate,
             wasp_rates, activation, dropout_at); a stereo disparity model's name with the stereo
             objective
-    data:   input_size, augment, threads, prefetch, val_split, val_limit, pseudo_weight
+    data:   input_size, augment, threads, prefetch, val_split, val_limit, pseudo_weight,
+            unlabeled_ratio, stereo_splits
     optim:  lr, betas, eps, weight_decay, lr_decay_start, lr_decay_every, lr_decay_factor
     loss:   form, lam, alpha, min_depth, balance, pseudo_weight, pseudo_coverage, pseudo_top,
-            confidence, confidence_threshold, confidence_keep
+            confidence, confidence_threshold, confidence_keep, pseudo_drop_top, smoothness_axes,
+            photometric_weight, smoothness_weight
     train:  epochs, batch_size, steps_per_epoch, seed, checkpoint_every, keep_epochs, device,
             amp, channels_last, deterministic, threads, sync_bn, log_every, progress, budget,
-            objective (supervised | stereo)
+            objective (supervised | stereo | hybrid)
     pseudo: batch_size, shard_rows, confidence, mc_passes, compression
     iterate: generations, teacher_noise, student_noise, eval_split, eval_protocols, student
 
@@ -144,6 +146,11 @@ class DataSection:
     # (the thesis); r ≥ 1 = every step a labeled batch of train.batch_size and a pseudo-labelled
     # batch r times as large (Noisy Student), loss L_gt + loss.pseudo_weight · L_pseudo.
     unlabeled_ratio: StrictInt = 0
+    # train.objective = hybrid: splits of the dataset added as sources without depth, so their
+    # frames add only the stereo terms (a teacher's unlabeled frames). None = ["unlabeled"]
+    # where it is prepared; a split that is already a source (a student's pseudo-labelled
+    # unlabeled split) is not added twice.
+    stereo_splits: list[StrictStr] | None = None
 
     @field_validator("augment")
     @classmethod
@@ -159,7 +166,7 @@ class DataSection:
 
     def resolved_augment(self, noise: bool, objective: str = "supervised") -> str | dict[str, Any]:
         if self.augment == "auto":
-            if objective == "stereo":  # Monodepth's recipe: flip-swap and its colour block, noise or not
+            if objective in ("stereo", "hybrid"):  # pairs: flip-swap and Monodepth's colour block
                 return "monodepth"
             return "default" if noise else "none"
         return self.augment
@@ -185,7 +192,9 @@ class LossSection:
     # GT vs pseudo-labelled pixels in the loss (mde.train.objective; issue 13). The defaults are
     # the thesis: one SILog pooled over the batch, every pseudo-label pixel counted.
     balance: Literal["pooled", "image", "source"] = "pooled"
-    pseudo_weight: Number = 1.0  # weight of pseudo-labelled images (image) or of L_pseudo (source)
+    # Weight of pseudo-labelled images (image) or of L_pseudo (source). "auto" = data.unlabeled_ratio
+    # under balance = source with separate batches (Noisy Student: L_lab + r·L_unl), else 1.
+    pseudo_weight: Number | Literal["auto"] = "auto"
     pseudo_coverage: Literal["full", "gt_rows", "top"] = "full"
     pseudo_top: Number = 0.0  # coverage "top": fraction of rows left out of pseudo-labels
     # What a pseudo-label's stored confidence does (issue 13 item 1; needs pseudo.confidence):
@@ -197,6 +206,13 @@ class LossSection:
     # The stereo objective's edge-aware smoothness: "xy" = Monodepth's paper (both gradients),
     # "x" = Monodepth's released code, which only ever used the x term (mde.stereo.loss).
     smoothness_axes: Literal["xy", "x"] = "xy"
+    # Loss-based filtering (Depth Anything V2): per pseudo-labelled image, the pseudo_drop_top
+    # fraction of its valid pixels with the largest per-pixel loss is left out (GT never).
+    pseudo_drop_top: Number = 0.0
+    # train.objective = hybrid: SILog + photometric_weight · photometric + smoothness_weight ·
+    # smoothness (mde.stereo.photometric; the stereo objective keeps Monodepth's own weights).
+    photometric_weight: Number = 1.0
+    smoothness_weight: Number = 0.1
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -222,7 +238,8 @@ class TrainSection:
     # What the model learns from (issue 14): "supervised" = depth GT / pseudo-labels with the
     # SILog loss (the thesis's pipeline); "stereo" = Monodepth's self-supervision from stereo
     # pairs (mde.stereo.stereo_loss; a monodepth-effnet-* model; no depth is read).
-    objective: Literal["supervised", "stereo"] = "supervised"
+    # "hybrid" = a depth model on SILog plus the stereo photometric terms of its depth (issue 21).
+    objective: Literal["supervised", "stereo", "hybrid"] = "supervised"
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -276,7 +293,6 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("iterate", "teacher_budget"): "own",
     ("data", "unlabeled_ratio"): 0,
     ("loss", "balance"): "pooled",
-    ("loss", "pseudo_weight"): 1.0,
     ("loss", "pseudo_coverage"): "full",
     ("loss", "pseudo_top"): 0.0,
     ("model", "dropout_at"): "wasp",
@@ -286,6 +302,10 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("pseudo", "mc_passes"): 8,
     ("train", "objective"): "supervised",
     ("loss", "smoothness_axes"): "xy",
+    ("loss", "pseudo_drop_top"): 0.0,
+    ("loss", "photometric_weight"): 1.0,
+    ("loss", "smoothness_weight"): 0.1,
+    ("data", "stereo_splits"): None,
 }
 
 
@@ -305,7 +325,23 @@ class Config:
         for (sec, key), default in OMIT_AT_DEFAULT.items():
             if d[sec].get(key, default) == default:
                 d[sec].pop(key, None)
+        # loss.pseudo_weight was 1.0 by default before "auto": where auto means 1 the two are one
+        # config (omitted, so older hashes hold); under separate batches auto means r, and both
+        # spellings are kept, so no such config hashes like an older weight-1 run.
+        if d["loss"]["pseudo_weight"] in ("auto", 1.0) and not self._separate_batches():
+            d["loss"].pop("pseudo_weight")
         return d
+
+    def _separate_batches(self) -> bool:
+        return self.loss.balance == "source" and self.data.unlabeled_ratio > 0
+
+    def pseudo_weight(self) -> float:
+        """loss.pseudo_weight with "auto" resolved: data.unlabeled_ratio r under separate batches
+        (Noisy Student weighs the unlabeled loss by r), else 1."""
+        w = self.loss.pseudo_weight
+        if w == "auto":
+            return float(self.data.unlabeled_ratio) if self._separate_batches() else 1.0
+        return float(w)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "config") -> Config:
@@ -368,8 +404,12 @@ class Config:
         if d.unlabeled_ratio > 0 and lo.balance != "source":
             raise bad("data.unlabeled_ratio > 0 (separate labeled and pseudo-labelled batches) takes its loss "
                       "per source: set loss.balance = source (L_gt + loss.pseudo_weight · L_pseudo)")
-        if not lo.pseudo_weight >= 0:
-            raise bad("loss.pseudo_weight must be ≥ 0")
+        if lo.pseudo_weight != "auto" and not lo.pseudo_weight >= 0:
+            raise bad("loss.pseudo_weight must be ≥ 0 or auto")
+        if not 0 <= lo.pseudo_drop_top < 1:
+            raise bad(f"loss.pseudo_drop_top must be in [0, 1), got {lo.pseudo_drop_top}")
+        if not (lo.photometric_weight >= 0 and lo.smoothness_weight >= 0):
+            raise bad("loss.photometric_weight and loss.smoothness_weight must be ≥ 0")
         if not 0 <= lo.pseudo_top < 1 or (lo.pseudo_coverage == "top") != (lo.pseudo_top > 0):
             raise bad("loss.pseudo_top must be in (0, 1) with loss.pseudo_coverage = top, and 0 otherwise")
         if not 0 <= lo.confidence_threshold <= 1:
@@ -411,23 +451,34 @@ class Config:
 
 
     def _validate_objective(self, bad: Any) -> None:
-        """The model must predict what the objective trains; the supervised loss's levers have
-        no meaning under the stereo loss, so setting one is an error rather than ignored."""
-        m, lo, d = self.model, self.loss, self.data
-        if self.train.objective == "supervised":
+        """The model must predict what the objective trains, and a key of another objective's loss
+        is an error rather than silently ignored."""
+        m, lo, d, obj = self.model, self.loss, self.data, self.train.objective
+        hybrid_only = {"loss.photometric_weight": (lo.photometric_weight, 1.0),
+                       "loss.smoothness_weight": (lo.smoothness_weight, 0.1),
+                       "data.stereo_splits": (d.stereo_splits, None)}
+        if obj != "hybrid":
+            set_ = [k for k, (v, default) in hybrid_only.items() if v != default]
+            if set_:
+                raise bad(f"{', '.join(set_)}: options of train.objective = hybrid (got {obj})")
+        if obj in ("supervised", "hybrid"):
             if m.is_stereo:
                 raise bad(f"model.name {m.name} predicts disparity: set train.objective = stereo, or choose a "
                           "depth model (effnet-bN-wasp)")
-            if lo.smoothness_axes != "xy":
-                raise bad("loss.smoothness_axes belongs to the stereo loss: it has no meaning with "
+            if obj == "supervised" and lo.smoothness_axes != "xy":
+                raise bad("loss.smoothness_axes belongs to the stereo losses: it has no meaning with "
                           "train.objective = supervised")
+            if obj == "hybrid" and lo.confidence != "off":
+                raise bad("loss.confidence: the hybrid objective's stereo pairs carry no confidence maps; "
+                          "leave it off (loss.pseudo_drop_top filters pseudo-label pixels by their loss)")
             return
         if not m.is_stereo:
             raise bad(f"train.objective = stereo trains a disparity model: set model.name to monodepth-effnet-bN "
                       f"or monodepth-effnet-bN-wasp (got {m.name}), or use --config modified-monodepth-aspp "
                       "(thesis Table 4.5)")
         supervised = {"loss.balance": (lo.balance, "pooled"), "loss.pseudo_coverage": (lo.pseudo_coverage, "full"),
-                      "loss.confidence": (lo.confidence, "off"), "data.unlabeled_ratio": (d.unlabeled_ratio, 0)}
+                      "loss.confidence": (lo.confidence, "off"), "data.unlabeled_ratio": (d.unlabeled_ratio, 0),
+                      "loss.pseudo_drop_top": (lo.pseudo_drop_top, 0.0)}
         set_ = [k for k, (v, default) in supervised.items() if v != default]
         if set_:
             raise bad(f"{', '.join(set_)}: supervised-loss options have no meaning with train.objective = stereo")
@@ -583,9 +634,11 @@ def config_hash(obj: Any) -> str:
 
 
 def dump_yaml(cfg: Config) -> str:
+    """Every key with its value, defaults included (``to_dict`` leaves keys added later out at
+    their default to keep hashes; a user looking for a key must still find it)."""
     import yaml
 
-    return yaml.safe_dump(cfg.to_dict(), sort_keys=False)
+    return yaml.safe_dump(json.loads(json.dumps(dataclasses.asdict(cfg))), sort_keys=False)
 
 
 def default_threads() -> int:

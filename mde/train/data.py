@@ -22,7 +22,7 @@ from mde.format import Manifest
 from mde.format.integrity import check_shard
 from mde.format.rows import open_shard
 
-__all__ = ["SourceSpec", "make_loader", "PairedLoader", "split_size", "IMAGENET_MEAN", "IMAGENET_STD",
+__all__ = ["SourceSpec", "make_loader", "PairedLoader", "split_size", "training_size", "IMAGENET_MEAN", "IMAGENET_STD",
            "normalize_images"]
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -45,6 +45,23 @@ def split_size(split_dir: Path) -> tuple[int, int]:
         return man.stored_size
     b = open_shard(check_shard(split_dir, man.shards[0])).get_batch(0)
     return int(b.column("height")[0].as_py()), int(b.column("width")[0].as_py())
+
+
+def training_size(sources: list[SourceSpec], input_size: list[int] | None) -> tuple[int, int]:
+    """The training size: ``data.input_size``, else the stored size of the first source."""
+    from mde.errors import InputError
+    from mde.format import manifest_path
+
+    for s in sources:
+        if not manifest_path(s.path).is_file():
+            raise InputError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
+    size = (int(input_size[0]), int(input_size[1])) if input_size else split_size(sources[0].path)
+    if size[0] % 32 or size[1] % 32:
+        raise InputError(
+            f"the training size {size[0]}x{size[1]} (the stored size of {sources[0].path}) is not a multiple "
+            "of 32; set data.input_size or prepare with such an --image-size (e.g. 256x512)"
+        )
+    return size
 
 
 def normalize_images(images_u8: np.ndarray) -> np.ndarray:
@@ -134,7 +151,8 @@ class PairedLoader:
 
 def _concat(a: dict[str, Any], u: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {k: np.concatenate([np.asarray(a[k]), np.asarray(u[k])])
-                           for k in ("image", "depth", "index", "seed_index", "confidence") if k in a}
+                           for k in ("image", "depth", "index", "seed_index", "confidence", "image_right",
+                                     "depth_right") if k in a}
     out["source"] = np.concatenate([np.zeros(len(a["keys"]), np.int32), np.ones(len(u["keys"]), np.int32)])
     out["keys"] = list(a["keys"]) + list(u["keys"])
     out["batch"] = u["batch"]

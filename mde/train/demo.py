@@ -60,14 +60,20 @@ DEMO_NOTE = (
 
 def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
                  progress: bool = False, shard_rows: int = 64, labeled_drives: int | None = None,
-                 val_drives: int = 1, sides: tuple[str, ...] = ("l", "r")) -> Path:
+                 val_drives: int = 1, sides: tuple[str, ...] = ("l", "r"), partition: str = "drive") -> Path:
     """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
 
-    The world's last quarter of drives is the test split (seen by no model). Of the train drives
-    the first ``labeled_drives`` are labeled (default: the world's choice, ~1/3), the last
-    ``val_drives`` of the others val, the rest unlabeled, so unlabeled frames never come from a
-    labeled drive. Labeled and val drives keep only frames with annotated GT (the first and last
-    frame of a synthetic drive have none, as in KITTI).
+    The world's last quarter of drives is the test split (seen by no model). ``partition``:
+
+    * ``drive`` (the CPU studies' layout, as users meet the method on their own data): of the
+      train drives the first ``labeled_drives`` are labeled (default: the world's choice, ~1/3),
+      the last ``val_drives`` of the others val, the rest unlabeled, so unlabeled frames never
+      come from a labeled drive. Labeled and val drives keep only frames with annotated GT (the
+      first and last frame of a synthetic drive have none, as in KITTI).
+    * ``frame`` (the thesis's layout, prepare-kitti's default): the train drives' frames with
+      annotated GT are partitioned by frame, seeded, 1 : 1 : 6 into labeled, val and unlabeled,
+      so labeled and unlabeled frames come from the same drives (``labeled_drives`` and
+      ``val_drives`` do not apply).
     """
     from mde.errors import InputError
     from mde.kitti.prepare import PrepareConfig, prepare
@@ -77,6 +83,8 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     world = out / "world"
     info = make_synthetic(world, drives=drives, frames=frames, seed=seed, annotated=True, progress=progress)
     date = info.date
+    if partition not in ("drive", "frame"):
+        raise InputError(f"partition must be drive or frame, got {partition!r}")
     n_lab = len(info.labeled_drives) if labeled_drives is None else int(labeled_drives)
     if not 1 <= n_lab <= len(info.train_drives) - 1:
         raise InputError(f"labeled_drives {n_lab}: the world has {len(info.train_drives)} train drives "
@@ -87,13 +95,17 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     lines = []
     for d in info.train_drives:
         dd = f"{date}/{d}"
-        keep = info.annotated_frames.get(d, []) if dd in labeled or dd in val else info.frames[d]
+        annotated_only = partition == "frame" or dd in labeled or dd in val
+        keep = info.annotated_frames.get(d, []) if annotated_only else info.frames[d]
         lines += [f"{dd} {f:010d} l" for f in keep]
+    if partition == "frame":
+        labeled, val = [], []
     write_lines_atomic(out / "splits" / "train.txt", lines)
     cfg = PrepareConfig(
         raw=world, out=out / "data", annotated=world / "data_depth_annotated",
         train_split=str(out / "splits" / "train.txt"), test_split=str(info.split_files["test"]),
-        image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled, val_drives=val or None, test_gt="both",
+        image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled or None, val_drives=val or None,
+        test_gt="both",
         shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides),
     )
     prepare(cfg)

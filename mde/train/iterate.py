@@ -43,6 +43,7 @@ from mde.train.budget import describe_rule, generation_config, split_rows
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, train
+from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
 from mde.train.pseudo import PseudoJob, pseudo_label, verify_generation
 from mde.train.runtime import Callbacks, resolve_device
 
@@ -137,7 +138,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
     rhash = _run_hash(cfg)
     run_info = read_json_or_empty(run / RUN_FILE)
     if run_info and run_info.get("run_hash") != rhash:
-        from mde.train.loop import _changed_keys
+        from mde.train.resume import changed_keys as _changed_keys
 
         try:
             old = Config.from_dict(run_info.get("config", {})).hashed_dict()
@@ -209,6 +210,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
             sources = [labeled, SourceSpec(data / "unlabeled", depth_from=pdir, weight=gcfg.data.pseudo_weight)]
 
         # --- training of generation g ----------------------------------------------------
+        sources = with_stereo_sources(gcfg, data, sources)
         fp = data_fingerprint(sources)
 
         def train_done() -> bool:
@@ -224,7 +226,7 @@ def iterate(job: IterateJob) -> dict[str, Any]:
                  f"({budget.epochs} epochs × {budget.batches_per_epoch} batches = {budget.steps} steps)")
             t = time.perf_counter()
             tr = train(TrainJob(config=gcfg, sources=sources, out=gdir, val_data=data, name=name, generation=g,
-                                train_data="GT" if g == 0 else "unl. + GT", resume=True,
+                                train_data=train_data_label(gcfg, g), resume=True,
                                 restart_stale=True, on_step=job.callbacks.on_step))
             if info.main:
                 write_json_atomic(gdir / DONE, {

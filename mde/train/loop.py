@@ -1,6 +1,7 @@
-"""Training on prepared shards (``mde train``; each generation of ``mde iterate``): supervised
-on depth GT and pseudo-labels (the thesis), or with ``train.objective = stereo`` self-supervised
-on stereo pairs with Monodepth's loss (thesis Table 4.5; the loss parts join the history).
+"""Training on prepared shards (``mde train``; each generation of ``mde iterate``). What the
+model learns from is the objective's (``train.objective``, mde.train.objectives: supervised,
+stereo, hybrid); everything else (model, optimiser, loader position, checkpoints, DDP,
+history) is the trainer's, the same for every objective.
 
 One call of :func:`train` trains one model into an output directory::
 
@@ -36,30 +37,17 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError, RunInterrupted
-from mde.format import (
-    Manifest,
-    manifest_path,
-    read_json_or_empty,
-    remove_stale_temps,
-    sha256_file,
-    write_json_atomic,
-    write_lines_atomic,
-)
+from mde.format import manifest_path, remove_stale_temps, sha256_file, write_json_atomic, write_lines_atomic
 from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
-from mde.train.config import Config, config_hash, lr_factor
-from mde.train.data import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    PairedLoader,
-    SourceSpec,
-    make_loader,
-    normalize_images,
-    split_size,
-)
+from mde.train.config import Config, lr_factor
+from mde.train.data import PairedLoader, SourceSpec, make_loader, training_size
+from mde.train.objectives import RunContext, build_objective
+from mde.train.resume import data_fingerprint, find_resume
 from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
 from mde.train.scalars import Scalars
 from mde.train.state import RunFacts, RunSpec, TrainState
+from mde.train.validation import ValSet, validate
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +56,6 @@ __all__ = ["TrainJob", "TrainResult", "TrainState", "Trainer", "train", "resolve
 
 CHECKPOINT = ckpt_io.FILE_NAME
 HISTORY = "history.jsonl"
-# The stereo objective's loss parts recorded per epoch (mde.stereo.StereoLossTerms, unweighted)
-STEREO_TERMS = ("appearance", "smoothness", "lr_consistency")
 
 
 @dataclass
@@ -106,35 +92,6 @@ def train(job: TrainJob) -> TrainResult:
     return Trainer(job).run()
 
 
-def data_fingerprint(sources: list[SourceSpec]) -> str:
-    """Content hash of the training data: each source's shard sha256s and, for pseudo-labeled
-    sources, the pseudo-label generation's fingerprint (which chains to its teacher)."""
-    parts = []
-    for s in sources:
-        man = Manifest.read(s.path)
-        item: dict[str, Any] = {
-            "split": man.split,
-            "shards": [e.sha256 for e in man.shards],
-            "weight": s.weight,
-        }
-        if s.depth_from is not None:
-            pm = Manifest.read(s.depth_from)
-            item["pseudo_fingerprint"] = pm.fingerprint or [e.sha256 for e in pm.shards]
-        parts.append(item)
-    return config_hash(parts)
-
-
-def _changed_keys(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _changed_keys(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}")
-    return out
-
-
 # --- the run ------------------------------------------------------------------------------------
 
 
@@ -151,11 +108,8 @@ class Trainer:
         self.out = Path(job.out)
         self.ck_path = self.out / CHECKPOINT
         self.stop = StopFlag()
-        # train.objective = stereo: Monodepth's self-supervision from stereo pairs (issue 14)
-        self.stereo = self.cfg.train.objective == "stereo"
-        self.stereo_config = _stereo_loss_config(self.cfg) if self.stereo else None
-        self._terms: dict[str, float] = {}  # the parts of the last step's loss (stereo)
-        self._imagenet: tuple[Any, Any] | None = None  # (mean, std) on the device (stereo)
+        self.objective = build_objective(self.cfg)
+        self._terms: dict[str, float] = {}  # the parts of the last step's loss (objective.terms)
 
     def run(self) -> TrainResult:
         done = self.build()
@@ -183,21 +137,24 @@ class Trainer:
         self.main = self.dist.main
         self.device = resolve_device(t.device, self.dist.local_rank)
         setup_torch(self.device, threads=t.threads, deterministic=t.deterministic)
-        self.size = self._input_size()
+        self.size = training_size(self.job.sources, self.cfg.data.input_size)
         self.fingerprint, self.chash = data_fingerprint(self.job.sources), self.cfg.hash()
         if self.main:  # a run killed mid-write left them (the command holds OUT's lock)
             for f in remove_stale_temps(self.out):
                 log.info(f"{self.job.name}: removed {f.name}, the temp file of a killed write")
-        resume = self._resume_checkpoint()
+        resume = find_resume(self.out, self.cfg, self.chash, self.fingerprint, resume=self.job.resume,
+                             restart_stale=self.job.restart_stale, main=self.main, name=self.job.name)
         if resume is not None and resume.get("complete"):
             return self._already_complete(resume)
         self._build_loader()
-        self.top_fraction = self._pseudo_top_fraction()
+        self.objective.setup(RunContext(self.cfg, self.job.sources, self.device, self.main, self.job.name,
+                                        isinstance(self.loader, PairedLoader)))
         self.state = self._build_model(resume)
         self.net = self._wrap_ddp()
         self.val = self._load_val()
         self._write_config()
-        self.facts = self._run_facts(resume is not None)
+        self.facts = RunFacts.for_run(self.out, resume is not None, step=self.state.step, device=self.device,
+                                     world_size=self.dist.world_size, amp=self.amp, channels_last=self.channels_last)
         self.scalars = Scalars(self.out, self.state.step, self.main)
         self.progress = Progress(self.total_steps, initial=self.state.step, enabled=self.main and t.progress,
                                  desc=self.job.name, unit="step", smoothing=0.1)
@@ -207,48 +164,6 @@ class Trainer:
                                 f"batch {s.batch}) of {self.total_steps}")
         return None
 
-    def _input_size(self) -> tuple[int, int]:
-        job, d = self.job, self.cfg.data
-        for s in job.sources:
-            if not manifest_path(s.path).is_file():
-                raise InputError(f"{s.path}: not a prepared split (no manifest.json); run `mde prepare-kitti` first")
-        size = (int(d.input_size[0]), int(d.input_size[1])) if d.input_size else split_size(job.sources[0].path)
-        if size[0] % 32 or size[1] % 32:
-            raise InputError(
-                f"the training size {size[0]}x{size[1]} (the stored size of {job.sources[0].path}) is not a multiple "
-                "of 32; set data.input_size or prepare with such an --image-size (e.g. 256x512)"
-            )
-        return size
-
-    def _resume_checkpoint(self) -> dict[str, Any] | None:
-        """The checkpoint to continue, if any; refuses one of another config or other data
-        (unless the job restarts stale ones)."""
-        ck_path, job = self.ck_path, self.job
-        if not ck_path.is_file():
-            if (self.out / ckpt_io.LEGACY_FILE_NAME).is_file():  # never start afresh beside it unasked
-                raise ckpt_io.LegacyCheckpointError(ckpt_io.legacy_message(self.out / ckpt_io.LEGACY_FILE_NAME))
-            return None
-        if not job.resume:
-            raise InputError(f"{self.out} already holds {CHECKPOINT}; pass --resume to continue it, or use a new --out")
-        ck = ckpt_io.load(ck_path)
-        stale = ck.get("config_hash") != self.chash or ck.get("data_fingerprint") != self.fingerprint
-        if stale and job.restart_stale:
-            if self.main:
-                log.warning(f"{job.name}: {ck_path} belongs to another config or other data; starting afresh")
-            return None
-        if ck.get("config_hash") != self.chash:
-            changed = _changed_keys(ck.get("config", {}), self.cfg.training_dict())
-            raise InputError(
-                f"{ck_path} was trained with a different config (changed: {', '.join(changed) or 'unknown'}); "
-                "rerun with the same config to resume, or use a new --out"
-            )
-        if ck.get("data_fingerprint") != self.fingerprint:
-            raise InputError(
-                f"{ck_path} was trained on different data (fingerprint {str(ck.get('data_fingerprint'))[:12]} "
-                f"!= {self.fingerprint[:12]}); use a new --out"
-            )
-        return ck
-
     def _already_complete(self, ck: dict[str, Any]) -> TrainResult:
         if self.main:  # a run killed between the final checkpoint and the history file
             self._write_history(ck.get("history", []))
@@ -257,28 +172,22 @@ class Trainer:
                            list(ck.get("history", [])), already_complete=True)
 
     def _build_loader(self) -> None:
-        cfg, world = self.cfg, self.dist.world_size
+        cfg, world, ob = self.cfg, self.dist.world_size, self.objective
         if cfg.train.batch_size % world:
             raise InputError(f"train.batch_size {cfg.train.batch_size} (global) is not divisible by {world} ranks")
         per_rank = cfg.train.batch_size // world
+        ob.check_sources(self.job.sources)
+        confidence = ob.wants_confidence(self.job.sources)
 
         def loader(sources: list[SourceSpec], batch: int, seed: int) -> Any:
             return make_loader(
                 sources, batch, augment=cfg.data.resolved_augment(cfg.model.noise, cfg.train.objective), seed=seed,
                 rank=self.dist.rank, world_size=world, shuffle=True, drop_last=True, threads=cfg.data.threads,
                 prefetch=cfg.data.prefetch, output_size=self.size if cfg.data.input_size else None,
-                confidence=self.wants_confidence,
-                # stereo: both views of a frame per sample, RGB in [0, 1] for the photometric loss
-                pairs=self.stereo, normalize="none" if self.stereo else "imagenet",
+                confidence=confidence, pairs=ob.pairs, normalize=ob.normalize,
             )
 
         pseudo = [s for s in self.job.sources if s.depth_from is not None]
-        if self.stereo and pseudo:
-            raise InputError(f"train.objective = stereo learns from stereo pairs, not depth: drop the pseudo-label "
-                             f"source {pseudo[0].depth_from}")
-        # The loader delivers confidence maps only when the loss reads them (and there are
-        # pseudo-labels to have them): the thesis's batches stay as they were.
-        self.wants_confidence = cfg.loss.confidence != "off" and bool(pseudo)
         if cfg.data.unlabeled_ratio > 0 and pseudo:
             labeled = [s for s in self.job.sources if s.depth_from is None]
             if not labeled:
@@ -293,30 +202,6 @@ class Trainer:
         if self.n_batches < 1:
             raise InputError(f"the training data is smaller than one batch of {per_rank} per rank")
         self.total_steps = cfg.train.epochs * self.n_batches
-
-    def _pseudo_top_fraction(self) -> float:
-        """Rows of a pseudo-label left out of the loss (``loss.pseudo_coverage``), as a fraction."""
-        lo = self.cfg.loss
-        self.pseudo_sources = [i for i, s in enumerate(self.job.sources) if s.depth_from is not None]
-        if isinstance(self.loader, PairedLoader):
-            self.pseudo_sources = [1]  # the paired batch marks its pseudo-labelled rows source 1
-        # source id → pseudo-labelled?, built once rather than per step
-        self.pseudo_lut = np.zeros(max(len(self.job.sources), 2), dtype=bool)
-        self.pseudo_lut[self.pseudo_sources] = True
-        if lo.pseudo_coverage == "top":
-            return float(lo.pseudo_top)
-        if lo.pseudo_coverage == "gt_rows" and self.pseudo_sources:
-            from mde.train.objective import gt_top_row_fraction
-
-            labeled = [s for s in self.job.sources if s.depth_from is None]
-            if not labeled:
-                raise InputError("loss.pseudo_coverage = gt_rows needs a labeled source (its GT rows decide)")
-            frac = gt_top_row_fraction(labeled[0].path)
-            if self.main:
-                log.info(f"{self.job.name}: pseudo-labels above row {frac:.3f}·H are left out "
-                         f"(the labeled set's GT starts there)")
-            return frac
-        return 0.0
 
     def _build_model(self, resume: dict[str, Any] | None) -> TrainState:
         import torch
@@ -362,19 +247,12 @@ class Trainer:
         self.state.model.train()
         return net
 
-    def _load_val(self) -> _ValSet | None:
+    def _load_val(self) -> ValSet | None:
         d = self.cfg.data
         if self.main and self.job.val_data is not None and d.val_split:
             if manifest_path(Path(self.job.val_data) / d.val_split).is_file():
-                val = _ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
-                if self.stereo and len(val):
-                    from mde.eval.stereo_depth import split_baselines
-
-                    try:
-                        val.baselines = split_baselines(Path(self.job.val_data) / d.val_split, val.keys)
-                    except InputError as e:
-                        raise InputError(f"validating a disparity model: {e}; or train without validation "
-                                         "(--set \"data.val_split=''\")") from None
+                val = ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
+                self.objective.prepare_val(val, self.job.val_data)
                 return val
         return None
 
@@ -389,19 +267,6 @@ class Trainer:
                 "name": job.name, "generation": job.generation, "input_size": list(self.size),
             })
         ddp.barrier()
-
-    def _run_facts(self, resumed: bool) -> RunFacts:
-        import torch
-
-        prev = read_json_or_empty(self.out / "train.json") if resumed else {}
-        return RunFacts(
-            device=self.device, world_size=self.dist.world_size, amp_bf16=self.amp,
-            channels_last=bool(self.channels_last), loader="mde.data.ShardLoader",
-            torch_threads=torch.get_num_threads(),
-            resumed_from=list(prev.get("resumed_from", [])) + [self.state.step] if resumed else [],
-            epoch_seconds=prev.get("epoch_seconds", []) if resumed else [],
-            seconds_before=float(prev.get("seconds", 0.0)),
-        )
 
     # --- training -----------------------------------------------------------------------------
 
@@ -449,7 +314,7 @@ class Trainer:
         x = torch.from_numpy(np.asarray(b["image"])).to(self.device, non_blocking=True)
         if tuple(x.shape[-2:]) != tuple(self.size):
             raise InputError(f"loader produced {tuple(x.shape[-2:])} batches, expected {self.size}")
-        loss = self._stereo_loss(b, x) if self.stereo else self._supervised_loss(b, x)
+        loss, self._terms = self.objective.loss(b, x, self._forward)
         self.state.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         return float(loss.detach())
@@ -461,41 +326,6 @@ class Trainer:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.autocast(device_type=self.device.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
             return self.net(x)
-
-    def _supervised_loss(self, b: dict[str, Any], x: Any) -> Any:
-        import torch
-
-        from mde.model import silog_loss
-
-        dev, lo = self.device, self.cfg.loss
-        y = torch.from_numpy(np.asarray(b["depth"])).to(dev, non_blocking=True)
-        pred = self._forward(x)
-        if lo.balance == "pooled" and self.top_fraction == 0 and not self.wants_confidence:
-            # the thesis's loss, exactly as before
-            return silog_loss(pred.float(), y, form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
-        from mde.train.objective import batch_loss
-
-        is_pseudo = torch.from_numpy(self.pseudo_lut[np.asarray(b["source"])]).to(dev)
-        conf = b.get("confidence")
-        c = None if conf is None else torch.from_numpy(np.asarray(conf)).to(dev, non_blocking=True)
-        return batch_loss(pred.float(), y, is_pseudo, lo, self.top_fraction, c)
-
-    def _stereo_loss(self, b: dict[str, Any], left: Any) -> Any:
-        """Monodepth's loss of the pair (``left`` and ``image_right`` in [0, 1]); the network
-        sees the left view ImageNet-normalised, as the predictor feeds it."""
-        import torch
-
-        from mde.stereo import stereo_loss
-
-        right = torch.from_numpy(np.asarray(b["image_right"])).to(self.device, non_blocking=True)
-        if self._imagenet is None:  # on the device once, not per step
-            self._imagenet = (torch.tensor(IMAGENET_MEAN, device=left.device).view(1, 3, 1, 1),
-                              torch.tensor(IMAGENET_STD, device=left.device).view(1, 3, 1, 1))
-        mean, std = self._imagenet
-        terms = stereo_loss(self._forward((left - mean) / std), left, right, self.stereo_config)
-        parts = torch.stack([terms.appearance, terms.smoothness, terms.lr]).detach().tolist()  # one copy
-        self._terms = dict(zip(STEREO_TERMS, parts))
-        return terms.total
 
     def _log_step(self, loss: float, lr: float) -> None:
         s, t = self.state, self.cfg.train
@@ -512,9 +342,10 @@ class Trainer:
             "generation": job.generation, "name": job.name, "epoch": s.epoch + 1,
             "loss": tot[0] / tot[1] if tot[1] else float("nan"), "lr": lr, "steps": s.step, "skipped": s.skipped,
         }
-        if self.stereo:  # the loss's parts, each an epoch mean like the loss (every rank calls the reduce)
-            parts = ddp.all_reduce_sum([s.term_sums.get(k, 0.0) for k in STEREO_TERMS])
-            rec.update({k: v / tot[1] if tot[1] else float("nan") for k, v in zip(STEREO_TERMS, parts)})
+        terms = self.objective.terms
+        if terms:  # the loss's parts, each an epoch mean like the loss (every rank calls the reduce)
+            parts = ddp.all_reduce_sum([s.term_sums.get(k, 0.0) for k in terms])
+            rec.update({k: v / tot[1] if tot[1] else float("nan") for k, v in zip(terms, parts)})
         if self.val is not None and len(self.val):
             rec.update({f"val_{k}": v for k, v in self.validate().items()})
         self.facts.epoch_seconds.append(round(time.perf_counter() - started, 3))
@@ -533,8 +364,7 @@ class Trainer:
         if epoch in self.cfg.train.keep_epochs:
             shutil.copyfile(self.ck_path, self.out / f"epoch-{epoch:03d}.safetensors")
         msg = f"{self.job.name}: epoch {epoch}/{epochs} loss {rec['loss']:.4f} lr {lr:.3g}"
-        if "appearance" in rec:
-            msg += f" (photometric {rec['appearance']:.4f})"
+        msg += self.objective.describe(rec)
         if "val_abs_rel" in rec:
             msg += (f" | val AbsRel {rec['val_abs_rel']:.3f} RMSE {rec['val_rmse']:.3f} "
                     f"δ1 {rec['val_a1']:.3f} ({rec['val_n']} img)")
@@ -542,37 +372,9 @@ class Trainer:
 
     def validate(self) -> dict[str, float]:
         """Scores on the in-memory val rows (rank 0): no crop, no median scaling."""
-        import torch
-        import torch.nn.functional as F
-
-        from mde.eval.evaluate import score_frames
-
-        model, val, dev = self.state.model, self.val, self.device
-        assert val is not None
-        batch = max(1, self.cfg.pseudo.batch_size)
-        was_training = model.training
-        model.eval()
-        frames = []
-        with torch.inference_mode():
-            for i in range(0, len(val), batch):
-                x = torch.from_numpy(normalize_images(np.stack(val.images[i : i + batch]))).to(dev)
-                if tuple(x.shape[-2:]) != self.size:
-                    x = F.interpolate(x, size=self.size, mode="bilinear", align_corners=False, antialias=True)
-                with torch.autocast(device_type=dev.split(":")[0], dtype=torch.bfloat16, enabled=self.amp):
-                    out = model(x)
-                if self.stereo:  # the left disparity → depth (fx/W)·B/d on the GT grid
-                    from mde.eval.stereo_depth import disparity_to_depth, row_date
-
-                    disp = out[0][:, 0].float().cpu().numpy()
-                    y = [disparity_to_depth(d, val.fx_over_w[i + j], val.baselines[row_date(val.keys[i + j])],
-                                            size=val.depths[i + j].shape) for j, d in enumerate(disp)]
-                else:
-                    y = list(out.float()[:, 0].cpu().numpy())
-                frames += list(zip(val.keys[i : i + batch], y, val.depths[i : i + batch]))
-        model.train(was_training)
-        res = score_frames(frames, protocols=("none",))["none"]
-        return {"abs_rel": res.metrics["abs_rel"], "rmse": res.metrics["rmse"], "a1": res.metrics["a1"],
-                "n": res.n_images}
+        assert self.val is not None
+        return validate(self.state.model, self.val, self.objective, device=self.device, size=self.size,
+                        amp=self.amp, batch=max(1, self.cfg.pseudo.batch_size))
 
     # --- outputs ------------------------------------------------------------------------------
 
@@ -591,40 +393,3 @@ class Trainer:
 
     def _write_history(self, history: list[dict[str, Any]]) -> None:
         write_lines_atomic(self.out / HISTORY, [json.dumps(r, sort_keys=True) for r in history])
-
-# --- helpers ------------------------------------------------------------------------------------
-
-
-def _stereo_loss_config(cfg: Config) -> Any:
-    """Monodepth's loss constants, with the config's choice of smoothness axes."""
-    from mde.stereo import StereoLossConfig
-
-    return StereoLossConfig(smoothness_axes=cfg.loss.smoothness_axes)
-
-
-class _ValSet:
-    """The first ``val_limit`` rows with GT of the val split, kept in memory."""
-
-    def __init__(self, data_dir: Path, split: str, limit: int | None) -> None:
-        from mde.eval.data import iter_test_rows
-
-        self.keys: list[str] = []
-        self.images: list[np.ndarray] = []
-        self.depths: list[np.ndarray] = []
-        self.fx_over_w: list[float] = []  # a disparity model's depth is (fx/W)·B/d
-        self.baselines: dict[str, float] = {}  # per date; filled for a disparity model
-        for row in iter_test_rows(data_dir, split):
-            if row["depth"] is None:
-                continue
-            self.keys.append(row["key"])
-            self.images.append(np.array(row["image"]))
-            self.depths.append(np.array(row["depth"]))
-            self.fx_over_w.append(float(row["fx"]) / float(row["width"]))
-            if limit is not None and len(self.keys) >= limit:
-                break
-
-    def __len__(self) -> int:
-        return len(self.keys)
-
-
-

@@ -30,6 +30,12 @@ the same geometry as its depth, and 1 on GT rows)
     pixels at or above the ⌈q·n⌉-th largest confidence, so ties at the cut are all kept.
     ``weight``: every pixel enters the SILog with weight = its confidence (GT pixels 1):
     mean and mean square of the log error are weighted means.
+
+``loss.pseudo_drop_top`` (issue 21; Depth Anything V2 ignores each pseudo-labelled image's 10 %
+largest-loss pixels): of each pseudo-labelled image's n valid (covered, confidence-kept) pixels
+exactly ⌈(1 − q)·n⌉ stay, those with the smallest per-pixel error |log gt − log pred| (the
+quantity SILog squares; ties broken by position), chosen anew every step without gradient. GT
+images keep every pixel.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from torch import Tensor
 from mde.model.loss import PRED_MIN, SQRT_EPS, silog_loss
 
 __all__ = ["batch_loss", "per_image_silog", "weighted_silog", "confidence_mask", "coverage_mask",
-           "gt_top_row_fraction"]
+           "gt_top_row_fraction", "loss_filter_mask", "kept_count"]
 
 
 def per_image_silog(pred: Tensor, gt: Tensor, *, form: str, lam: float, alpha: float, min_depth: float,
@@ -108,6 +114,33 @@ def confidence_mask(conf: Tensor, valid: Tensor, is_pseudo: Tensor, mode: str, *
     return torch.where(is_pseudo.view(-1, 1, 1, 1), kept, torch.ones_like(kept))
 
 
+def kept_count(n: int, drop: float) -> int:
+    """⌈(1 − drop)·n⌉, robust to the float error of 1 − drop (0.9·10 is 9.000000000000002)."""
+    return min(n, int(np.ceil((1.0 - drop) * n - 1e-9)))
+
+
+def loss_filter_mask(pred: Tensor, gt: Tensor, valid: Tensor, is_pseudo: Tensor, drop: float) -> Tensor:
+    """N×1×H×W bool: ``loss.pseudo_drop_top`` = ``drop`` applied to ``valid`` (see the module
+    docstring); GT images keep ``valid`` as it is."""
+    with torch.no_grad():
+        err = (torch.log(torch.where(valid, gt.float(), torch.ones_like(gt, dtype=torch.float32)))
+               - torch.log(pred.float().clamp_min(PRED_MIN))).abs()
+        kept = valid.clone()
+        for i in torch.nonzero(is_pseudo).flatten().tolist():
+            v = valid[i].flatten()
+            idx = torch.nonzero(v).flatten()
+            k = kept_count(int(idx.numel()), drop)
+            if k == idx.numel():
+                continue
+            e = err[i].flatten()[idx]
+            # a stable order (error, then position) keeps exactly k pixels, ties included
+            order = torch.argsort(e, stable=True)
+            row = torch.zeros_like(v)
+            row[idx[order[:k]]] = True
+            kept[i] = row.view_as(kept[i])
+    return kept
+
+
 def coverage_mask(shape: tuple[int, ...], top_fraction: float, device: Any = None) -> Tensor:
     """N×1×H×W bool: False on the top ``top_fraction`` of the rows."""
     n, _, h, w = shape
@@ -133,10 +166,12 @@ def gt_top_row_fraction(split_dir: Path, quantile: float = 0.05, limit: int = 51
 
 
 def batch_loss(pred: Tensor, gt: Tensor, is_pseudo: Tensor, lo: Any, top_fraction: float = 0.0,
-               confidence: Tensor | None = None) -> Tensor:
+               confidence: Tensor | None = None, pseudo_weight: float | None = None) -> Tensor:
     """The training loss of a batch under ``lo`` (the config's loss section). ``is_pseudo`` is a
     bool per image; ``top_fraction`` the rows left out of pseudo-labels (coverage);
-    ``confidence`` the loader's N×1×H×W confidence map (needed unless loss.confidence is off)."""
+    ``confidence`` the loader's N×1×H×W confidence map (needed unless loss.confidence is off);
+    ``pseudo_weight`` the resolved loss.pseudo_weight (``Config.pseudo_weight()``; by default
+    ``lo.pseudo_weight``, which must then be a number)."""
     kw = dict(form=lo.form, lam=lo.lam, alpha=lo.alpha, min_depth=lo.min_depth)
     if gt.dim() == pred.dim() - 1:
         gt = gt.unsqueeze(1)
@@ -163,6 +198,17 @@ def batch_loss(pred: Tensor, gt: Tensor, is_pseudo: Tensor, lo: Any, top_fractio
             kept = confidence_mask(conf, valid, is_pseudo, mode, threshold=float(lo.confidence_threshold),
                                    keep=float(lo.confidence_keep))
             mask = kept if mask is None else mask & kept
+    drop = float(getattr(lo, "pseudo_drop_top", 0.0))
+    if drop > 0 and bool(is_pseudo.any()):
+        valid = (gt > lo.min_depth) & torch.isfinite(gt)
+        if mask is not None:
+            valid = valid & mask
+        if pixel_w is not None:
+            valid = valid & (pixel_w > 0)
+        kept = loss_filter_mask(pred, gt, valid, is_pseudo, drop)
+        mask = kept if mask is None else mask & kept
+        if pixel_w is not None:
+            pixel_w = pixel_w * kept.to(pixel_w.dtype)
 
     def pooled(p: Tensor, g: Tensor, m: Tensor | None, pw: Tensor | None) -> Tensor:
         if pw is not None:
@@ -171,7 +217,9 @@ def batch_loss(pred: Tensor, gt: Tensor, is_pseudo: Tensor, lo: Any, top_fractio
 
     if lo.balance == "pooled":
         return pooled(pred, gt, mask, pixel_w)
-    w_p = float(lo.pseudo_weight)
+    if pseudo_weight is None:  # "auto" without the data section to resolve it: weight 1
+        pseudo_weight = 1.0 if lo.pseudo_weight == "auto" else float(lo.pseudo_weight)
+    w_p = float(pseudo_weight)
     if lo.balance == "image":
         if pixel_w is not None:
             values, has = weighted_silog(pred, gt, pixel_w, per_image=True, **kw)

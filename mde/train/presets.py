@@ -16,8 +16,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The thesis with the one issue-13 lever that the 3-seed CPU study found to matter
     # (docs/results/cpu-levers.md): a converged teacher. The teacher trains as many steps as
     # Student-1 takes (on the labeled frames only), so its labels are as good as the equal-budget
-    # control's own predictions; the student then matches that control (+0.003 to +0.011
-    # AbsRel) instead of trailing it by 0.09-0.12. The loss, coverage, batch and confidence
+    # control's own predictions; the student then trails that control by +0.003 to +0.011
+    # AbsRel (on the annotated GT an interval that excludes 0) instead of by 0.09-0.12. The loss, coverage, batch and confidence
     # levers changed AbsRel by less than the seed spread and are left at the thesis's values.
     "thesis-plus": {"iterate": {"teacher_budget": "student"}},
     # The demo presets: B0 at low resolution, a few hundred CPU steps in all. The schedule keeps
@@ -70,3 +70,9 @@ PRESETS["cpu-study"] = {
     "optim": {"lr": 1e-3, "lr_decay_start": 5, "lr_decay_every": 1},
     "train": {"epochs": 8, "batch_size": 4, "log_every": 16, "threads": 1},
 }
+
+# Issue 21: the thesis (B7, noisy teacher, 2 noisy students, its schedule) with every generation
+# trained on the hybrid objective: SILog on lidar GT / pseudo-labels plus the stereo
+# photometric and smoothness terms of the depth over the whole frame, the unlabeled frames
+# feeding the teacher's stereo terms (docs/results/cpu-hybrid.md; prepare both cameras).
+PRESETS["thesis-hybrid"] = {"train": {"objective": "hybrid"}}

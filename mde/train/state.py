@@ -6,6 +6,7 @@ out of the checkpoint (:class:`RunFacts`, OUT/train.json).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from mde import __version__
@@ -105,3 +106,20 @@ class RunFacts:
     epoch_seconds: list[float]
     seconds_before: float  # of the runs this one resumes
     seconds: float = 0.0
+
+    @classmethod
+    def for_run(cls, out: Path, resumed: bool, *, step: int, device: str, world_size: int, amp: bool,
+                channels_last: bool) -> RunFacts:
+        """The facts of a run starting now, continuing those in ``out/train.json`` on resume."""
+        import torch
+
+        from mde.format import read_json_or_empty
+
+        prev = read_json_or_empty(Path(out) / "train.json") if resumed else {}
+        return cls(
+            device=device, world_size=world_size, amp_bf16=amp, channels_last=bool(channels_last),
+            loader="mde.data.ShardLoader", torch_threads=torch.get_num_threads(),
+            resumed_from=list(prev.get("resumed_from", [])) + [step] if resumed else [],
+            epoch_seconds=prev.get("epoch_seconds", []) if resumed else [],
+            seconds_before=float(prev.get("seconds", 0.0)),
+        )

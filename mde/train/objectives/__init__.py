@@ -1,0 +1,92 @@
+"""What a training run learns from (``train.objective``): one protocol, one module per objective.
+
+The trainer (mde.train.loop) owns everything an objective shares: the model, the optimiser, the
+loader's position, checkpoints, DDP, the history. An :class:`Objective` owns what differs:
+
+* the loader options (``pairs``: stereo pairs or single rows; ``normalize``: what the loader
+  hands over) and which sources it accepts (:meth:`Objective.check_sources`);
+* the loss of a batch and its logged parts (:attr:`Objective.terms`: each an epoch mean in the
+  history, reduced over DDP ranks and resumed bit for bit like the loss);
+* the depth the network's output means, for validation (:meth:`Objective.val_depths`).
+
+``supervised`` (mde.train.objectives.supervised)
+    SILog on depth GT and pseudo-labels (the thesis; mde.train.objective's levers).
+``stereo`` (mde.train.objectives.stereo)
+    Monodepth's self-supervision of a disparity model from stereo pairs (thesis Table 4.5).
+``hybrid`` (mde.train.objectives.hybrid)
+    A depth model on SILog of its depth target plus the stereo photometric and smoothness terms
+    of the disparity its depth implies (issue 21; Kuznietsov et al. 2017's combination).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Protocol
+
+if TYPE_CHECKING:
+    from mde.train.config import Config
+    from mde.train.data import SourceSpec
+    from mde.train.validation import ValSet
+
+__all__ = ["Objective", "RunContext", "build_objective", "OBJECTIVES"]
+
+OBJECTIVES = ("supervised", "stereo", "hybrid")
+
+
+@dataclass
+class RunContext:
+    """What an objective may read of its run once the loader exists."""
+
+    cfg: Config
+    sources: list[SourceSpec]
+    device: str
+    main: bool  # rank 0 (logs)
+    name: str  # the model's display name (logs)
+    paired_batches: bool  # the loader is a PairedLoader (data.unlabeled_ratio > 0)
+
+
+Forward = Callable[[Any], Any]  # the network under the run's autocast / memory format
+
+
+class Objective(Protocol):
+    terms: tuple[str, ...]  # the loss's logged parts ((): only the loss itself)
+    pairs: bool  # the loader yields stereo pairs
+    normalize: str  # what the loader hands over: "imagenet" or "none" (RGB in [0, 1])
+
+    def check_sources(self, sources: list[SourceSpec]) -> None:
+        """Refuse sources the objective cannot learn from (an InputError naming one)."""
+
+    def wants_confidence(self, sources: list[SourceSpec]) -> bool:
+        """Whether the loader must deliver pseudo-label confidence maps."""
+
+    def setup(self, ctx: RunContext) -> None:
+        """Per-run state, after the loader is built and before the first step."""
+
+    def loss(self, batch: dict[str, Any], x: Any, forward: Forward) -> tuple[Any, dict[str, float]]:
+        """The loss of a batch (``x`` = its images on the device) and its parts by name."""
+
+    def prepare_val(self, val: ValSet, data_dir: Any) -> None:
+        """Per-run facts validation needs beyond the rows (a disparity model's baselines)."""
+
+    def val_depths(self, out: Any, val: ValSet, start: int) -> list[Any]:
+        """Metric depth maps (numpy, GT grid or model grid) of the network output ``out`` for
+        val rows ``start``, ``start + 1``, …"""
+
+    def describe(self, rec: dict[str, Any]) -> str:
+        """What the epoch line adds after the loss (e.g. `` (photometric 0.123)``)."""
+
+
+def build_objective(cfg: Config) -> Objective:
+    """The objective ``cfg.train.objective`` names."""
+    name = cfg.train.objective
+    if name == "stereo":
+        from mde.train.objectives.stereo import StereoObjective
+
+        return StereoObjective(cfg)
+    if name == "hybrid":
+        from mde.train.objectives.hybrid import HybridObjective
+
+        return HybridObjective(cfg)
+    from mde.train.objectives.supervised import SupervisedObjective
+
+    return SupervisedObjective(cfg)

@@ -1,0 +1,69 @@
+"""Validation during training: the first ``data.val_limit`` rows with GT of the val split, kept in
+memory and scored after every epoch (no crop, no median scaling). What the network's output
+means as depth is the objective's (mde.train.objectives)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from mde.train.data import normalize_images
+
+if TYPE_CHECKING:
+    from mde.train.objectives import Objective
+
+__all__ = ["ValSet", "validate"]
+
+
+class ValSet:
+    """The first ``limit`` rows with GT of a val split, kept in memory."""
+
+    def __init__(self, data_dir: Path, split: str, limit: int | None) -> None:
+        from mde.eval.data import iter_test_rows
+
+        self.keys: list[str] = []
+        self.images: list[np.ndarray] = []
+        self.depths: list[np.ndarray] = []
+        self.fx_over_w: list[float] = []  # a disparity model's depth is (fx/W)·B/d
+        self.baselines: dict[str, float] = {}  # per date; filled for a disparity model
+        for row in iter_test_rows(data_dir, split):
+            if row["depth"] is None:
+                continue
+            self.keys.append(row["key"])
+            self.images.append(np.array(row["image"]))
+            self.depths.append(np.array(row["depth"]))
+            self.fx_over_w.append(float(row["fx"]) / float(row["width"]))
+            if limit is not None and len(self.keys) >= limit:
+                break
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+
+def validate(model: Any, val: ValSet, objective: Objective, *, device: str, size: tuple[int, int], amp: bool,
+             batch: int) -> dict[str, float]:
+    """AbsRel, RMSE, δ1 and the image count of ``model`` on ``val`` (the model's train/eval
+    mode is restored afterwards)."""
+    import torch
+    import torch.nn.functional as F
+
+    from mde.eval.evaluate import score_frames
+
+    was_training = model.training
+    model.eval()
+    frames = []
+    with torch.inference_mode():
+        for i in range(0, len(val), batch):
+            x = torch.from_numpy(normalize_images(np.stack(val.images[i : i + batch]))).to(device)
+            if tuple(x.shape[-2:]) != size:
+                x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+            with torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=amp):
+                out = model(x)
+            y = objective.val_depths(out, val, i)
+            frames += list(zip(val.keys[i : i + batch], y, val.depths[i : i + batch]))
+    model.train(was_training)
+    res = score_frames(frames, protocols=("none",))["none"]
+    return {"abs_rel": res.metrics["abs_rel"], "rmse": res.metrics["rmse"], "a1": res.metrics["a1"],
+            "n": res.n_images}
