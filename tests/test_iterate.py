@@ -232,7 +232,7 @@ def test_ddp_two_processes_pseudo_labels_equal_one_process(reference_run, tiny_d
     assert man2["fingerprint"] == read_json(tmp_path / "w1" / "manifest.json")["fingerprint"]
 
 
-@pytest.mark.parametrize("objective", ["supervised", "stereo"])
+@pytest.mark.parametrize("objective", ["supervised", "stereo", "hybrid"])
 def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
     out = tmp_path / "ddp"
     args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", "tiny", "--no-progress",
@@ -240,6 +240,8 @@ def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
             "--set", "data.val_limit=2"]
     if objective == "stereo":  # every parameter of the disparity model gets a gradient (DDP checks)
         args += ["--set", "train.objective=stereo", "--set", "model.name=monodepth-effnet-b0-wasp"]
+    if objective == "hybrid":
+        args += ["--objective", "hybrid"]
     p = torchrun(2, args)
     assert p.returncode == 0, p.stderr[-4000:]
     info = read_json(out / "train.json")
@@ -249,6 +251,9 @@ def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
     if objective == "stereo":  # the parts are reduced over the ranks like the loss
         assert hist[0]["loss"] == pytest.approx(hist[0]["appearance"] + 0.1 * hist[0]["smoothness"]
                                                 + hist[0]["lr_consistency"], rel=1e-4)
+    if objective == "hybrid":
+        assert hist[0]["loss"] == pytest.approx(hist[0]["silog"] + hist[0]["photometric"] + 0.1 * hist[0]["smoothness"],
+                                                rel=1e-4)
     from mde.eval.predictor import load_predictor
 
     assert load_predictor(out / "checkpoint.safetensors").input_size == (32, 64)
