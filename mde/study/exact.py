@@ -46,7 +46,7 @@ def exact_test_metrics(checkpoint: Path, test_dir: Path, world: Path, batch: int
         frames.extend((k, p, gt) for (k, _, gt), p in zip(pending, preds))
         pending.clear()
 
-    for row in iter_rows(test_dir, columns=["key", "image"]):
+    for row in iter_rows(test_dir, columns=["key", "image", "height", "width"]):
         img = np.asarray(row["image"])
         exact = exact_depth(world, str(row["key"]), img.shape[:2])
         if exact is None:
