@@ -29,6 +29,7 @@ __all__ = [
     "check_shard",
     "crop_box",
     "load_stereo_calib",
+    "max_image_pixels",
     "parse_key",
     "project_points",
     "project_velodyne",
@@ -89,6 +90,8 @@ class _AugmentConfig(TypedDict, total=False):
     crop_depth: Literal["keep", "scale"]
     randaugment_n: int
     randaugment_m: float
+    cutmix_p: float
+    cutmix_area: list[float]
 
 class _AugmentParams(TypedDict):
     """The parameters one augmentation draw used."""
@@ -114,6 +117,8 @@ class _BatchMeta(TypedDict):
     index: npt.NDArray[np.int64]
     seed_index: npt.NDArray[np.int64]
     source: npt.NDArray[np.int32]
+    # (N, 5) per sample: [donor batch index, top, left, height, width], [-1, 0, 0, 0, 0] = no box.
+    cutmix: npt.NDArray[np.int32]
     batch: int
     n: int
     confidence: NotRequired[npt.NDArray[np.float32]]
@@ -130,6 +135,8 @@ class _Batch(TypedDict):
     index: npt.NDArray[np.int64]
     seed_index: npt.NDArray[np.int64]
     source: npt.NDArray[np.int32]
+    # (N, 5) per sample: [donor batch index, top, left, height, width], [-1, 0, 0, 0, 0] = no box.
+    cutmix: npt.NDArray[np.int32]
     batch: int
     # Only from a loader made with confidence=True: N×1×H×W weights in [0, 1].
     confidence: NotRequired[npt.NDArray[np.float32]]
@@ -159,6 +166,8 @@ def read_rgb_png(path: _Path) -> npt.NDArray[np.uint8]:
     """An 8-bit PNG as H×W×3 uint8."""
 def read_depth_png(path: _Path) -> npt.NDArray[np.uint16]:
     """A 16-bit depth PNG (metres·256, 0 = invalid) as H×W uint16."""
+def max_image_pixels() -> int:
+    """The most pixels a decoded image may declare (``MDE_MAX_IMAGE_PIXELS``, default 2**26)."""
 def write_png(path: _Path, array: npt.NDArray[np.uint8] | npt.NDArray[np.uint16]) -> None:
     """An H×W×3 uint8 or H×W uint16 array as PNG, written atomically."""
 def resize_image(

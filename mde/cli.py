@@ -184,6 +184,12 @@ def _missing_command(name: str, module: str) -> Callable[[argparse.Namespace], i
     return run
 
 
+def _literal(help_: str) -> str:
+    """A help text shown as written: argparse %-formats every help string (``%(default)s``), so
+    a bare ``%`` ("95 % intervals") would crash ``mde --help``."""
+    return help_.replace("%", "%%")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mde",
@@ -202,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in order:
         if name in _LOCAL:
             add, run, help_, desc = _LOCAL[name]
-            p = sub.add_parser(name, help=help_, description=desc or help_, formatter_class=argparse.RawDescriptionHelpFormatter)
+            p = sub.add_parser(name, help=_literal(help_), description=desc or help_,
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
             add(p)
             p.set_defaults(_run=run)
             continue
@@ -212,10 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
         except ModuleNotFoundError as e:
             if not (e.name or "").startswith("mde"):
                 raise
-            p = sub.add_parser(name, help=f"{help_} [not built in this version]")
+            p = sub.add_parser(name, help=_literal(f"{help_} [not built in this version]"))
             p.set_defaults(_run=_missing_command(name, module))
             continue
-        p = sub.add_parser(name, help=help_, formatter_class=argparse.RawDescriptionHelpFormatter)
+        p = sub.add_parser(name, help=_literal(help_), formatter_class=argparse.RawDescriptionHelpFormatter)
         getattr(mod, add_name)(p)
         p.set_defaults(_run=getattr(mod, run_name))
     return parser

@@ -764,8 +764,9 @@ def test_cli_exit_codes_and_messages(tmp_path, real_shard, capsys):
                   "nodata"))
     for argv, needle in cases:
         # run_evaluate raises the error; `mde evaluate` prints it and exits 2 (bad input), or 3
-        # when the prepared data is missing altogether (as train and pseudo-label do)
-        missing = needle == "nodata"
+        # when an input (the prepared data, a checkpoint, a predictions file) is missing
+        # altogether (as train and pseudo-label do)
+        missing = needle in ("nodata", "missing.pt", "none.npz")  # a missing input file: exit 3
         with pytest.raises(MissingInputError if missing else InputError, match=re.escape(needle)):
             run_evaluate(parser.parse_args(argv))
         assert main(["evaluate", *argv]) == (3 if missing else 2), argv

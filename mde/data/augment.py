@@ -22,14 +22,24 @@ monodepth       p 0.5   p 0.5: gamma U(0.8, 1.2), brightness U(0.5, 2.0), per-  
 
 A config dict has the keys of ``preset("none")`` (``hflip_p``, ``color_p``, ``gamma``,
 ``brightness``, ``gain``, ``saturation``, ``crop_p``, ``crop_scale``, ``rotate_p``,
-``rotate_deg``, ``crop_depth``, ``randaugment_n``, ``randaugment_m``) and may name a base with
-``"preset"``: ``{"preset": "default", "rotate_p": 0}``.
+``rotate_deg``, ``crop_depth``, ``randaugment_n``, ``randaugment_m``, ``cutmix_p``,
+``cutmix_area``) and may name a base with ``"preset"``: ``{"preset": "default", "rotate_p": 0}``.
+No preset turns CutMix on (``cutmix_p`` 0, ``cutmix_area`` [0.02, 0.4] everywhere).
 
 ``crop_depth``: a crop of side scale s stretched to the output size makes the scene look 1/s
 times closer; ``"scale"`` multiplies the depth target by s so depth stays consistent with the
 image (pinhole: depth × apparent size is unchanged), ``"keep"`` (the older presets) leaves it.
 ``randaugment_n`` photometric RandAugment operations per sample (0 = off) at magnitude
 ``randaugment_m`` on the 0–30 scale (docs/loader.md).
+
+``cutmix_p``: CutMix between the pseudo-labelled samples of a batch (docs/loader.md, "CutMix"):
+each one receives, with this probability, a box of another pseudo-labelled sample's image and
+label (confidence, both views of a pair) at the same position, its area a fraction
+U(``cutmix_area``) of the image, with the image's aspect ratio. It acts on the loader's batches,
+not on one sample, so ``augment_sample`` ignores it. The sugar key ``cutmix`` stands for both:
+``true`` = ``cutmix_p`` 0.5 and ``cutmix_area`` [0.02, 0.4], ``false`` = ``cutmix_p`` 0, a mapping
+``{"p": .., "area": [lo, hi]}`` (either key optional, defaults 0.5 and [0.02, 0.4]); ``resolve``
+expands it into the flat keys, so ``canonical`` (and the config hash) sees only those.
 """
 
 from __future__ import annotations
@@ -38,12 +48,18 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from mde.errors import InputError
+
 # The one Python list of preset names (``data.augment`` in the training config adds "auto" to
 # it). The presets themselves live in Rust (``AugmentConfig::PRESETS``), which the bindings do
 # not export as a list: tests/test_config.py checks this tuple against the native module.
 PRESETS = ("none", "default", "student", "student-strong", "monodepth")
 
 AugmentSpec = str | Mapping[str, Any] | None
+
+# What the ``cutmix`` sugar key means when it is ``true`` (or a mapping that leaves a key out).
+CUTMIX_P = 0.5
+CUTMIX_AREA = (0.02, 0.4)
 
 
 def preset(name: str) -> dict[str, Any]:
@@ -54,14 +70,35 @@ def preset(name: str) -> dict[str, Any]:
 
 
 def resolve(augment: AugmentSpec) -> str | dict[str, Any] | None:
-    """Validate an ``augment=`` argument early (a preset name or a config dict)."""
+    """Validate an ``augment=`` argument early (a preset name or a config dict); a dict's
+    ``cutmix`` sugar becomes ``cutmix_p`` and ``cutmix_area`` (module docstring)."""
     if augment is None or isinstance(augment, str):
         if augment is not None and augment not in PRESETS:
             raise ValueError(f"augment must be one of {PRESETS} or a dict, got {augment!r}")
         return augment
     if isinstance(augment, Mapping):
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in augment.items()}
+        out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in augment.items()}
+        if "cutmix" in out:
+            both = [k for k in ("cutmix_p", "cutmix_area") if k in out]
+            if both:
+                raise InputError(f"augmentation config: cutmix and {', '.join(both)} both given; use one spelling")
+            out.update(_cutmix(out.pop("cutmix")))
+        return out
     raise TypeError(f"augment must be a preset name or a dict, got {type(augment).__name__}")
+
+
+def _cutmix(v: Any) -> dict[str, Any]:
+    """The flat keys that a ``cutmix`` value (``true``, ``false`` or ``{p, area}``) stands for;
+    the values themselves are checked by the loader's parser."""
+    if isinstance(v, bool):
+        return {"cutmix_p": CUTMIX_P, "cutmix_area": list(CUTMIX_AREA)} if v else {"cutmix_p": 0.0}
+    if isinstance(v, Mapping):
+        unknown = sorted(set(v) - {"p", "area"})
+        if unknown:
+            raise InputError(f"augmentation config: cutmix: unknown key(s) {unknown} (expected 'p', 'area')")
+        area = v.get("area", CUTMIX_AREA)
+        return {"cutmix_p": v.get("p", CUTMIX_P), "cutmix_area": list(area) if isinstance(area, tuple) else area}
+    raise InputError(f"augmentation config: cutmix must be true, false or a mapping {{p, area}}, got {v!r}")
 
 
 def config(augment: AugmentSpec) -> dict[str, Any]:

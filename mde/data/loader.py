@@ -101,7 +101,10 @@ class ShardLoader:
     ``depth`` float32 (B, 1, H, W) metres (0 = invalid), ``keys`` list[str], ``index`` int64 (B,)
     global sample ids (row in the union of the sources, in source order), ``seed_index`` int64
     (B,) the index that seeded the augmentation (``index`` unless a row is drawn more than once
-    in an epoch), ``source`` int32 (B,) source number and ``batch`` (its number in the epoch).
+    in an epoch), ``source`` int32 (B,) source number, ``cutmix`` int32 (B, 5) what CutMix did to
+    each sample (``[donor, top, left, height, width]``, the donor an index into this batch;
+    ``[-1, 0, 0, 0, 0]`` when it received no box, always with ``cutmix_p = 0``, see
+    ``mde.data.augment``) and ``batch`` (its number in the epoch).
     With ``confidence=True`` also ``confidence`` float32 (B, 1, H, W): a pseudo-label's stored
     confidence under the same geometry as its depth (0 where it has none), 1 on a GT row, 0 on a
     row without depth; every pseudo-label generation must then have a confidence column.
@@ -322,7 +325,8 @@ class EpochIterator(Iterator[dict[str, Any]]):
                 raise StopIteration
             n = meta["n"]
             b = {"image": img[:n], "depth": dep[:n], "keys": meta["keys"], "index": meta["index"],
-                 "seed_index": meta["seed_index"], "source": meta["source"], "batch": meta["batch"]}
+                 "seed_index": meta["seed_index"], "source": meta["source"], "cutmix": meta["cutmix"],
+                 "batch": meta["batch"]}
             for k in ("confidence", "image_right", "depth_right"):
                 if k in meta:  # not copied into the buffers: arrays of their own
                     b[k] = meta[k]

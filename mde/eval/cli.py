@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mde.errors import EXIT_OK, InputError
+from mde.errors import EXIT_OK, InputError, MissingInputError
 from mde.eval.crops import PROTOCOL_DESCRIPTIONS, PROTOCOLS
 
 __all__ = [
@@ -45,7 +45,8 @@ stereo protocols (--stereo2015, --stereo-protocol):
              every pixel with GT disparity > 0, full frame, plus D1-all
   noc, occ   disp_noc_0 / disp_occ_0 with the scoring above; needs --focal/--baseline or --stereo-calib
 
-exit codes: 0 ok, 2 bad input (the message names the file), 3 missing input or optional dependency.
+exit codes: 0 ok, 2 bad input (the message names the file), 3 missing input or optional dependency,
+4 data differs from its manifest.
 """
 
 PREDICT_DESCRIPTION = """\
@@ -344,13 +345,20 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     return parser
 
 
+def _need_file(path: Path, what: str) -> None:
+    """MissingInputError (exit 3) when ``path`` does not exist, InputError when it is no file."""
+    if not path.exists():
+        raise MissingInputError(f"{path}: {what} not found")
+    if not path.is_file():
+        raise InputError(f"{path}: {what} is not a file")
+
+
 def run_predict(args: argparse.Namespace) -> int:
     """Run ``mde predict``."""
     from mde.eval.predict import predict
 
     for im in args.images:
-        if not im.is_file():
-            raise InputError(f"{im}: image not found")
+        _need_file(im, "image")
     if args.gt and args.gt_root:
         raise InputError("give --gt files or --gt-root, not both")
     gt: Any = args.gt_root
@@ -358,8 +366,7 @@ def run_predict(args: argparse.Namespace) -> int:
         if len(args.gt) != len(args.images):
             raise InputError(f"{len(args.gt)} --gt for {len(args.images)} images")
         for g in args.gt:
-            if not g.is_file():
-                raise InputError(f"{g}: GT file not found")
+            _need_file(g, "GT file")
         gt = args.gt
     gt_disp = None
     if args.gt_disparity:

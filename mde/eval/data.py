@@ -42,6 +42,7 @@ from typing import Any
 from mde.errors import InputError
 from mde.format import Manifest, ShardEntry, find_split_dir
 from mde.format.integrity import check_rows, check_shard
+from mde.format.paths import resolve_entry
 from mde.format.rows import decode_depth, decode_image, iter_shard_rows, open_shard, shard_metadata
 
 __all__ = [
@@ -142,7 +143,7 @@ def resolve_split_dir(data_dir: str | Path, split: str = "test") -> Path:
 def _listed_shards(split_dir: Path) -> tuple[list[Path], list[ShardEntry], Manifest]:
     manifest = Manifest.read(split_dir)
     path = split_dir / "manifest.json"
-    shards = [split_dir / e.file for e in manifest.shards]
+    shards = [resolve_entry(split_dir, e.file, manifest=path) for e in manifest.shards]
     if not shards:
         raise InputError(f"{path}: lists no shards")
     for s in shards:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import InputError
+from mde.errors import InputError, MissingInputError
 from mde.eval import visualize as vis
 from mde.eval.predictions import key_to_stem, read_depth_png, write_depth_png
 from mde.eval.resize import resize_bilinear
@@ -80,19 +80,38 @@ def find_annotated_gt(image: str | Path, root: str | Path) -> Path | None:
 
 def load_rgb(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8. PNG (KITTI's format) is decoded by the core, as in prepare-kitti; other
-    formats a user may hand ``mde predict`` (JPEG, …) need Pillow."""
+    formats a user may hand ``mde predict`` (JPEG, …) need Pillow. Both refuse an image that
+    declares more pixels than ``MDE_MAX_IMAGE_PIXELS`` (default 2^26) before decoding it; a
+    missing file is a :class:`~mde.errors.MissingInputError` (exit 3)."""
     from mde import _native
 
     path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"{path}: image not found")
     try:
         if path.suffix.lower() == ".png":
             return _native.read_rgb_png(path)
-        from PIL import Image
-
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+        return _pillow_rgb(path, _native.max_image_pixels())
+    except MissingInputError:
+        raise
     except (OSError, ValueError, _native.MdeError) as exc:
         raise InputError(f"{path}: cannot read image ({exc})") from exc
+
+
+def _pillow_rgb(path: Path, max_pixels: int) -> np.ndarray:
+    """Pillow under mde's pixel limit: over it (Pillow warns) or over twice it (Pillow raises) is
+    an InputError naming the file, before the pixels are decoded."""
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = max_pixels
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                return np.asarray(im.convert("RGB"))
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise InputError(f"{path}: image too large ({exc}; set MDE_MAX_IMAGE_PIXELS to allow larger "
+                         "images)") from None
 
 
 def _save_rgb(path: Path, rgb: np.ndarray) -> None:

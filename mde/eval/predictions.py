@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mde.errors import InputError
+from mde.errors import InputError, MissingInputError
 
 __all__ = [
     "DEPTH_PNG_SCALE",
@@ -162,4 +162,6 @@ def open_predictions(path: str | Path) -> NpzPredictions | PngPredictions:
         return store
     if path.is_file():
         return NpzPredictions(path)
-    raise InputError(f"{path}: no such prediction file or folder")
+    if not path.exists():
+        raise MissingInputError(f"{path}: no such prediction file or folder")
+    raise InputError(f"{path}: not a prediction file or folder")

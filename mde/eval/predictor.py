@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import DependencyError, InputError
+from mde.errors import DependencyError, InputError, MissingInputError
 from mde.format.atomic import sha256_file
 
 __all__ = [
@@ -183,8 +183,10 @@ def monodepth_post_process(disp: Any, disp_flipped_back: Any) -> Any:
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a checkpoint's model part (no optimiser or RNG tensors) and check the keys of the
-    contract. InputError if malformed, or if it is a pickle (with the ``mde convert-checkpoint``
-    command that converts one)."""
+    contract and that every floating-point weight is finite. MissingInputError (exit 3) when the
+    file does not exist; InputError if malformed, if a weight is NaN or infinite (naming the
+    first such tensor), or if it is a pickle (with the ``mde convert-checkpoint`` command that
+    converts one). Evaluation, prediction and pseudo-labelling all load through here."""
     try:
         import safetensors  # noqa: F401
         import torch  # noqa: F401
@@ -193,11 +195,33 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     from mde.train import checkpoint as ckpt_io
 
     path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"{path}: checkpoint not found")
     if not path.is_file():
-        raise InputError(f"{path}: checkpoint not found")
+        raise InputError(f"{path}: not a checkpoint file")
     ckpt = ckpt_io.load(path, resume_state=False)
     _validate(ckpt, str(path))
+    _check_finite(ckpt["model"], str(path))
     return ckpt
+
+
+def _check_finite(state: Any, where: str) -> None:
+    """InputError naming the first (in key order) floating-point tensor holding NaN or ±Inf:
+    such weights predict nothing meaningful (NaN depth scores as AbsRel 1 and writes all-zero
+    pseudo-labels), so they are refused rather than used."""
+    import torch
+
+    if not isinstance(state, Mapping):
+        raise InputError(f"{where}: checkpoint 'model' is a {type(state).__name__}, expected a state dict")
+    for name in sorted(state):
+        t = state[name]
+        if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()) and t.numel():
+            finite = torch.isfinite(t)
+            if not bool(finite.all()):
+                bad = int((~finite).sum())
+                kind = "NaN" if bool(torch.isnan(t).any()) else "infinite"
+                raise InputError(f"{where}: weight {name!r} holds {bad} non-finite value(s) ({kind}); "
+                                 "the checkpoint is damaged or its training diverged, refusing to use it")
 
 
 def _validate(ckpt: Any, where: str) -> None:

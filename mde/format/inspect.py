@@ -1,6 +1,8 @@
 """What ``mde inspect`` prints: a shard file, a split directory or a whole prepared dataset,
-each shard verified against its manifest (size and, unless ``--quick``, sha256; a shard file is
-held to the manifest beside it, and one that differs is reported, not parsed)."""
+each shard verified against its manifest (size, rows and, unless ``--quick``, sha256; a shard
+file is held to the manifest beside it, and one that differs is reported, not parsed). A
+manifest entry that breaks the path rule (:mod:`mde.format.paths`: absolute, ``..``, a symlink
+out of the directory, listed twice) is refused before anything is opened (exit 2)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ from typing import Any
 
 from mde.errors import MissingInputError, ShardError
 from mde.format.integrity import listed_entry
-from mde.format.manifest import Manifest
+from mde.format.manifest import Manifest, ShardCheck, ShardEntry
 from mde.format.naming import MANIFEST, PREPARE_STATE
 
 __all__ = ["describe_shard", "inspect_path"]
@@ -59,13 +61,29 @@ def _describe(pa: Any, path: Path) -> list[str]:
     return lines
 
 
+def _check(entry: ShardEntry, directory: Path, deep: bool) -> ShardCheck:
+    """:meth:`ShardEntry.check`, then the entry's row count against the file's."""
+    from mde.format.rows import count_rows
+
+    c = entry.check(directory, deep=deep)
+    if not c.ok or entry.rows is None:
+        return c
+    try:
+        n = count_rows(directory / entry.file)
+    except ShardError as e:
+        return ShardCheck(entry.file, False, f"unreadable ({e})")
+    if n != entry.rows:
+        return ShardCheck(entry.file, False, f"{n} rows != manifest {entry.rows}")
+    return c
+
+
 def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
     """Summary lines for a shard, a split directory or a prepared dataset; and whether all is ok."""
     path = Path(path)
     if path.is_file():
         entry = listed_entry(path)
         if entry is not None:
-            c = entry.check(path.parent, deep=deep)
+            c = _check(entry, path.parent, deep)
             if not c.ok:
                 return [f"{path}: differs from {path.parent / MANIFEST}: {c.problem}"], False
         return describe_shard(path), True
@@ -77,8 +95,15 @@ def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
     lines, ok = [], True
     prep = path / PREPARE_STATE
     if prep.is_file():
-        info = json.loads(prep.read_text())
-        lines.append(f"dataset {path} (mde {info.get('mde_version')}, seed {info.get('options', {}).get('seed')})")
+        try:
+            info = json.loads(prep.read_text())
+        except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+            raise ShardError(f"{prep}: corrupt ({e})") from None
+        if not isinstance(info, dict):
+            raise ShardError(f"{prep}: corrupt (not a JSON object)")
+        opts = info.get("options")
+        seed = opts.get("seed") if isinstance(opts, dict) else None
+        lines.append(f"dataset {path} (mde {info.get('mde_version')}, seed {seed})")
     for s in subs:
         sl, sok = _inspect_split(s, deep=deep)
         lines += sl
@@ -88,7 +113,7 @@ def inspect_path(path: Path, *, deep: bool = True) -> tuple[list[str], bool]:
 
 def _inspect_split(d: Path, *, deep: bool) -> tuple[list[str], bool]:
     man = Manifest.read(d)
-    checks = man.verify(d, deep=deep)
+    checks = [_check(e, d, deep) for e in man.shards]
     ok = all(c.ok for c in checks) and bool(man.complete)
     total = sum(e.bytes or 0 for e in man.shards)
     lines = [

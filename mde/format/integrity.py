@@ -21,6 +21,7 @@ from pathlib import Path
 from mde.errors import VerifyError
 from mde.format.manifest import Manifest, ShardEntry
 from mde.format.naming import MANIFEST
+from mde.format.paths import resolve_entry
 
 __all__ = ["VERIFY_ENV", "sha256_enabled", "check_shard", "check_rows", "listed_entry", "check_listed",
            "hashes_computed"]
@@ -35,10 +36,12 @@ def sha256_enabled() -> bool:
 
 def check_shard(directory: str | Path, entry: ShardEntry) -> Path:
     """``directory / entry.file`` held to ``entry``: its size, and its sha256 once per process
-    (unless ``MDE_VERIFY=0``). Returns the path; raises :class:`VerifyError` naming it."""
+    (unless ``MDE_VERIFY=0``). Returns the path; raises :class:`VerifyError` naming it, or
+    :class:`~mde.errors.ShardError` when the entry leads out of ``directory``
+    (:func:`mde.format.paths.resolve_entry`; nothing outside is opened)."""
     from mde import _native
 
-    path = Path(directory) / entry.file
+    path = resolve_entry(directory, entry.file)
     _native.check_shard(str(path), bytes=entry.bytes, sha256=entry.sha256)
     return path
 

@@ -21,6 +21,7 @@ from typing import Any
 from mde.errors import MissingInputError, ShardError
 from mde.format.atomic import sha256_file, write_json_atomic
 from mde.format.naming import MANIFEST
+from mde.format.paths import check_entry_names, resolve_entry
 
 __all__ = ["Manifest", "ShardEntry", "ShardCheck", "manifest_path"]
 
@@ -65,8 +66,10 @@ class ShardEntry:
         return _ordered({**d, **self.extra}, self.key_order)
 
     def check(self, directory: str | Path, *, deep: bool = True) -> ShardCheck:
-        """Is the file on disk the one recorded here? (size, and with ``deep`` its sha256)."""
-        p = Path(directory) / self.file
+        """Is the file on disk the one recorded here? (size, and with ``deep`` its sha256).
+        A name or symlink leading out of ``directory`` is refused (ShardError, see
+        :mod:`mde.format.paths`), never checked."""
+        p = resolve_entry(directory, self.file)
         if not p.is_file():
             return ShardCheck(self.file, False, "missing")
         size = p.stat().st_size
@@ -103,7 +106,8 @@ class Manifest:
     @classmethod
     def read(cls, directory: str | Path) -> Manifest:
         """The manifest of a split or generation directory: :class:`MissingInputError` when there
-        is none, :class:`ShardError` when it cannot be parsed."""
+        is none, :class:`ShardError` when it cannot be parsed or an entry breaks the path rule
+        (:mod:`mde.format.paths`: plain file names inside the directory, each listed once)."""
         p = manifest_path(directory)
         try:
             text = p.read_text()
@@ -122,6 +126,7 @@ class Manifest:
         if not isinstance(shards, list) or not all(isinstance(e, dict) and isinstance(e.get("file"), str)
                                                    for e in shards):
             raise ShardError(f"{where}: corrupt manifest: 'shards' is not a list of entries with a 'file'")
+        check_entry_names((e["file"] for e in shards), where)  # the path rule (mde.format.paths)
         return cls(
             shards=[ShardEntry.from_dict(e) for e in shards],
             rows=d.get("rows"),

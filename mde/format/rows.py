@@ -22,7 +22,7 @@ from mde.errors import ShardError
 from mde.format.integrity import check_rows, check_shard
 from mde.format.manifest import Manifest
 
-__all__ = ["decode_image", "decode_depth", "decode_row", "open_shard", "shard_metadata", "shard_keys",
+__all__ = ["decode_image", "decode_depth", "decode_row", "open_shard", "shard_metadata", "count_rows", "shard_keys",
            "iter_shard_rows", "iter_rows", "SplitRows"]
 
 
@@ -78,6 +78,21 @@ def shard_metadata(reader: Any, path: str | Path) -> dict[str, Any] | None:
     if not isinstance(meta, dict):
         raise ShardError(f"{path}: b'mde' schema metadata is not a JSON object")
     return meta
+
+
+def count_rows(path: str | Path) -> int:
+    """Rows of one shard, decoding only its narrowest column (cheap next to a full read: the
+    image cells are never decompressed)."""
+    import pyarrow as pa
+
+    try:
+        schema = pa.ipc.open_file(pa.memory_map(str(path), "r")).schema
+        names = schema.names
+        pick = next((names.index(c) for c in ("height", "width", "key") if c in names), 0)
+        r = pa.ipc.open_file(pa.memory_map(str(path), "r"), options=pa.ipc.IpcReadOptions(included_fields=[pick]))
+        return sum(r.get_batch(i).num_rows for i in range(r.num_record_batches))
+    except (OSError, pa.ArrowException) as exc:
+        raise ShardError(f"{path}: not an Arrow IPC file ({exc})") from exc
 
 
 def shard_keys(path: str | Path) -> list[str]:

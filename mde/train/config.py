@@ -532,14 +532,43 @@ def deep_merge(base: dict[str, Any], overlay: dict[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # Files, presets and overrides.
 
+# A config is a few kB; these bound what a hostile file can make the parser do.
+CONFIG_MAX_BYTES = 1 << 20
+YAML_MAX_ALIASES = 64
+
+
+def _yaml_load(text: str, where: Path | str) -> Any:
+    """``yaml.safe_load`` after counting aliases: a billion-laughs file (aliases of aliases)
+    is refused before anything is built from it."""
+    import yaml
+
+    aliases = 0
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            aliases += 1
+            if aliases > YAML_MAX_ALIASES:
+                raise ConfigError(f"{where}: more than {YAML_MAX_ALIASES} YAML aliases (*name); a config needs "
+                                  "none, write the values out")
+    return yaml.safe_load(text)
+
+
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """A YAML (``.yaml``/``.yml``) or TOML (``.toml``) file, or a JSON file, as a dict."""
+    from mde.errors import MissingInputError
+
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(
+    if not p.exists():
+        raise MissingInputError(
             f"--config {path}: no such file (or a preset name: {', '.join(PRESETS)})"
         )
-    text = p.read_text()
+    if not p.is_file():
+        raise ConfigError(f"--config {path}: not a regular file")
+    if p.stat().st_size > CONFIG_MAX_BYTES:
+        raise ConfigError(f"{p}: {p.stat().st_size} bytes; a config file is at most {CONFIG_MAX_BYTES} bytes")
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {e.start}: {e.reason})") from None
     try:
         if p.suffix == ".toml":
             import sys
@@ -553,9 +582,9 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         elif p.suffix == ".json":
             data = json.loads(text)
         else:
-            import yaml
-
-            data = yaml.safe_load(text)
+            data = _yaml_load(text, p)
+    except ConfigError:
+        raise
     except Exception as e:  # yaml/toml/json each raise their own error types
         raise ConfigError(f"{p}: cannot parse ({type(e).__name__}: {e})") from None
     if data is None:
@@ -570,7 +599,7 @@ def parse_value(text: str) -> Any:
     import yaml
 
     try:
-        v = yaml.safe_load(text)
+        v = _yaml_load(text, f"--set value {text[:40]!r}")
     except yaml.YAMLError:
         return text
     # YAML 1.1 reads 1e-4 as a string; accept it as a float.

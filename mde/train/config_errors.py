@@ -13,7 +13,21 @@ from pydantic import ValidationError
 
 from mde.errors import ConfigError
 
-__all__ = ["config_error"]
+__all__ = ["config_error", "short_repr"]
+
+REPR_LIMIT = 200  # characters of an offending value shown in a message
+
+
+def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:
+    """``repr(value)`` cut to ``limit`` characters, without building the whole repr of a huge
+    value (a YAML alias bomb expands to gigabytes when printed)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxdict, r.maxlist, r.maxtuple, r.maxset = 3, 8, 8, 8, 8
+    r.maxstring, r.maxother, r.maxlong = limit, limit, 40
+    text = r.repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 _EXPECTED = {
     "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
@@ -39,14 +53,14 @@ def config_error(err: ValidationError, where: str, sections: dict[str, Any]) -> 
                and len(x["loc"]) > 2 and isinstance(x["loc"][2], str)]
     if members:
         value = next(x["input"] for x in errors if x["loc"][:2] == loc[:2])
-        return ConfigError(f"{where}: {path}: {value!r} fits none of {' | '.join(dict.fromkeys(members))}")
+        return ConfigError(f"{where}: {path}: {short_repr(value)} fits none of {' | '.join(dict.fromkeys(members))}")
     if e["type"] == "value_error":  # a section's own check (ModelConfig's)
         return ConfigError(f"{where}: {path}: {e['msg'].removeprefix('Value error, ')}")
     if e["type"] == "literal_error":
         expected = e["msg"].removeprefix("Input should be ")
     else:
         expected = _EXPECTED.get(e["type"], e["msg"])
-    return ConfigError(f"{where}: {path}: expected {expected}, got {e['input']!r}")
+    return ConfigError(f"{where}: {path}: expected {expected}, got {short_repr(e['input'])}")
 
 
 def _member_name(name: str) -> str:

@@ -155,5 +155,9 @@ def _concat(a: dict[str, Any], u: dict[str, Any]) -> dict[str, Any]:
                                      "depth_right") if k in a}
     out["source"] = np.concatenate([np.zeros(len(a["keys"]), np.int32), np.ones(len(u["keys"]), np.int32)])
     out["keys"] = list(a["keys"]) + list(u["keys"])
+    if "cutmix" in a and "cutmix" in u:  # donors are batch indices: the pseudo half's move by len(a)
+        cu = np.array(u["cutmix"], np.int32)
+        cu[:, 0] = np.where(cu[:, 0] >= 0, cu[:, 0] + len(a["keys"]), -1)
+        out["cutmix"] = np.concatenate([np.asarray(a["cutmix"], np.int32), cu])
     out["batch"] = u["batch"]
     return out

@@ -47,7 +47,7 @@ from mde.train.resume import data_fingerprint, find_resume
 from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
 from mde.train.scalars import Scalars
 from mde.train.state import RunFacts, RunSpec, TrainState
-from mde.train.validation import ValSet, validate
+from mde.train.validation import ValSet, missing_val_split, validate
 
 log = logging.getLogger(__name__)
 
@@ -249,12 +249,16 @@ class Trainer:
 
     def _load_val(self) -> ValSet | None:
         d = self.cfg.data
-        if self.main and self.job.val_data is not None and d.val_split:
-            if manifest_path(Path(self.job.val_data) / d.val_split).is_file():
-                val = ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
-                self.objective.prepare_val(val, self.job.val_data)
-                return val
-        return None
+        if self.job.val_data is None or not d.val_split:
+            return None
+        if not manifest_path(Path(self.job.val_data) / d.val_split).is_file():
+            missing_val_split(Path(self.job.val_data), d.val_split, self.main, self.job.name)
+            return None
+        if not self.main:
+            return None
+        val = ValSet(Path(self.job.val_data), d.val_split, d.val_limit)
+        self.objective.prepare_val(val, self.job.val_data)
+        return val
 
     def _write_config(self) -> None:
         job = self.job

@@ -4,17 +4,21 @@ means as depth is the objective's (mde.train.objectives)."""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mde.errors import InputError
 from mde.train.data import normalize_images
 
 if TYPE_CHECKING:
     from mde.train.objectives import Objective
 
-__all__ = ["ValSet", "validate"]
+log = logging.getLogger(__name__)
+
+__all__ = ["ValSet", "validate", "missing_val_split"]
 
 
 class ValSet:
@@ -67,3 +71,18 @@ def validate(model: Any, val: ValSet, objective: Objective, *, device: str, size
     res = score_frames(frames, protocols=("none",))["none"]
     return {"abs_rel": res.metrics["abs_rel"], "rmse": res.metrics["rmse"], "a1": res.metrics["a1"],
             "n": res.n_images}
+
+
+def missing_val_split(data: Path, split: str, main: bool, name: str) -> None:
+    """The default split ``val`` may be absent (``prepare-kitti --no-val``): training goes on
+    without validation and says so. A split the user named must exist."""
+    if split != "val":
+        import difflib
+
+        have = sorted(p.parent.name for p in data.glob("*/manifest.json"))
+        close = difflib.get_close_matches(split, have, n=1)
+        raise InputError(f"data.val_split {split!r}: no such split in {data}"
+                         + (f" (did you mean {close[0]!r}?)" if close else "")
+                         + f"; splits there: {', '.join(have) or 'none'}; or --set \"data.val_split=''\" for none")
+    if main:
+        log.info(f"{name}: {data} has no val split; training without validation")

@@ -2,8 +2,39 @@
 
 use std::io::{BufWriter, Cursor, Write};
 use std::path::Path;
+use std::sync::OnceLock;
 
 use crate::error::{CoreError, Result};
+
+/// The environment variable that overrides [`DEFAULT_MAX_IMAGE_PIXELS`].
+pub const MAX_IMAGE_PIXELS_ENV: &str = "MDE_MAX_IMAGE_PIXELS";
+/// The most pixels (width × height) a decoded image may declare: 2^26, about 67 megapixels
+/// (a KITTI frame has 0.47). A PNG's header is read before anything is allocated, so a tiny
+/// file declaring 100000×100000 is refused instead of asking for 30 GB.
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 1 << 26;
+
+/// The pixel limit of every decoded image: `MDE_MAX_IMAGE_PIXELS` when set (read once per
+/// process), else [`DEFAULT_MAX_IMAGE_PIXELS`]. A value that is not a positive integer is an
+/// error, not a silent default.
+pub fn max_image_pixels() -> Result<u64> {
+    static LIMIT: OnceLock<std::result::Result<u64, String>> = OnceLock::new();
+    LIMIT
+        .get_or_init(|| parse_limit(std::env::var(MAX_IMAGE_PIXELS_ENV).ok().as_deref()))
+        .clone()
+        .map_err(CoreError::Invalid)
+}
+
+fn parse_limit(v: Option<&str>) -> std::result::Result<u64, String> {
+    match v.map(str::trim) {
+        None | Some("") => Ok(DEFAULT_MAX_IMAGE_PIXELS),
+        Some(s) => match s.parse::<u64>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(format!(
+                "{MAX_IMAGE_PIXELS_ENV}={s:?}: expected a positive whole number of pixels"
+            )),
+        },
+    }
+}
 
 /// An interleaved RGB8 image.
 #[derive(Debug, Clone, PartialEq)]
@@ -26,11 +57,28 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 }
 
 fn decode(path: &Path, bytes: &[u8]) -> Result<(png::OutputInfo, Vec<u8>)> {
+    decode_limited(path, bytes, max_image_pixels()?)
+}
+
+/// [`decode`] with an explicit pixel limit, checked against the header's declared size before
+/// the image buffer is allocated.
+fn decode_limited(path: &Path, bytes: &[u8], max_pixels: u64) -> Result<(png::OutputInfo, Vec<u8>)> {
     let bad = |e: png::DecodingError| CoreError::format(path, format!("corrupt PNG: {e}"));
     let mut dec = png::Decoder::new(Cursor::new(bytes));
     // Keep 16-bit samples as they are; expand palettes and sub-byte grey to 8 bits.
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(bad)?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    let pixels = u64::from(w) * u64::from(h);
+    if pixels > max_pixels {
+        return Err(CoreError::format(
+            path,
+            format!(
+                "PNG declares {w}x{h} = {pixels} pixels, over the limit of {max_pixels} \
+                 (set {MAX_IMAGE_PIXELS_ENV} to allow larger images)"
+            ),
+        ));
+    }
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| CoreError::format(path, "PNG too large"))?;
@@ -206,5 +254,86 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("bad.png") && e.contains("corrupt PNG"), "{e}");
+    }
+
+    /// A tiny PNG whose IHDR declares `w`×`h` RGB8 and whose one IDAT holds an empty zlib
+    /// stream (far too little data for that size), then IEND.
+    fn header_only_png(w: u32, h: u32) -> Vec<u8> {
+        let mut ihdr = w.to_be_bytes().to_vec();
+        ihdr.extend(h.to_be_bytes());
+        ihdr.extend([8, 2, 0, 0, 0]); // 8-bit RGB, deflate, adaptive filter, no interlace
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        for (kind, data) in [
+            (b"IHDR", ihdr),
+            (b"IDAT", vec![0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]),
+            (b"IEND", vec![]),
+        ] {
+            png.extend((data.len() as u32).to_be_bytes());
+            let mut chunk = kind.to_vec();
+            chunk.extend(&data);
+            png.extend(&chunk);
+            png.extend(crc32(&chunk).to_be_bytes());
+        }
+        png
+    }
+
+    fn crc32(data: &[u8]) -> u32 {
+        let mut c = !0u32;
+        for &b in data {
+            c ^= u32::from(b);
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+
+    #[test]
+    fn declared_size_over_the_limit_is_refused_before_allocating() {
+        // 100000 x 100000 RGB8 would be a 30 GB buffer: refused from the header alone.
+        let b = header_only_png(100_000, 100_000);
+        let e = decode_limited(Path::new("bomb.png"), &b, DEFAULT_MAX_IMAGE_PIXELS).unwrap_err();
+        assert!(matches!(e, CoreError::Format { .. }), "{e:?}");
+        let m = e.to_string();
+        assert!(
+            m.contains("bomb.png") && m.contains("100000x100000") && m.contains(MAX_IMAGE_PIXELS_ENV),
+            "{m}"
+        );
+        // At the limit the header passes (and the missing image data is the error).
+        let edge = header_only_png(8, 8);
+        let e = decode_limited(Path::new("edge.png"), &edge, 64).unwrap_err();
+        assert!(e.to_string().contains("corrupt PNG"), "{e}");
+        assert!(
+            decode_limited(Path::new("edge.png"), &edge, 63)
+                .unwrap_err()
+                .to_string()
+                .contains("limit")
+        );
+        // A lower limit refuses a real image, a higher one reads it.
+        let img = encode_rgb8(&Rgb8 {
+            width: 4,
+            height: 3,
+            data: vec![7; 36],
+        })
+        .unwrap();
+        assert!(decode_limited(Path::new("a.png"), &img, 11).is_err());
+        assert_eq!(decode_limited(Path::new("a.png"), &img, 12).unwrap().0.width, 4);
+    }
+
+    #[test]
+    fn the_limit_variable_parses_or_is_an_error() {
+        assert_eq!(parse_limit(None), Ok(DEFAULT_MAX_IMAGE_PIXELS));
+        assert_eq!(parse_limit(Some("")), Ok(DEFAULT_MAX_IMAGE_PIXELS));
+        assert_eq!(parse_limit(Some(" 1000 ")), Ok(1000));
+        for bad in ["0", "-5", "1e9", "lots"] {
+            assert!(
+                parse_limit(Some(bad)).unwrap_err().contains(MAX_IMAGE_PIXELS_ENV),
+                "{bad}"
+            );
+        }
     }
 }

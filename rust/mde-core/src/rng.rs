@@ -15,6 +15,9 @@ pub const STREAM_AUGMENT: u64 = 0;
 pub const STREAM_EPOCH: u64 = 1;
 /// Stream of the loader's per-source permutations.
 pub const STREAM_SOURCE: u64 = 2;
+/// Stream of the loader's CutMix draws, one generator per target sample (keyed like
+/// [`sample_rng`], so switching CutMix on leaves every other draw as it was).
+pub const STREAM_CUTMIX: u64 = 3;
 
 /// SplitMix64's finaliser: a bijective 64-bit mixer.
 #[inline]

@@ -62,3 +62,10 @@ pub fn write_png(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyUntypedArray
     };
     py.detach(|| image::write_atomic(&path, &bytes)).map_err(err)
 }
+
+/// The most pixels a decoded image may declare (`MDE_MAX_IMAGE_PIXELS`, default 2^26): the PNG
+/// reader's limit, which the Pillow readers use too.
+#[pyfunction]
+pub fn max_image_pixels() -> PyResult<u64> {
+    image::max_image_pixels().map_err(err)
+}

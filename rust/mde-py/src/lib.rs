@@ -23,7 +23,7 @@ mod _native {
     #[pymodule_export]
     use super::crop::crop_box;
     #[pymodule_export]
-    use super::image::{read_depth_png, read_rgb_png, write_png};
+    use super::image::{max_image_pixels, read_depth_png, read_rgb_png, write_png};
     #[pymodule_export]
     use super::kitti::{load_stereo_calib, parse_key, read_calib, read_split, read_velodyne};
     #[pymodule_export]

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use mde_core::augment::Normalize;
 use mde_core::loader::{self as core, Batch, BufferPool, EpochIter, LoaderOptions, Next, SourceSpec};
-use numpy::ndarray::{Array1, ArrayView4};
+use numpy::ndarray::{Array1, Array2, ArrayView4};
 use numpy::{IntoPyArray, PyArray4, PyReadwriteArray4, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyStopIteration};
 use pyo3::prelude::*;
@@ -69,7 +69,7 @@ fn batch_dict<'py>(py: Python<'py>, b: Batch, pool: &Arc<BufferPool>) -> PyResul
         d.set_item("confidence", pooled_array(py, c, (n, 1, h, w), pool)?)?;
     }
     right_items(py, &d, b.image_right, b.depth_right, (n, h, w), pool)?;
-    meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
+    meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source, b.cutmix)?;
     Ok(d)
 }
 
@@ -91,6 +91,7 @@ fn right_items(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn meta_items(
     py: Python<'_>,
     d: &Bound<'_, PyDict>,
@@ -99,11 +100,17 @@ fn meta_items(
     rows: Vec<i64>,
     seed_index: Vec<i64>,
     source: Vec<i32>,
+    cutmix: Vec<[i32; 5]>,
 ) -> PyResult<()> {
     d.set_item("keys", PyList::new(py, keys)?)?;
     d.set_item("index", Array1::from_vec(rows).into_pyarray(py))?;
     d.set_item("seed_index", Array1::from_vec(seed_index).into_pyarray(py))?;
     d.set_item("source", Array1::from_vec(source).into_pyarray(py))?;
+    // (n, 5): [donor, top, left, height, width] per sample, [-1, 0, 0, 0, 0] without a box.
+    let n = cutmix.len();
+    let flat: Vec<i32> = cutmix.into_iter().flatten().collect();
+    let cutmix = Array2::from_shape_vec((n, 5), flat).expect("n rows of 5");
+    d.set_item("cutmix", cutmix.into_pyarray(py))?;
     d.set_item("batch", number)?;
     Ok(())
 }
@@ -356,7 +363,7 @@ impl LoaderIterator {
         }
         // The right views of a pair batch, shared the same way (the buffers hold the left).
         right_items(py, &d, b.image_right, b.depth_right, (n, h, w), &self.buffers)?;
-        meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source)?;
+        meta_items(py, &d, b.number, b.keys, b.rows, b.seed_index, b.source, b.cutmix)?;
         Ok(Some(d))
     }
 

@@ -36,6 +36,21 @@ pub struct AugmentConfig {
     /// RandAugment magnitude on the 0–30 scale ([`super::randaugment`]).
     #[serde(default)]
     pub randaugment_m: f64,
+    /// CutMix between the pseudo-labelled samples of a batch: the probability that one receives
+    /// a box of another's image and label (0 = off; applied by the loader per batch, after
+    /// every sample's own augmentation, see docs/loader.md).
+    #[serde(default)]
+    pub cutmix_p: f64,
+    /// Area of a CutMix box as a fraction of the image, `0 < lo ≤ hi ≤ 1`, drawn uniformly.
+    #[serde(default = "default_cutmix_area")]
+    pub cutmix_area: [f64; 2],
+}
+
+/// The CutMix box area range of every preset (and of JSON that predates the key).
+pub const DEFAULT_CUTMIX_AREA: [f64; 2] = [0.02, 0.4];
+
+fn default_cutmix_area() -> [f64; 2] {
+    DEFAULT_CUTMIX_AREA
 }
 
 /// The depth target under a crop-rescale. A crop box of side scale `s` stretched to the output
@@ -70,6 +85,8 @@ impl AugmentConfig {
             crop_depth: CropDepth::Keep,
             randaugment_n: 0,
             randaugment_m: 0.0,
+            cutmix_p: 0.0,
+            cutmix_area: DEFAULT_CUTMIX_AREA,
         }
     }
 
@@ -214,6 +231,7 @@ impl AugmentConfig {
             ("color_p", self.color_p),
             ("crop_p", self.crop_p),
             ("rotate_p", self.rotate_p),
+            ("cutmix_p", self.cutmix_p),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return bad(format!("{n} = {p} must be in [0, 1]"));
@@ -235,6 +253,12 @@ impl AugmentConfig {
         if !(lo > 0.0 && lo <= hi && hi <= 1.0) {
             return bad(format!(
                 "crop_scale = [{lo}, {hi}] must satisfy 0 < lo <= hi <= 1"
+            ));
+        }
+        let [lo, hi] = self.cutmix_area;
+        if !(lo > 0.0 && lo <= hi && hi <= 1.0) {
+            return bad(format!(
+                "cutmix_area = [{lo}, {hi}] must satisfy 0 < lo <= hi <= 1"
             ));
         }
         if !(0.0..=45.0).contains(&self.rotate_deg) {
@@ -336,5 +360,45 @@ mod tests {
         )
         .unwrap();
         assert_eq!(old, AugmentConfig::default_preset());
+    }
+
+    #[test]
+    fn cutmix_keys_default_off_and_validate() {
+        // Off in every preset, with the documented area range, and absent from older JSON.
+        for name in AugmentConfig::PRESETS {
+            let c = AugmentConfig::preset(name).unwrap();
+            assert_eq!((c.cutmix_p, c.cutmix_area), (0.0, [0.02, 0.4]), "{name}");
+        }
+        let old: AugmentConfig = serde_json::from_str(
+            r#"{"hflip_p":0.5,"color_p":0.5,"gamma":[0.9,1.1],"brightness":[0.8,1.2],"gain":[0.8,1.2],
+                "saturation":[0.8,1.2],"crop_p":0.5,"crop_scale":[0.8,1.0],"rotate_p":1.0,"rotate_deg":2.5}"#,
+        )
+        .unwrap();
+        assert_eq!(old, AugmentConfig::student());
+        let c =
+            AugmentConfig::from_json(r#"{"preset": "student", "cutmix_p": 0.5, "cutmix_area": [0.1, 0.3]}"#)
+                .unwrap();
+        assert_eq!((c.cutmix_p, c.cutmix_area), (0.5, [0.1, 0.3]));
+        assert_eq!(AugmentConfig::from_json(&c.to_json()).unwrap(), c);
+        // CutMix moves no geometry of a view, so pair mode allows it.
+        AugmentConfig {
+            cutmix_p: 1.0,
+            ..AugmentConfig::monodepth()
+        }
+        .validate_pairs()
+        .unwrap();
+        for (bad, key) in [
+            (r#"{"cutmix_p": 1.5}"#, "cutmix_p"),
+            (r#"{"cutmix_p": -0.1}"#, "cutmix_p"),
+            (r#"{"cutmix_area": [0.0, 0.4]}"#, "cutmix_area"),
+            (r#"{"cutmix_area": [0.5, 0.4]}"#, "cutmix_area"),
+            (r#"{"cutmix_area": [0.1, 1.5]}"#, "cutmix_area"),
+            (r#"{"cutmix_area": 0.3}"#, "cutmix_area: "),
+            (r#"{"cutmix_p": true}"#, "cutmix_p: "),
+        ] {
+            let e = AugmentConfig::from_json(bad).unwrap_err().to_string();
+            assert!(e.contains(key), "{bad}: {e}");
+        }
+        AugmentConfig::from_json(r#"{"cutmix_area": [1.0, 1.0]}"#).unwrap();
     }
 }

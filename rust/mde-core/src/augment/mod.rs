@@ -26,6 +26,10 @@
 //! Geometric operations move image and depth identically and never blend depth values: every
 //! output depth is a source depth or 0.
 //!
+//! CutMix (`cutmix_p`, `cutmix_area`) is configured here but is not a per-sample operation:
+//! the loader applies it to a finished batch, between its pseudo-labelled samples
+//! (`crate::loader`'s `cutmix` module), on a random stream of its own.
+//!
 //! Modules follow that flow: [`config`] (what runs), [`params`] (what one sample gets),
 //! [`geometry`] and [`warp`] (steps 1–3; the sparse resize itself is [`crate::resize`]'s),
 //! [`randaugment`] (step 3's photometric operations), [`photometric`] (steps 4–5),
@@ -42,7 +46,7 @@ pub mod randaugment;
 mod simd_x86;
 mod warp;
 
-pub use config::{AugmentConfig, CropDepth};
+pub use config::{AugmentConfig, CropDepth, DEFAULT_CUTMIX_AREA};
 pub use params::{AugmentParams, CropBox};
 pub use photometric::{Normalize, color_lut, normalize_planar};
 pub use pipeline::{

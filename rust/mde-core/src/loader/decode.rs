@@ -1,10 +1,11 @@
 //! The decoding of one batch: every sample read, augmented and normalised into its slots of
 //! the batch's buffers, in parallel on the loader's pool; in pair mode both views of a pair
-//! under one draw.
+//! under one draw; then CutMix between the batch's pseudo-labelled samples (`cutmix`).
 
 use rayon::prelude::*;
 
 use super::cache::Runtime;
+use super::cutmix;
 use super::pipeline::{Batch, Shared};
 use super::read::{RowDepth, SCRATCH};
 use super::sampler::Draw;
@@ -66,6 +67,19 @@ impl Shared {
                 .zip(draws.par_iter())
                 .try_for_each(|(((img, dep), c), d)| self.load_sample(rt, epoch, *d, img, dep, Some(c)))?,
         }
+        let cutmix = self.cutmix_plan(epoch, draws);
+        if cutmix.iter().any(|b| b[0] >= 0) {
+            let size = (oh, ow);
+            cutmix::apply(&cutmix, &mut image, 3, size);
+            cutmix::apply(&cutmix, &mut depth, 1, size);
+            if let Some(c) = confidence.as_mut() {
+                cutmix::apply(&cutmix, c, 1, size);
+            }
+            if let Some((ir, dr)) = right.as_mut() {
+                cutmix::apply(&cutmix, ir, 3, size);
+                cutmix::apply(&cutmix, dr, 1, size);
+            }
+        }
         Ok(Batch {
             number,
             len: n,
@@ -86,7 +100,32 @@ impl Shared {
                 .iter()
                 .map(|d| self.ds.source_of(self.rows_of(d.row).0) as i32)
                 .collect(),
+            cutmix,
         })
+    }
+
+    /// The batch's CutMix boxes ([`cutmix::plan`]): its pseudo-labelled samples are those of a
+    /// source with a `depth_from` generation.
+    fn cutmix_plan(&self, epoch: u64, draws: &[Draw]) -> Vec<[i32; 5]> {
+        if self.opts.augment.cutmix_p <= 0.0 {
+            return vec![cutmix::NO_BOX; draws.len()];
+        }
+        let seeds: Vec<u64> = draws.iter().map(|d| d.seed_index).collect();
+        let pseudo: Vec<bool> = draws
+            .iter()
+            .map(|d| {
+                let s = self.ds.source_of(self.rows_of(d.row).0);
+                self.ds.source_depth_from(s).is_some()
+            })
+            .collect();
+        cutmix::plan(
+            &self.opts.augment,
+            self.opts.seed,
+            epoch,
+            &seeds,
+            &pseudo,
+            self.out,
+        )
     }
 
     /// The draw of sample `d`, whose stored (left) row is `row`: a function of (seed, epoch,

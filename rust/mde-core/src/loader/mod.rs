@@ -27,10 +27,12 @@
 //! * `read`: one sample's image and depth through those caches;
 //! * `sampler`: an epoch's order and each rank's share of it;
 //! * `pipeline`: the [`Loader`] and its producer; `decode`: the decoding of a batch;
+//! * `cutmix`: CutMix between a finished batch's pseudo-labelled samples;
 //! * `buffer_pool`, `epoch_iter`: batch buffers recycled, and the consumer's iterator.
 
 mod buffer_pool;
 mod cache;
+mod cutmix;
 mod dataset;
 mod decode;
 mod epoch_iter;
@@ -43,6 +45,7 @@ mod sampler;
 mod test_support;
 
 pub use buffer_pool::BufferPool;
+pub use cutmix::NO_BOX;
 pub use dataset::{Dataset, SourceSpec};
 pub use epoch_iter::{EpochIter, Next};
 #[doc(hidden)]

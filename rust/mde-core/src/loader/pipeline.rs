@@ -90,6 +90,10 @@ pub struct Batch {
     pub rows: Vec<i64>,
     pub seed_index: Vec<i64>,
     pub source: Vec<i32>,
+    /// What CutMix did to each sample: `[donor, top, left, height, width]`, the donor its index
+    /// in this batch, or [`super::NO_BOX`] (`[-1, 0, 0, 0, 0]`) when it received no box
+    /// (always, with `cutmix_p = 0`).
+    pub cutmix: Vec<[i32; 5]>,
 }
 
 pub(super) struct Shared {

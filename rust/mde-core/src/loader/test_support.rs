@@ -127,3 +127,64 @@ pub(crate) fn write_keyed_split(dir: &Path, keys: &[String]) {
     )
     .unwrap();
 }
+
+/// A split of `h`×`w` rows with the given keys and no depth column, in one shard, and a
+/// pseudo-label generation for it in `generation` (one lz4 shard and a manifest, with a
+/// confidence column). Row i's image is `(11i + 5y + 3x + c) % 256`, its pseudo depth
+/// `1 + i + (y·w + x)/64` metres and its confidence `((i + y + x) % 11) / 10`, so the rows
+/// differ from each other at every pixel. Returns the [`SourceSpec`] joining the two.
+pub(crate) fn write_pseudo_split(
+    dir: &Path,
+    generation: &Path,
+    keys: &[String],
+    (h, w): (usize, usize),
+) -> SourceSpec {
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::create_dir_all(generation).unwrap();
+    let p = dir.join("part-00000.arrow");
+    let mut wr = ShardWriter::create(&p, sample_schema(false, HashMap::new()), Compression::None).unwrap();
+    let rows: Vec<Sample> = keys
+        .iter()
+        .enumerate()
+        .map(|(i, k)| {
+            let image = (0..h * w * 3)
+                .map(|j| {
+                    let (y, x, c) = (j / (3 * w), (j / 3) % w, j % 3);
+                    ((11 * i + 5 * y + 3 * x + c) % 256) as u8
+                })
+                .collect();
+            sample(k.clone(), i as i32, (h, w), image, None)
+        })
+        .collect();
+    wr.write_samples(&rows).unwrap();
+    let n = wr.finish().unwrap();
+    let bytes = std::fs::metadata(&p).unwrap().len();
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::json!({"shards": [{"file": "part-00000.arrow", "rows": n, "bytes": bytes}]}).to_string(),
+    )
+    .unwrap();
+    let name = crate::shard::naming::pseudo_name(0, 1, 0);
+    let gp = generation.join(&name);
+    let mut pw = crate::pseudo::PseudoWriter::create(&gp, h, w, Compression::Lz4, HashMap::new()).unwrap();
+    let plane = h * w;
+    let depth: Vec<f32> = (0..keys.len() * plane)
+        .map(|j| 1.0 + (j / plane) as f32 + (j % plane) as f32 / 64.0)
+        .collect();
+    let conf: Vec<f32> = (0..keys.len() * plane)
+        .map(|j| ((j / plane + (j % plane) / w + j % w) % 11) as f32 / 10.0)
+        .collect();
+    pw.write(keys, &depth, Some(&conf)).unwrap();
+    let n = pw.finish().unwrap();
+    let bytes = std::fs::metadata(&gp).unwrap().len();
+    std::fs::write(
+        generation.join("manifest.json"),
+        serde_json::json!({"shards": [{"file": name, "rows": n, "bytes": bytes}]}).to_string(),
+    )
+    .unwrap();
+    SourceSpec {
+        path: dir.to_path_buf(),
+        depth_from: Some(generation.to_path_buf()),
+        weight: 1.0,
+    }
+}

@@ -150,7 +150,7 @@ impl Manifest {
             let plain = !e.file.is_empty()
                 && e.file != "."
                 && e.file != ".."
-                && !e.file.contains(['/', '\\'])
+                && !e.file.contains(['/', '\\', '\0'])
                 && !is_temporary(&e.file);
             if !plain {
                 return bad(format!(

@@ -77,6 +77,8 @@ fn broken_manifests_are_named() {
     assert!(err(serde_json::json!({"schema_version": 99, "shards": []})).contains("newer"));
     assert!(err(serde_json::json!({"shards": [{"file": "../x.arrow"}]})).contains("file name"));
     assert!(err(serde_json::json!({"shards": [{"file": "x.arrow.tmp-1"}]})).contains("file name"));
+    assert!(err(serde_json::json!({"shards": [{"file": "/etc/passwd"}]})).contains("file name"));
+    assert!(err(serde_json::json!({"shards": [{"file": "a\u{0}.arrow"}]})).contains("file name"));
     assert!(err(serde_json::json!({"shards": [{"file": "a.arrow"}, {"file": "a.arrow"}]})).contains("twice"));
     assert!(
         err(serde_json::json!({"rows": 5, "shards": [{"file": "a.arrow", "rows": 2}, {"file": "b.arrow", "rows": 2}]}))
