@@ -499,3 +499,17 @@ def test_an_unknown_val_split_is_an_error_with_did_you_mean(tiny_data, tmp_path,
     assert main([*argv, "--set", "data.val_split=vall"]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert "data.val_split 'vall'" in err and "did you mean 'val'" in err and "Traceback" not in err
+
+
+def test_pseudo_label_into_its_own_source_split_is_refused(b0_checkpoint, tiny_data, tmp_path, capsys):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_data / "unlabeled", data / "unlabeled")
+    before = (data / "unlabeled" / "manifest.json").read_bytes()
+    for out in (data / "unlabeled", data / "unlabeled" / "gen1", data):
+        rc = main(["pseudo-label", "--teacher", str(b0_checkpoint), "--data", str(data), "--out", str(out),
+                   "--overwrite"])
+        err = capsys.readouterr().err
+        assert rc == EXIT_BAD_INPUT and "overlaps the split it labels" in err and "Traceback" not in err, (out, err)
+    assert (data / "unlabeled" / "manifest.json").read_bytes() == before

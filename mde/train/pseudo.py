@@ -119,6 +119,15 @@ class PseudoResult:
     timings: dict[str, float] = field(default_factory=dict)  # read, model, write seconds (this rank)
 
 
+def _refuse_overlap(out: Path, source: Path) -> None:
+    """A generation is written beside the split it labels, never into it (or around it): its
+    manifest and shards would replace the split's own."""
+    o, src = Path(os.path.realpath(out)), Path(os.path.realpath(source))
+    if o == src or src in o.parents or o in src.parents:
+        raise InputError(f"--out {out} overlaps the split it labels ({source}); write the pseudo-labels to their "
+                         "own directory, e.g. runs/gen1/pseudo")
+
+
 def _split_dir(data: Path, split: str) -> Path:
     if not Path(data).is_dir():
         raise MissingInputError(f"--data {data}: no such directory")
@@ -208,6 +217,7 @@ class PseudoLabeler:
         if not Path(job.teacher).is_file():
             raise MissingInputError(f"--teacher {job.teacher}: no such checkpoint")
         self.split_dir = _split_dir(job.data, job.split)
+        _refuse_overlap(self.out, self.split_dir)
         ck = self._read_teacher()
         self._read_source(ck)
         done = self._existing_generation()
