@@ -513,3 +513,30 @@ def test_pseudo_label_into_its_own_source_split_is_refused(b0_checkpoint, tiny_d
         err = capsys.readouterr().err
         assert rc == EXIT_BAD_INPUT and "overlaps the split it labels" in err and "Traceback" not in err, (out, err)
     assert (data / "unlabeled" / "manifest.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("field,value,says", [
+    ("input_size", [100000, 100000], "input_size must be"), ("input_size", ["256", "512"], "input_size must be"),
+    ("input_size", [1, 1], "input_size must be"), ("input_size", None, "input_size must be"),
+    ("input_size", [64.7, 128.2], "input_size must be"), ("generation", "x", "generation must be"),
+    ("generation", -1, "generation must be"), ("model_config", [1, 2], "model_config must be a mapping"),
+    ("name", {"a": 1}, "name must be a string")])
+def test_checkpoint_metadata_of_the_wrong_type_or_size_is_refused(field, value, says, tmp_path, capsys):
+    import time
+
+    import torch
+
+    from mde.train.checkpoint import save_atomic
+
+    ck = tmp_path / "meta.safetensors"
+    meta = {"model_config": {"name": "effnet-b0-wasp"}, "model": {"w": torch.zeros(2)}, "input_size": [32, 64],
+            field: value}
+    save_atomic(meta, ck)
+    image = tmp_path / "im.png"
+    from mde import _native
+
+    _native.write_png(image, np.zeros((8, 16, 3), np.uint8))
+    t0 = time.perf_counter()
+    assert main(["predict", "--checkpoint", str(ck), "--out", str(tmp_path / "o"), str(image)]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert says in err and str(ck) in err and "Traceback" not in err and time.perf_counter() - t0 < 30

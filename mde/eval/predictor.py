@@ -224,6 +224,11 @@ def _check_finite(state: Any, where: str) -> None:
                                  "the checkpoint is damaged or its training diverged, refusing to use it")
 
 
+# The largest network input a checkpoint may declare: 4096×4096, 8× KITTI's 256×512 in each side
+# (a forward pass allocates activations in proportion, so a hostile header must not decide it).
+MAX_INPUT_PIXELS = 4096 * 4096
+
+
 def _validate(ckpt: Any, where: str) -> None:
     if not isinstance(ckpt, Mapping):
         raise InputError(f"{where}: checkpoint is a {type(ckpt).__name__}, expected a dict")
@@ -231,8 +236,20 @@ def _validate(ckpt: Any, where: str) -> None:
     if missing:
         raise InputError(f"{where}: checkpoint lacks {missing}")
     size = ckpt["input_size"]
-    if not (isinstance(size, Sequence) and len(size) == 2 and all(int(s) > 0 for s in size)):
-        raise InputError(f"{where}: input_size must be [H, W], got {size!r}")
+    ok = (isinstance(size, Sequence) and not isinstance(size, str) and len(size) == 2
+          and all(isinstance(x, int) and not isinstance(x, bool) for x in size))
+    if not ok or any(x < 32 or x % 32 for x in size) or size[0] * size[1] > MAX_INPUT_PIXELS:
+        shown = repr(size)[:60]
+        raise InputError(f"{where}: input_size must be [H, W], integer multiples of 32 with H·W ≤ {MAX_INPUT_PIXELS} "
+                         f"(what a trained model runs at), got {shown}")
+    if not isinstance(ckpt["model_config"], Mapping):
+        raise InputError(f"{where}: model_config must be a mapping, got {type(ckpt['model_config']).__name__}")
+    gen = ckpt.get("generation")
+    if gen is not None and (not isinstance(gen, int) or isinstance(gen, bool) or not 0 <= gen < 10_000):
+        raise InputError(f"{where}: generation must be a whole number ≥ 0 or null, got {repr(gen)[:40]}")
+    for key in ("name", "train_data"):
+        if ckpt.get(key) is not None and not isinstance(ckpt[key], str):
+            raise InputError(f"{where}: {key} must be a string, got {type(ckpt[key]).__name__}")
 
 
 def load_predictor(
