@@ -540,3 +540,12 @@ def test_checkpoint_metadata_of_the_wrong_type_or_size_is_refused(field, value, 
     assert main(["predict", "--checkpoint", str(ck), "--out", str(tmp_path / "o"), str(image)]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert says in err and str(ck) in err and "Traceback" not in err and time.perf_counter() - t0 < 30
+
+
+@pytest.mark.parametrize("kv", ["data.threads=-1", "data.threads=100000", "train.threads=0", "data.prefetch=-3",
+                                "train.seed=-5", "train.seed=1e23", "train.device=../../x"])
+def test_config_values_that_would_crash_later_are_refused_up_front(kv, tmp_path, capsys):
+    argv = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--config", "tiny", "--print-config"]
+    assert main([*argv, "--set", kv]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert kv.split("=")[0] in err and "Traceback" not in err

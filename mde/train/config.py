@@ -45,6 +45,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 from dataclasses import field
 from pathlib import Path
 from typing import Any, Literal
@@ -430,6 +431,15 @@ class Config:
             raise bad("train.steps_per_epoch must be ≥ 1 or null")
         if t.checkpoint_every < 0 or t.log_every < 1:
             raise bad("train.checkpoint_every must be ≥ 0 and train.log_every ≥ 1")
+        for key, n in (("data.threads", d.threads), ("train.threads", t.threads)):
+            if n is not None and not 1 <= n <= MAX_THREADS:
+                raise bad(f"{key} must be 1 … {MAX_THREADS} or null (the default), got {n}")
+        if not 0 <= d.prefetch <= 64:
+            raise bad(f"data.prefetch must be 0 … 64 batches, got {d.prefetch}")
+        if not 0 <= t.seed < 2**32:
+            raise bad(f"train.seed must be in [0, 2^32), got {t.seed}")
+        if not re.fullmatch(r"auto|cpu|cuda(:\d{1,3})?|mps", t.device):
+            raise bad(f"train.device must be auto, cpu, cuda, cuda:N or mps, got {t.device[:40]!r}")
         self._validate_objective(bad)
         if p.batch_size < 1 or p.shard_rows < 1:
             raise bad("pseudo.batch_size and pseudo.shard_rows must be ≥ 1")
@@ -531,6 +541,9 @@ def deep_merge(base: dict[str, Any], overlay: dict[str, Any]) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------------------------
 # Files, presets and overrides.
+
+MAX_THREADS = 256  # loader or torch threads: more than any machine mde runs on has cores
+
 
 # A config is a few kB; these bound what a hostile file can make the parser do.
 CONFIG_MAX_BYTES = 1 << 20
