@@ -5,6 +5,7 @@ wires them together, sets up logging, maps mde's errors to exit codes and keeps 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import os
@@ -228,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_PATH_ERRNOS = {errno.EISDIR, errno.ENOTDIR, errno.ENAMETOOLONG, errno.ELOOP}
+
+
 def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argparse.Namespace) -> int:
     """Run one command and map mde's own errors to their exit codes; anything else is a bug and
     propagates with its traceback."""
@@ -248,6 +252,10 @@ def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argpa
         from mde.format.atomic import storage_error
 
         mapped = storage_error(e)
+        if mapped is None and e.errno in _PATH_ERRNOS and e.filename:
+            # a path the user gave that names the wrong kind of thing (a directory for a file...)
+            log.error(f"{prog}: error: {e.filename}: {e.strerror or os.strerror(e.errno or 0)}")
+            return EXIT_BAD_INPUT
         if mapped is None:
             raise
         log.error(f"{prog}: error: {mapped}")

@@ -549,3 +549,17 @@ def test_config_values_that_would_crash_later_are_refused_up_front(kv, tmp_path,
     assert main([*argv, "--set", kv]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert kv.split("=")[0] in err and "Traceback" not in err
+
+
+def test_a_directory_given_as_an_output_file_and_a_json_record_of_the_wrong_shape(b0_checkpoint, tiny_data,
+                                                                                  tmp_path, capsys):
+    from mde.format import read_json_or_empty
+
+    (tmp_path / "j").mkdir()
+    rc = main(["evaluate", "--checkpoint", str(b0_checkpoint), "--data", str(tiny_data), "--json", str(tmp_path / "j")])
+    err = capsys.readouterr().err
+    assert rc == EXIT_BAD_INPUT and f"{tmp_path / 'j'}: Is a directory" in err and "Traceback" not in err
+    # run.json / done.json holding a list (or a number) is no record: read as absent, not crashed on
+    for text in ("[1, 2]", "3", '"x"'):
+        (tmp_path / "run.json").write_text(text)
+        assert read_json_or_empty(tmp_path / "run.json") == {}

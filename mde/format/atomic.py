@@ -115,9 +115,10 @@ def read_json_or_empty(path: str | Path) -> dict[str, Any]:
     """A JSON record mde wrote, or ``{}`` when it is absent or unreadable (a step not done yet:
     the callers check the fields they need)."""
     try:
-        return json.loads(Path(path).read_text())
+        d = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return {}
+    return d if isinstance(d, dict) else {}  # a list or a number is no record of mde's either
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
