@@ -59,6 +59,17 @@ def test_bare_mde_and_help_print_usage_without_a_traceback():
     assert "95 % intervals" in " ".join(text.split())  # the '%' that used to crash it
 
 
+def test_help_does_not_import_torch():
+    """`mde --help` is the first command a newcomer types: it builds every parser without torch
+    (8.5 s of imports when the config module pulled mde.model's torch-backed names in)."""
+    code = ("import sys; from mde.cli import build_parser; build_parser(); "
+            "from mde.train.config import load_config; load_config('cpu-study'); "
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))")
+    out = subprocess.run([sys.executable, "-c", code], env=_env(), capture_output=True, text=True, cwd=ROOT,
+                         timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
 def test_every_subcommand_help_exits_0(capsys):
     parser = build_parser()
     sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")

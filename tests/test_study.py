@@ -198,6 +198,23 @@ def test_study_spec_errors(tmp_path: Path):
     assert load_study("thesis-study", data=tmp_path).data_path == tmp_path
 
 
+def test_variants_subset_keeps_its_rows_and_comparisons():
+    from mde.errors import ConfigError
+    from mde.study.cli import STUDY_PRESET_NAMES
+    from mde.study.spec import STUDY_PRESETS, load_study
+
+    assert set(STUDY_PRESET_NAMES) == set(STUDY_PRESETS)  # --help lists every preset
+    full = load_study("cpu-hybrid")
+    sub = full.select(["lidar", "hybrid"])
+    assert [v.name for v in sub.variants] == ["lidar", "hybrid"]
+    assert set(sub.rows) == {"lidar/gen0", "lidar/gen1", "hybrid/gen0", "hybrid/gen1"}
+    pairs = {(c.a, c.b) for c in sub.resolved_comparisons()}
+    assert pairs == {("lidar/gen1", "lidar/gen0"), ("hybrid/gen0", "lidar/gen0"), ("hybrid/gen1", "hybrid/gen0")}
+    assert len(full.resolved_comparisons()) > len(pairs)  # the full study is untouched
+    with pytest.raises(ConfigError, match="no variant 'nope'"):
+        full.select(["lidar", "nope"])
+
+
 def test_pseudo_label_quality_against_exact_depth(tmp_path: Path):
     """Pseudo-labels 10 % too far everywhere except the top third, 50 % too far there: the
     scores recover both, per band and over the frame; the GT share counts pixels."""

@@ -19,7 +19,7 @@ from typing import Annotated, Any
 from pydantic import BeforeValidator, ConfigDict, Strict, StrictBool, StrictInt, StrictStr
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
-from mde.model.wasp import resolve_rates
+from mde.model.rates import resolve_rates
 
 __all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "DROPOUT_PLACEMENTS", "Number", "STRICT",
            "STEREO_NAME", "stereo_variant"]

@@ -9,6 +9,9 @@ from pathlib import Path
 from mde.errors import EXIT_OK, InputError
 from mde.runlock import hold
 
+# The preset names without importing the spec module (it loads the training config).
+STUDY_PRESET_NAMES = ("cpu-study", "cpu-levers", "cpu-hybrid", "cpu-hybrid-frame", "thesis-study")
+
 __all__ = ["add_study_arguments", "run_study_command"]
 
 DESCRIPTION = """\
@@ -23,11 +26,15 @@ Resumable: rerun the same command; finished models are never recomputed, a chang
 a new run. Output: OUT/summary.md, OUT/study.json, OUT/plots/.
 
 Presets: cpu-study (B0 64x128 on a synthetic world laid out 1 : 6, ~45 min for 3 seeds on
-2 CPU cores), thesis-study (B7 at 256x512, the thesis's schedule; needs --data and a GPU).
+2 CPU cores), cpu-levers (the student levers of issue 13 on that world), cpu-hybrid and
+cpu-hybrid-frame (stereo-hybrid teachers and students against their equal-budget controls, on a
+two-camera world partitioned by drive or by frame), thesis-study (B7 at 256x512, the thesis's
+schedule; needs --data and a GPU). --variants runs a subset of a study's variants.
 
 examples:
   mde study --config cpu-study --seeds 0,1,2 --out studies/cpu
   mde study --config thesis-study --data data/ --seeds 0,1,2 --out studies/thesis
+  mde study --config cpu-hybrid --variants lidar,hybrid --seeds 0,1 --jobs 2 --out studies/h
 """
 
 
@@ -44,6 +51,8 @@ def _seeds(text: str) -> list[int]:
 def _command(a: argparse.Namespace) -> str:
     """The command line that regenerates this study (for its report)."""
     parts = ["mde study", "--config", str(a.config), "--seeds", a.seeds, "--out", str(a.out)]
+    if getattr(a, "variants", None):
+        parts += ["--variants", a.variants]
     if a.data is not None:
         parts += ["--data", str(a.data)]
     for s in a.set or []:
@@ -54,7 +63,10 @@ def _command(a: argparse.Namespace) -> str:
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.description = DESCRIPTION
     p.add_argument("--config", required=True,
-                   help="study file (YAML/TOML/JSON) or preset: cpu-study, thesis-study")
+                   help="study file (YAML/TOML/JSON) or preset: " + ", ".join(sorted(STUDY_PRESET_NAMES)))
+    p.add_argument("--variants", default=None, metavar="A,B,...",
+                   help="run only these variants of the study (default: all); the report covers "
+                        "them and the comparisons between them")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (default 0,1,2)")
     p.add_argument("--out", required=True, type=Path, help="study directory")
     p.add_argument("--data", type=Path, default=None,
@@ -74,6 +86,11 @@ def run_study_command(a: argparse.Namespace) -> int:
     from mde.train.runtime import Callbacks
 
     spec = load_study(a.config, data=a.data, overrides=a.set or None)
+    if getattr(a, "variants", None):
+        names = [x.strip() for x in a.variants.split(",") if x.strip()]
+        if not names or len(set(names)) != len(names):
+            raise InputError(f"--variants {a.variants!r}: give at least one variant name, each once")
+        spec = spec.select(names)
     seeds = _seeds(a.seeds)
     if a.jobs < 1:
         raise InputError(f"--jobs {a.jobs}: give 1 or more")

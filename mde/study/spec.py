@@ -27,6 +27,7 @@ questions for the variants it has: Noisy-Teacher − Teacher, Student-g − its 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,6 +125,18 @@ class StudySpec:
 
     def resolved_comparisons(self) -> list[Comparison]:
         return self.comparisons or derive_comparisons(self)
+
+    def select(self, names: list[str]) -> StudySpec:
+        """The study restricted to the variants ``names`` (``--variants``): their rows, and the
+        comparisons whose both models remain. Models are keyed by content, so a later call with
+        more variants on the same directory reuses what this one trained."""
+        for n in names:
+            self.variant(n)  # unknown name: a ConfigError listing the variants
+        keep = [v for v in self.variants if v.name in names]
+        models = {f"{v.name}/gen{g}" for v in keep for g in range(v.generations + 1)}
+        comps = [c for c in self.resolved_comparisons() if c.a in models and c.b in models]
+        return dataclasses.replace(self, variants=keep, rows={k: r for k, r in self.rows.items() if k in models},
+                                   comparisons=comps, source={**self.source, "selected_variants": list(names)})
 
 
 def split_model(model: str) -> tuple[str, int]:
