@@ -250,6 +250,18 @@ def test_old_checkpoint_is_refused_with_the_conversion_command(tmp_path):
             read(old)
 
 
+def test_the_conversion_hint_for_a_pickle_named_safetensors_is_a_command_that_works(tmp_path, capsys):
+    import re
+
+    old = tmp_path / "model.safetensors"
+    write_old_checkpoint(old)
+    with pytest.raises(C.LegacyCheckpointError) as e:
+        C.load(old)
+    cmd = re.search(r"`mde (convert-checkpoint [^`]+)`", str(e.value)).group(1).split()
+    assert cmd[1] == str(old) and cmd[2] != cmd[1]
+    assert mde_main(cmd) == 0 and C.load(cmd[2])["model"]
+
+
 def test_convert_old_checkpoint_keeps_weights_optimiser_and_rng(tmp_path, capsys):
     from mde.eval.predictor import load_predictor
     from mde.train.state import TrainState
@@ -364,3 +376,34 @@ def test_encoder_weights_loader_refuses_a_crafted_pickle(tmp_path):
             with pytest.raises(InputError, match="refused"):
                 create("effnet-b0-wasp", checkpoint=path)
         assert not marker.exists()
+
+
+@pytest.mark.parametrize("field,value,says", [
+    ("step", None, "'step'"), ("step", -1, "'step'"), ("epoch", "x", "'epoch'"), ("batch", 1.5, "'batch'"),
+    ("epoch_loss", "xyz", "'epoch_loss'"), ("epoch_loss", [1.0, 2], "'epoch_loss'"),
+    ("epoch_terms", [1], "'epoch_terms'"), ("history", {"a": 1}, "'history'"), ("rng", [], "'rng'"),
+    ("rng", [{"python": "x", "numpy": 1, "torch": None}], "does not fit"),
+    ("optimizer", {"state": {}}, "'optimizer'"),
+    ("optimizer", {"state": {}, "param_groups": [{"params": [0, 1, 2, 3, 4, 5]}]}, "does not fit"),
+    ("scheduler", 3, "'scheduler'"),
+])
+def test_a_resume_state_of_the_wrong_shape_is_refused_naming_the_field(field, value, says):
+    from mde.errors import InputError
+    from mde.train.state import TrainState
+
+    def objects():
+        model = torch.nn.Linear(2, 1)
+        opt = torch.optim.Adam(model.parameters())
+        return model, opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 1.0)
+
+    model, opt, sched = objects()
+    ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+          "epoch_loss": [0.5, 1, 0], "rng": [C.rng_state()], "epoch": 1, "batch": 0, "step": 3}
+    st = TrainState.from_checkpoint(dict(ck), *objects(), rank=0, where="x/checkpoint.safetensors")
+    assert (st.step, st.epoch, st.loss_n) == (3, 1, 1)
+    ck[field] = value
+    if value is None:
+        del ck[field]
+    with pytest.raises(InputError, match=says) as e:
+        TrainState.from_checkpoint(ck, *objects(), rank=0, where="x/checkpoint.safetensors")
+    assert "x/checkpoint.safetensors" in str(e.value)

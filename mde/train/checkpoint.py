@@ -55,9 +55,14 @@ class LegacyCheckpointError(InputError):
 
 
 def legacy_message(path: Path) -> str:
+    # convert refuses to write over its input, so a pickle already named .safetensors gets a
+    # new name in the hint, not a command that fails
+    target = path.with_suffix(".safetensors")
+    if target == path:
+        target = path.with_name(f"{path.stem}.converted.safetensors")
     return (f"{path} is a torch pickle (a checkpoint of an earlier mde, or not written by mde); mde does not "
             "unpickle checkpoints, as loading a pickle can run code. Convert it once with "
-            f"`mde convert-checkpoint {path} {path.with_suffix('.safetensors')}` (reads tensors and plain data only, "
+            f"`mde convert-checkpoint {path} {target}` (reads tensors and plain data only, "
             "refuses anything else)")
 
 

@@ -226,7 +226,8 @@ class Trainer:
         self.spec = RunSpec(model_cfg.to_dict(), self.size, j.name, j.generation, j.train_data, cfg.training_dict(),
                             self.chash, self.fingerprint, self.n_batches, self.dist.world_size)
         if resume is not None:
-            return TrainState.from_checkpoint(resume, model, opt, sched, self.dist.rank)
+            return TrainState.from_checkpoint(resume, model, opt, sched, self.dist.rank,
+                                              where=self.out / CHECKPOINT)
         if self.dist.rank:
             torch.manual_seed(t.seed + 1000 * self.dist.rank)  # own noise streams per rank
         return TrainState(model, opt, sched)

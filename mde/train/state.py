@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from mde import __version__
+from mde.errors import InputError
 from mde.train import checkpoint as ckpt_io
 
 __all__ = ["RunSpec", "TrainState", "RunFacts"]
@@ -69,19 +70,24 @@ class TrainState:
 
     @classmethod
     def from_checkpoint(cls, ck: dict[str, Any], model: Any, optimizer: Any, scheduler: Any,
-                        rank: int) -> TrainState:
+                        rank: int, where: str | Path = "checkpoint") -> TrainState:
         """Load ``ck`` into the fresh objects and this process's RNGs. On another world size,
-        ranks beyond the saved ones take a saved rank's streams."""
-        model.load_state_dict(ck["model"])
-        optimizer.load_state_dict(ck["optimizer"])
-        scheduler.load_state_dict(ck["scheduler"])
-        loss_sum, loss_n, skipped = ck["epoch_loss"]
-        rngs = ck["rng"]
-        ckpt_io.set_rng_state(rngs[rank % len(rngs)])
-        return cls(model, optimizer, scheduler, epoch=int(ck["epoch"]), batch=int(ck["batch"]),
-                   step=int(ck["step"]), loss_sum=loss_sum, loss_n=loss_n, skipped=skipped,
-                   term_sums={k: float(v) for k, v in ck.get("epoch_terms", {}).items()},
-                   history=list(ck.get("history", [])))
+        ranks beyond the saved ones take a saved rank's streams. A resume state of the wrong
+        shape (a hand-edited or foreign file) is an InputError naming ``where`` and the field."""
+        counters = _resume_fields(ck, where)
+        try:
+            model.load_state_dict(ck["model"])
+            optimizer.load_state_dict(ck["optimizer"])
+            scheduler.load_state_dict(ck["scheduler"])
+            rngs = ck["rng"]
+            ckpt_io.set_rng_state(rngs[rank % len(rngs)])
+        except (KeyError, ValueError, TypeError, RuntimeError, IndexError) as e:
+            raise InputError(f"{where}: its resume state does not fit this run ({type(e).__name__}: "
+                             f"{str(e)[:300]}); start afresh without --resume or use another --out") from None
+        loss_sum, loss_n, skipped = counters["epoch_loss"]
+        return cls(model, optimizer, scheduler, epoch=counters["epoch"], batch=counters["batch"],
+                   step=counters["step"], loss_sum=loss_sum, loss_n=loss_n, skipped=skipped,
+                   term_sums=counters["epoch_terms"], history=counters["history"])
 
     def finish_epoch(self, record: dict[str, Any]) -> None:
         self.history.append(record)
@@ -123,3 +129,41 @@ class RunFacts:
             epoch_seconds=prev.get("epoch_seconds", []) if resumed else [],
             seconds_before=float(prev.get("seconds", 0.0)),
         )
+
+
+def _resume_fields(ck: dict[str, Any], where: str | Path) -> dict[str, Any]:
+    """The resume counters of ``ck``, checked: what a crafted file could make crash later."""
+    def bad(field: str, want: str) -> InputError:
+        return InputError(f"{where}: resume field {field!r} must be {want}, got {str(ck.get(field))[:80]!r}")
+
+    out: dict[str, Any] = {}
+    for k in ("epoch", "batch", "step"):
+        v = ck.get(k)
+        if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2 ** 53:
+            raise bad(k, "a whole number >= 0")
+        out[k] = v
+    el = ck.get("epoch_loss")
+    if (not isinstance(el, (list, tuple)) or len(el) != 3
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in el)
+            or not all(isinstance(x, int) and x >= 0 for x in el[1:])):
+        raise bad("epoch_loss", "[loss sum, batches, skipped]: a number and two whole numbers")
+    out["epoch_loss"] = (float(el[0]), int(el[1]), int(el[2]))
+    terms = ck.get("epoch_terms", {})
+    if not isinstance(terms, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                              for v in terms.values()):
+        raise bad("epoch_terms", "a mapping of term name to number")
+    out["epoch_terms"] = {str(k): float(v) for k, v in terms.items()}
+    hist = ck.get("history", [])
+    if not isinstance(hist, list) or not all(isinstance(r, dict) for r in hist):
+        raise bad("history", "a list of epoch records")
+    out["history"] = list(hist)
+    for k in ("optimizer", "scheduler"):
+        if not isinstance(ck.get(k), dict):
+            raise bad(k, "a mapping (the optimiser / scheduler state)")
+    opt = ck["optimizer"]
+    if not isinstance(opt.get("param_groups"), list) or not isinstance(opt.get("state"), dict):
+        raise bad("optimizer", "a torch optimiser state (state, param_groups)")
+    rngs = ck.get("rng")
+    if not isinstance(rngs, list) or not rngs or not all(isinstance(r, dict) for r in rngs):
+        raise bad("rng", "a non-empty list of per-rank RNG states")
+    return out
