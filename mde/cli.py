@@ -18,6 +18,7 @@ from mde.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
+    EXIT_IO,
     EXIT_OK,
     EXIT_VERIFY_FAILED,
     MdeError,
@@ -260,6 +261,16 @@ def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argpa
             raise
         log.error(f"{prog}: error: {mapped}")
         return mapped.exit_code
+    except (MemoryError, RuntimeError) as e:
+        # Memory is the machine's state like a full disk: exit 5 with what to change. torch's
+        # allocators raise RuntimeError subclasses (torch.OutOfMemoryError, DefaultCPUAllocator's).
+        text = str(e)
+        if not isinstance(e, MemoryError) and "out of memory" not in text and "can't allocate memory" not in text:
+            raise
+        log.error(f"{prog}: error: out of memory ({type(e).__name__}: {text[:200] or 'no details'}); lower "
+                  "train.batch_size, data.input_size or --batch-size, or free memory, and rerun (a training run "
+                  "resumes from its last checkpoint)")
+        return EXIT_IO
 
 
 def main(argv: list[str] | None = None, *, callbacks: Callbacks | None = None) -> int:

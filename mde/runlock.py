@@ -130,7 +130,7 @@ def _read_fd(fd: int) -> dict[str, Any] | None:
     try:
         text = os.pread(fd, 1 << 16, 0)
         h = json.loads(text) if text.strip() else None
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
     return h if isinstance(h, dict) else None
 

@@ -116,3 +116,22 @@ def test_head_channels_follow_timm_rounding():
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+@pytest.mark.parametrize("exc,code", [(MemoryError(), 5), (RuntimeError("DefaultCPUAllocator: can't allocate memory"), 5),
+                                      (RuntimeError("CUDA out of memory. Tried to allocate 2 GiB"), 5),
+                                      (RuntimeError("some other bug"), None)])
+def test_out_of_memory_is_exit_5_with_a_hint_and_other_errors_stay_bugs(exc, code, caplog):
+    import argparse
+
+    from mde.cli import run_command
+
+    def run(_):
+        raise exc
+
+    if code is None:
+        with pytest.raises(RuntimeError, match="some other bug"):
+            run_command("mde x", run, argparse.Namespace())
+        return
+    assert run_command("mde x", run, argparse.Namespace()) == code
+    assert "out of memory" in caplog.text and "batch_size" in caplog.text

@@ -553,8 +553,32 @@ def test_checkpoint_metadata_of_the_wrong_type_or_size_is_refused(field, value, 
     assert says in err and str(ck) in err and "Traceback" not in err and time.perf_counter() - t0 < 30
 
 
+def test_json_nested_100k_deep_is_refused_not_a_recursion_traceback(tmp_path, capsys):
+    """Checkpoint metadata, a manifest and a metrics file whose JSON nests 100k deep (Python's
+    parser raises RecursionError, which is no ValueError)."""
+    import safetensors.numpy
+
+    deep = "[" * 100_000 + "]" * 100_000
+    ck = tmp_path / "deep.safetensors"
+    ck.write_bytes(safetensors.numpy.save({"model/w": np.zeros(2, np.float32)}, metadata={"mde": deep}))
+    image = tmp_path / "im.png"
+    from mde import _native
+
+    _native.write_png(image, np.zeros((8, 16, 3), np.uint8))
+    assert main(["predict", "--checkpoint", str(ck), "--out", str(tmp_path / "o"), str(image)]) == EXIT_BAD_INPUT
+    split = tmp_path / "data" / "test"
+    split.mkdir(parents=True)
+    (split / "manifest.json").write_text(deep)
+    assert main(["inspect", str(split)]) == EXIT_BAD_INPUT
+    (tmp_path / "m.json").write_text(deep)
+    assert main(["plot", "--metrics", str(tmp_path / "m.json"), "--out", str(tmp_path / "p.png")]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "RecursionError" in err and str(ck) in err and "manifest.json" in err
+
+
 @pytest.mark.parametrize("kv", ["data.threads=-1", "data.threads=100000", "train.threads=0", "data.prefetch=-3",
-                                "train.seed=-5", "train.seed=1e23", "train.device=../../x"])
+                                "train.seed=-5", "train.seed=1e23", "train.device=../../x",
+                                "data.input_size=[100000,100000]"])
 def test_config_values_that_would_crash_later_are_refused_up_front(kv, tmp_path, capsys):
     argv = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--config", "tiny", "--print-config"]
     assert main([*argv, "--set", kv]) == EXIT_BAD_INPUT

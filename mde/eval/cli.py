@@ -412,8 +412,8 @@ def run_plot(args: argparse.Namespace) -> int:
         try:
             doc = json.loads(args.metrics.read_text())
             table = doc["tables"][args.table]
-        except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
-            raise InputError(f"{args.metrics}: no table {args.table} ({exc})") from exc
+        except (OSError, ValueError, KeyError, IndexError, TypeError, RecursionError) as exc:
+            raise InputError(f"{args.metrics}: no table {args.table} ({type(exc).__name__}: {str(exc)[:200]})") from None
         plot_metrics_per_generation(table, args.out)
     print(args.out)
     return EXIT_OK

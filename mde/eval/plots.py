@@ -93,8 +93,8 @@ def _read_history_file(path: Path, default_label: str | None = None) -> dict[str
             data: Any = [json.loads(line) for line in text.splitlines() if line.strip()]
         else:
             data = json.loads(text)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: unreadable training history ({exc})") from exc
+    except (OSError, ValueError, RecursionError) as exc:
+        raise InputError(f"{path}: unreadable training history ({type(exc).__name__}: {str(exc)[:200]})") from None
     return _history_from_obj(data, str(path), default_label)
 
 

@@ -116,7 +116,7 @@ def read_json_or_empty(path: str | Path) -> dict[str, Any]:
     the callers check the fields they need)."""
     try:
         d = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return {}
     return d if isinstance(d, dict) else {}  # a list or a number is no record of mde's either
 

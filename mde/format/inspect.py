@@ -42,7 +42,11 @@ def _describe(pa: Any, path: Path) -> list[str]:
         rows = sum(r.get_batch(i).num_rows for i in range(r.num_record_batches))
         meta = {}
         if r.schema.metadata and b"mde" in r.schema.metadata:
-            meta = json.loads(r.schema.metadata[b"mde"])
+            try:
+                meta = json.loads(r.schema.metadata[b"mde"])
+            except (ValueError, RecursionError):
+                meta = {}
+            meta = meta if isinstance(meta, dict) else {}
         lines.append(f"{path}: {rows} rows in {r.num_record_batches} record batches, {_fmt_bytes(path.stat().st_size)}")
         lines.append(f"  compression: {meta.get('compression', 'unknown')}, split: {meta.get('split', '?')}, "
                      f"depth: {meta.get('depth_source', '-')}, format v{meta.get('format_version', '?')}")

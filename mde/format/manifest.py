@@ -115,8 +115,8 @@ class Manifest:
             raise MissingInputError(f"{p}: no manifest (not a prepared split directory?)") from None
         try:
             return cls.from_dict(json.loads(text), where=p)
-        except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-            raise ShardError(f"{p}: corrupt manifest: {e}") from None
+        except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, nesting
+            raise ShardError(f"{p}: corrupt manifest: {type(e).__name__}: {str(e)[:200]}") from None
 
     @classmethod
     def from_dict(cls, d: Any, *, where: str | Path = MANIFEST) -> Manifest:

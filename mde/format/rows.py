@@ -73,7 +73,7 @@ def shard_metadata(reader: Any, path: str | Path) -> dict[str, Any] | None:
         return None
     try:
         meta = json.loads(raw)
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:
         raise ShardError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
     if not isinstance(meta, dict):
         raise ShardError(f"{path}: b'mde' schema metadata is not a JSON object")

@@ -191,7 +191,7 @@ def load(path: str | Path, *, resume_state: bool = True) -> dict[str, Any]:
             meta = json.loads(text)
             names = [n for n in f.keys() if resume_state or n.startswith("model/")]
             table = {n: f.get_tensor(n) for n in names}
-    except (SafetensorError, OSError, ValueError) as e:  # ValueError: bad JSON in the header
+    except (SafetensorError, OSError, ValueError, RecursionError) as e:  # bad or too deeply nested JSON
         raise InputError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from e
     try:
         return _join(meta, table, resume_state)

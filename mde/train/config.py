@@ -391,8 +391,11 @@ class Config:
 
         d, o, t, p, it = self.data, self.optim, self.train, self.pseudo, self.iterate
         if d.input_size is not None:
-            if len(d.input_size) != 2 or any(int(s) < 32 or int(s) % 32 for s in d.input_size):
-                raise bad(f"data.input_size must be [H, W], multiples of 32, got {d.input_size}")
+            if (len(d.input_size) != 2 or any(int(s) < 32 or int(s) % 32 for s in d.input_size)
+                    or d.input_size[0] * d.input_size[1] > 4096 * 4096):
+                # the bound is the predictor's MAX_INPUT_PIXELS: what a checkpoint may declare
+                raise bad(f"data.input_size must be [H, W], multiples of 32, at most 4096x4096 pixels in all, "
+                          f"got {d.input_size}")
         if isinstance(d.augment, str) and d.augment not in AUGMENT_CHOICES:
             raise bad(f"data.augment must be one of {AUGMENT_CHOICES} or a mapping, got {d.augment!r}")
         if d.val_limit is not None and d.val_limit < 1:

@@ -214,8 +214,10 @@ class PseudoLabeler:
         self.device = resolve_device(job.device, info.local_rank)
         # The training numerics on CPU; on CUDA none of training's speed-ups (TF32, autotuning).
         setup_torch(self.device, threads=job.threads, cuda_speedups=False)
-        if not Path(job.teacher).is_file():
+        if not Path(job.teacher).exists():
             raise MissingInputError(f"--teacher {job.teacher}: no such checkpoint")
+        if not Path(job.teacher).is_file():
+            raise InputError(f"--teacher {job.teacher}: not a checkpoint file")
         self.split_dir = _split_dir(job.data, job.split)
         _refuse_overlap(self.out, self.split_dir)
         ck = self._read_teacher()
