@@ -19,6 +19,7 @@ from mde.errors import (
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_IO,
+    EXIT_MISSING_INPUT,
     EXIT_OK,
     EXIT_VERIFY_FAILED,
     MdeError,
@@ -230,7 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_PATH_ERRNOS = {errno.EISDIR, errno.ENOTDIR, errno.ENAMETOOLONG, errno.ELOOP}
+# A path the user gave that names the wrong kind of thing: a directory for a file, a file where a
+# directory must be made (EEXIST from mkdir), a socket or device (ENXIO), a name too long, a loop.
+_PATH_ERRNOS = {errno.EISDIR, errno.ENOTDIR, errno.ENAMETOOLONG, errno.ELOOP, errno.EEXIST, errno.ENXIO}
 
 
 def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argparse.Namespace) -> int:
@@ -254,9 +257,12 @@ def run_command(prog: str, run: Callable[[argparse.Namespace], Any], args: argpa
 
         mapped = storage_error(e)
         if mapped is None and e.errno in _PATH_ERRNOS and e.filename:
-            # a path the user gave that names the wrong kind of thing (a directory for a file...)
             log.error(f"{prog}: error: {e.filename}: {e.strerror or os.strerror(e.errno or 0)}")
             return EXIT_BAD_INPUT
+        if mapped is None and e.errno == errno.ENOENT and e.filename:
+            # a path that does not exist and cannot be made (an --out under /proc, a parent gone)
+            log.error(f"{prog}: error: {e.filename}: no such file or directory")
+            return EXIT_MISSING_INPUT
         if mapped is None:
             raise
         log.error(f"{prog}: error: {mapped}")
@@ -283,7 +289,22 @@ def main(argv: list[str] | None = None, *, callbacks: Callbacks | None = None) -
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_BAD_INPUT
-    return run_command(f"mde {args.command}", args._run, args)
+    # SIGTERM stops any command as Ctrl-C does (exit 130, rerun to resume): every writer is atomic
+    # and resumable, and train / pseudo-label / iterate replace this with a stop at a safe point.
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return run_command(f"mde {args.command}", args._run, args)
+    old = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        return run_command(f"mde {args.command}", args._run, args)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

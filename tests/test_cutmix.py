@@ -256,3 +256,20 @@ def test_paired_loader_offsets_cutmix_donors():
     assert out["cutmix"].tolist() == [NO_BOX, NO_BOX, [3, 0, 1, 2, 3], [2, 1, 0, 1, 1], NO_BOX]
     assert out["source"].tolist() == [0, 0, 1, 1, 1] and out["batch"] == 9
     assert u["cutmix"][0, 0] == 1  # the pseudo batch's own record is left as it was
+
+
+def test_cutmix_sugar_in_a_student_overlay_resolves_through_the_generations():
+    """The cpu-hybrid study's CutMix student: `cutmix: true` in iterate.student over a base whose
+    augment is already resolved (validation applies the overlay to the student config too) used
+    to fail as "cutmix and cutmix_p both given"."""
+    from mde.study.spec import load_study
+    from mde.train.config import deep_merge
+
+    spec = load_study("cpu-hybrid")
+    cfg = spec.variant("hybrid-cutmix").config(spec.base, 0)
+    student = cfg.for_generation(1)
+    assert student.data.augment["cutmix_p"] == 0.5
+    assert cfg.for_generation(0).data.augment == spec.base.data.augment  # the teacher has none
+    # either spelling in an overlay replaces the base's other spelling
+    assert deep_merge({"cutmix_p": 0.3, "cutmix_area": [0.1, 0.2]}, {"cutmix": True}) == {"cutmix": True}
+    assert deep_merge({"cutmix": True, "x": 1}, {"cutmix_p": 0.1}) == {"x": 1, "cutmix_p": 0.1}

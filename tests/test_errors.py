@@ -135,3 +135,24 @@ def test_out_of_memory_is_exit_5_with_a_hint_and_other_errors_stay_bugs(exc, cod
         return
     assert run_command("mde x", run, argparse.Namespace()) == code
     assert "out of memory" in caplog.text and "batch_size" in caplog.text
+
+
+def test_sigterm_stops_any_command_as_ctrl_c_does(monkeypatch, tmp_path, capsys):
+    """A command without its own stop-at-a-safe-point (prepare-kitti, make-synthetic...) exits 130
+    on SIGTERM, not by the signal; the handler is restored afterwards."""
+    import os
+    import signal
+    import time
+
+    import mde.synthetic.cli as scli
+
+    def slow(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+        raise AssertionError("SIGTERM did not stop the command")
+
+    monkeypatch.setattr(scli, "make_synthetic", slow)
+    before = signal.getsignal(signal.SIGTERM)
+    assert main(["make-synthetic", "--out", str(tmp_path / "w"), "--no-progress"]) == E.EXIT_INTERRUPTED
+    assert "rerun the same command" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) == before

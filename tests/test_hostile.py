@@ -309,6 +309,32 @@ def test_rule_helpers_and_inspect_checks_rows(tmp_path, capsys):
     assert main(["inspect", str(split)]) == EXIT_OK
 
 
+def test_a_manifest_linked_out_of_its_split_or_not_utf8_is_refused(hostile, tmp_path, capsys):
+    """The manifest itself is a file of the split: a link to a manifest elsewhere is refused
+    like a shard entry's; bytes that are not UTF-8 are a corrupt manifest, not a traceback. A
+    split directory that is itself a link is followed (datasets spread over disks)."""
+    make, canary = hostile
+    data, manifest = make("duplicate")
+    split = manifest.parent
+    good = _write_shard(split / "part-00000.arrow")
+    outside = canary.parent / "manifest.json"
+    outside.write_text(json.dumps({"rows": 1, "complete": True, "shards": [good]}))
+    manifest.unlink()
+    manifest.symlink_to(outside)
+    assert main(["inspect", str(split)]) == EXIT_BAD_INPUT
+    assert "leads out" in capsys.readouterr().err
+    manifest.unlink()
+    manifest.write_bytes(b'{"shards": "\xff"}')
+    assert main(["inspect", str(split)]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "not UTF-8" in err and "Traceback" not in err
+    manifest.write_text(json.dumps({"rows": 1, "complete": True, "shards": [good]}))
+    linked = tmp_path / "elsewhere-test"
+    split.rename(linked)
+    split.symlink_to(linked)
+    assert main(["inspect", str(split)]) == EXIT_OK
+
+
 # --- 4. bounded decoding ------------------------------------------------------------------------
 
 
@@ -598,3 +624,29 @@ def test_a_directory_given_as_an_output_file_and_a_json_record_of_the_wrong_shap
     for text in ("[1, 2]", "3", '"x"'):
         (tmp_path / "run.json").write_text(text)
         assert read_json_or_empty(tmp_path / "run.json") == {}
+
+
+def test_outputs_that_cannot_be_made_are_clear_errors(b0_checkpoint, tiny_data, tmp_path, capsys):
+    """--out a file (mkdir's EEXIST), under /proc (ENOENT: it cannot be made there), a unix
+    socket at the lock (ENXIO): exit codes of the README, no traceback."""
+    import socket
+
+    from mde import _native
+
+    image = tmp_path / "im.png"
+    _native.write_png(image, np.zeros((8, 16, 3), np.uint8))
+    afile = tmp_path / "file"
+    afile.write_text("x")
+    assert main(["predict", "--checkpoint", str(b0_checkpoint), "--out", str(afile), str(image)]) == EXIT_BAD_INPUT
+    assert main(["make-synthetic", "--out", str(afile), "--drives", "1", "--frames", "1", "--no-progress"]) \
+        == EXIT_BAD_INPUT
+    assert main(["predict", "--checkpoint", str(b0_checkpoint), "--out", "/proc/mde-test-out", str(image)]) \
+        == EXIT_MISSING_INPUT
+    run = tmp_path / "run"
+    run.mkdir()
+    s = socket.socket(socket.AF_UNIX)
+    s.bind(str(run / ".mde.lock"))
+    s.close()
+    assert main(["train", "--data", str(tiny_data), "--out", str(run), "--config", "tiny"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and str(afile) in err and "/proc/mde-test-out" in err and ".mde.lock" in err

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.errors import InputError
+from mde.errors import InputError, VerifyError
 from mde.format import Manifest, ShardEntry, find_split_dir
 from mde.format.integrity import check_rows, check_shard
 from mde.format.paths import resolve_entry
@@ -148,7 +148,7 @@ def _listed_shards(split_dir: Path) -> tuple[list[Path], list[ShardEntry], Manif
         raise InputError(f"{path}: lists no shards")
     for s in shards:
         if not s.is_file():
-            raise InputError(f"{s}: listed in {path} but missing")
+            raise VerifyError(f"{s}: listed in {path} but missing")  # as inspect and the loader say
     return shards, manifest.shards, manifest
 
 

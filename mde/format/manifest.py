@@ -21,7 +21,7 @@ from typing import Any
 from mde.errors import MissingInputError, ShardError
 from mde.format.atomic import sha256_file, write_json_atomic
 from mde.format.naming import MANIFEST
-from mde.format.paths import check_entry_names, resolve_entry
+from mde.format.paths import check_entry_names, leads_out, resolve_entry
 
 __all__ = ["Manifest", "ShardEntry", "ShardCheck", "manifest_path"]
 
@@ -109,10 +109,15 @@ class Manifest:
         is none, :class:`ShardError` when it cannot be parsed or an entry breaks the path rule
         (:mod:`mde.format.paths`: plain file names inside the directory, each listed once)."""
         p = manifest_path(directory)
+        if leads_out(p.parent, p):
+            raise ShardError(f"{p}: a symlink that leads out of {p.parent}; a dataset's files must lie inside "
+                             "its directory")
         try:
-            text = p.read_text()
+            text = p.read_bytes().decode("utf-8")
         except FileNotFoundError:
             raise MissingInputError(f"{p}: no manifest (not a prepared split directory?)") from None
+        except UnicodeDecodeError as e:
+            raise ShardError(f"{p}: corrupt manifest: not UTF-8 text ({e.reason} at byte {e.start})") from None
         try:
             return cls.from_dict(json.loads(text), where=p)
         except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, nesting

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from mde.errors import ShardError
 
-__all__ = ["name_problem", "check_entry_names", "resolve_entry"]
+__all__ = ["name_problem", "check_entry_names", "resolve_entry", "leads_out"]
 
 
 def name_problem(name: object) -> str | None:
@@ -63,11 +63,18 @@ def resolve_entry(dataset_dir: str | Path, name: str, *, manifest: str | Path | 
     if problem is not None:
         raise ShardError(f"{where}: shard entry {problem}")
     path = d / name
-    if os.path.islink(path):
-        real_dir = os.path.realpath(d)
-        target = os.path.realpath(path)
-        if os.path.commonpath([real_dir, target]) != real_dir or target == real_dir:
-            # The target is not named: the message must not tell what lies outside.
-            raise ShardError(f"{where}: shard entry {name!r} is a symlink that leads out of {d}; "
-                             "a dataset's files must lie inside its directory")
+    if leads_out(d, path):
+        # The target is not named: the message must not tell what lies outside.
+        raise ShardError(f"{where}: shard entry {name!r} is a symlink that leads out of {d}; "
+                         "a dataset's files must lie inside its directory")
     return path
+
+
+def leads_out(directory: str | Path, path: str | Path) -> bool:
+    """Whether ``path`` (a file of ``directory``) is a symlink whose target lies outside the
+    resolved ``directory``. The directory itself may be a link (datasets spread over disks)."""
+    if not os.path.islink(path):
+        return False
+    real_dir = os.path.realpath(directory)
+    target = os.path.realpath(path)
+    return os.path.commonpath([real_dir, target]) != real_dir or target == real_dir
