@@ -38,6 +38,12 @@ impl CoreError {
             CoreError::NotFound {
                 path: path.to_path_buf(),
             }
+        } else if source.kind() == std::io::ErrorKind::InvalidData {
+            // read_to_string on bytes that are not UTF-8: the file's content, not the machine
+            CoreError::Format {
+                path: path.to_path_buf(),
+                msg: format!("not a text file mde can read ({source})"),
+            }
         } else {
             CoreError::Io {
                 path: path.to_path_buf(),

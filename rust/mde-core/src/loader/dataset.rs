@@ -15,6 +15,7 @@ use super::ipc_rows::{COL_NAMES, Col, ShardFile, VarCol, parse_shard, read_i32_c
 use crate::error::{CoreError, Result};
 use crate::shard::Manifest;
 use crate::shard::integrity::{self, Expected};
+use crate::shard::manifest::resolve_entry;
 use crate::shard::naming::MANIFEST;
 
 /// One source of rows: a split directory (manifest.json + shards), optionally taking its depth
@@ -46,11 +47,11 @@ fn split_files(dir: &Path) -> Result<Vec<ShardEntry>> {
     let man = dir.join(MANIFEST);
     if man.is_file() {
         let m = Manifest::read(dir)?;
-        return Ok(m
+        return m
             .shards
             .iter()
-            .map(|e| (dir.join(&e.file), Expected::from(e)))
-            .collect());
+            .map(|e| Ok((resolve_entry(dir, &e.file)?, Expected::from(e))))
+            .collect();
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| CoreError::io(dir, e))?
@@ -413,6 +414,28 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(e.contains("part-00001.arrow"), "{e}");
+    }
+
+    #[test]
+    fn a_symlink_leading_out_of_the_split_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path().join("split");
+        let outside = dir.path().join("outside");
+        write_split(&split, 6, 3, 3, Compression::None, true);
+        std::fs::create_dir(&outside).unwrap();
+        let p = split.join("part-00001.arrow");
+        std::fs::rename(&p, outside.join("x.arrow")).unwrap();
+        std::os::unix::fs::symlink(outside.join("x.arrow"), &p).unwrap();
+        let e = Dataset::open(&[source(&split)]).err().unwrap().to_string();
+        assert!(
+            e.contains("leads out of") && e.contains("part-00001.arrow"),
+            "{e}"
+        );
+        // a link that stays inside the split is followed
+        std::fs::rename(outside.join("x.arrow"), split.join("real.arrow")).unwrap();
+        std::fs::remove_file(&p).unwrap();
+        std::os::unix::fs::symlink("real.arrow", &p).unwrap();
+        assert_eq!(Dataset::open(&[source(&split)]).unwrap().num_rows(), 6);
     }
 
     #[test]

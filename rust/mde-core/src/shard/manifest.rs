@@ -100,6 +100,7 @@ pub struct ShardEntry {
 impl Manifest {
     /// Read and [`validate`](Self::validate) the manifest of directory `dir`.
     pub fn read(dir: &Path) -> Result<Self> {
+        resolve_entry(dir, MANIFEST)?;
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|e| CoreError::io(&path, e))?;
         let m = Self::parse(&text, &path)?;
@@ -194,6 +195,29 @@ impl Manifest {
     pub fn shard_paths(&self, dir: &Path) -> Vec<PathBuf> {
         self.shards.iter().map(|e| dir.join(&e.file)).collect()
     }
+}
+
+/// `dir/file` for a manifest entry that passed [`Manifest::validate`], once the file it resolves
+/// to (through any symlinks) lies inside the resolved `dir`: a link planted in a dataset never
+/// makes a reader open a file outside it (the Python readers share the rule, mde.format.paths).
+/// A file that does not exist is returned as is: the reader then reports it missing.
+pub fn resolve_entry(dir: &Path, file: &str) -> Result<PathBuf> {
+    let path = dir.join(file);
+    let Ok(real) = path.canonicalize() else {
+        return Ok(path);
+    };
+    let root = dir.canonicalize().map_err(|e| CoreError::io(dir, e))?;
+    if !real.starts_with(&root) {
+        // the target is not named: an error message must not tell what lies outside
+        return Err(CoreError::shard(
+            &dir.join(MANIFEST),
+            format!(
+                "{file:?} is a symlink that leads out of {}; a dataset's files stay inside it",
+                root.display()
+            ),
+        ));
+    }
+    Ok(path)
 }
 
 #[cfg(test)]
