@@ -650,3 +650,23 @@ def test_outputs_that_cannot_be_made_are_clear_errors(b0_checkpoint, tiny_data, 
     assert main(["train", "--data", str(tiny_data), "--out", str(run), "--config", "tiny"]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert "Traceback" not in err and str(afile) in err and "/proc/mde-test-out" in err and ".mde.lock" in err
+
+
+def test_a_record_batch_that_does_not_decompress_is_a_shard_error(tmp_path):
+    """Flipped bytes inside a zstd body (the manifest's hash rewritten to match): the reader
+    names the shard and the batch instead of pyarrow's OSError traceback."""
+    import pyarrow as pa
+
+    from mde.format.rows import iter_shard_rows
+
+    path = tmp_path / "z.arrow"
+    t = pa.table({"key": ["a"], "image": [np.random.default_rng(0).bytes(20000)]})
+    with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(
+            sink, t.schema, options=pa.ipc.IpcWriteOptions(compression="zstd")) as wr:
+        wr.write_table(t)
+    b = bytearray(path.read_bytes())
+    for i in range(400, 4400, 97):
+        b[i] ^= 0xFF
+    path.write_bytes(bytes(b))
+    with pytest.raises(ShardError, match="z.arrow"):
+        list(iter_shard_rows(path))

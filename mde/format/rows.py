@@ -95,12 +95,23 @@ def count_rows(path: str | Path) -> int:
         raise ShardError(f"{path}: not an Arrow IPC file ({exc})") from exc
 
 
+def _batch(r: Any, i: int, path: str | Path) -> Any:
+    """Record batch ``i``; a body that does not decode (a bad zstd frame, a bad buffer) is a
+    corrupt shard naming the file, not an OSError traceback."""
+    import pyarrow as pa
+
+    try:
+        return r.get_batch(i)
+    except (OSError, pa.ArrowException) as exc:
+        raise ShardError(f"{path}: record batch {i} is corrupt ({exc})") from None
+
+
 def shard_keys(path: str | Path) -> list[str]:
     """The ``key`` column of one shard, in row order."""
     r = open_shard(path)
     keys: list[str] = []
     for i in range(r.num_record_batches):
-        keys += r.get_batch(i).column("key").to_pylist()
+        keys += _batch(r, i, path).column("key").to_pylist()
     return keys
 
 
@@ -108,7 +119,7 @@ def iter_shard_rows(path: str | Path, columns: list[str] | None = None) -> Itera
     """Decoded rows of one shard (only ``columns`` when given)."""
     r = open_shard(path)
     for i in range(r.num_record_batches):
-        b = r.get_batch(i)
+        b = _batch(r, i, path)
         if columns is not None:
             b = b.select(columns)
         for row in b.to_pylist():
