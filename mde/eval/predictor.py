@@ -61,6 +61,27 @@ def _create_model(model_config: Mapping[str, Any]) -> Any:
     return create_from_config(model_config)
 
 
+def model_from_checkpoint(ckpt: Mapping[str, Any], where: str,
+                          model_factory: Callable[[Mapping[str, Any]], Any] | None = None) -> Any:
+    """The network of a loaded checkpoint with its weights; a model_config that does not build
+    or weights that do not fit it are an InputError naming ``where``."""
+    factory = model_factory or _create_model
+    try:
+        model = factory(ckpt["model_config"])
+    except ImportError as exc:
+        raise DependencyError(f"{where}: cannot build the model, an import failed: {exc}") from exc
+    except (ValueError, TypeError, KeyError) as exc:
+        raise InputError(f"{where}: bad model_config ({exc})") from exc
+    state = ckpt["model"]
+    if isinstance(state, Mapping) and state and all(str(k).startswith("module.") for k in state):
+        state = {str(k)[len("module."):]: v for k, v in state.items()}  # saved from a DDP wrapper
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, KeyError, ValueError) as exc:
+        raise InputError(f"{where}: state_dict does not fit model_config ({exc})") from exc
+    return model
+
+
 def default_name(generation: int | None) -> str:
     """Thesis naming: generation 0 → ``Teacher``, g ≥ 1 → ``Student-g``."""
     if generation is None:
@@ -275,20 +296,7 @@ def load_predictor(
     else:
         _validate(ckpt, "checkpoint")
     where = str(path) if path else "checkpoint"
-    factory = model_factory or _create_model
-    try:
-        model = factory(ckpt["model_config"])
-    except ImportError as exc:
-        raise DependencyError(f"{where}: cannot build the model, an import failed: {exc}") from exc
-    except (ValueError, TypeError, KeyError) as exc:
-        raise InputError(f"{where}: bad model_config ({exc})") from exc
-    state = ckpt["model"]
-    if isinstance(state, Mapping) and state and all(str(k).startswith("module.") for k in state):
-        state = {str(k)[len("module."):]: v for k, v in state.items()}  # saved from a DDP wrapper
-    try:
-        model.load_state_dict(state)
-    except (RuntimeError, KeyError, ValueError) as exc:
-        raise InputError(f"{where}: state_dict does not fit model_config ({exc})") from exc
+    model = model_from_checkpoint(ckpt, where, model_factory)
     generation = ckpt.get("generation")
     label = name or ckpt.get("name") or (
         default_name(generation) if generation is not None else (path.stem if path else "model")

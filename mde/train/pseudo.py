@@ -324,20 +324,10 @@ class PseudoLabeler:
         self.total_here = int(sum(len(self.parts[p]) for p in self.todo))
 
     def _load_model(self, ck: dict[str, Any]) -> None:
-        from mde.model import create_from_config
+        from mde.eval.predictor import model_from_checkpoint
 
         job = self.job
-        try:  # as mde.eval.predictor.load_predictor refuses the same file
-            model = create_from_config(ck["model_config"])
-        except (ValueError, TypeError, KeyError) as exc:  # pydantic's ValidationError is a ValueError
-            raise InputError(f"--teacher {job.teacher}: bad model_config ({str(exc)[:300]})") from None
-        sd = ck["model"]
-        if sd and all(str(k).startswith("module.") for k in sd):
-            sd = {k[len("module."):]: v for k, v in sd.items()}
-        try:
-            model.load_state_dict(sd)
-        except (RuntimeError, KeyError, ValueError) as exc:
-            raise InputError(f"--teacher {job.teacher}: state_dict does not fit model_config ({str(exc)[:300]})") from None
+        model = model_from_checkpoint(ck, f"--teacher {job.teacher}")
         self.model = model.to(self.device).eval()
         self.meta_base = {
             "format_version": 1, "kind": "pseudo-labels", "split": "pseudo", "source_split": job.split,

@@ -98,6 +98,17 @@ pub(crate) fn source(path: &Path) -> SourceSpec {
 /// A split of 6x8 rows with the given keys, one shard, batches of 4. Row i's image is
 /// asymmetric (`(7i + 3x + c) % 256` at column x, channel c) and its depth `100i + x + 1`, so
 /// a flip and a swap of two rows are both visible.
+/// Finish `dir/part-00000.arrow` and list it, alone, in `dir/manifest.json`.
+fn finish_one_shard(wr: ShardWriter, dir: &Path) {
+    let n = wr.finish().unwrap();
+    let bytes = std::fs::metadata(dir.join("part-00000.arrow")).unwrap().len();
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::json!({"shards": [{"file": "part-00000.arrow", "rows": n, "bytes": bytes}]}).to_string(),
+    )
+    .unwrap();
+}
+
 pub(crate) fn write_keyed_split(dir: &Path, keys: &[String]) {
     std::fs::create_dir_all(dir).unwrap();
     let (h, w) = (6usize, 8usize);
@@ -119,13 +130,7 @@ pub(crate) fn write_keyed_split(dir: &Path, keys: &[String]) {
     for b in rows.chunks(4) {
         wr.write_samples(b).unwrap();
     }
-    let n = wr.finish().unwrap();
-    let bytes = std::fs::metadata(&p).unwrap().len();
-    std::fs::write(
-        dir.join("manifest.json"),
-        serde_json::json!({"shards": [{"file": "part-00000.arrow", "rows": n, "bytes": bytes}]}).to_string(),
-    )
-    .unwrap();
+    finish_one_shard(wr, dir);
 }
 
 /// A split of `h`×`w` rows with the given keys and no depth column, in one shard, and a
@@ -157,13 +162,7 @@ pub(crate) fn write_pseudo_split(
         })
         .collect();
     wr.write_samples(&rows).unwrap();
-    let n = wr.finish().unwrap();
-    let bytes = std::fs::metadata(&p).unwrap().len();
-    std::fs::write(
-        dir.join("manifest.json"),
-        serde_json::json!({"shards": [{"file": "part-00000.arrow", "rows": n, "bytes": bytes}]}).to_string(),
-    )
-    .unwrap();
+    finish_one_shard(wr, dir);
     let name = crate::shard::naming::pseudo_name(0, 1, 0);
     let gp = generation.join(&name);
     let mut pw = crate::pseudo::PseudoWriter::create(&gp, h, w, Compression::Lz4, HashMap::new()).unwrap();
