@@ -38,6 +38,7 @@ _DELEGATED: dict[str, tuple[str, str, str, str]] = {
     "evaluate": ("mde.eval.cli", "add_evaluate_arguments", "run_evaluate", "score checkpoints or predictions on the test split"),
     "predict": ("mde.eval.cli", "add_predict_arguments", "run_predict", "colourised depth maps (and error maps) for images"),
     "plot": ("mde.eval.cli", "add_plot_arguments", "run_plot", "training-curve and per-generation metric plots"),
+    "export": ("mde.deploy.cli", "add_arguments", "run", "a checkpoint as ONNX, preprocessing in its metadata, checked"),
     "train": ("mde.train.cli", "add_train_arguments", "run_train", "supervised training on prepared shards"),
     "pseudo-label": ("mde.train.cli", "add_pseudo_arguments", "run_pseudo", "teacher predictions → a pseudo-label generation"),
     "iterate": ("mde.train.cli", "add_iterate_arguments", "run_iterate", "teacher → pseudo-labels → noisy students, N generations"),
@@ -207,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fewer messages on stderr: -q warnings and errors, -qq errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     order = ["demo", "make-synthetic", "prepare-kitti", "inspect", "models", "train", "pseudo-label", "iterate", "study", "evaluate", "predict", "plot",
-             "convert-checkpoint"]
+             "export", "convert-checkpoint"]
     for name in order:
         if name in _LOCAL:
             add, run, help_, desc = _LOCAL[name]

@@ -17,8 +17,10 @@ Figures 4.2–4.4, goes to ``out_dir/grid.png``.
 from __future__ import annotations
 
 import re
+import sys
+import time
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,11 +29,14 @@ import numpy as np
 
 from mde.errors import InputError, MissingInputError
 from mde.eval import visualize as vis
+from mde.eval.frames import Source, expand, video_frame_count, video_frames
+from mde.eval.grid import grid_figure, predict_grid_from_arrays
+from mde.eval.pointcloud import Intrinsics, write_ply
 from mde.eval.predictions import key_to_stem, read_depth_png, write_depth_png
 from mde.eval.resize import resize_bilinear
 
-__all__ = ["PredictOutput", "raw_image_key", "find_annotated_gt", "load_rgb", "predict",
-           "predict_grid"]
+__all__ = ["PredictOutput", "PredictRun", "raw_image_key", "find_annotated_gt", "load_rgb", "predict",
+           "predict_run", "predict_grid", "predict_grid_from_arrays", "grid_figure"]
 
 _DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 
@@ -46,6 +51,8 @@ class PredictOutput:
     gt: Path | None
     error_map: bool
     size: tuple[int, int]  # native H, W
+    frame: int | None = None  # index in the video, None for an image file
+    ply: Path | None = None
 
 
 def raw_image_key(path: str | Path) -> str | None:
@@ -121,12 +128,22 @@ def _save_rgb(path: Path, rgb: np.ndarray) -> None:
     _native.write_png(path, np.ascontiguousarray(rgb, np.uint8))
 
 
-def _as_predictors(checkpoints: Any, flip: bool, device: str) -> list[Any]:
+def _load_model(c: Any, flip: bool, device: str) -> Any:
+    """A Predictor as given, an exported ``.onnx`` file's (onnxruntime), or a checkpoint's."""
+    if hasattr(c, "predict_batch"):
+        return c
+    if isinstance(c, (str, Path)) and Path(c).suffix.lower() == ".onnx":
+        from mde.deploy.onnx_predictor import load_onnx_predictor
+
+        return load_onnx_predictor(c, flip=flip, device=device)
     from mde.eval.predictor import load_predictor
 
+    return load_predictor(c, flip=flip, device=device)
+
+
+def _as_predictors(checkpoints: Any, flip: bool, device: str) -> list[Any]:
     items = checkpoints if isinstance(checkpoints, (list, tuple)) else [checkpoints]
-    preds = [c if hasattr(c, "predict_batch") else load_predictor(c, flip=flip, device=device)
-             for c in items]
+    preds = [_load_model(c, flip, device) for c in items]
     for p in preds:
         if getattr(p, "kind", "depth") != "depth":
             raise InputError(f"{getattr(p, 'checkpoint', None) or p}: predicts disparity, not depth; "
@@ -155,29 +172,78 @@ def _load_gt(path: Path, gt_disparity: tuple[float, float] | None) -> np.ndarray
     return disparity_to_depth(read_disparity_png(path), *gt_disparity)
 
 
-def _stems(images: Sequence[Path]) -> list[str]:
-    stems, seen = [], set()
-    for im in images:
-        key = raw_image_key(im)
-        s = key_to_stem(key) if key else im.stem
+class _Namer:
+    """Unique output stems in input order: the KITTI key's file-name form for a raw-layout image,
+    else the file stem (``<video stem>_<frame:06d>`` for a video frame); repeats get ``-2``, ``-3``."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+
+    def __call__(self, path: Path, frame: int | None) -> str:
+        key = raw_image_key(path) if frame is None else None
+        s = key_to_stem(key) if key else (path.stem if frame is None else f"{path.stem}_{frame:06d}")
         base, i = s, 1
-        while s in seen:
+        while s in self.seen:
             i += 1
             s = f"{base}-{i}"
-        seen.add(s)
-        stems.append(s)
-    return stems
+        self.seen.add(s)
+        return s
+
+
+def _frames(sources: Sequence[Source], every: int) -> Iterator[tuple[Path, int | None, np.ndarray]]:
+    for src in sources:
+        if src.video:
+            for i, rgb in video_frames(src.path, every):
+                yield src.path, i, rgb
+        else:
+            yield src.path, None, load_rgb(src.path)
+
+
+def _frame_total(sources: Sequence[Source], every: int) -> int | None:
+    total = 0
+    for src in sources:
+        n = video_frame_count(src.path, every) if src.video else 1
+        if n is None:
+            return None
+        total += n
+    return total
 
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._+-]+", "_", name).strip("_") or "model"
 
 
-def predict(
+@dataclass
+class PredictRun:
+    """What one :func:`predict_run` wrote, and how fast: ``seconds`` is the wall-clock of the whole
+    frame loop (reading, predicting, writing), ``model_seconds`` the time inside the models."""
+
+    outputs: list[PredictOutput]
+    frames: int
+    models: int
+    seconds: float
+    model_seconds: float
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+    @property
+    def model_frames_per_s(self) -> float:
+        return self.frames * self.models / self.model_seconds if self.model_seconds > 0 else float("inf")
+
+
+def predict(checkpoint: Any, images: Sequence[str | Path], out_dir: str | Path, **kw: Any) -> list[PredictOutput]:
+    """The outputs of :func:`predict_run` (same arguments)."""
+    return predict_run(checkpoint, images, out_dir, **kw).outputs
+
+
+def predict_run(
     checkpoint: Any,
     images: Sequence[str | Path],
     out_dir: str | Path,
     *,
+    folders: Sequence[str | Path] = (),
     error_map: bool = False,
     gt: Any = None,
     gt_disparity: tuple[float, float] | None = None,
@@ -187,45 +253,67 @@ def predict(
     device: str = "cpu",
     cmap: str = "magma",
     grid: bool | None = None,
-) -> list[PredictOutput]:
-    """Predict ``images`` with one or more checkpoints (paths, dicts or Predictors).
+    intrinsics: Intrinsics | None = None,
+    every: int = 1,
+    progress: bool = False,
+) -> PredictRun:
+    """Predict ``images`` (image files, or videos by suffix; :mod:`mde.eval.frames`) and the
+    images of each of ``folders`` with one or more models: checkpoints, exported ``.onnx`` files
+    (:mod:`mde.deploy.onnx_predictor`), dicts or Predictors.
 
     ``gt``: None; a folder searched for annotated GT (:func:`find_annotated_gt`); a list of
-    depth-PNG paths (or None) parallel to ``images``; or a mapping image path → GT path.
-    ``gt_disparity=(focal, baseline)`` reads the GT PNGs as KITTI-2015 disparity instead.
+    depth-PNG paths (or None) parallel to the image files (not video frames); or a mapping image
+    path → GT path. ``gt_disparity=(focal, baseline)`` reads the GT PNGs as KITTI-2015 disparity.
     ``error_map`` needs GT; images without GT get no error panel (with a warning).
-    ``grid`` (default: when there are several models) writes ``out_dir/grid.png``.
+    ``grid`` (default: when there are several models and no video) writes ``out_dir/grid.png``.
+    ``intrinsics`` (of the frames as given) writes ``ply/<stem>.ply`` (:mod:`mde.eval.pointcloud`).
+    ``every`` keeps every N-th frame of a video.
     """
-    paths = [Path(p) for p in images]
-    if not paths:
-        raise ValueError("no images given")
+    from tqdm import tqdm
+
+    sources = expand(images, folders)
     predictors = _as_predictors(checkpoint, flip, device)
     out_dir = Path(out_dir)
-    gts = _resolve_gt(paths, gt)
+    stills = [src.path for src in sources if not src.video]
+    has_video = len(stills) < len(sources)
+    if grid and has_video:
+        raise InputError("--grid draws image files side by side; it does not take a video")
+    draw_grid = grid if grid is not None else (len(predictors) > 1 and not has_video)
+    gts = _resolve_gt(stills, gt)
     if error_map and not any(gts):
         raise InputError("--error-map needs GT: none found for any of the images")
-    stems = _stems(paths)
     names = [_safe(p.name) for p in predictors]
     if len(set(names)) != len(names):
         names = [f"{i}-{n}" for i, n in enumerate(names)]
+    name_of = _Namer()
+    gt_iter = iter(gts)
     outputs: list[PredictOutput] = []
     preds_per_model: list[list[np.ndarray]] = [[] for _ in predictors]
     gt_maps: list[np.ndarray | None] = []
     rgbs = []
-    for im_path, gt_path, stem in zip(paths, gts, stems):
-        rgb = load_rgb(im_path)
-        rgbs.append(rgb)
+    t0, model_s, n = time.perf_counter(), 0.0, 0
+    bar = tqdm(total=_frame_total(sources, every), disable=not progress, desc="predict", unit="frame",
+               dynamic_ncols=True, file=sys.stderr)
+    for im_path, frame, rgb in _frames(sources, every):
+        stem = name_of(im_path, frame)
         h, w = rgb.shape[:2]
+        gt_path = next(gt_iter) if frame is None else None
         gt_map = _load_gt(gt_path, gt_disparity) if gt_path is not None else None
         if gt_map is not None and gt_map.shape != (h, w):
             raise InputError(f"{gt_path}: GT is {gt_map.shape}, image {im_path} is {(h, w)}")
-        gt_maps.append(gt_map)
+        if draw_grid:
+            rgbs.append(rgb)
+            gt_maps.append(gt_map)
         if error_map and gt_map is None:
             warnings.warn(f"{im_path}: no GT found, writing no error map for it", stacklevel=2)
         for m, (pred_obj, name) in enumerate(zip(predictors, names)):
             sub = out_dir / name if len(predictors) > 1 else out_dir
-            depth = resize_bilinear(pred_obj.predict(rgb), (h, w))
-            preds_per_model[m].append(depth)
+            t = time.perf_counter()
+            raw = pred_obj.predict(rgb)
+            model_s += time.perf_counter() - t
+            depth = resize_bilinear(raw, (h, w))
+            if draw_grid:
+                preds_per_model[m].append(depth)
             # GT, when present, sets the colour range so prediction and GT panels compare
             if gt_map is not None and np.any((gt_map > 1e-3) & (gt_map < 80)):
                 vrange = vis.inverse_depth_range([gt_map[(gt_map > 1e-3) & (gt_map < 80)]])
@@ -241,73 +329,23 @@ def predict(
             d16 = sub / "depth16" / f"{stem}.png"
             d16.parent.mkdir(parents=True, exist_ok=True)
             write_depth_png(d16, depth)
+            ply = None
+            if intrinsics is not None:
+                ply = sub / "ply" / f"{stem}.ply"
+                write_ply(ply, depth, rgb, intrinsics, source=f"{im_path}" + ("" if frame is None else f" frame {frame}"))
             outputs.append(PredictOutput(
-                model=pred_obj.name, image=im_path, key=raw_image_key(im_path), composite=comp,
-                depth16=d16, gt=gt_path, error_map=bool(error_map and gt_map is not None),
-                size=(h, w),
+                model=pred_obj.name, image=im_path, key=raw_image_key(im_path) if frame is None else None,
+                composite=comp, depth16=d16, gt=gt_path, error_map=bool(error_map and gt_map is not None),
+                size=(h, w), frame=frame, ply=ply,
             ))
-    if grid if grid is not None else len(predictors) > 1:
+        n += 1
+        bar.update(1)
+    bar.close()
+    seconds = time.perf_counter() - t0
+    if draw_grid:
         predict_grid_from_arrays(rgbs, gt_maps, [p.name for p in predictors], preds_per_model,
                                  out_dir / "grid.png", cmap=cmap)
-    return outputs
-
-
-def predict_grid_from_arrays(
-    rgbs: Sequence[np.ndarray],
-    gts: Sequence[np.ndarray | None],
-    model_names: Sequence[str],
-    preds: Sequence[Sequence[np.ndarray]],
-    out_png: str | Path,
-    *,
-    cmap: str = "magma",
-    dpi: int = 100,
-) -> Path:
-    """Figure with rows input / GT (if any) / each model, columns = images. Per column, all
-    models share one inverse-depth colour range, so rows are comparable."""
-    from mde.eval.plots import save_figure
-
-    fig = grid_figure(rgbs, gts, model_names, preds, cmap=cmap)
-    return save_figure(fig, out_png, dpi=dpi)
-
-
-def grid_figure(
-    rgbs: Sequence[np.ndarray],
-    gts: Sequence[np.ndarray | None],
-    model_names: Sequence[str],
-    preds: Sequence[Sequence[np.ndarray]],
-    *,
-    cmap: str = "magma",
-) -> Any:
-    """The figure of :func:`predict_grid_from_arrays`, unsaved."""
-    from mde.eval.plots import new_figure
-
-    has_gt = any(g is not None for g in gts)
-    row_names = ["input"] + (["GT"] if has_gt else []) + list(model_names)
-    n_rows, n_cols = len(row_names), len(rgbs)
-    aspect = rgbs[0].shape[1] / rgbs[0].shape[0]
-    # A left margin sized for the longest row label: tight_layout alone let "Noisy-Teacher" run
-    # off the figure's edge ("-Teacher").
-    margin = 0.25 + 0.085 * max(len(n) for n in row_names)
-    width = n_cols * 1.8 * aspect + margin + 0.1
-    fig = new_figure(figsize=(width, n_rows * 1.8))
-    axes = fig.subplots(n_rows, n_cols, squeeze=False)
-    for c in range(n_cols):
-        vrange = vis.inverse_depth_range([p[c] for p in preds])
-        column = [rgbs[c]]
-        if has_gt:
-            g = gts[c]
-            column.append(vis.colorize_sparse_depth(g, cmap, vrange) if g is not None
-                          else np.zeros_like(rgbs[c]))
-        column += [vis.colorize_depth(p[c], cmap, vrange) for p in preds]
-        for r, img in enumerate(column):
-            ax = axes[r][c]
-            ax.imshow(img, interpolation="bilinear")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if c == 0:
-                ax.set_ylabel(row_names[r], rotation=0, ha="right", va="center", fontsize=10)
-    fig.subplots_adjust(left=margin / width, right=1 - 0.1 / width, bottom=0.02, top=0.98, wspace=0.04, hspace=0.06)
-    return fig
+    return PredictRun(outputs=outputs, frames=n, models=len(predictors), seconds=seconds, model_seconds=model_s)
 
 
 def predict_grid(
