@@ -14,7 +14,9 @@ end).
 
 The last stdout line is one JSON object with all figures; above it a table. Progress goes to
 stderr. On a shared machine the figures are noisy: run it when nothing else does, or compare
-ratios within one run.
+ratios within one run. torch's OpenMP threads lose more than onnxruntime's pool when the cores are
+busy (measured with load average ~9 on 2 cores: B0 at 256x512 took 3.5 s a frame in torch at 2
+threads, 1.3 s at 1), so on a loaded machine the speed-up is inflated.
 
     PYTHONPATH=. .venv/bin/python tools/bench_predict.py                  # b0, b5 at 256x512, 10 frames
     PYTHONPATH=. .venv/bin/python tools/bench_predict.py --frames 5 --threads 2
