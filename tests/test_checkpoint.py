@@ -155,14 +155,19 @@ def test_a_header_length_with_low_byte_0x80_is_no_pickle(tmp_path):
     # "torch pickle"); grow the metadata until the header length is such a one, then load it.
     cfg, model, opt, sched = _b0_training_objects()
     ck = {"model_config": cfg, "model": model.state_dict(), "input_size": [32, 64], "history": [], "step": 1}
-    for pad in range(600):
-        path = tmp_path / "c.safetensors"
-        C.save_atomic({**ck, "name": "S" * pad}, path)
-        head = path.read_bytes()[:16]
-        if head[0] == 0x80:
+    # The header grows a byte per name character (then is padded to 8): start the in-memory search
+    # where the length reaches the next ...0x80, and write the file once, as saved.
+    length0 = int.from_bytes(C.encode({**ck, "name": ""})[:8], "little")
+    guess = (0x80 - length0) % 256
+    for pad in range(max(0, guess - 8), guess + 9):
+        if C.encode({**ck, "name": "S" * pad})[0] == 0x80:
             break
     else:
-        pytest.fail("no header length with low byte 0x80 in 600 name lengths")
+        pytest.fail(f"no header length with low byte 0x80 near name length {guess}")
+    path = tmp_path / "c.safetensors"
+    C.save_atomic({**ck, "name": "S" * pad}, path)
+    head = path.read_bytes()[:16]
+    assert head[0] == 0x80
     assert C.is_safetensors(head) and not C.is_pickle(head)
     assert C.load(path)["name"].startswith("S")
     # Pickles are still pickles: a bare pickle of protocols 2-5 and a torch.save zip.

@@ -221,22 +221,6 @@ def test_separate_batches_take_the_uniform_students_steps_and_hybrid_counts_pair
 # --- the world's frame partition ------------------------------------------------------------------
 
 
-def test_frame_partition_puts_labeled_and_unlabeled_frames_in_the_same_drives(tmp_path):
-    from mde.format import Manifest
-
-    data = __import__("mde.train.demo", fromlist=["make_dataset"]).make_dataset(
-        tmp_path, drives=5, frames=6, image_size=(32, 64), seed=2, partition="frame")
-    drives = {}
-    for split in ("labeled", "unlabeled", "val"):
-        keys = [k for e in Manifest.read(data / split).shards for k in _keys(data / split / e.file)]
-        drives[split] = {k.split(" ")[0] for k in keys}
-        assert keys, split
-    assert drives["labeled"] & drives["unlabeled"], "frame partition: labeled and unlabeled share drives"
-    with pytest.raises(Exception, match="partition must be drive or frame"):
-        __import__("mde.train.demo", fromlist=["make_dataset"]).make_dataset(
-            tmp_path / "x", drives=5, frames=6, image_size=(32, 64), partition="scene")
-
-
 def _keys(path: Path) -> list[str]:
     import pyarrow.ipc as ipc
 

@@ -14,5 +14,13 @@ echo "== ruff / mypy (mde/; settings in pyproject.toml)"
 echo "== stubtest mde._native"
 .venv/bin/python -m mypy.stubtest mde._native
 echo "== pytest"
+# Test files run in parallel, one file per worker (module fixtures are built once), one worker
+# per core up to 4; each worker's torch keeps to one thread so workers do not oversubscribe
+# the cores. MDE_TEST_WORKERS=0 runs everything in this process (a debugger, -s, -x).
 # pytest's exit 5 ("no tests collected") is non-zero and fails this script, as it should.
-.venv/bin/python -m pytest "$@"
+workers=${MDE_TEST_WORKERS:-$(.venv/bin/python -c 'import os; print(max(1, min(len(os.sched_getaffinity(0)), 4)))')}
+if [ "$workers" -gt 1 ]; then
+  OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} .venv/bin/python -m pytest -n "$workers" --dist loadfile "$@"
+else
+  .venv/bin/python -m pytest "$@"
+fi

@@ -166,6 +166,9 @@ def run_study(job: StudyJob) -> dict[str, Any]:
     from mde.study.report import write_report
 
     spec, out = job.spec, Path(job.out)
+    jobs = min(max(1, job.jobs), len(job.seeds))
+    if jobs > 1 and (job.callbacks.on_step is not None or job.callbacks.on_shard_written is not None):
+        raise ValueError("study: callbacks observe one process; run with jobs=1 to use them")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     progress = True if job.progress is None else job.progress
@@ -173,7 +176,6 @@ def run_study(job: StudyJob) -> dict[str, Any]:
     n_var = len(spec.variants)
     n_runs = n_var * len(job.seeds)
     firsts = {s: 1 + i * n_var for i, s in enumerate(job.seeds)}
-    jobs = min(max(1, job.jobs), len(job.seeds))
     by_seed: dict[int, list[StudyRun]] = {}
     if jobs == 1:
         for s in job.seeds:
@@ -182,8 +184,6 @@ def run_study(job: StudyJob) -> dict[str, Any]:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        if job.callbacks.on_step is not None or job.callbacks.on_shard_written is not None:
-            raise ValueError("study: callbacks observe one process; run with jobs=1 to use them")
         # Progress bars of parallel children would interleave; each logs its runs instead.
         child = StudyJob(spec=spec, seeds=job.seeds, out=out, device=job.device, progress=False,
                          command=job.command)
