@@ -15,6 +15,8 @@ from mde.errors import ShardError as ShardError
 
 __all__ = [
     "KittiFormatError",
+    "FolderFrame",
+    "FolderPrepareWriter",
     "Loader",
     "LoaderIterator",
     "MdeError",
@@ -215,6 +217,54 @@ class PrepareWriter:
         batch_rows: int = 16,
     ) -> PrepareWriter: ...
     def add(self, keys: list[str]) -> list[str]: ...
+    def finish(self) -> int: ...
+    def abort(self) -> None: ...
+    @property
+    def rows(self) -> int: ...
+
+@final
+class FolderFrame:
+    """One camera image of a folder dataset (prepare-folder): row id, files, native geometry.
+    ``size`` is (H, W), ``intrinsics`` (fx, fy, cx, cy); ``lidar`` needs ``lidar_to_camera``
+    (16 values, row-major 4x4), projected as camera z with K."""
+
+    def __new__(
+        cls,
+        key: str,
+        drive: str,
+        frame: int,
+        side: str,
+        image: _Path,
+        *,
+        size: tuple[int, int],
+        intrinsics: tuple[float, float, float, float] | list[float],
+        calib: _Path,
+        depth_png: _Path | None = None,
+        lidar: _Path | None = None,
+        lidar_to_camera: list[float] | None = None,
+    ) -> FolderFrame: ...
+    @property
+    def key(self) -> str: ...
+
+@final
+class FolderPrepareWriter:
+    """Writes one prepared shard from folder frames, on a background thread (prepare-folder)."""
+
+    def __new__(
+        cls,
+        path: _Path,
+        *,
+        depth: bool = False,
+        size: tuple[int, int] | None = None,
+        image_filter: _ImageFilter = "bilinear",
+        depth_resize: _DepthResize = "nearest",
+        compression: _Compression = "zstd",
+        compression_level: int | None = None,
+        metadata: dict[str, str] | None = None,
+        workers: int = 1,
+        batch_rows: int = 16,
+    ) -> FolderPrepareWriter: ...
+    def add(self, frames: list[FolderFrame]) -> list[str]: ...
     def finish(self) -> int: ...
     def abort(self) -> None: ...
     @property

@@ -44,6 +44,8 @@ _DELEGATED: dict[str, tuple[str, str, str, str]] = {
     "convert-checkpoint": ("mde.train.convert", "add_arguments", "run",
                            "convert a pickled checkpoint of an earlier mde to safetensors + JSON"),
     "demo": ("mde.train.cli", "add_demo_arguments", "run_demo", "synthetic world → prepare → iterate 2 generations (minutes on CPU)"),
+    "prepare-folder": ("mde.folder.cli", "add_arguments", "run",
+                       "a generic dataset folder → the same shards as prepare-kitti (docs/datasets.md)"),
     "study": ("mde.study.cli", "add_study_arguments", "run_study_command",
               "variants × seeds of iterate: mean ± sd, paired differences with 95 % intervals"),
 }
@@ -206,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", dest="_quiet", action="count", default=0,
                         help="fewer messages on stderr: -q warnings and errors, -qq errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    order = ["demo", "make-synthetic", "prepare-kitti", "inspect", "models", "train", "pseudo-label", "iterate", "study", "evaluate", "predict", "plot",
+    order = ["demo", "make-synthetic", "prepare-kitti", "prepare-folder", "inspect", "models", "train", "pseudo-label", "iterate", "study", "evaluate", "predict", "plot",
              "convert-checkpoint"]
     for name in order:
         if name in _LOCAL:

@@ -69,6 +69,11 @@ DEPTH_SOURCES = {
     "camera_z": "raw LiDAR, depth = camera z",
     "velodyne_velo_x": "raw LiDAR, depth = x_velo (monodepth2 eigen export)",
     "velodyne_camera_z": "raw LiDAR, depth = camera z",
+    # mde prepare-folder's sources (docs/datasets.md): the dataset's own depth PNGs, its projected
+    # lidar scans (camera z), or both (the PNG wins where a frame has both).
+    "depth_png": "the dataset's depth PNGs (depth/)",
+    "lidar": "projected LiDAR, depth = camera z (lidar/)",
+    "depth_png+lidar": "the dataset's depth PNGs, projected LiDAR (camera z) where a frame has none",
     # Not a shard source: the GT of mde.eval.stereo2015, listed so captions can describe it.
     "kitti2015_disp_occ_0": "KITTI 2015 disp_occ_0, all pixels incl. occluded, depth = f·B/disparity",
     "kitti2015_disp_noc_0": "KITTI 2015 disp_noc_0, non-occluded pixels, depth = f·B/disparity",
@@ -86,7 +91,7 @@ def gt_kind(depth_source: str) -> str:
     """``annotated`` (improved GT), ``raw`` (projected LiDAR) or the name itself (other GT)."""
     if depth_source == "annotated":
         return "annotated"
-    if depth_source.removeprefix("velodyne_") in ("velo_x", "camera_z"):
+    if depth_source.removeprefix("velodyne_") in ("velo_x", "camera_z", "lidar"):
         return "raw"
     return depth_source
 

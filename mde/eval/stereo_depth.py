@@ -12,7 +12,9 @@ to the GT grid first (bilinear, as disparity: Monodepth's order) and converted t
 ``B`` is the stereo baseline of the row's recording date: ``(P_rect_02[0,3] − P_rect_03[0,3]) /
 P_rect_02[0,0]`` of the ``calib_cam_to_cam.txt`` under the raw root the dataset was prepared
 from (its manifest's ``source_root``; 0.532–0.537 m on KITTI's dates, where Monodepth's KITTI
-2015 scoring uses 0.54 for every frame), or one value given by the caller.
+2015 scoring uses 0.54 for every frame), or one value given by the caller. A split prepared by
+``mde prepare-folder`` lists each sequence's baseline (from its ``calib.json``) in its manifest's
+``baselines``, and a row's group there is its sequence.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 
 from mde.errors import MissingInputError
 from mde.eval.resize import resize_bilinear
-from mde.format import Manifest
+from mde.format import Manifest, manifest_path
 
 __all__ = ["row_date", "split_baselines", "disparity_to_depth", "depth_predictor", "MIN_DISPARITY"]
 
@@ -35,13 +37,15 @@ MIN_DISPARITY = 1e-6
 
 
 def row_date(key: str) -> str:
-    """``2011_09_26`` of a row key ``2011_09_26/<drive> <frame> <side>``."""
-    return key.split("/", 1)[0]
+    """The calibration group of a row key: ``2011_09_26`` of a KITTI key ``2011_09_26/<drive>
+    <frame> <side>``, the sequence of a folder dataset's ``<sequence> <frame> <side>``."""
+    return key.split(" ", 1)[0].split("/", 1)[0]
 
 
 def split_baselines(split_dir: str | Path, keys: Iterable[str], baseline: float | None = None) -> dict[str, float]:
-    """Baseline (metres) per recording date of ``keys``: ``baseline`` for all of them when
-    given, else read from the raw calibration the split was prepared from."""
+    """Baseline (metres) per recording date (folder datasets: per sequence) of ``keys``:
+    ``baseline`` for all of them when given, else the manifest's ``baselines`` (prepare-folder),
+    else read from the raw calibration the split was prepared from."""
     dates = sorted({row_date(k) for k in keys})
     if baseline is not None:
         if not baseline > 0:
@@ -50,6 +54,14 @@ def split_baselines(split_dir: str | Path, keys: Iterable[str], baseline: float 
     from mde.eval.stereo2015 import read_stereo_calibration
 
     man = Manifest.read(split_dir)
+    listed = man.meta.get("baselines")
+    if isinstance(listed, dict) and man.meta.get("layout"):
+        missing = [d for d in dates if not isinstance(listed.get(d), (int, float)) or not listed[d] > 0]
+        if missing:
+            raise MissingInputError(
+                f"{manifest_path(split_dir)}: no stereo baseline for sequence {missing[0]} (its calib.json has no "
+                "baseline); add one and prepare again, or give it directly (mde evaluate --baseline METRES)")
+        return {d: float(listed[d]) for d in dates}
     root = man.meta.get("source_root") or man.options.get("raw")
     out = {}
     for d in dates:

@@ -16,26 +16,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-import sys
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from mde import __version__
 from mde.errors import InputError, MissingInputError
-from mde.format import (
-    MANIFEST,
-    PREPARE_STATE,
-    Manifest,
-    ShardEntry,
-    manifest_path,
-    part_name,
-    remove_stale_temps,
-    sha256_file,
-    write_json_atomic,
-    write_lines_atomic,
-)
+from mde.format import PREPARE_STATE
+from mde.format.splitwriter import PlannedSplit, check_resume
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split, subset_frames
 from mde.runlock import hold
 
@@ -84,15 +71,7 @@ class PrepareConfig:
         return json.loads(json.dumps(d, default=str))
 
 
-@dataclass
-class SplitPlan:
-    name: str
-    keys: list[str]
-    depth: DepthName  # native depth source name
-    size: tuple[int, int] | None
-    null_ok: bool = False
-    gt_kind: str | None = None  # test splits: which test GT they hold (raw | annotated)
-    missing_gt: list[str] = field(default_factory=list)  # test-list frames left out: no GT of this kind
+SplitPlan = PlannedSplit  # the shared planned-split record (mde.format.splitwriter)
 
 
 # Test GT kind → (split directory, depth source). Published practice: the raw Eigen test GT is the
@@ -237,18 +216,12 @@ def find_missing(cfg: PrepareConfig, plans: list[SplitPlan]) -> dict[str, list[t
     return out
 
 
-def _progress(total: int, enabled: bool):
-    if enabled:
-        from tqdm import tqdm
-
-        return tqdm(total=total, unit="img", desc="prepare-kitti", dynamic_ncols=True, file=sys.stderr)
-
-    class _Null:
-        def update(self, n: int) -> None: ...
-        def set_postfix_str(self, s: str) -> None: ...
-        def close(self) -> None: ...
-
-    return _Null()
+def _adds_annotated_test(changed: list[str], old: dict[str, Any], new: dict[str, Any]) -> bool:
+    """Adding the improved-GT test split to a raw-GT dataset: everything else is kept."""
+    if changed == ["test_gt"] and old.get("test_gt") == "raw" and new["test_gt"] == "both":
+        log.info("adding test-annotated (improved test GT) to a dataset prepared with --test-gt raw")
+        return True
+    return False
 
 
 def prepare(cfg: PrepareConfig) -> dict[str, Any]:
@@ -275,20 +248,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     _check_calibration(cfg, plans)
 
     opts = cfg.fingerprint_options()
-    state_path = cfg.out / PREPARE_STATE
-    if state_path.is_file():
-        old = json.loads(state_path.read_text())
-        old_opts = old.get("options", {})
-        if old_opts != opts:
-            changed = sorted(k for k in set(opts) | set(old_opts) if opts.get(k) != old_opts.get(k))
-            if changed == ["test_gt"] and old_opts.get("test_gt") == "raw" and opts["test_gt"] == "both":
-                # Adding the improved-GT test split to a raw-GT dataset: everything else is kept.
-                log.info(f"{cfg.out}: adding test-annotated (improved test GT) to a dataset prepared with --test-gt raw")
-            else:
-                raise InputError(
-                    f"{cfg.out} was prepared with different options ({', '.join(changed)}); "
-                    "rerun with the same options to resume, or use a new --out"
-                )
+    check_resume(cfg.out, cfg.out / PREPARE_STATE, opts, _adds_annotated_test)
 
     missing = find_missing(cfg, plans)
     skipped: dict[str, list[str]] = {}
@@ -310,138 +270,44 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
         log.warning(f"warning: skipping {sum(len(v) for v in skipped.values())} images with missing files "
                     f"(listed in {cfg.out / 'missing.txt'}); first: {'; '.join(first)}")
 
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    for d in (cfg.out, cfg.out / "lists"):  # temp files of writes a killed run left (we hold OUT's lock)
-        remove_stale_temps(d)
-    write_json_atomic(state_path, {"mde_version": __version__, "options": opts, **info, "created": time.time()})
-    write_lines_atomic(cfg.out / "missing.txt", [f"{s}\t{k}" for s, ks in skipped.items() for k in ks])
-    for p in plans:
-        write_lines_atomic(cfg.out / "lists" / f"{p.name}.txt", p.keys)
+    from mde.format.splitwriter import write_splits
 
-    # Work out which shards need (re)building before starting the bar, so ETA is honest.
-    todo: list[tuple[SplitPlan, int, list[str]]] = []
-    manifests: dict[str, Manifest] = {}
-    for p in plans:
-        d = cfg.out / p.name
-        d.mkdir(parents=True, exist_ok=True)
-        chunks = [p.keys[i : i + cfg.shard_rows] for i in range(0, len(p.keys), cfg.shard_rows)]
-        old = Manifest.read(d) if manifest_path(d).is_file() else None
-        man = _new_manifest(cfg, p, info, len(chunks))
-        old_entries = {e.index: e for e in old.shards} if old and old.plan == man.plan else {}
-        for i, keys in enumerate(chunks):
-            e = old_entries.get(i)
-            if e is not None and e.keys_sha256 == _keys_hash(keys) and e.check(d).ok:
-                man.shards.append(e)
-                man.null_depth_keys = (man.null_depth_keys or []) + (e.null_depth_keys or [])
-            else:
-                todo.append((p, i, keys))
-        manifests[p.name] = man
-        _clean_stale(d, {part_name(i) for i in range(len(chunks))})
+    def open_shard(p: SplitPlan, path: Path, metadata: dict[str, str]) -> Any:
+        return _native.PrepareWriter(
+            str(path),
+            str(cfg.raw),
+            p.depth,  # type: ignore[arg-type]  # one of DepthName: the plan made it
+            annotated_root=str(cfg.annotated) if cfg.annotated else None,
+            size=p.size,
+            image_filter=cfg.image_filter,
+            depth_resize=cfg.depth_resize,
+            missing_depth_is_null=p.null_ok,
+            compression=cfg.compression,
+            compression_level=cfg.compression_level,
+            metadata=metadata,
+            workers=cfg.workers,
+            batch_rows=cfg.batch_rows,
+        )
 
-    total = sum(len(k) for _, _, k in todo)
-    reused = sum(len(m.shards) for m in manifests.values())
-    bar = _progress(total, cfg.progress)
-    t0 = time.perf_counter()
-    try:
-        for p, i, keys in todo:
-            d = cfg.out / p.name
-            name = part_name(i)
-            meta = {
-                "format_version": _native.shard_format_version,
-                "split": p.name,
-                "depth_source": p.depth,
-                "depth_scale": 256,
-                "compression": cfg.compression,
-                "shard_index": i,
-                "mde_version": __version__,
-            }
-            w = _native.PrepareWriter(
-                str(d / name),
-                str(cfg.raw),
-                p.depth,
-                annotated_root=str(cfg.annotated) if cfg.annotated else None,
-                size=p.size,
-                image_filter=cfg.image_filter,
-                depth_resize=cfg.depth_resize,
-                missing_depth_is_null=p.null_ok,
-                compression=cfg.compression,
-                compression_level=cfg.compression_level,
-                metadata={"mde": json.dumps(meta, sort_keys=True)},
-                workers=cfg.workers,
-                batch_rows=cfg.batch_rows,
-            )
-            nulls: list[str] = []
-            try:
-                step = max(cfg.batch_rows, cfg.workers)
-                for j in range(0, len(keys), step):
-                    nulls += w.add(keys[j : j + step])
-                    bar.update(len(keys[j : j + step]))
-                rows = w.finish()
-            except BaseException:
-                w.abort()
-                raise
-            entry = ShardEntry(index=i, file=name, rows=rows, bytes=(d / name).stat().st_size,
-                               sha256=sha256_file(d / name), keys_sha256=_keys_hash(keys), first_key=keys[0],
-                               null_depth_keys=nulls)
-            man = manifests[p.name]
-            man.shards = sorted([e for e in man.shards if e.index != i] + [entry], key=lambda e: e.index or 0)
-            man.null_depth_keys = (man.null_depth_keys or []) + nulls
-            _finalise(man)
-            man.write_atomic(d)
-    finally:
-        bar.close()
-    for p in plans:
-        man = manifests[p.name]
-        _finalise(man)
-        man.write_atomic(cfg.out / p.name)
-    dt = time.perf_counter() - t0
+    summary = write_splits(
+        cfg.out, plans,
+        state={"options": opts, **info},
+        manifest_meta=lambda p: _manifest_meta(cfg, info),
+        open_shard=open_shard,
+        compression=cfg.compression,
+        shard_rows=cfg.shard_rows,
+        step=max(cfg.batch_rows, cfg.workers),
+        progress=cfg.progress,
+        desc="prepare-kitti",
+        extra_lists={"missing.txt": [f"{s}\t{k}" for s, ks in skipped.items() for k in ks]},
+    )
+    return {**summary, "skipped": {k: len(v) for k, v in skipped.items()}}
+
+
+def _manifest_meta(cfg: PrepareConfig, info: dict[str, Any]) -> dict[str, Any]:
     return {
-        "out": str(cfg.out),
-        "counts": {p.name: len(p.keys) for p in plans},
-        "built_images": total,
-        "reused_shards": reused,
-        "seconds": dt,
-        "images_per_s": total / dt if dt > 0 and total else None,
-        "skipped": {k: len(v) for k, v in skipped.items()},
-        "null_depth": {n: len(m.null_depth_keys) for n, m in manifests.items() if m.null_depth_keys},
-        "missing_gt": {p.name: len(p.missing_gt) for p in plans if p.missing_gt},
-    }
-
-
-def _keys_hash(keys: list[str]) -> str:
-    import hashlib
-
-    return hashlib.sha256("\n".join(keys).encode()).hexdigest()
-
-
-def _new_manifest(cfg: PrepareConfig, p: SplitPlan, info: dict[str, Any], n_shards: int) -> Manifest:
-    from mde import _native
-
-    return Manifest(rows=0, complete=False, shards=[], null_depth_keys=[], meta={
-        "schema_version": _native.shard_format_version,
-        "mde_version": __version__,
-        "split": p.name,
         "source_root": str(cfg.raw),
         "annotated_root": str(cfg.annotated) if cfg.annotated else None,
         "split_lists": {"train": info["train_split"], "test": info["test_split"]},
         "options": cfg.fingerprint_options(),
-        "depth_source": p.depth,
-        **({"gt_kind": p.gt_kind, "missing_gt_keys": list(p.missing_gt)} if p.gt_kind else {}),
-        "stored_size": list(p.size) if p.size else None,
-        "plan": {"rows": len(p.keys), "n_shards": n_shards, "keys_sha256": _keys_hash(p.keys)},
-    })
-
-
-def _finalise(man: Manifest) -> None:
-    plan = man.plan or {}
-    man.rows = man.total_rows()
-    man.complete = len(man.shards) == plan["n_shards"] and man.rows == plan["rows"]
-
-
-def _clean_stale(d: Path, keep: set[str]) -> None:
-    """Remove temp files of killed runs and shards that are not part of the current plan."""
-    for f in d.iterdir():
-        if f.name == MANIFEST:
-            continue
-        if ".tmp" in f.name or (f.suffix == ".arrow" and f.name not in keep):
-            f.unlink(missing_ok=True)
+    }

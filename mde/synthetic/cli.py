@@ -26,6 +26,13 @@ Under --out it writes:
   splits/labeled_drives.txt, labeled_files.txt, unlabeled_files.txt
   synthetic.json                                  seed and generator version
 
+With --layout folder the same world is written in mde's generic folder layout instead
+(docs/datasets.md), ready for `mde prepare-folder`:
+  2011_09_26_drive_<1001+k>_sync/calib.json       K, size, baseline, T_cam_lidar, T_right_lidar
+      image/*.png, image_right/*.png, lidar/*.bin, depth/*.png, depth_right/*.png,
+      dense_depth/image_0{2,3}/*.npy
+  splits/train_sequences.txt, test_sequences.txt, labeled_sequences.txt
+
 Output is byte-identical for a given --seed. Rerunning into the same directory only fills in
 missing files (resume); every file is written atomically. See docs/synthetic.md."""
 
@@ -46,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="world seed; same seed gives byte-identical files (default 0)")
     parser.add_argument("--no-annotated", dest="annotated", action="store_false",
                         help="skip data_depth_annotated/ (labels then come from the raw scans)")
+    parser.add_argument("--layout", choices=["kitti", "folder"], default="kitti",
+                        help="kitti (default): KITTI raw's tree; folder: the generic layout of "
+                             "`mde prepare-folder` (docs/datasets.md)")
     parser.add_argument("--no-progress", dest="progress", action="store_false",
                         help="no progress bar")
 
@@ -53,7 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``mde make-synthetic``: the summary on stdout; errors raise mde.errors classes."""
     info = make_synthetic(args.out, drives=args.drives, frames=args.frames, seed=args.seed,
-                          annotated=args.annotated, progress=args.progress)
+                          annotated=args.annotated, progress=args.progress,
+                          layout=getattr(args, "layout", "kitti"))
     n_frames = sum(len(v) for v in info.frames.values())
     print(f"synthetic world at {info.root}: {len(info.drives)} drives x "
           f"{n_frames // max(1, len(info.drives))} frames "

@@ -1,4 +1,5 @@
-"""Writes the synthetic KITTI-format world: raw tree, dense depth, annotated GT, split lists."""
+"""Writes the synthetic world: raw tree, dense depth, annotated GT, split lists, in KITTI's layout
+or in mde's generic folder layout (docs/datasets.md: one sequence per drive, with calib.json)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ GT_MAX_DEPTH = 80.0
 GT_KEEP = 1.0 / 3.0
 LIDAR_RANGE_NOISE = 0.01  # metres (1 σ)
 FRAME_DT_NS = 103_600_000  # KITTI's ~9.65 Hz camera trigger
+LAYOUTS = ("kitti", "folder")
 
 
 def drive_name(k: int) -> str:
@@ -53,9 +55,11 @@ class SyntheticInfo:
     frames_rendered: int = 0
     seconds: float = 0.0
     annotated_frames: dict[str, list[int]] = field(default_factory=dict)
+    layout: str = "kitti"
 
     def drive_dir(self, drive: str) -> Path:
-        return self.root / self.date / drive
+        """The drive's folder: ``<date>/<drive>`` (KITTI) or the sequence ``<drive>`` (folder)."""
+        return self.root / drive if self.layout == "folder" else self.root / self.date / drive
 
 
 class _Renderer:
@@ -151,11 +155,14 @@ def choose_splits(drives: list[str]) -> tuple[list[str], list[str], list[str]]:
     return train, test, train[:n_lab]
 
 
-def _check_world_file(out: Path, seed: int) -> None:
+def _check_world_file(out: Path, seed: int, layout: str) -> None:
     path = out / WORLD_FILE
-    want = {"format": "mde-synthetic-kitti", "version": GENERATOR_VERSION, "seed": int(seed)}
+    want = {"format": f"mde-synthetic-{layout}", "version": GENERATOR_VERSION, "seed": int(seed)}
     if path.exists():
         have = json.loads(path.read_text())
+        if have.get("format", "mde-synthetic-kitti") != want["format"]:
+            raise InputError(f"{out} already holds a synthetic world in another layout ({have.get('format')}); "
+                             f"refusing to mix it with --layout {layout}. Use another --out or delete it.")
         if have.get("version") != want["version"] or have.get("seed") != want["seed"]:
             raise InputError(
                 f"{out} already holds a synthetic world with seed {have.get('seed')} "
@@ -164,26 +171,63 @@ def _check_world_file(out: Path, seed: int) -> None:
     write_if_changed(path, (json.dumps(want, indent=1) + "\n").encode())
 
 
+def _frame_paths(layout: str, out: Path, ddir: Path, name: str, fn: str, want_gt: bool) -> dict[str, Path]:
+    """Where each file of one frame goes (keys velo, oxts, img2/3, dense2/3, gt2/3)."""
+    if layout == "folder":
+        paths = {"velo": ddir / "lidar" / f"{fn}.bin"}
+        for c, img, gt in ((2, "image", "depth"), (3, "image_right", "depth_right")):
+            paths[f"img{c}"] = ddir / img / f"{fn}.png"
+            paths[f"dense{c}"] = ddir / "dense_depth" / f"image_0{c}" / f"{fn}.npy"
+            if want_gt:
+                paths[f"gt{c}"] = ddir / gt / f"{fn}.png"
+        return paths
+    gt_root = out / "data_depth_annotated" / "train" / name / "proj_depth" / "groundtruth"
+    paths = {"velo": ddir / "velodyne_points" / "data" / f"{fn}.bin", "oxts": ddir / "oxts" / "data" / f"{fn}.txt"}
+    for c in CAMERAS:
+        paths[f"img{c}"] = ddir / f"image_0{c}" / "data" / f"{fn}.png"
+        paths[f"dense{c}"] = ddir / "dense_depth" / f"image_0{c}" / f"{fn}.npy"
+        if want_gt:
+            paths[f"gt{c}"] = gt_root / f"image_0{c}" / f"{fn}.png"
+    return paths
+
+
+def _folder_calib_json() -> bytes:
+    from mde.folder.from_kitti import folder_calib
+
+    def c(values: tuple[float, ...]) -> list[float]:  # the numbers a loader reads from KITTI's text (and renders)
+        return [float(x) for x in calib._parsed(values)]
+
+    doc = folder_calib(c(calib.P_RECT[2]), c(calib.P_RECT[3]), c(calib.R_RECT[0]), c(calib.VELO_R),
+                       c(calib.VELO_T), (calib.HEIGHT, calib.WIDTH))
+    return (json.dumps(doc, indent=1) + "\n").encode()
+
+
 def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 0,
-                   annotated: bool = True, progress: bool = True) -> SyntheticInfo:
-    """Generate (or complete) a synthetic KITTI-format world under ``out``.
+                   annotated: bool = True, progress: bool = True, layout: str = "kitti") -> SyntheticInfo:
+    """Generate (or complete) a synthetic world under ``out``, in KITTI's raw layout or (``layout
+    = "folder"``) in the generic folder layout of ``mde prepare-folder``: the same images, scans
+    and GT (docs/synthetic.md).
 
     Deterministic in ``seed``; files that already exist are kept (resume), every file is written
     atomically. See docs/synthetic.md for the layout.
     """
     if drives < 1 or frames < 1:
         raise InputError("drives and frames must be >= 1")
+    if layout not in LAYOUTS:
+        raise InputError(f"layout must be kitti or folder, got {layout!r}")
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _check_world_file(out, seed)
+    _check_world_file(out, seed, layout)
+    folder = layout == "folder"
     date_dir = out / calib.DATE
     written = skipped = rendered = 0
 
-    for name, text in (("calib_cam_to_cam.txt", calib.cam_to_cam_text()),
-                       ("calib_velo_to_cam.txt", calib.velo_to_cam_text()),
-                       ("calib_imu_to_velo.txt", calib.imu_to_velo_text())):
-        written += write_if_changed(date_dir / name, text.encode())
+    if not folder:
+        for name, text in (("calib_cam_to_cam.txt", calib.cam_to_cam_text()),
+                           ("calib_velo_to_cam.txt", calib.velo_to_cam_text()),
+                           ("calib_imu_to_velo.txt", calib.imu_to_velo_text())):
+            written += write_if_changed(date_dir / name, text.encode())
 
     names = [drive_name(k) for k in range(drives)]
     frame_lists = {d: list(range(frames)) for d in names}
@@ -196,7 +240,9 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
         bar = None
 
     for k, name in enumerate(names):
-        ddir = date_dir / name
+        ddir = out / name if folder else date_dir / name
+        if folder:
+            written += write_if_changed(ddir / "calib.json", _folder_calib_json())
         scene_gen = DriveScene(seed, k)
         meta = _seq(seed, k, 6)
         t0 = (13 * 3600 + 5 * 60 * k) * 1_000_000_000 + int(meta.integers(0, 10**9))
@@ -214,22 +260,13 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
             "velodyne_points/timestamps_end.txt": [s + 52_000_000 for s in stamps],
             "oxts/timestamps.txt": [s - 3_000_000 for s in stamps],
         }
-        for rel, values in ts.items():
+        for rel, values in ts.items() if not folder else ():
             written += write_if_changed(ddir / rel, "".join(_timestamp(v) + "\n"
                                                             for v in values).encode())
-        gt_root = out / "data_depth_annotated" / "train" / name / "proj_depth" / "groundtruth"
         for f in range(frames):
             fn = f"{f:010d}"
             want_gt = annotated and 0 < f < frames - 1
-            paths = {
-                "velo": ddir / "velodyne_points" / "data" / f"{fn}.bin",
-                "oxts": ddir / "oxts" / "data" / f"{fn}.txt",
-            }
-            for c in CAMERAS:
-                paths[f"img{c}"] = ddir / f"image_0{c}" / "data" / f"{fn}.png"
-                paths[f"dense{c}"] = ddir / "dense_depth" / f"image_0{c}" / f"{fn}.npy"
-                if want_gt:
-                    paths[f"gt{c}"] = gt_root / f"image_0{c}" / f"{fn}.png"
+            paths = _frame_paths(layout, out, ddir, name, fn, want_gt)
             missing = {key for key, p in paths.items() if not p.exists()}
             skipped += len(paths) - len(missing)
             if missing:
@@ -251,7 +288,7 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
                 if "velo" in missing:
                     write_atomic(paths["velo"], render_lidar(scene, seed, k, f).tobytes())
                     written += 1
-                if "oxts" in missing:
+                if "oxts" in missing and "oxts" in paths:
                     write_atomic(paths["oxts"], _oxts_line(scene_gen, f, geo).encode())
                     written += 1
             if bar is not None:
@@ -261,14 +298,36 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
 
     train, test, labeled = choose_splits(names)
     sdir = out / "splits"
-    split_files = {
+    if folder:  # sequence lists for `mde prepare-folder --test-sequences @FILE` (KITTI lines do not apply)
+        split_files = {"train_sequences": sdir / "train_sequences.txt", "test_sequences": sdir / "test_sequences.txt",
+                       "labeled_sequences": sdir / "labeled_sequences.txt"}
+        for path, seqs in zip(split_files.values(), (train, test, labeled)):
+            written += write_if_changed(path, "".join(f"{d}\n" for d in seqs).encode())
+    else:
+        written += _write_kitti_splits(sdir, train, test, labeled, frame_lists, gt_frames if annotated else frame_lists)
+        split_files = _kitti_split_files(sdir)
+
+    return SyntheticInfo(
+        root=out, date=calib.DATE, drives=names, frames=frame_lists, train_drives=train,
+        test_drives=test, labeled_drives=labeled, split_files=split_files, annotated=annotated,
+        seed=int(seed), files_written=int(written), files_skipped=int(skipped),
+        frames_rendered=rendered, seconds=time.perf_counter() - t_start,
+        annotated_frames=gt_frames, layout=layout)
+
+
+def _kitti_split_files(sdir: Path) -> dict[str, Path]:
+    return {
         "train": sdir / "train_files.txt",
         "test": sdir / "test_files.txt",
         "labeled_drives": sdir / "labeled_drives.txt",
         "labeled": sdir / "labeled_files.txt",
         "unlabeled": sdir / "unlabeled_files.txt",
     }
-    lab_frames = gt_frames if annotated else frame_lists
+
+
+def _write_kitti_splits(sdir: Path, train: list[str], test: list[str], labeled: list[str],
+                        frame_lists: dict[str, list[int]], lab_frames: dict[str, list[int]]) -> int:
+    split_files = _kitti_split_files(sdir)
     contents = {
         "train": _split_lines(train, frame_lists),
         "test": _split_lines(test, frame_lists),
@@ -276,12 +335,4 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
         "labeled": _split_lines(labeled, lab_frames),
         "unlabeled": _split_lines([d for d in train if d not in labeled], frame_lists),
     }
-    for key, path in split_files.items():
-        written += write_if_changed(path, contents[key])
-
-    return SyntheticInfo(
-        root=out, date=calib.DATE, drives=names, frames=frame_lists, train_drives=train,
-        test_drives=test, labeled_drives=labeled, split_files=split_files, annotated=annotated,
-        seed=int(seed), files_written=int(written), files_skipped=int(skipped),
-        frames_rendered=rendered, seconds=time.perf_counter() - t_start,
-        annotated_frames=gt_frames)
+    return sum(write_if_changed(path, contents[key]) for key, path in split_files.items())

@@ -5,6 +5,7 @@
 mod augment;
 mod crop;
 mod errors;
+mod folder;
 mod image;
 mod kitti;
 mod loader;
@@ -22,6 +23,8 @@ mod _native {
     use super::augment::{augment_config_dict, augment_preset, augment_sample};
     #[pymodule_export]
     use super::crop::crop_box;
+    #[pymodule_export]
+    use super::folder::{FolderFrame, FolderPrepareWriter};
     #[pymodule_export]
     use super::image::{max_image_pixels, read_depth_png, read_rgb_png, write_png};
     #[pymodule_export]

@@ -2,6 +2,10 @@ use std::path::Path;
 
 use crate::error::{CoreError, Result};
 
+/// The largest scan read: 1 GiB (64 M points; a KITTI scan is ~2 MB), checked on the file's
+/// size before the point buffer is allocated.
+pub const MAX_SCAN_BYTES: usize = 1 << 30;
+
 /// Read a velodyne `.bin` scan: little-endian f32 × 4 per point (x fwd, y left, z up, reflectance).
 ///
 /// The file is read whole (a scan is ~2 MB) rather than memory-mapped: a mapping of a file that
@@ -26,6 +30,12 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
 }
 
 fn check_size(path: &Path, len: usize) -> Result<()> {
+    if len > MAX_SCAN_BYTES {
+        return Err(CoreError::format(
+            path,
+            format!("velodyne scan of {len} bytes is over the {MAX_SCAN_BYTES}-byte limit"),
+        ));
+    }
     if !len.is_multiple_of(16) {
         return Err(CoreError::format(
             path,

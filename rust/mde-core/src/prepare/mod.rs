@@ -1,6 +1,12 @@
 //! One stored sample per camera image: decode, project or read GT, resize, package as a
 //! `Sample`. Frames are processed in parallel on a rayon pool; [`PrepareWriter`] writes a whole
-//! prepared shard with them.
+//! prepared shard of KITTI frames with them, [`folder::FolderWriter`] one of a generic folder
+//! layout's frames (the same decode, projection, resize and packing: [`store_sample`]).
+
+pub mod folder;
+mod writer;
+
+pub use writer::{PrepareWriter, SampleShardWriter};
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -8,20 +14,16 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 
 use crate::error::{CoreError, Result};
+use crate::image::Rgb8;
 use crate::image::{read_gray16, read_rgb8};
 use crate::kitti::{FrameRef, StereoCalib, read_velodyne};
-use crate::parallel::ProcessPool;
 use crate::project::{DepthMode, project, to_u16};
 use crate::resize::{ImageFilter, SparseResize, resize_rgb8, resize_sparse};
-use crate::shard::background::{BackgroundWriter, SampleBatcher};
-use crate::shard::{Compression, Sample, ShardWriter, sample_schema};
+use crate::shard::Sample;
 
 /// zstd level of prepared shards unless the caller picks one. Camera frames are noise-rich:
 /// zstd 1 stores them ~3% larger than zstd 3 at ~3x the speed.
 pub const PREPARE_ZSTD_LEVEL: i32 = 1;
-
-/// Hand-overs waiting for the shard writer thread: one, so memory stays at about two groups.
-const PREPARE_WRITER_QUEUE: usize = 1;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DepthSource {
@@ -63,6 +65,72 @@ pub struct PrepareOptions {
     /// Store a null depth when annotated GT is missing instead of failing (the 45 Eigen test
     /// frames without improved GT must be reported, never zero-filled).
     pub missing_depth_is_null: bool,
+}
+
+impl PrepareOptions {
+    pub fn store(&self) -> StoreOptions {
+        StoreOptions {
+            size: self.size,
+            image_filter: self.image_filter,
+            depth_resize: self.depth_resize,
+        }
+    }
+}
+
+/// How a decoded frame is stored: its size and the resize of image and depth.
+#[derive(Debug, Clone, Copy)]
+pub struct StoreOptions {
+    /// Stored (height, width); `None` keeps the native size (test GT).
+    pub size: Option<(u32, u32)>,
+    pub image_filter: ImageFilter,
+    pub depth_resize: SparseResize,
+}
+
+/// What names a stored row.
+#[derive(Debug, Clone)]
+pub struct RowId {
+    pub key: String,
+    pub drive: String,
+    pub frame: i32,
+    pub side: String,
+}
+
+/// Resize a decoded frame (image and its native-size depth) to the stored size, scale the
+/// native intrinsics `[fx, fy, cx, cy]` with it, and package the row.
+pub fn store_sample(
+    id: RowId,
+    img: &Rgb8,
+    depth: Option<Vec<u16>>,
+    intrinsics: [f64; 4],
+    o: &StoreOptions,
+) -> Result<Sample> {
+    let (nw, nh) = (img.width as usize, img.height as usize);
+    let [fx, fy, cx, cy] = intrinsics;
+    let (h, w) = o.size.unwrap_or((nh as u32, nw as u32));
+    let (sx, sy) = (w as f64 / nw as f64, h as f64 / nh as f64);
+    let image = resize_rgb8(img, w, h, o.image_filter)?;
+    let depth = match depth {
+        Some(d) if (w as usize, h as usize) != (nw, nh) => {
+            Some(resize_sparse(&d, nw, nh, w as usize, h as usize, o.depth_resize)?)
+        }
+        other => other,
+    };
+    Ok(Sample {
+        key: id.key,
+        drive: id.drive,
+        frame: id.frame,
+        side: id.side,
+        height: h as i32,
+        width: w as i32,
+        native_height: nh as i32,
+        native_width: nw as i32,
+        fx: (fx * sx) as f32,
+        fy: (fy * sy) as f32,
+        cx: (cx * sx) as f32,
+        cy: (cy * sy) as f32,
+        image: image.data,
+        depth,
+    })
 }
 
 /// Calibration per (date, camera), loaded once; errors name the calibration file.
@@ -128,32 +196,13 @@ pub fn prepare_frame(f: &FrameRef, calib: &StereoCalib, o: &PrepareOptions) -> R
             }
         }
     };
-    let [fx, fy, cx, cy] = calib.intrinsics();
-    let (h, w) = o.size.unwrap_or((nh as u32, nw as u32));
-    let (sx, sy) = (w as f64 / nw as f64, h as f64 / nh as f64);
-    let image = resize_rgb8(&img, w, h, o.image_filter)?;
-    let depth = match depth {
-        Some(d) if (w as usize, h as usize) != (nw, nh) => {
-            Some(resize_sparse(&d, nw, nh, w as usize, h as usize, o.depth_resize)?)
-        }
-        other => other,
-    };
-    Ok(Sample {
+    let id = RowId {
         key: f.key(),
         drive: f.drive.clone(),
         frame: f.frame as i32,
         side: f.side.letter().to_string(),
-        height: h as i32,
-        width: w as i32,
-        native_height: nh as i32,
-        native_width: nw as i32,
-        fx: (fx * sx) as f32,
-        fy: (fy * sy) as f32,
-        cx: (cx * sx) as f32,
-        cy: (cy * sy) as f32,
-        image: image.data,
-        depth,
-    })
+    };
+    store_sample(id, &img, depth, calib.intrinsics(), &o.store())
 }
 
 /// Prepare frames in order on `pool`. The first error (in frame order) is returned.
@@ -174,99 +223,4 @@ pub fn prepare_frames(
             })
             .collect()
     })
-}
-
-/// Writes one prepared shard: frames go in by key, are decoded, projected and resized in
-/// parallel on `workers` threads, and are stored in record batches of `batch_rows` by a writer
-/// thread; they land under `path` only when `finish` succeeds.
-pub struct PrepareWriter {
-    writer: Option<BackgroundWriter<SampleBatcher>>,
-    options: PrepareOptions,
-    pool: ProcessPool,
-}
-
-impl PrepareWriter {
-    /// `level` `None` means [`PREPARE_ZSTD_LEVEL`] for zstd (other codecs take no level).
-    pub fn create(
-        path: &Path,
-        options: PrepareOptions,
-        compression: Compression,
-        level: Option<i32>,
-        metadata: HashMap<String, String>,
-        workers: usize,
-        batch_rows: usize,
-    ) -> Result<Self> {
-        if batch_rows == 0 {
-            return Err(CoreError::Invalid("batch_rows must be positive".into()));
-        }
-        if let Some((h, w)) = options.size
-            && (h == 0 || w == 0)
-        {
-            return Err(CoreError::Invalid(format!("size must be positive, got {h}x{w}")));
-        }
-        let level = match (compression, level) {
-            (Compression::Zstd, None) => Some(PREPARE_ZSTD_LEVEL),
-            (_, l) => l,
-        };
-        let schema = sample_schema(options.depth != DepthSource::None, metadata);
-        let w = ShardWriter::create_with_level(path, schema, compression, level)?;
-        let sink = SampleBatcher::new(w, batch_rows);
-        Ok(Self {
-            writer: Some(BackgroundWriter::spawn(
-                sink,
-                "mde-shard-writer",
-                PREPARE_WRITER_QUEUE,
-            )?),
-            options,
-            pool: ProcessPool::new("mde-worker", workers.max(1)),
-        })
-    }
-
-    /// Prepare and append these frames. Returns the keys whose depth came out null (missing
-    /// annotated GT).
-    pub fn add(&mut self, frames: &[FrameRef]) -> Result<Vec<String>> {
-        let w = self
-            .writer
-            .as_mut()
-            .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?;
-        let calibs = load_calibs(&self.options.raw_root, frames)?;
-        let pool = self.pool.get()?;
-        // Small groups keep the writer thread (encoding, compression) busy alongside the pool
-        // instead of idle until the end; the file's batches do not depend on this.
-        let group = 2 * pool.current_num_threads();
-        let mut nulls = Vec::new();
-        for chunk in frames.chunks(group) {
-            let samples = prepare_frames(chunk, &calibs, &self.options, &pool)?;
-            if self.options.depth != DepthSource::None {
-                nulls.extend(
-                    samples
-                        .iter()
-                        .filter(|s| s.depth.is_none())
-                        .map(|s| s.key.clone()),
-                );
-            }
-            w.write(samples)?;
-        }
-        Ok(nulls)
-    }
-
-    /// Finish the file (footer, fsync, rename). Returns the number of rows.
-    pub fn finish(&mut self) -> Result<usize> {
-        self.writer
-            .take()
-            .ok_or_else(|| CoreError::Invalid("writer already finished".into()))?
-            .finish()
-    }
-
-    /// Drop the temporary file without writing anything under the final name.
-    pub fn abort(&mut self) {
-        if let Some(w) = self.writer.take() {
-            w.abort();
-        }
-    }
-
-    /// Rows handed over so far; 0 once finished or aborted.
-    pub fn rows(&self) -> usize {
-        self.writer.as_ref().map_or(0, |w| w.rows())
-    }
 }
