@@ -161,11 +161,25 @@ def _bad(root: Path, case: str) -> tuple[Path, str]:
         (d / "image" / "0000.png").unlink()
         os.symlink(outside, d / "image" / "0000.png")
         return d / "image" / "0000.png", "leads out of"
+    if case == "dir_symlink_out":
+        shutil.move(d / "lidar", root.parent / "lidar_elsewhere")
+        os.symlink(root.parent / "lidar_elsewhere", d / "lidar")
+        return d / "lidar", "leads out of"
+    if case == "fifo":
+        (d / "depth" / "0001.png").unlink()
+        os.mkfifo(d / "depth" / "0001.png")
+        return d / "depth" / "0001.png", "not a regular file"
+    if case == "two_files":
+        shutil.copyfile(d / "image" / "0001.png", d / "image" / "0001.jpg")
+        return d / "image" / "0001.png", "has two files (0001.jpg and 0001.png)"
+    if case == "space_in_name":
+        shutil.copytree(d, root / "seq b")
+        return root / "seq b", "a sequence name must be"
     raise AssertionError(case)
 
 
 BAD_CASES = ["missing_calib", "calib_not_json", "calib_missing_key", "calib_bad_matrix", "image_size", "right_size",
-             "depth_8bit", "odd_bin", "symlink_out"]
+             "depth_8bit", "odd_bin", "symlink_out", "dir_symlink_out", "fifo", "two_files", "space_in_name"]
 
 
 @pytest.mark.parametrize("case", BAD_CASES)

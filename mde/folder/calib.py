@@ -78,8 +78,10 @@ def _matrix(path: Path, key: str, v: Any, rows: int, cols: int) -> list[list[flo
 
 def read_calib(path: Path) -> SequenceCalib:
     """Parse and check one ``calib.json``."""
-    if not path.is_file():
+    if not path.exists():
         raise MissingInputError(f"{path}: missing (every sequence needs a calib.json with K and size)")
+    if not path.is_file():
+        raise InputError(f"{path}: not a regular file")
     size = path.stat().st_size
     if size > MAX_CALIB_BYTES:
         raise InputError(f"{path}: {size} bytes, over the {MAX_CALIB_BYTES}-byte limit of a calibration file")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mde.errors import InputError
 
-__all__ = ["image_size", "png_header", "check_scan", "MAX_SCAN_BYTES"]
+__all__ = ["image_size", "png_header", "check_image", "check_depth_png", "check_scan", "MAX_SCAN_BYTES"]
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # The Rust reader's limit (rust/mde-core/src/kitti/velodyne.rs MAX_SCAN_BYTES): 1 GiB, 64 M
@@ -33,24 +33,36 @@ def png_header(path: Path) -> tuple[int, int, int, int]:
 
 
 def _jpeg_size(path: Path) -> tuple[int, int]:
+    """(width, height) from a JPEG's frame header, read segment by segment (a few KB usually)."""
     with open(path, "rb") as f:
-        data = f.read(_JPEG_HEADER_SCAN)
-    i = 2
-    while i + 9 <= len(data):
-        if data[i] != 0xFF:
-            break
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-        if marker in _SOF:
-            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
-            return w, h
-        i += 2 + length
+        data = f.read(1 << 16)
+        i = 2
+        while i < _JPEG_HEADER_SCAN:
+            if i + 9 > len(data):
+                more = f.read(1 << 16)
+                if not more:
+                    break
+                data += more
+                continue
+            if data[i] != 0xFF:
+                break
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            if marker in _SOF:
+                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+                return w, h
+            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+            i += 2 + length
+            while i + 9 > len(data) and len(data) < _JPEG_HEADER_SCAN:  # skip a long segment (EXIF)
+                more = f.read(max(1 << 16, i + 9 - len(data)))
+                if not more:
+                    break
+                data += more
     raise InputError(f"{path}: not a JPEG file mde can read (no frame header in its first "
                      f"{_JPEG_HEADER_SCAN} bytes)")
 
@@ -70,8 +82,14 @@ def image_size(path: Path) -> tuple[int, int]:
 
 
 def check_image(path: Path, want: tuple[int, int], calib: Path) -> None:
-    """``path`` is a PNG/JPEG of ``want`` = (height, width), the size ``calib`` declares."""
+    """``path`` is a PNG/JPEG of ``want`` = (height, width), the size ``calib`` declares, within
+    the decoder's pixel limit (``MDE_MAX_IMAGE_PIXELS``)."""
+    from mde import _native
+
     w, h = image_size(path)
+    if w * h > _native.max_image_pixels():
+        raise InputError(f"{path}: image declares {w}x{h} = {w * h} pixels, over the limit of "
+                         f"{_native.max_image_pixels()} (set MDE_MAX_IMAGE_PIXELS to allow larger images)")
     if (h, w) != want:
         raise InputError(f"{path}: image is {w}x{h} (W x H) but {calib} says size [{want[0]}, {want[1]}] (H, W); "
                          "every image of a sequence, right ones too, must have its calibration's size")

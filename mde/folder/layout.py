@@ -7,7 +7,8 @@
                    /depth_right/<stem>.png       optional GT of the right image
                    /lidar/<stem>.bin             optional scan (float32 x, y, z, intensity)
 
-A frame is a stem of ``image/``. Stems that are all whole numbers (below 2^31, distinct as
+A sequence is a folder of ROOT with ``image/`` or ``calib.json`` (other folders, e.g. of split
+lists, are skipped); it needs both. A frame is a stem of ``image/``. Stems that are all whole numbers (below 2^31, distinct as
 numbers) are sorted numerically and keep their number as the frame id; otherwise the stems are
 sorted as text and a frame's id is its position in that order (``lists/frames.tsv`` maps ids
 back to stems). A row's key is ``<sequence> <id:010d> <l|r>``.
@@ -98,7 +99,8 @@ def _files(inside: _Inside, d: Path, suffixes: tuple[str, ...]) -> dict[str, Pat
         if suffix.lower() not in suffixes:
             ignored += 1
             continue
-        inside.check(p)
+        if e.is_symlink():  # its folder was checked already: only a link can lead out
+            inside.check(p)
         if not p.is_file():
             raise InputError(f"{p}: not a regular file")
         if re.search(r"\s", stem) or not stem:
@@ -179,6 +181,10 @@ def scan_root(root: Path) -> list[Sequence]:
             continue
         d = Path(e.path)
         inside.check(d)
+        if not (os.path.lexists(d / "image") or os.path.lexists(d / CALIB_NAME)):
+            # lists, docs, ...: a sequence is a folder with image/ or calib.json
+            log.info(f"{d}: no image/ or {CALIB_NAME}, not a sequence; skipped")
+            continue
         if not _SEQUENCE_NAME.fullmatch(e.name):
             raise InputError(f"{d}: a sequence name must be letters, digits, '.', '_' or '-' (no spaces, at most "
                              "200 characters, not starting with a dot): it becomes part of every row key")

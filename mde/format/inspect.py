@@ -124,7 +124,7 @@ def _inspect_split(d: Path, *, deep: bool) -> tuple[list[str], bool]:
         f"{d.name}: {man.rows} rows in {len(man.shards)} shards, {_fmt_bytes(total)}, "
         f"compression {man.options.get('compression')}, depth {man.depth_source}, "
         f"size {man.meta.get('stored_size') or 'native'}; "
-        + ("complete" if man.complete else "INCOMPLETE (rerun prepare-kitti to resume)")
+        + ("complete" if man.complete else "INCOMPLETE (rerun the prepare command to resume)")
     ]
     if man.null_depth_keys:
         lines.append(f"  {len(man.null_depth_keys)} rows without GT of this kind (null depth), e.g. {man.null_depth_keys[0]}")

@@ -281,6 +281,9 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=["tiny", "small"], default="tiny",
                    help="tiny: B0 64x128, ~5 min on 2 cores (default); small: B0 128x256, longer")
     p.add_argument("--device", default="auto")
+    p.add_argument("--layout", choices=["kitti", "folder"], default="kitti",
+                   help="render the world in KITTI's raw layout and run prepare-kitti (default), or in the "
+                        "generic folder layout and run prepare-folder (docs/datasets.md)")
     p.add_argument("--no-progress", dest="progress", action="store_false")
 
 
@@ -289,7 +292,8 @@ def run_demo(a: argparse.Namespace) -> int:
     from mde.train.demo import run_demo as _run
 
     with hold(a.out, "mde demo"):
-        s = _run(a.out, seed=a.seed, preset=a.preset, device=a.device, progress=a.progress)
+        s = _run(a.out, seed=a.seed, preset=a.preset, device=a.device, progress=a.progress,
+                 layout=getattr(a, "layout", "kitti"))
     print(s["markdown"])
     print(DEMO_NOTE)
     print(f"\nresults: {s['results_md']}\nplots: {', '.join(s['plots'])}\n"

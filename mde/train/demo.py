@@ -60,8 +60,14 @@ DEMO_NOTE = (
 
 def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
                  progress: bool = False, shard_rows: int = 64, labeled_drives: int | None = None,
-                 val_drives: int = 1, sides: tuple[str, ...] = ("l", "r"), partition: str = "drive") -> Path:
+                 val_drives: int = 1, sides: tuple[str, ...] = ("l", "r"), partition: str = "drive",
+                 layout: str = "kitti") -> Path:
     """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
+
+    ``layout`` ``kitti`` renders the world in KITTI's raw layout and runs prepare-kitti (test GT
+    both ways: ``test`` raw lidar, ``test-annotated``); ``folder`` renders the same world in the
+    generic folder layout and runs prepare-folder (``--gt depth``, the annotated GT: ``test`` holds
+    the test drives' frames that have it, the others are listed as missing GT).
 
     The world's last quarter of drives is the test split (seen by no model). ``partition``:
 
@@ -80,8 +86,11 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     from mde.synthetic import make_synthetic
 
     out = Path(out)
+    if layout not in ("kitti", "folder"):
+        raise InputError(f"layout must be kitti or folder, got {layout!r}")
     world = out / "world"
-    info = make_synthetic(world, drives=drives, frames=frames, seed=seed, annotated=True, progress=progress)
+    info = make_synthetic(world, drives=drives, frames=frames, seed=seed, annotated=True, progress=progress,
+                          layout=layout)
     date = info.date
     if partition not in ("drive", "frame"):
         raise InputError(f"partition must be drive or frame, got {partition!r}")
@@ -89,6 +98,9 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     if not 1 <= n_lab <= len(info.train_drives) - 1:
         raise InputError(f"labeled_drives {n_lab}: the world has {len(info.train_drives)} train drives "
                          "(at least one must stay unlabeled)")
+    if layout == "folder":
+        return _prepare_folder_world(out, info, n_lab=n_lab, val_drives=val_drives, partition=partition,
+                                     image_size=image_size, shard_rows=shard_rows, progress=progress, sides=sides)
     labeled = [f"{date}/{d}" for d in info.train_drives[:n_lab]]
     others = [f"{date}/{d}" for d in info.train_drives[n_lab:]]
     val = others[-val_drives:] if val_drives > 0 and len(others) > val_drives else []
@@ -112,8 +124,27 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     return out / "data"
 
 
+def _prepare_folder_world(out: Path, info: Any, *, n_lab: int, val_drives: int, partition: str,
+                          image_size: tuple[int, int], shard_rows: int, progress: bool,
+                          sides: tuple[str, ...]) -> Path:
+    """:func:`make_dataset`'s split of a folder-layout world, by ``mde prepare-folder``: the same
+    labeled / val / test drives (drive partition) or the seeded frame partition of the train drives."""
+    from mde.folder.prepare import FolderPrepareConfig, prepare_folder
+
+    labeled = info.train_drives[:n_lab]
+    others = info.train_drives[n_lab:]
+    val = others[-val_drives:] if val_drives > 0 and len(others) > val_drives else []
+    by_drive = partition == "drive"
+    prepare_folder(FolderPrepareConfig(
+        root=info.root, out=out / "data", image_size=(int(image_size[0]), int(image_size[1])),
+        partition="frame", labeled_sequences=labeled if by_drive else None,
+        val_sequences=(val or None) if by_drive else None, test_sequences=list(info.test_drives), gt="depth",
+        shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides)))
+    return out / "data"
+
+
 def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny", device: str = "auto",
-             progress: bool = True, generations: int = 2) -> dict[str, Any]:
+             progress: bool = True, generations: int = 2, layout: str = "kitti") -> dict[str, Any]:
     from mde.train.config import load_config
     from mde.train.iterate import IterateJob, iterate
 
@@ -127,7 +158,7 @@ def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny
     log.info(f"[demo] 1/3 synthetic world + prepared shards in {out} ({p.drives} drives × {p.frames} frames, "
              f"{p.image_size[0]}x{p.image_size[1]})")
     data = make_dataset(out, drives=p.drives, frames=p.frames, image_size=p.image_size, seed=seed,
-                        progress=progress, labeled_drives=p.labeled_drives, sides=p.sides)
+                        progress=progress, labeled_drives=p.labeled_drives, sides=p.sides, layout=layout)
     t1 = time.perf_counter()
     cfg = load_config(p.config, [f"train.seed={seed}"])
     log.info(f"[demo] 2/3 iterate: teacher + {generations} students ({cfg.model.name}, preset {p.config}) "
