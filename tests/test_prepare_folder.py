@@ -111,7 +111,8 @@ def test_splits_sides_and_depth_sources(folder_world, tmp_path):
                                                                                    "seq_c 0000000003 l"]
     lab = (tmp_path / "depth" / "lists" / "labeled.txt").read_text().splitlines()
     assert len(lab) == 4 and len({k.split(" ")[0] for k in lab}) == 1  # one whole sequence, inner frames
-    assert s2["counts"]["unlabeled"] == 2 * 4 + 2 * 2
+    # the labeled sequence's outer frames; the other sequence is the val share, not written (--no-val)
+    assert s2["counts"]["unlabeled"] == 2 * 2
 
 
 def test_leak_guard_and_unknown_entries(folder_world, tmp_path):

@@ -124,7 +124,8 @@ def plan_folder(seqs: list[Sequence], *, image_size: tuple[int, int] | None, lab
         cands = [s.name for s in seqs if s.name not in test_seqs or allow_overlap]
         cands = [n for n in cands if any(f in labelable for f in by_name[n].frames)]
         n_lab = max(1, int(np.floor(len(cands) * a / (a + b + 1) + 0.5))) if cands else 0
-        n_val = int(np.floor(len(cands) / (a + b + 1) + 0.5)) if with_val else 0
+        # the val share is drawn even with --no-val (and then not written), as prepare-kitti does
+        n_val = int(np.floor(len(cands) / (a + b + 1) + 0.5))
         n_val = min(n_val, max(0, len(cands) - n_lab))
         perm = np.random.default_rng(seed).permutation(len(cands))
         labeled = sorted(cands[i] for i in perm[:n_lab])
