@@ -1,4 +1,9 @@
-//! PNG decode/encode for the two KITTI flavours: 8-bit RGB frames and 16-bit grey depth maps.
+//! PNG decode/encode for the two KITTI flavours: 8-bit RGB frames and 16-bit grey depth maps;
+//! JPEG decode for the camera frames of folder datasets ([`jpeg`]).
+
+mod jpeg;
+
+pub use jpeg::{decode_jpeg_rgb8, read_image_rgb8};
 
 use std::io::{BufWriter, Cursor, Write};
 use std::path::Path;
@@ -52,7 +57,7 @@ pub struct Gray16 {
     pub data: Vec<u16>,
 }
 
-fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| CoreError::io(path, e))
 }
 
