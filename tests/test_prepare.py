@@ -159,6 +159,32 @@ def test_resume_refuses_changed_options(synthetic_world, tmp_path):
         prepare(cfg_for(synthetic_world, out, seed=5))
 
 
+def test_one_row_record_batches_by_default_and_a_16_row_dataset_resumes_as_it_is(synthetic_world, tmp_path):
+    """New datasets store one row per record batch (a shuffled read decompresses one row); one
+    prepared with 16-row batches (the default before) resumes with its own, with every shard kept."""
+    def batches(d: Path) -> tuple[int, int]:
+        rs = [pa.ipc.open_file(str(f)) for f in sorted(d.glob("part-*.arrow"))]
+        return sum(r.num_record_batches for r in rs), sum(r.get_batch(i).num_rows for r in rs for i in range(r.num_record_batches))
+
+    new = tmp_path / "new"
+    prepare(cfg_for(synthetic_world, new))
+    nb, rows = batches(new / "unlabeled")
+    assert nb == rows == Manifest.read(new / "unlabeled").rows > 4
+    assert json.loads((new / "prepare.json").read_text())["options"]["batch_rows"] == 1
+    old = tmp_path / "old"
+    prepare(cfg_for(synthetic_world, old, batch_rows=16))
+    nb, rows = batches(old / "unlabeled")
+    assert nb < rows
+    before = {f: f.read_bytes() for f in old.rglob("part-*.arrow")}
+    victim = sorted((old / "unlabeled").glob("part-*.arrow"))[1]
+    victim.unlink()  # an interrupted run: one shard to build
+    s = prepare(cfg_for(synthetic_world, old))  # today's default batch_rows = 1
+    assert s["built_images"] == Manifest.read(old / "unlabeled").shards[1].rows
+    assert {f: f.read_bytes() for f in old.rglob("part-*.arrow")} == before  # rebuilt in 16-row batches
+    assert json.loads((old / "prepare.json").read_text())["options"]["batch_rows"] == 16
+    assert main(["inspect", str(old)]) == 0
+
+
 def test_default_partition_reproduces_thesis_counts():
     s = resolve_split("eigen-bts")
     assert len(s.keys) == 23_158

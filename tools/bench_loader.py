@@ -3,8 +3,8 @@
 
 * ``mde.data.ShardLoader`` (augment="student": crop-rescale, rotation, flip, gamma, brightness,
   gain, saturation, ImageNet normalisation) with 1 and 2 threads, reading shards in the format
-  ``mde prepare-kitti`` writes by default (zstd level 1 Arrow body compression, 16-row record
-  batches), and uncompressed shards as a secondary figure;
+  ``mde prepare-kitti`` writes by default (zstd level 1 Arrow body compression, record batches
+  of ``PrepareConfig.batch_rows`` rows), and the candidate random-access layouts (below);
 * a ``torch.utils.data.DataLoader`` with ``num_workers`` = threads whose Dataset decodes the RGB
   PNG and the 16-bit depth PNG (PIL's default zlib level 6, the format KITTI ships) with PIL and
   does the same augmentation with PIL + numpy;
@@ -12,21 +12,31 @@
   (it must stay flat: the loader never holds more than the prefetched batches; compressed shards
   add a decoded-column cache bounded by ``cache_mb``).
 
-The headline ``threads_N_speedup``, ``per_core_speedup`` and ``cpu_per_sample_speedup`` are the
-zstd (default-format) shards against the PNG DataLoader, with a decoded-column cache smaller than
-the data (a KITTI split is far larger than the default 256 MB cache, so nearly every sample
-decompresses its record batch); ``zstd_cached_*_speedup`` are the same ratios when the bench's
-small dataset sits in the default cache, ``uncompressed_*_speedup`` on uncompressed shards. Prints a table; the LAST line is one JSON object with the
-figures. Default size: a few hundred 256×512 frames, a few minutes on 2 cores; ``--quick`` is
-a smaller run (about a minute).
+Every loader figure reads with a decoded-column cache smaller than the data (``--cache-mb``,
+default 1), as for a KITTI split, which is far larger than the default 256 MB cache. Each is
+measured twice: with the files in the page cache, and ``out_of_page_cache_*``, with every
+shard and PNG file evicted (``posix_fadvise(DONTNEED)``) before each measured epoch.
+
+The candidates (issue 24), at one thread, with bytes on disk beside them: ``zstd16`` (zstd-1
+over 16-row record batches: a random row decompresses its whole batch), ``zstd1`` (1-row record
+batches, Arrow-transparent), ``cell`` (each image and depth cell one zstd-1 frame in an
+uncompressed file: a per-cell prototype only the Rust loader reads), ``quasi`` (``zstd16`` read
+in the quasi-random order, ``quasi_window`` record batches at a time, with a cache holding that
+window) and ``uncompressed``. The headline ``threads_N_speedup``, ``per_core_speedup``,
+``cpu_per_sample_speedup`` and ``out_of_page_cache_*`` are prepare-kitti's default format
+against the PNG DataLoader; ``zstd_cached_*_speedup`` the same format with the bench's small
+data held in the default 256 MB cache. Prints a table; the LAST line is one JSON object.
+Default size: a few hundred 256×512 frames, about ten minutes on 2 shared cores; ``--quick`` is
+a smaller run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
-import random
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -36,118 +46,57 @@ from pathlib import Path
 # numpy's OpenBLAS pool would otherwise spin idle threads in every process (both sides alike).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_loader_baseline import bench_dataloader, make_pngs  # noqa: E402
 
 # rust/mde-core/src/prepare.rs PREPARE_ZSTD_LEVEL: the level of `mde prepare-kitti`'s default zstd.
 ZSTD_LEVEL = 1
-MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-STD = np.array([0.229, 0.224, 0.225], np.float32)
+QUASI_BLOCK_ROWS = 16  # the quasi-random candidate reads zstd16 shards
 
 
-# --- the torch baseline ---------------------------------------------------------------------------
+def evict(paths: list[Path]) -> None:
+    """Drop the files' pages from the page cache (they are clean: written and synced)."""
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
 
 
-class PngDataset:
-    """KITTI-style files: RGB PNG + 16-bit depth PNG (metres·256), augmented like "student"."""
-
-    def __init__(self, files: list[tuple[str, str]], seed: int = 0) -> None:
-        self.files = files
-        self.seed = seed
-        self.epoch = 0
-
-    def __len__(self) -> int:
-        return len(self.files)
-
-    def __getitem__(self, i: int):
-        import torch
-        from PIL import Image, ImageEnhance
-
-        rng = random.Random((self.seed, self.epoch, i).__hash__())
-        im = Image.open(self.files[i][0])
-        im.load()
-        d = Image.open(self.files[i][1])
-        d.load()
-        w, h = im.size
-        if rng.random() < 0.5:  # crop-rescale, scale U(0.8, 1)
-            s = rng.uniform(0.8, 1.0)
-            cw, ch = round(s * w), round(s * h)
-            left, top = rng.randrange(w - cw + 1), rng.randrange(h - ch + 1)
-            box = (left, top, left + cw, top + ch)
-            im = im.resize((w, h), Image.BILINEAR, box=box)
-            d = d.resize((w, h), Image.NEAREST, box=box)
-        angle = rng.uniform(-2.5, 2.5)
-        im = im.rotate(angle, resample=Image.BILINEAR)
-        d = d.rotate(angle, resample=Image.NEAREST)
-        if rng.random() < 0.5:
-            im = im.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
-            d = d.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
-        if rng.random() < 0.5:  # the colour block
-            im = ImageEnhance.Color(im).enhance(rng.uniform(0.8, 1.2))
-            x = np.asarray(im, np.float32) / 255.0
-            x = x ** rng.uniform(0.9, 1.1)
-            x = x * rng.uniform(0.8, 1.2)
-            x = x * np.array([rng.uniform(0.8, 1.2) for _ in range(3)], np.float32)
-            x = np.clip(x, 0.0, 1.0)
-        else:
-            x = np.asarray(im, np.float32) / 255.0
-        x = ((x - MEAN) / STD).transpose(2, 0, 1)
-        depth = np.asarray(d, np.float32)[None] / 256.0
-        return {"image": torch.from_numpy(np.ascontiguousarray(x)), "depth": torch.from_numpy(depth.copy())}
-
-
-def _worker_init(_: int) -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def _proc_cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
-
-
-def bench_dataloader(files, workers: int, batch: int, epochs: int) -> tuple[float, float]:
-    """(samples/s, CPU ms per sample over the main process and the workers)."""
-    import torch
-    from torch.utils.data import DataLoader
-
-    torch.set_num_threads(1)
-    ds = PngDataset(files)
-    dl = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=workers, drop_last=True,
-                    persistent_workers=workers > 0, prefetch_factor=2 if workers else None,
-                    worker_init_fn=_worker_init)
-    for _ in dl:  # warm-up: starts the workers, fills the page cache
-        pass
-    pids = [w.pid for w in dl._iterator._workers] if workers else []
-    c0 = time.process_time() + sum(_proc_cpu_s(p) for p in pids)
-    n, t = 0, time.perf_counter()
-    for _ in range(epochs):
-        for b in dl:
-            n += b["image"].shape[0]
-    dt = time.perf_counter() - t
-    cpu = time.process_time() + sum(_proc_cpu_s(p) for p in pids) - c0
-    del dl
-    return n / dt, 1000 * cpu / n
+def resident_fraction(paths: list[Path]) -> float | None:
+    """Share of the files' bytes in the page cache (util-linux ``fincore``), None without it."""
+    if shutil.which("fincore") is None:
+        return None
+    out = subprocess.run(["fincore", "--bytes", "--noheadings", "--raw", "-o", "RES,SIZE", *map(str, paths)],
+                         capture_output=True, text=True, check=True).stdout.split()
+    res, size = sum(int(x) for x in out[0::2]), sum(int(x) for x in out[1::2])
+    return res / size if size else None
 
 
 # --- the Rust loader ------------------------------------------------------------------------------
 
 
-def bench_loader(split: Path, threads: int, batch: int, epochs: int, augment: str = "student",
-                 cache_mb: int = 256) -> tuple[float, float]:
+def bench_loader(split: Path, threads: int, batch: int, epochs: int, cache_mb: int,
+                 evict_each_epoch: bool = False, quasi_window: int = 0) -> tuple[float, float]:
     """(samples/s, CPU ms per sample over all threads of this process)."""
     from mde.data import ShardLoader
 
-    loader = ShardLoader(split, batch, augment=augment, threads=threads, prefetch=4, cache_mb=cache_mb)
-    for _ in loader:  # warm-up (page cache, pool)
+    files = sorted(split.glob("*.arrow"))
+    loader = ShardLoader(split, batch, augment="student", threads=threads, prefetch=4, cache_mb=cache_mb,
+                         quasi_window=quasi_window)
+    for _ in loader:  # warm-up (pool, the once-per-process sha256 pass)
         pass
-    n, t, c = 0, time.perf_counter(), time.process_time()
+    n, dt, cpu = 0, 0.0, 0.0
     for e in range(epochs):
         loader.set_epoch(e + 1)
+        if evict_each_epoch:
+            evict(files)
+        t, c = time.perf_counter(), time.process_time()
         for b in loader:
             n += len(b["keys"])
-    return n / (time.perf_counter() - t), 1000 * (time.process_time() - c) / n
+        dt, cpu = dt + time.perf_counter() - t, cpu + time.process_time() - c
+    return n / dt, 1000 * cpu / n
 
 
 RSS_CHILD = r"""
@@ -183,25 +132,61 @@ def peak_rss(split: Path, threads: int) -> dict:
 # --- data -----------------------------------------------------------------------------------------
 
 
-def make_data(root: Path, n: int, h: int, w: int, shard_rows: int):
-    from PIL import Image
+def prepare_default_batch_rows() -> int:
+    from mde.kitti.prepare import PrepareConfig
 
-    from mde.data.synth import synth_frame, write_split
+    return next(f.default for f in dataclasses.fields(PrepareConfig) if f.name == "batch_rows")  # type: ignore[return-value]
 
-    frames = [synth_frame(i, h, w, density=0.2) for i in range(n)]
-    # prepare-kitti's default: zstd at level 1 (PREPARE_ZSTD_LEVEL, pyarrow's default level too),
-    # 16-row record batches.
-    write_split(root / "shards_zstd", n, h, w, shard_rows=shard_rows, batch_rows=16, frames=frames,
-                compression="zstd")
-    write_split(root / "shards", n, h, w, shard_rows=shard_rows, batch_rows=16, frames=frames)
-    files = []
-    (root / "png").mkdir()
-    for i, (img, dep) in enumerate(frames):
-        a, b = root / "png" / f"{i:06d}.png", root / "png" / f"{i:06d}_depth.png"
-        Image.fromarray(img).save(a)
-        Image.fromarray(dep).save(b)  # mode I;16: KITTI's 16-bit depth PNG
-        files.append((str(a), str(b)))
-    return frames, files
+
+def formats(default_rows: int) -> dict[str, tuple[str, dict]]:
+    """name → (label, write_split options)."""
+    out = {f"zstd{r}": (f"zstd-{ZSTD_LEVEL}, {r}-row record batches", {"compression": "zstd", "batch_rows": r})
+           for r in sorted({16, 1, default_rows}, reverse=True)}
+    out["cell"] = ("per-cell zstd-1 frames, uncompressed Arrow (prototype)", {"cell_zstd": True, "batch_rows": 16})
+    out["uncompressed"] = ("uncompressed, 16-row record batches", {"batch_rows": 16})
+    return out
+
+
+# (key suffix, files evicted from the page cache before every measured epoch)
+CONDITIONS = (("", False), ("_out_of_page_cache", True))
+
+
+def quasi_cache_mb(args: argparse.Namespace) -> int:
+    """The quasi candidate's cache: its window of 16-row batches' decoded image + depth columns,
+    plus one batch per thread being decoded."""
+    block_mb = QUASI_BLOCK_ROWS * args.height * args.width * 5 / 2**20
+    return int((args.quasi_window + max(args.threads)) * block_mb) + 1
+
+
+def plan_runs(head: str, args: argparse.Namespace, quasi_cache: int) -> list[tuple[str, str, int, int, list[int]]]:
+    """(candidate, data set, cache MB, quasi window, thread counts): every candidate at one
+    thread, the default format (the headline), cached and uncompressed at every count."""
+    t1 = args.threads[:1]
+    runs = [("zstd16", "zstd16", args.cache_mb, 0, t1), ("zstd1", "zstd1", args.cache_mb, 0, t1),
+            ("cell", "cell", args.cache_mb, 0, t1), ("quasi", "zstd16", quasi_cache, args.quasi_window, t1)]
+    if head not in [r[0] for r in runs]:
+        runs.insert(0, (head, head, args.cache_mb, 0, t1))
+    runs = [(*r[:4], args.threads) if r[0] == head else r for r in runs]
+    return runs + [("zstd_cached", head, 256, 0, args.threads),
+                   ("uncompressed", "uncompressed", args.cache_mb, 0, args.threads)]
+
+
+def speedups(res: dict, runs: list, head: str, t1: int) -> dict[str, float]:
+    """Loader against DataLoader, per condition: ``threads_N``, ``per_core`` (1 loader thread vs
+    1 worker, wall) and ``cpu_per_sample``; the headline format untagged, the others prefixed."""
+    out = {}
+    for cand, _, _, _, threads in runs:
+        for sfx, _ in CONDITIONS:
+            if f"loader_{t1}t_{cand}{sfx}_samples_s" not in res:
+                continue
+            pre = ("" if cand == head else f"{cand}_") + (f"{sfx[1:]}_" if sfx else "")
+            for t in threads:
+                out[f"{pre}threads_{t}_speedup"] = res[f"loader_{t}t_{cand}{sfx}_samples_s"] / res[f"dataloader_{t}w{sfx}_samples_s"]
+            out[f"{pre}per_core_speedup"] = (res[f"loader_{t1}t_{cand}{sfx}_samples_s"]
+                                             / res[f"dataloader_{t1}w{sfx}_samples_s"] / t1)
+            out[f"{pre}cpu_per_sample_speedup"] = (res[f"dataloader_{t1}w{sfx}_cpu_ms_per_sample"]
+                                                   / res[f"loader_{t1}t_{cand}{sfx}_cpu_ms_per_sample"])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -215,8 +200,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shard-rows", type=int, default=64)
     ap.add_argument("--rss-scales", type=int, nargs="+", default=[1, 2, 4],
                     help="datasets of k × (frames / shard_rows) shards for the RSS check")
-    ap.add_argument("--zstd-cache-mb", type=int, default=1,
-                    help="decoded-column cache of the headline zstd run: smaller than the data, as for KITTI")
+    ap.add_argument("--cache-mb", "--zstd-cache-mb", dest="cache_mb", type=int, default=1,
+                    help="decoded-column cache of every loader run: smaller than the data, as for KITTI")
+    ap.add_argument("--quasi-window", type=int, default=4, help="record batches per window of the quasi candidate")
     ap.add_argument("--quick", action="store_true",
                     help="a short run: 96 frames, 1 measured epoch, RSS at 1× and 2×")
     ap.add_argument("--no-torch", action="store_true", help="skip the DataLoader baseline")
@@ -229,98 +215,101 @@ def main(argv: list[str] | None = None) -> int:
     import pyarrow as pa
 
     from mde import _native
-    from mde.data.synth import write_split
+    from mde.data.synth import synth_frame, write_split
 
     # write_split's zstd is pyarrow's default level; prepare-kitti writes PREPARE_ZSTD_LEVEL = 1.
     assert pa.Codec.default_compression_level("zstd") == ZSTD_LEVEL, "pyarrow's zstd level is not prepare's"
+    default_rows = prepare_default_batch_rows()
+    head = f"zstd{default_rows}"
+    fmts = formats(default_rows)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mde-bench-loader-") as tmp:
         root = args.keep or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        frames, files = make_data(root, args.frames, args.height, args.width, args.shard_rows)
+        frames = [synth_frame(i, args.height, args.width, density=0.2) for i in range(args.frames)]
+        twrite: dict[str, float] = {}
+        for name, (_, kw) in fmts.items():
+            t = time.perf_counter()
+            write_split(root / name, args.frames, args.height, args.width, shard_rows=args.shard_rows,
+                        frames=frames, **kw)
+            twrite[name] = time.perf_counter() - t
+        pngs = make_pngs(root / "png", frames)
+        png_paths = [Path(p) for pair in pngs for p in pair]
+        os.sync()  # clean pages, so that eviction drops them
+        files = {name: sorted((root / name).glob("*.arrow")) for name in fmts}
+        n = args.frames
+        bpf = {name: sum(f.stat().st_size for f in fs) / n for name, fs in files.items()}
+        bpf["png_files"] = sum(p.stat().st_size for p in png_paths) / n
         res: dict = {
-            "frames": args.frames,
-            "size": [args.height, args.width],
-            "batch": args.batch,
-            "augment": "student",
-            "headline_shards": f"zstd level {ZSTD_LEVEL} (prepare-kitti's default)",
-            "headline_cache_mb": args.zstd_cache_mb,
+            "frames": n, "size": [args.height, args.width], "batch": args.batch, "augment": "student",
+            "headline_format": head,
+            "headline_shards": f"{fmts[head][0]} (prepare-kitti's default)",
+            "cache_mb": args.cache_mb,
             "baseline_files": "PNG (RGB + 16-bit depth, PIL zlib level 6)",
             "build_profile": _native.build_profile,
             "cores": len(os.sched_getaffinity(0)),
             "load_avg_1m_at_start": round(os.getloadavg()[0], 2),
+            "bytes_per_frame": bpf,
+            "bytes_vs_zstd16": {k: round(v / bpf["zstd16"], 4) for k, v in bpf.items()},
+            "pyarrow_write_s": {k: round(v, 2) for k, v in twrite.items()},
         }
-        res["bytes_per_frame"] = {
-            "zstd_shards": sum(f.stat().st_size for f in (root / "shards_zstd").glob("*.arrow")) / args.frames,
-            "uncompressed_shards": sum(f.stat().st_size for f in (root / "shards").glob("*.arrow")) / args.frames,
-            "png_files": sum(Path(p).stat().st_size for pair in files for p in pair) / args.frames,
-        }
+        evict(png_paths)
+        res["page_cache_resident_after_evict"] = resident_fraction(png_paths)
         rows: list[tuple[str, float, float | None]] = []
         t1 = args.threads[0]
-        # zstd shards are read through an LRU cache of decoded record-batch columns (cache_mb,
-        # default 256 MB). A KITTI training split (tens of GB decoded) is far larger than it, so a
-        # shuffled epoch decompresses a whole record batch (16 rows) for nearly every sample: the
-        # headline runs with a cache too small to hold any batch (--zstd-cache-mb, default 1).
-        # The bench's own data would fit the default cache, which then decompresses each batch
-        # once and serves the measured epochs from memory: reported as zstd_cached.
-        configs = [("", "shards_zstd", args.zstd_cache_mb,
-                    f"zstd-1 shards (prepare default), {args.zstd_cache_mb} MB cache"),
-                   ("_zstd_cached", "shards_zstd", 256, "zstd-1 shards, all in the 256 MB cache"),
-                   ("_uncompressed", "shards", 256, "uncompressed shards")]
-        for sfx, d, cache, label in configs:
-            for t in args.threads:
-                r, cpu = bench_loader(root / d, t, args.batch, args.epochs, cache_mb=cache)
-                res[f"loader_{t}t{sfx}_samples_s"], res[f"loader_{t}t{sfx}_cpu_ms_per_sample"] = r, cpu
-                rows.append((f"ShardLoader, {t} thread(s), {label}", r, cpu))
+        quasi_cache = quasi_cache_mb(args)
+        res["quasi_window"], res["quasi_cache_mb"] = args.quasi_window, quasi_cache
+        res["decoded_mb"] = round(n * args.height * args.width * 5 / 2**20, 1)  # image + depth columns
+        runs = plan_runs(head, args, quasi_cache)
+        for cand, d, cache, q, threads in runs:
+            for sfx, cold in CONDITIONS:
+                if cand == "zstd_cached" and cold:
+                    continue  # eviction empties no decoded-column cache: the same as warm
+                for t in threads:
+                    r, cpu = bench_loader(root / d, t, args.batch, args.epochs, cache, cold, q)
+                    res[f"loader_{t}t_{cand}{sfx}_samples_s"], res[f"loader_{t}t_{cand}{sfx}_cpu_ms_per_sample"] = r, cpu
+                    rows.append((f"ShardLoader {t}t, {cand}{f' (window {q})' if q else ''}, "
+                                 f"{cache} MB cache{', evicted' if cold else ''}", r, cpu))
         if not args.no_torch:
-            for t in args.threads:
-                r, cpu = bench_dataloader(files, t, args.batch, args.epochs)
-                res[f"dataloader_{t}w_samples_s"], res[f"dataloader_{t}w_cpu_ms_per_sample"] = r, cpu
-                rows.append((f"torch DataLoader, {t} worker(s), PIL + numpy from PNG files", r, cpu))
-            for tag, sfx in (("", ""), ("zstd_cached_", "_zstd_cached"), ("uncompressed_", "_uncompressed")):
+            for sfx, cold in CONDITIONS:
                 for t in args.threads:
-                    res[f"{tag}threads_{t}_speedup"] = (res[f"loader_{t}t{sfx}_samples_s"]
-                                                        / res[f"dataloader_{t}w_samples_s"])
-                # Per core: 1 loader thread against 1 DataLoader worker (wall), and CPU time per sample.
-                res[f"{tag}per_core_speedup"] = (res[f"loader_{t1}t{sfx}_samples_s"]
-                                                 / res[f"dataloader_{t1}w_samples_s"] / t1)
-                res[f"{tag}cpu_per_sample_speedup"] = (res[f"dataloader_{t1}w_cpu_ms_per_sample"]
-                                                       / res[f"loader_{t1}t{sfx}_cpu_ms_per_sample"])
+                    r, cpu = bench_dataloader(pngs, t, args.batch, args.epochs, (lambda: evict(png_paths)) if cold else None)
+                    res[f"dataloader_{t}w{sfx}_samples_s"], res[f"dataloader_{t}w{sfx}_cpu_ms_per_sample"] = r, cpu
+                    rows.append((f"torch DataLoader, {t} worker(s), PNG{', evicted' if cold else ''}", r, cpu))
+            res.update(speedups(res, runs, head, t1))
         # Peak RSS streaming 1×, 2×, 4× the data (frames reused; new keys) in fresh processes, on
-        # uncompressed shards: compressed ones add the LRU cache of decoded columns, which grows to
-        # its cache_mb bound (256 MB) before it stays flat.
-        per = args.frames // args.shard_rows
+        # uncompressed shards: compressed ones add the LRU cache of decoded columns, bounded by
+        # cache_mb (256 MB by default), before they stay flat.
+        per = n // args.shard_rows
         res["peak_rss_mb"] = {}
         for k in args.rss_scales:
             d = root / f"rss_{k}x"
-            n = args.frames * k
-            write_split(d, n, args.height, args.width, shard_rows=args.shard_rows, batch_rows=16,
-                        frames=[frames[i % len(frames)] for i in range(n)])
-            m = peak_rss(d, args.threads[0])
+            write_split(d, n * k, args.height, args.width, shard_rows=args.shard_rows, batch_rows=16,
+                        frames=[frames[i % n] for i in range(n * k)])
+            m = peak_rss(d, t1)
             gb = sum(f.stat().st_size for f in d.glob("*.arrow")) / 2**30
-            res["peak_rss_mb"][f"{k}x"] = {"shards": per * k, "rows": n, "dataset_gb": round(gb, 3),
+            res["peak_rss_mb"][f"{k}x"] = {"shards": per * k, "rows": n * k, "dataset_gb": round(gb, 3),
                                            "peak_mb": round(m["peak_mb"], 1), "after_import_mb": round(m["base_mb"], 1),
                                            "after_open_mb": round(m["opened_mb"], 1)}
             rows.append((f"peak RSS streaming {per * k} uncompressed shards ({gb:.2f} GB)", m["peak_mb"], None))
+            shutil.rmtree(d)
         peaks = [v["peak_mb"] for v in res["peak_rss_mb"].values()]
         res["rss_growth_mb"] = round(max(peaks) - min(peaks), 1)
         res["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
         res["seconds"] = round(time.perf_counter() - t0, 1)
 
-    print(f"\nloader benchmark: {args.frames} frames {args.height}x{args.width}, batch {args.batch}, "
-          f"augment=student, {res['cores']} cores (load {res['load_avg_1m_at_start']} → {res['load_avg_1m_at_end']}), "
-          f"native build {res['build_profile']}")
-    bpf = res["bytes_per_frame"]
-    print(f"mde reads {res['headline_shards']} shards ({bpf['zstd_shards'] / 1024:.0f} KiB/frame; uncompressed "
-          f"{bpf['uncompressed_shards'] / 1024:.0f} KiB/frame); the DataLoader reads {res['baseline_files']} "
-          f"({bpf['png_files'] / 1024:.0f} KiB/frame). Headline speed-ups: zstd shards, cache smaller than the "
-          f"data ({res['headline_cache_mb']} MB, as for a KITTI-sized split), vs PNG.")
-    print(f"{'configuration':<64} {'value':>16} {'CPU/sample':>12}")
+    print(f"\nloader benchmark: {n} frames {args.height}x{args.width}, batch {args.batch}, augment=student, "
+          f"{res['cores']} cores (load {res['load_avg_1m_at_start']} → {res['load_avg_1m_at_end']}), "
+          f"native build {res['build_profile']}; headline format {head}: {res['headline_shards']}; "
+          f"decoded-column cache {args.cache_mb} MB (quasi: {quasi_cache} MB, window {args.quasi_window}); "
+          f"the data decode to {res['decoded_mb']} MB")
+    print("bytes per frame: " + ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in bpf.items()))
+    print(f"{'configuration':<72} {'value':>16} {'CPU/sample':>12}")
     for name, v, cpu in rows:
         unit = "MB" if name.startswith("peak") else "samples/s"
-        print(f"{name:<64} {v:>9.1f} {unit:<9} {'' if cpu is None else f'{cpu:7.2f} ms':>10}")
+        print(f"{name:<72} {v:>9.1f} {unit:<9} {'' if cpu is None else f'{cpu:7.2f} ms':>10}")
     for k in [k for k in res if k.endswith("_speedup")]:
-        print(f"{k:<64} {res[k]:>9.2f} x")
+        print(f"{k:<72} {res[k]:>9.2f} x")
     print(json.dumps(res))
     return 0
 

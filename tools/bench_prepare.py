@@ -185,7 +185,7 @@ def comparable_level(pngs: list[Path], target: float) -> tuple[int, float]:
     return 9, size
 
 
-def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[str, float]:
+def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int, other_rows: int | None = None) -> dict[str, float]:
     from mde.kitti.prepare import PrepareConfig, prepare
 
     tmp = Path(tempfile.mkdtemp(prefix="mde-bench-"))
@@ -201,11 +201,13 @@ def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[st
         drives.write_text("".join(sorted({f"{DATE}/{d}\n" for d, _ in fr})))
         n_images = 2 * len(fr) + len(fr)  # labeled (both cameras) + test (left, native)
 
-        def run_mde(out: Path) -> float:
+        def run_mde(out: Path, batch_rows: int | None = None) -> float:
             cfg = PrepareConfig(raw=raw, out=out, train_split=str(train), test_split=str(test),
                                 labeled_drives=[line for line in drives.read_text().split()],
                                 allow_overlap=True, workers=workers, progress=False, train_gt="raw")
             assert cfg.compression == "zstd" and cfg.compression_level is None  # the defaults: zstd level 1
+            if batch_rows is not None:
+                cfg.batch_rows = batch_rows
             t = time.perf_counter()
             prepare(cfg)
             return time.perf_counter() - t
@@ -223,10 +225,16 @@ def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[st
         base_times: list[float] = []
         cmp_times: list[float] = []
         stored_times: list[float] = []
-        mde_bytes = base_bytes = stored_bytes = 0
+        other_times: list[float] = []
+        mde_bytes = base_bytes = stored_bytes = other_bytes = 0
         level, level_bytes = PIL_ZLIB_LEVEL, 0.0
         for r in range(reps):
             out, bout = tmp / f"mde-{r}", tmp / f"base-{r}"
+            if other_rows is not None:  # the same prepare with other record batches, interleaved
+                oout = tmp / f"other-{r}"
+                other_times.append(run_mde(oout, other_rows))
+                other_bytes = tree_bytes(oout)
+                shutil.rmtree(oout)
             mde_times.append(run_mde(out))
             base_times.append(run_base(bout, PIL_ZLIB_LEVEL))
             if r == 0:
@@ -256,9 +264,18 @@ def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int) -> dict[st
             "comparable_bytes": level_bytes,
             "stored_images_s": n_images / min(stored_times),
             "stored_bytes": stored_bytes,
+            **({"other_images_s": n_images / min(other_times), "other_bytes": other_bytes} if other_times else {}),
         }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _default_batch_rows() -> int:
+    import dataclasses
+
+    from mde.kitti.prepare import PrepareConfig
+
+    return next(int(f.default) for f in dataclasses.fields(PrepareConfig) if f.name == "batch_rows")  # type: ignore[arg-type]
 
 
 def main() -> int:
@@ -269,14 +286,25 @@ def main() -> int:
     ap.add_argument("--copies", type=int, default=6,
                     help="symlinked copies of each sample drive for the end-to-end run (default 6: 162 images)")
     ap.add_argument("--quick", action="store_true", help="a short run: 1 round, 2 copies (54 images)")
+    ap.add_argument("--compare-batch-rows", type=int, default=None, metavar="R",
+                    help="also time mde with R-row record batches (interleaved), against the default layout")
+    ap.add_argument("--scale", type=int, default=None, metavar="N",
+                    help="instead: the full-size cost, a synthetic world at KITTI's native size fed as >= N train "
+                         "frames (both cameras) and a native test list, extrapolated to the thesis's data "
+                         "(tools/bench_prepare_scale.py)")
+    ap.add_argument("--scale-rendered", type=int, default=96,
+                    help="frames rendered for --scale (4 drives; symlinked copies make up N)")
+    ap.add_argument("--pseudo-maps", type=int, default=256, help="maps of the pseudo-label part of --scale")
     a = ap.parse_args()
     if a.quick:
         a.reps, a.copies = 1, 2
     if not (a.raw / DATE).is_dir():
         print(f"no KITTI sample at {a.raw}", file=sys.stderr)
         return 2
+    if a.scale is not None:
+        return main_scale(a)
     p = bench_projection(a.raw, reps=10 * a.reps)
-    e = bench_end_to_end(a.raw, a.workers, a.reps, a.copies)
+    e = bench_end_to_end(a.raw, a.workers, a.reps, a.copies, a.compare_batch_rows)
     proj_x = p["numpy_ms"] / p["rust_ms"]
     e2e_x = e["mde_images_s"] / e["baseline_images_s"]
     cmp_x = e["mde_images_s"] / e["comparable_images_s"]
@@ -317,9 +345,32 @@ def main() -> int:
         "prepare_baseline_stored_images_s": round(e["stored_images_s"], 2),
         "prepare_baseline_stored_bytes": e["stored_bytes"], "stored_size_ratio": round(stored_size_x, 3),
         "prepare_speedup_vs_png_stored": round(stored_x, 2),
+        **({f"prepare_mde_batch_rows_{a.compare_batch_rows}_images_s": round(e["other_images_s"], 2),
+            f"prepare_mde_batch_rows_{a.compare_batch_rows}_bytes": e["other_bytes"],
+            f"prepare_default_layout_vs_batch_rows_{a.compare_batch_rows}_speedup":
+                round(e["mde_images_s"] / e["other_images_s"], 3)} if "other_images_s" in e else {}),
+        "batch_rows": _default_batch_rows(),
         "workers": a.workers, "images_per_run": e["images"], "copies": a.copies,
         "load_avg_1m_at_end": round(os.getloadavg()[0], 2),
     }))
+    return 0
+
+
+def main_scale(a: argparse.Namespace) -> int:
+    from bench_prepare_scale import bench_scale
+
+    r = bench_scale(a.scale, a.scale_rendered, a.workers, a.raw, a.pseudo_maps)
+    e = r["extrapolation"]
+    print(f"prepare-kitti at native size: {r['scale_frames']} train frames ({r['train_images']} images, "
+          f"{r['scale_rendered_frames']} rendered in {r['scale_copies']} copies), {r['test_images']} native test images; "
+          f"{a.workers} workers, batch_rows {r['batch_rows']}")
+    print(f"  train: {r['train_images_s']} images/s ({r['train_wall_s']} s); test: {r['test_images_s']} images/s "
+          f"({r['test_wall_s']} s); input {r['input_bytes_per_frame'] / 1e6:.2f} MB per frame")
+    print(f"  bytes per image, synthetic: {r['bytes_per_image_synthetic']}; real sample: {r['bytes_per_image_real_sample']}")
+    print(f"  pseudo-labels per map: {r['pseudo']}")
+    for k, v in e.items():
+        print(f"  {k:<40} {v}")
+    print(json.dumps(r))
     return 0
 
 

@@ -116,6 +116,13 @@ class ShardLoader:
     One augmentation draw per pair: the photometric block on both views alike and the flip as
     a flip-swap (left ← flip(right), right ← flip(left)); a crop or rotation is refused (use
     ``augment="monodepth"``), and so is ``confidence``.
+
+    ``quasi_window=W`` (> 0, with ``shuffle``) replaces the uniform shuffle by a quasi-random
+    order: record batches permuted, the rows of every W consecutive ones shuffled together, and
+    each rank a contiguous run of that order. A compressed record batch is then decompressed
+    about once an epoch (with ``cache_mb`` holding W batches' columns) rather than once per
+    row, at the price of batches drawn from few record batches (neighbouring, correlated
+    frames); docs/loader.md says what it does to the sampling. Off (0) by default.
     """
 
     def __init__(
@@ -137,6 +144,7 @@ class ShardLoader:
         cache_mb: int = 256,
         confidence: bool = False,
         pairs: bool = False,
+        quasi_window: int = 0,
     ) -> None:
         from mde import _native
 
@@ -147,6 +155,8 @@ class ShardLoader:
             raise ValueError(f"rank {rank} must be in [0, world_size={world_size})")
         if prefetch < 0:
             raise ValueError(f"prefetch must be >= 0, got {prefetch}")
+        if quasi_window < 0:
+            raise ValueError(f"quasi_window must be >= 0, got {quasi_window}")
         self.batch_size = int(batch_size)
         self.seed = int(seed)
         self.rank = int(rank)
@@ -169,6 +179,7 @@ class ShardLoader:
             cache_mb=int(cache_mb),
             confidence=bool(confidence),
             pairs=bool(pairs),
+            quasi_window=int(quasi_window),
         )
         self.pairs = bool(pairs)
         self._epoch = 0

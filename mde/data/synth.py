@@ -75,17 +75,31 @@ def write_split(
     density: float = 0.2,
     null_depth_every: int = 0,
     frames: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    cell_zstd: bool = False,
 ) -> list[str]:
     """Write a split of ``n`` rows; returns the keys in order. ``compression``: None, "lz4" or
     "zstd". Every ``null_depth_every``-th row gets a null depth (no GT). ``frames`` overrides the
-    synthetic frames."""
+    synthetic frames. ``cell_zstd``: every image and depth cell one zstd frame (level 1) in an
+    uncompressed file (schema keys ``image_encoding`` = ``zstd``, ``depth_encoding`` =
+    ``raw_zstd``): the per-cell candidate of tools/bench_loader.py, which only the Rust loader
+    reads."""
     import pyarrow as pa
 
     from mde.format import Manifest, ShardEntry, part_name, sha256_file
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    schema = _schema(pa, depth, {"mde": json.dumps({"split": "synthetic", "format_version": 1})})
+    meta = {"mde": json.dumps({"split": "synthetic", "format_version": 1})}
+    if cell_zstd:
+        if compression is not None:
+            raise ValueError("cell_zstd shards have no Arrow body compression")
+        meta |= {"image_encoding": "zstd", "depth_encoding": "raw_zstd"}
+    codec = pa.Codec("zstd", 1) if cell_zstd else None
+
+    def cell(b: bytes) -> bytes:
+        return b if codec is None else codec.compress(b, asbytes=True)
+
+    schema = _schema(pa, depth, meta)
     opts = pa.ipc.IpcWriteOptions(compression=compression)
     keys = [key_of(first + i, side) for i in range(n)]
     entries = []
@@ -109,11 +123,11 @@ def write_split(
                     "fy": [721.5377 * height / 375] * len(idx),
                     "cx": [609.5593 * width / 1242] * len(idx),
                     "cy": [172.854 * height / 375] * len(idx),
-                    "image": [im.tobytes() for im, _ in fr],
+                    "image": [cell(im.tobytes()) for im, _ in fr],
                 }
                 if depth:
                     cols["depth"] = [
-                        None if null_depth_every and (i + 1) % null_depth_every == 0 else d.astype("<u2").tobytes()
+                        None if null_depth_every and (i + 1) % null_depth_every == 0 else cell(d.astype("<u2").tobytes())
                         for i, (_, d) in zip(idx, fr)
                     ]
                 w.write_batch(pa.record_batch([pa.array(cols[f.name], f.type) for f in schema], schema=schema))

@@ -67,7 +67,7 @@ class PrepareConfig:
     image_filter: Literal["bilinear", "area"] = "bilinear"
     depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
-    batch_rows: int = 16
+    batch_rows: int = 1  # one row per record batch: a shuffled read decompresses one row (docs/shards.md)
     workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
     skip_missing: bool = False
     allow_overlap: bool = False
@@ -279,6 +279,12 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     if state_path.is_file():
         old = json.loads(state_path.read_text())
         old_opts = old.get("options", {})
+        if isinstance(old_opts.get("batch_rows"), int) and old_opts["batch_rows"] != cfg.batch_rows:
+            # Record batches group rows and change no cell: a dataset resumes with its own (16, the
+            # default before 1), so all its shards keep one layout.
+            log.info(f"{cfg.out}: resuming with its batch_rows {old_opts['batch_rows']} (not {cfg.batch_rows})")
+            cfg.batch_rows = old_opts["batch_rows"]
+            opts = cfg.fingerprint_options()
         if old_opts != opts:
             changed = sorted(k for k in set(opts) | set(old_opts) if opts.get(k) != old_opts.get(k))
             if changed == ["test_gt"] and old_opts.get("test_gt") == "raw" and opts["test_gt"] == "both":
@@ -372,7 +378,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
             )
             nulls: list[str] = []
             try:
-                step = max(cfg.batch_rows, cfg.workers)
+                step = max(cfg.batch_rows, 16, cfg.workers)  # frames per call; the file's batches are batch_rows
                 for j in range(0, len(keys), step):
                     nulls += w.add(keys[j : j + step])
                     bar.update(len(keys[j : j + step]))

@@ -18,6 +18,9 @@ pub const STREAM_SOURCE: u64 = 2;
 /// Stream of the loader's CutMix draws, one generator per target sample (keyed like
 /// [`sample_rng`], so switching CutMix on leaves every other draw as it was).
 pub const STREAM_CUTMIX: u64 = 3;
+/// Stream of the loader's quasi-random order (record batches permuted, then rows within a
+/// window of them), used only with `LoaderOptions::quasi_window` > 0.
+pub const STREAM_QUASI: u64 = 4;
 
 /// SplitMix64's finaliser: a bijective 64-bit mixer.
 #[inline]

@@ -127,7 +127,7 @@ impl Loader {
     #[pyo3(signature = (sources, batch_size, *, seed = 0, rank = 0, world_size = 1, shuffle = true,
                         drop_last = true, threads = 2, prefetch = 2, normalize = None, augment = None,
                         weights = None, output_size = None, cache_mb = 256, confidence = false,
-                        pairs = false))]
+                        pairs = false, quasi_window = 0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -147,6 +147,7 @@ impl Loader {
         cache_mb: usize,
         confidence: bool,
         pairs: bool,
+        quasi_window: usize,
     ) -> PyResult<Self> {
         let opts = LoaderOptions {
             batch_size,
@@ -164,6 +165,7 @@ impl Loader {
             cache_bytes: cache_mb << 20,
             confidence,
             pairs,
+            quasi_window,
         };
         let specs: Vec<SourceSpec> = sources
             .into_iter()

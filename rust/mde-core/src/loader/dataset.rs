@@ -301,6 +301,11 @@ impl Dataset {
     pub fn source_of(&self, row: u64) -> usize {
         self.sources.partition_point(|s| s.first <= row) - 1
     }
+    /// The record batch holding a row, as one number (file in the high half, batch in the low).
+    pub(super) fn block_of(&self, row: u64) -> u64 {
+        let l = self.locate(row);
+        ((l.file as u64) << 32) | l.batch as u64
+    }
     pub(super) fn locate(&self, row: u64) -> Loc {
         let source = self.source_of(row);
         let s = &self.sources[source];

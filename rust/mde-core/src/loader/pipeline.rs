@@ -43,6 +43,10 @@ pub struct LoaderOptions {
     /// (`image` the left view, [`Batch::image_right`] the right), sampled as rows are otherwise.
     /// Only the photometric block (one draw for both views) and the flip (a flip-swap) run.
     pub pairs: bool,
+    /// 0: a uniform shuffle. W > 0 (with `shuffle`): the quasi-random order, record batches
+    /// permuted and the rows of every W consecutive ones shuffled together, each rank taking a
+    /// contiguous run of it (see `sampler::quasi_order` for what it does to a batch's samples).
+    pub quasi_window: usize,
 }
 
 impl Default for LoaderOptions {
@@ -63,6 +67,7 @@ impl Default for LoaderOptions {
             cache_bytes: 256 << 20,
             confidence: false,
             pairs: false,
+            quasi_window: 0,
         }
     }
 }
@@ -278,10 +283,13 @@ impl Loader {
     /// The epoch's order over all ranks (a pure function of seed and epoch).
     pub fn global_order(&self, epoch: u64) -> Vec<Draw> {
         let sh = &self.shared;
-        sampler::global_order(&sh.space, &sh.counts, &sh.opts, epoch)
+        // A sample's record batch: its (left) row's file and batch.
+        let block_of = |id: u64| sh.ds.block_of(sh.rows_of(id).0);
+        sampler::global_order(&sh.space, &sh.counts, &sh.opts, epoch, &block_of)
     }
 
-    /// This rank's draws for an epoch: `order[rank::world_size]`, truncated to `num_samples`.
+    /// This rank's draws for an epoch: `order[rank::world_size]`, truncated to `num_samples`
+    /// (a contiguous run of the order in the quasi-random order).
     pub fn epoch_draws(&self, epoch: u64) -> Vec<Draw> {
         sampler::rank_draws(&self.global_order(epoch), &self.shared.opts, self.num_samples())
     }
@@ -407,18 +415,28 @@ impl Shared {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::loader::test_support::{opts, write_split};
+    use crate::loader::test_support::{opts, write_cell_split, write_split};
     use crate::shard::Compression;
 
     #[test]
     fn reads_every_codec_and_row() {
         let dir = tempfile::tempdir().unwrap();
-        for (ci, c) in [Compression::None, Compression::Lz4, Compression::Zstd]
-            .into_iter()
-            .enumerate()
+        // The last: uncompressed, each image and depth cell a zstd frame (the per-cell layout).
+        for (ci, c) in [
+            Compression::None,
+            Compression::Lz4,
+            Compression::Zstd,
+            Compression::None,
+        ]
+        .into_iter()
+        .enumerate()
         {
             let d = dir.path().join(format!("s{ci}"));
-            write_split(&d, 23, 10, 4, c, true);
+            if ci == 3 {
+                write_cell_split(&d, 23, 10, 4);
+            } else {
+                write_split(&d, 23, 10, 4, c, true);
+            }
             let l = Loader::new(
                 &[SourceSpec {
                     path: d.clone(),

@@ -155,8 +155,17 @@ impl Dataset {
         let (h, w) = self.size(row);
         let sf = &self.files[loc.file];
         let key = || self.key(row);
-        if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Image, &mut s.image)? {
+        let cell = if sf.image_zstd {
+            &mut s.encoded
+        } else {
+            &mut s.image
+        };
+        if !self.read_var(rt, loc.file, loc.batch, loc.row, Col::Image, cell)? {
             return Err(sherr(&sf.path, format!("{}: image is null", key())));
+        }
+        if sf.image_zstd {
+            unzstd(&s.encoded, h * w * 3, &mut s.image)
+                .map_err(|e| sherr(&sf.path, format!("{}: image: {e}", key())))?;
         }
         if s.image.len() != h * w * 3 {
             return Err(sherr(

@@ -5,7 +5,7 @@ use super::dataset::Dataset;
 use super::pairs::PairIndex;
 use super::pipeline::LoaderOptions;
 use crate::error::{CoreError, Result};
-use crate::rng::{STREAM_EPOCH, STREAM_SOURCE, below, keyed_rng};
+use crate::rng::{STREAM_EPOCH, STREAM_QUASI, STREAM_SOURCE, below, keyed_rng};
 
 /// One sample of an epoch: the global sample id (a row, or in pair mode a pair) and the index
 /// that seeds its augmentation (`row + repeat·total` for the `repeat`-th draw of an
@@ -139,8 +139,15 @@ pub(super) fn epoch_counts(ds: &Dataset, sp: &Space, opts: &LoaderOptions) -> Re
 }
 
 /// The epoch's order over all ranks: each source's rows (permuted and cycled when it is over-
-/// or undersampled), then the whole list permuted.
-pub(super) fn global_order(sp: &Space, counts: &[u64], opts: &LoaderOptions, epoch: u64) -> Vec<Draw> {
+/// or undersampled), then the whole list permuted, or with `quasi_window` > 0 put in the
+/// quasi-random order ([`quasi_order`]; `block_of` names the record batch of a sample).
+pub(super) fn global_order(
+    sp: &Space,
+    counts: &[u64],
+    opts: &LoaderOptions,
+    epoch: u64,
+    block_of: &dyn Fn(u64) -> u64,
+) -> Vec<Draw> {
     let total = sp.total;
     let mut out = Vec::with_capacity(counts.iter().sum::<u64>() as usize);
     for (si, s) in sp.spans.iter().enumerate() {
@@ -161,15 +168,56 @@ pub(super) fn global_order(sp: &Space, counts: &[u64], opts: &LoaderOptions, epo
             }
         }
     }
+    if opts.shuffle && opts.quasi_window > 0 {
+        return quasi_order(out, block_of, opts.quasi_window, opts.seed, epoch);
+    }
     if opts.shuffle {
         permute(&mut out, opts.seed, epoch, 0, STREAM_EPOCH);
     }
     out
 }
 
+/// The quasi-random order (FFCV's QUASI_RANDOM, adapted to record batches): the draws grouped
+/// by the record batch that holds them, the groups permuted, then the draws of every `window`
+/// consecutive groups permuted among themselves. A compressed batch is then decompressed about
+/// once per epoch, while its columns sit in the cache, instead of once per row.
+///
+/// Every draw still comes exactly once an epoch (the marginal is the shuffled order's), but
+/// the samples of one training batch come from at most `window` record batches: neighbouring
+/// frames of few drives, correlated, where a uniform shuffle mixes the whole split.
+fn quasi_order(
+    mut draws: Vec<Draw>,
+    block_of: &dyn Fn(u64) -> u64,
+    window: usize,
+    seed: u64,
+    epoch: u64,
+) -> Vec<Draw> {
+    // Sorted by (block, row, seed index): the grouping depends on the draws only, not on the
+    // order the sources produced them in.
+    draws.sort_by_key(|d| (block_of(d.row), d.row, d.seed_index));
+    let mut groups: Vec<&[Draw]> = draws
+        .chunk_by(|a, b| block_of(a.row) == block_of(b.row))
+        .collect();
+    permute(&mut groups, seed, epoch, 0, STREAM_QUASI);
+    let mut out = Vec::with_capacity(draws.len());
+    for (w, win) in groups.chunks(window).enumerate() {
+        let start = out.len();
+        for g in win {
+            out.extend_from_slice(g);
+        }
+        permute(&mut out[start..], seed, epoch, w as u64 + 1, STREAM_QUASI);
+    }
+    out
+}
+
 /// One rank's share of an epoch's order: `order[rank::world_size]`, truncated to `samples`
-/// so that every rank runs the same number of steps.
+/// so that every rank runs the same number of steps. In the quasi-random order a rank takes
+/// the contiguous run `order[rank·samples..(rank + 1)·samples]` instead: interleaved, every
+/// rank would read (and decompress) every record batch for a few of its rows.
 pub(super) fn rank_draws(order: &[Draw], opts: &LoaderOptions, samples: usize) -> Vec<Draw> {
+    if opts.shuffle && opts.quasi_window > 0 {
+        return order[opts.rank * samples..(opts.rank + 1) * samples].to_vec();
+    }
     (0..samples)
         .map(|i| order[opts.rank + i * opts.world_size])
         .collect()
@@ -208,6 +256,57 @@ mod tests {
         u.sort();
         u.dedup();
         assert_eq!(u.len(), 30);
+    }
+
+    #[test]
+    fn quasi_order_reads_record_batches_together() {
+        let dir = tempfile::tempdir().unwrap();
+        // 2 shards of 20 rows in batches of 4: row r is in record batch r / 4.
+        write_split(dir.path(), 40, 20, 4, Compression::None, false);
+        let src = [source(dir.path())];
+        let quasi = |rank, world_size, quasi_window| {
+            Loader::new(
+                &src,
+                LoaderOptions {
+                    rank,
+                    world_size,
+                    quasi_window,
+                    ..opts()
+                },
+            )
+            .unwrap()
+        };
+        let l = quasi(0, 1, 2);
+        let order = l.global_order(3);
+        let mut rows: Vec<u64> = order.iter().map(|d| d.row).collect();
+        // Each window of 8 draws is the 8 rows of two whole record batches, shuffled.
+        for win in rows.chunks(8) {
+            let mut blocks: Vec<u64> = win.iter().map(|r| r / 4).collect();
+            blocks.sort();
+            blocks.dedup();
+            assert_eq!(blocks.len(), 2, "{win:?}");
+            assert!(
+                blocks
+                    .iter()
+                    .all(|b| win.iter().filter(|r| *r / 4 == *b).count() == 4)
+            );
+        }
+        assert_ne!(
+            rows.chunks(4).map(|c| c[0] / 4).collect::<Vec<_>>(),
+            (0..10).collect::<Vec<_>>()
+        );
+        assert_eq!(order, l.global_order(3));
+        assert_ne!(order, l.global_order(4));
+        rows.sort();
+        assert_eq!(rows, (0..40).collect::<Vec<_>>(), "every row once an epoch");
+        // Ranks take contiguous runs of the same order: disjoint, whole record batches.
+        let halves: Vec<Vec<Draw>> = (0..2).map(|r| quasi(r, 2, 2).epoch_draws(3)).collect();
+        assert_eq!(halves.concat(), order);
+        // The window is an option of the order only: 0 is the uniform shuffle.
+        assert_eq!(
+            quasi(0, 1, 0).global_order(3),
+            Loader::new(&src, opts()).unwrap().global_order(3)
+        );
     }
 
     #[test]

@@ -2,8 +2,13 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
+
+use arrow_array::{BinaryArray, RecordBatch};
 
 use super::{LoaderOptions, SourceSpec};
+use crate::shard::codec::{DEPTH_ENCODING_KEY, IMAGE_ENCODING_KEY, RAW_ZSTD, ZSTD};
+use crate::shard::writer::samples_to_batch;
 use crate::shard::{Compression, Sample, ShardWriter, sample_schema};
 
 /// A row of an `h`×`w` frame with unit intrinsics: the fields the loader reads, the rest fixed.
@@ -43,13 +48,36 @@ pub(crate) fn write_split(
     c: Compression,
     depth: bool,
 ) {
+    write_split_with(dir, n, per_shard, per_batch, c, depth, false)
+}
+
+/// As [`write_split`] in an uncompressed file with every image and depth cell one zstd frame
+/// of its bytes (`image_encoding` = `zstd`, `depth_encoding` = `raw_zstd`).
+pub(crate) fn write_cell_split(dir: &Path, n: usize, per_shard: usize, per_batch: usize) {
+    write_split_with(dir, n, per_shard, per_batch, Compression::None, true, true)
+}
+
+fn write_split_with(
+    dir: &Path,
+    n: usize,
+    per_shard: usize,
+    per_batch: usize,
+    c: Compression,
+    depth: bool,
+    cells: bool,
+) {
     std::fs::create_dir_all(dir).unwrap();
     let (h, w) = (6usize, 8usize);
+    let mut meta = HashMap::new();
+    if cells {
+        meta.insert(IMAGE_ENCODING_KEY.to_string(), ZSTD.to_string());
+        meta.insert(DEPTH_ENCODING_KEY.to_string(), RAW_ZSTD.to_string());
+    }
     let mut entries = Vec::new();
     for (si, chunk) in (0..n).collect::<Vec<_>>().chunks(per_shard).enumerate() {
         let name = format!("part-{si:05}.arrow");
         let p = dir.join(&name);
-        let mut wr = ShardWriter::create(&p, sample_schema(depth, HashMap::new()), c).unwrap();
+        let mut wr = ShardWriter::create(&p, sample_schema(depth, meta.clone()), c).unwrap();
         for b in chunk.chunks(per_batch) {
             let rows: Vec<Sample> = b
                 .iter()
@@ -64,7 +92,24 @@ pub(crate) fn write_split(
                     )
                 })
                 .collect();
-            wr.write_samples(&rows).unwrap();
+            if cells {
+                let b = samples_to_batch(&rows, wr.schema()).unwrap();
+                let frame = |v: &[u8]| zstd::bulk::compress(v, 1).unwrap();
+                let image = BinaryArray::from_iter_values(rows.iter().map(|r| frame(&r.image)));
+                let depth = BinaryArray::from_iter(rows.iter().map(|r| {
+                    r.depth
+                        .as_ref()
+                        .map(|d| frame(&d.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()))
+                }));
+                let mut cols = b.columns().to_vec();
+                let n = cols.len();
+                cols[n - 2] = Arc::new(image);
+                cols[n - 1] = Arc::new(depth);
+                wr.write(&RecordBatch::try_new(wr.schema().clone(), cols).unwrap())
+                    .unwrap();
+            } else {
+                wr.write_samples(&rows).unwrap();
+            }
         }
         let rows = wr.finish().unwrap();
         let bytes = std::fs::metadata(&p).unwrap().len();

@@ -6,7 +6,7 @@
 
 use crate::error::{CoreError, Result};
 use crate::shard::Compression;
-pub use crate::shard::schema::{CONFIDENCE_ENCODING_KEY, DEPTH_ENCODING_KEY};
+pub use crate::shard::schema::{CONFIDENCE_ENCODING_KEY, DEPTH_ENCODING_KEY, IMAGE_ENCODING_KEY};
 
 /// Metres → KITTI units: `round(d·256)` (half away from zero) clamped to [1, 65535] for finite
 /// d > 0, else 0. Branch-free and without libm (`round` is a call on baseline x86_64), so a
@@ -49,8 +49,12 @@ pub const DXDY_ZIGZAG_BYTEPLANES: &str = "dxdy_zigzag_byteplanes";
 /// compress maps in parallel, which Arrow's IPC writer cannot. The frames are plain zstd:
 /// `pyarrow.Codec("zstd").decompress(cell, decompressed_size=2·H·W)` opens them.
 pub const DXDY_ZIGZAG_BYTEPLANES_ZSTD: &str = "dxdy_zigzag_byteplanes_zstd";
-/// A `confidence` cell that is one zstd frame of the H·W bytes.
+/// A `confidence` (or `image`) cell that is one zstd frame of its raw bytes.
 pub const ZSTD: &str = "zstd";
+/// [`RAW`] in one zstd frame per cell: sparse GT depth, which the planar predictor does not
+/// suit. Read by the loader only; no mde writer produces it (the per-cell candidate of
+/// `tools/bench_loader.py`).
+pub const RAW_ZSTD: &str = "raw_zstd";
 
 /// zstd level of per-cell frames: on the planar residuals level 1 is both smaller and faster
 /// than the default 3 on noisy maps, and within 6 % of its size on smooth ones.
@@ -60,6 +64,7 @@ pub const PSEUDO_ZSTD_LEVEL: i32 = 1;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DepthEncoding {
     Raw,
+    RawZstd,
     VDelta,
     DxDyZigzag,
     DxDyZigzagZstd,
@@ -78,6 +83,7 @@ impl DepthEncoding {
     pub fn from_metadata(value: Option<&str>) -> std::result::Result<Self, String> {
         match value {
             None | Some(RAW) => Ok(Self::Raw),
+            Some(RAW_ZSTD) => Ok(Self::RawZstd),
             Some(VDELTA_BYTEPLANES) => Ok(Self::VDelta),
             Some(DXDY_ZIGZAG_BYTEPLANES) => Ok(Self::DxDyZigzag),
             Some(DXDY_ZIGZAG_BYTEPLANES_ZSTD) => Ok(Self::DxDyZigzagZstd),
@@ -90,6 +96,7 @@ impl DepthEncoding {
     pub fn name(self) -> &'static str {
         match self {
             Self::Raw => RAW,
+            Self::RawZstd => RAW_ZSTD,
             Self::VDelta => VDELTA_BYTEPLANES,
             Self::DxDyZigzag => DXDY_ZIGZAG_BYTEPLANES,
             Self::DxDyZigzagZstd => DXDY_ZIGZAG_BYTEPLANES_ZSTD,
@@ -107,7 +114,7 @@ impl DepthEncoding {
         scratch: &mut Vec<u8>,
     ) -> Result<()> {
         let n = height * width;
-        let bytes = if self == Self::DxDyZigzagZstd {
+        let bytes = if matches!(self, Self::DxDyZigzagZstd | Self::RawZstd) {
             unzstd(bytes, 2 * n, scratch)?;
             &scratch[..]
         } else {
@@ -122,7 +129,7 @@ impl DepthEncoding {
         }
         out.resize(n, 0); // every value is written below: no clearing pass
         match self {
-            Self::Raw => {
+            Self::Raw | Self::RawZstd => {
                 for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
                     *o = u16::from_le_bytes([c[0], c[1]]);
                 }
@@ -142,6 +149,17 @@ pub fn confidence_is_zstd(value: Option<&str>) -> std::result::Result<bool, Stri
         Some(ZSTD) => Ok(true),
         Some(other) => Err(format!(
             "unknown confidence encoding {other:?} (written by a newer mde?)"
+        )),
+    }
+}
+
+/// Whether `image` cells are zstd frames, from a shard's [`IMAGE_ENCODING_KEY`] metadata.
+pub fn image_is_zstd(value: Option<&str>) -> std::result::Result<bool, String> {
+    match value {
+        None => Ok(false),
+        Some(ZSTD) => Ok(true),
+        Some(other) => Err(format!(
+            "unknown image encoding {other:?} (written by a newer mde?)"
         )),
     }
 }

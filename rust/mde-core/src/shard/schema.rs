@@ -26,6 +26,11 @@ pub const MDE_METADATA_KEY: &str = "mde";
 pub const DEPTH_ENCODING_KEY: &str = "depth_encoding";
 /// Schema-metadata key saying how `confidence` cells are stored; absent means raw H·W bytes.
 pub const CONFIDENCE_ENCODING_KEY: &str = "confidence_encoding";
+/// Schema-metadata key saying how `image` cells are stored; absent means raw H·W·3 bytes.
+/// `zstd` (one zstd frame per cell, in a file without Arrow body compression) is read by the
+/// loader only: the per-cell candidate of `tools/bench_loader.py`, which no mde writer
+/// produces (docs/shards.md, "Random access").
+pub const IMAGE_ENCODING_KEY: &str = "image_encoding";
 
 /// Column names, shared by both shard kinds where they overlap.
 pub mod col {

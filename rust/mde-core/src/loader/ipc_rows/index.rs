@@ -169,6 +169,13 @@ pub(crate) fn parse_shard(path: &Path) -> Result<ShardFile> {
             .map(String::as_str),
     )
     .map_err(|e| sherr(path, e))?;
+    let image_zstd = crate::shard::codec::image_is_zstd(
+        schema
+            .metadata()
+            .get(crate::shard::schema::IMAGE_ENCODING_KEY)
+            .map(String::as_str),
+    )
+    .map_err(|e| sherr(path, e))?;
     let blocks = footer
         .recordBatches()
         .ok_or_else(|| sherr(path, "footer lists no record batches"))?;
@@ -205,6 +212,7 @@ pub(crate) fn parse_shard(path: &Path) -> Result<ShardFile> {
         has,
         depth_encoding,
         confidence_zstd,
+        image_zstd,
     })
 }
 

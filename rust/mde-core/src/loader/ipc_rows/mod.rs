@@ -114,6 +114,8 @@ pub(crate) struct ShardFile {
     pub depth_encoding: DepthEncoding,
     /// Whether `confidence` cells are zstd frames (the shard's `confidence_encoding`).
     pub confidence_zstd: bool,
+    /// Whether `image` cells are zstd frames (the shard's `image_encoding`).
+    pub image_zstd: bool,
 }
 
 impl ShardFile {
