@@ -476,13 +476,31 @@ def test_mixing_weights(tmp_path):
 
 def test_codecs_give_identical_batches(tmp_path):
     out = []
-    for c in (None, "lz4", "zstd"):
-        write_split(tmp_path / str(c), 30, H, W, shard_rows=10, batch_rows=4, compression=c)
-        out.append(list(ShardLoader(tmp_path / str(c), 6, augment="student", cache_mb=1)))
+    # Arrow body compression in 4-row and 1-row record batches, and per-cell zstd frames.
+    for c, rows, cells in ((None, 4, False), ("lz4", 4, False), ("zstd", 4, False), ("zstd", 1, False),
+                           (None, 4, True)):
+        d = tmp_path / f"{c}-{rows}-{cells}"
+        write_split(d, 30, H, W, shard_rows=10, batch_rows=rows, compression=c, cell_zstd=cells, null_depth_every=7)
+        out.append(list(ShardLoader(d, 6, augment="student", cache_mb=1)))
     assert len(out[0]) == 5
     for other in out[1:]:
         for x, y in zip(out[0], other, strict=True):
             assert x["keys"] == y["keys"] and np.array_equal(x["image"], y["image"]) and np.array_equal(x["depth"], y["depth"])
+
+
+def test_quasi_random_order_keeps_the_epoch_and_groups_record_batches(tmp_path):
+    d = tmp_path / "q"
+    write_split(d, 40, H, W, shard_rows=20, batch_rows=4)  # row r in record batch r // 4
+    uniform = ShardLoader(d, 4).epoch_indices(2)
+    rows = ShardLoader(d, 4, quasi_window=2).epoch_indices(2)
+    assert sorted(rows.tolist()) == list(range(40)) and not np.array_equal(rows, uniform)
+    for win in rows.reshape(5, 8):  # each 8 draws: the rows of two whole record batches
+        blocks, counts = np.unique(win // 4, return_counts=True)
+        assert len(blocks) == 2 and (counts == 4).all()
+    halves = [ShardLoader(d, 4, quasi_window=2, rank=r, world_size=2).epoch_indices(2) for r in (0, 1)]
+    assert np.array_equal(np.concatenate(halves), rows)  # ranks: contiguous runs of one order
+    with pytest.raises(ValueError, match="quasi_window"):
+        ShardLoader(d, 4, quasi_window=-1)
 
 
 def test_state_dict_resume_and_start_batch(split):
