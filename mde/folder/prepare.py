@@ -26,7 +26,7 @@ from mde.folder import checks
 from mde.folder.layout import Sequence, scan_root
 from mde.folder.plan import DEPTH_PNG, LIDAR, FolderPlan, GtChoice, RowSource, plan_folder
 from mde.format import PREPARE_STATE
-from mde.format.splitwriter import PlannedSplit, check_resume, write_splits
+from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call, write_splits
 from mde.runlock import hold
 
 __all__ = ["FolderPrepareConfig", "prepare_folder", "LAYOUT"]
@@ -56,7 +56,7 @@ class FolderPrepareConfig:
     image_filter: Literal["bilinear", "area"] = "bilinear"
     depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
-    batch_rows: int = 16
+    batch_rows: int = DEFAULT_BATCH_ROWS
     workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
     allow_overlap: bool = False
     progress: bool = True
@@ -189,5 +189,5 @@ def _prepare(cfg: FolderPrepareConfig) -> dict[str, Any]:
     frames_tsv = ["sequence\tframe\tstem"] + [f"{s.name}\t{f.frame}\t{f.stem}" for s in seqs for f in s.frames]
     return write_splits(
         cfg.out, plan.splits, state={"options": opts, **info}, manifest_meta=manifest_meta, open_shard=open_shard,
-        compression=cfg.compression, shard_rows=cfg.shard_rows, step=max(cfg.batch_rows, cfg.workers),
+        compression=cfg.compression, shard_rows=cfg.shard_rows, step=frames_per_call(cfg.batch_rows, cfg.workers),
         progress=cfg.progress, desc="prepare-folder", extra_lists={"lists/frames.tsv": frames_tsv})

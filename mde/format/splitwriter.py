@@ -69,6 +69,17 @@ def read_state(state_path: Path) -> dict[str, Any] | None:
     return old
 
 
+# One row per record batch: a shuffled read decompresses one row, not its 16 neighbours
+# (docs/shards.md, "Record batches"; measured by tools/bench_loader.py).
+DEFAULT_BATCH_ROWS = 1
+
+
+def frames_per_call(batch_rows: int, workers: int) -> int:
+    """Frames handed to the Rust writer per call: enough for its workers to share, whatever the
+    file's record batches hold."""
+    return max(batch_rows, 16, workers)
+
+
 def check_resume(out: Path, state_path: Path, opts: dict[str, Any],
                  allowed: Callable[[list[str], dict[str, Any], dict[str, Any]], bool] | None = None) -> None:
     """Refuse to resume ``out`` with options that change its bytes (``allowed(changed, old, new)``

@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 from mde.errors import InputError, MissingInputError
 from mde.format import PREPARE_STATE
-from mde.format.splitwriter import PlannedSplit, check_resume
+from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split, subset_frames
 from mde.runlock import hold
 
@@ -54,7 +54,7 @@ class PrepareConfig:
     image_filter: Literal["bilinear", "area"] = "bilinear"
     depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
-    batch_rows: int = 16
+    batch_rows: int = DEFAULT_BATCH_ROWS
     workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
     skip_missing: bool = False
     allow_overlap: bool = False
@@ -248,6 +248,14 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     _check_calibration(cfg, plans)
 
     opts = cfg.fingerprint_options()
+    state_path = cfg.out / PREPARE_STATE
+    old_opts = json.loads(state_path.read_text()).get("options", {}) if state_path.is_file() else {}
+    if isinstance(old_opts.get("batch_rows"), int) and old_opts["batch_rows"] != cfg.batch_rows:
+        # Record batches group rows and change no cell: a dataset resumes with its own (16, the
+        # default before 1), so all its shards keep one layout.
+        log.info(f"{cfg.out}: resuming with its batch_rows {old_opts['batch_rows']} (not {cfg.batch_rows})")
+        cfg.batch_rows = old_opts["batch_rows"]
+        opts = cfg.fingerprint_options()
     check_resume(cfg.out, cfg.out / PREPARE_STATE, opts, _adds_annotated_test)
 
     missing = find_missing(cfg, plans)
@@ -296,7 +304,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
         open_shard=open_shard,
         compression=cfg.compression,
         shard_rows=cfg.shard_rows,
-        step=max(cfg.batch_rows, cfg.workers),
+        step=frames_per_call(cfg.batch_rows, cfg.workers),
         progress=cfg.progress,
         desc="prepare-kitti",
         extra_lists={"missing.txt": [f"{s}\t{k}" for s, ks in skipped.items() for k in ks]},
