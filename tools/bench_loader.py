@@ -19,10 +19,10 @@ shard and PNG file evicted (``posix_fadvise(DONTNEED)``) before each measured ep
 
 The candidates (issue 24), at one thread, with bytes on disk beside them: ``zstd16`` (zstd-1
 over 16-row record batches: a random row decompresses its whole batch), ``zstd1`` (1-row record
-batches, Arrow-transparent), ``cell`` (each image and depth cell one zstd-1 frame in an
-uncompressed file: a per-cell prototype only the Rust loader reads), ``quasi`` (``zstd16`` read
-in the quasi-random order, ``quasi_window`` record batches at a time, with a cache holding that
-window) and ``uncompressed``. The headline ``threads_N_speedup``, ``per_core_speedup``,
+batches, Arrow-transparent), ``lz4_1`` (the same in lz4: faster to decode, larger), ``cell``
+(each image and depth cell one zstd-1 frame in an uncompressed file: a per-cell prototype only
+the Rust loader reads), ``quasi`` (``zstd16`` read in the quasi-random order, ``quasi_window``
+record batches at a time, with a cache holding that window) and ``uncompressed``. The headline ``threads_N_speedup``, ``per_core_speedup``,
 ``cpu_per_sample_speedup`` and ``out_of_page_cache_*`` are prepare-kitti's default format
 against the PNG DataLoader; ``zstd_cached_*_speedup`` the same format with the bench's small
 data held in the default 256 MB cache. Prints a table; the LAST line is one JSON object.
@@ -142,6 +142,7 @@ def formats(default_rows: int) -> dict[str, tuple[str, dict]]:
     """name → (label, write_split options)."""
     out = {f"zstd{r}": (f"zstd-{ZSTD_LEVEL}, {r}-row record batches", {"compression": "zstd", "batch_rows": r})
            for r in sorted({16, 1, default_rows}, reverse=True)}
+    out["lz4_1"] = ("lz4, 1-row record batches", {"compression": "lz4", "batch_rows": 1})
     out["cell"] = ("per-cell zstd-1 frames, uncompressed Arrow (prototype)", {"cell_zstd": True, "batch_rows": 16})
     out["uncompressed"] = ("uncompressed, 16-row record batches", {"batch_rows": 16})
     return out
@@ -163,7 +164,8 @@ def plan_runs(head: str, args: argparse.Namespace, quasi_cache: int) -> list[tup
     thread, the default format (the headline), cached and uncompressed at every count."""
     t1 = args.threads[:1]
     runs = [("zstd16", "zstd16", args.cache_mb, 0, t1), ("zstd1", "zstd1", args.cache_mb, 0, t1),
-            ("cell", "cell", args.cache_mb, 0, t1), ("quasi", "zstd16", quasi_cache, args.quasi_window, t1)]
+            ("lz4_1", "lz4_1", args.cache_mb, 0, t1), ("cell", "cell", args.cache_mb, 0, t1),
+            ("quasi", "zstd16", quasi_cache, args.quasi_window, t1)]
     if head not in [r[0] for r in runs]:
         runs.insert(0, (head, head, args.cache_mb, 0, t1))
     runs = [(*r[:4], args.threads) if r[0] == head else r for r in runs]

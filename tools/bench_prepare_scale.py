@@ -33,6 +33,7 @@ from bench_prepare import DATE, replicate
 THESIS_IMAGES = {"labeled": 5790, "unlabeled": 34736, "val": 5790, "test": 697, "test-annotated": 652}
 PSEUDO_MAPS = 34736
 CORES = (2, 8, 16)
+TEST_FRAMES = 300  # native test images timed (the Eigen split has 697 + 652)
 
 
 def _lists(raw: Path, tmp: Path, train_drives: list[str], test_drives: list[str], test_frames: int) -> tuple[Path, Path]:
@@ -132,7 +133,7 @@ def bench_scale(frames: int, rendered: int, workers: int, sample: Path, pseudo_m
         world_drives = info.drives
         train_per_copy = 3 * per_drive  # 3 train drives, 1 test drive
         copies = math.ceil(frames / train_per_copy)
-        test_copies = max(1, math.ceil(96 / per_drive))
+        test_copies = max(1, math.ceil(TEST_FRAMES / per_drive))
         raw = replicate(tmp / "world", tmp / "raw", max(copies, test_copies))
         all_drives = _drives(raw)
         # A copy's drive number is the world's + 100·k: the last world drive's copies are the test drives.
