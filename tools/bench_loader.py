@@ -26,7 +26,7 @@ record batches at a time, with a cache holding that window) and ``uncompressed``
 ``cpu_per_sample_speedup`` and ``out_of_page_cache_*`` are prepare-kitti's default format
 against the PNG DataLoader; ``zstd_cached_*_speedup`` the same format with the bench's small
 data held in the default 256 MB cache. Prints a table; the LAST line is one JSON object.
-Default size: a few hundred 256×512 frames, about ten minutes on 2 shared cores; ``--quick`` is
+Default size: a few hundred 256×512 frames, a few minutes on 2 shared cores; ``--quick`` is
 a smaller run.
 """
 
