@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from mde import __version__
+from mde.argtypes import image_size
 from mde.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -72,18 +73,6 @@ denied, 130 interrupted (rerun to resume). See the README.
 """
 
 
-def _size(s: str) -> tuple[int, int] | None:
-    if s in ("native", "none"):
-        return None
-    try:
-        h, w = (int(x) for x in s.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW like 256x512 or 'native', got {s!r}") from None
-    if h < 1 or w < 1:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {s!r}")
-    return h, w
-
-
 def _lines(path: str) -> list[str]:
     p = Path(path)
     if not p.is_file():
@@ -100,7 +89,7 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="output dataset directory")
     p.add_argument("--train-split", default="eigen-bts", help=f"bundled name ({names}) or a file of `<date>/<drive> <frame> <l|r>` lines (default eigen-bts)")
     p.add_argument("--test-split", default="eigen", help="bundled name or file (default eigen: the 697 Eigen test frames)")
-    p.add_argument("--image-size", type=_size, default=(256, 512), help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
+    p.add_argument("--image-size", type=image_size, default=(256, 512), help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
     p.add_argument("--labeled-ratio", default="1:6", help="labeled : unlabeled frames (default 1:6, the thesis's ratio)")
     p.add_argument("--seed", type=int, default=0, help="seed of the labeled/unlabeled/val partition (default 0)")
     p.add_argument("--subset", type=float, default=None, metavar="FRACTION",
@@ -128,6 +117,7 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
 
 
 def _run_prepare(a: argparse.Namespace) -> int:
+    from mde.format.splitwriter import summary_line
     from mde.kitti.prepare import PrepareConfig, prepare
 
     cfg = PrepareConfig(
@@ -139,9 +129,7 @@ def _run_prepare(a: argparse.Namespace) -> int:
         allow_overlap=a.allow_overlap, progress=a.progress,
     )
     s = prepare(cfg)
-    counts = ", ".join(f"{k} {v}" for k, v in s["counts"].items())
-    rate = f" at {s['images_per_s']:.1f} images/s" if s["images_per_s"] else ""
-    print(f"prepared {s['out']}: {counts} images; built {s['built_images']}{rate}, reused {s['reused_shards']} shards")
+    print(summary_line(s))
     for k, v in s["missing_gt"].items():
         print(f"  {k}: {v} test frames have no GT of this kind (left out, listed in its manifest; evaluation reports them)")
     for k, v in s["null_depth"].items():

@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+from mde.argtypes import image_size
 from mde.errors import EXIT_OK
 
 DESCRIPTION = """\
@@ -34,12 +35,6 @@ Exit codes: 0 done, 2 bad input or options (the message names the file), 3 missi
 """
 
 
-def _size(s: str) -> tuple[int, int] | None:
-    from mde.cli import _size as parse
-
-    return parse(s)
-
-
 def _entries(s: str) -> list[str]:
     """``a,b/0003`` or ``@FILE`` (one entry per line, # comments)."""
     if s.startswith("@"):
@@ -56,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     lists = "comma-separated SEQ or SEQ/FRAME entries, or @FILE with one per line"
     p.add_argument("--root", required=True, type=Path, help="the dataset folder (holds <sequence>/calib.json, image/, ...)")
     p.add_argument("--out", required=True, type=Path, help="output dataset directory")
-    p.add_argument("--image-size", type=_size, default=(256, 512),
+    p.add_argument("--image-size", type=image_size, default=(256, 512),
                    help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
     p.add_argument("--labeled-ratio", default="1:6",
                    help="labeled : unlabeled frames of the seeded partition (default 1:6, the thesis's); a val "
@@ -91,6 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(a: argparse.Namespace) -> int:
     from mde.folder.prepare import FolderPrepareConfig, prepare_folder
+    from mde.format.splitwriter import summary_line
 
     cfg = FolderPrepareConfig(
         root=a.root, out=a.out, image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed,
@@ -101,9 +97,7 @@ def run(a: argparse.Namespace) -> int:
         allow_overlap=a.allow_overlap, progress=a.progress,
     )
     s = prepare_folder(cfg)
-    counts = ", ".join(f"{k} {v}" for k, v in s["counts"].items())
-    rate = f" at {s['images_per_s']:.1f} images/s" if s["images_per_s"] else ""
-    print(f"prepared {s['out']}: {counts} images; built {s['built_images']}{rate}, reused {s['reused_shards']} shards")
+    print(summary_line(s))
     for k, v in s["missing_gt"].items():
         print(f"  {k}: {v} test frames have no GT (left out, listed in its manifest as missing_gt_keys)")
     for k, v in s["null_depth"].items():

@@ -247,3 +247,10 @@ def _clean_stale(d: Path, keep: set[str]) -> None:
             continue
         if ".tmp" in f.name or (f.suffix == ".arrow" and f.name not in keep):
             f.unlink(missing_ok=True)
+
+
+def summary_line(s: dict[str, Any]) -> str:
+    """The one-line account of a :func:`write_splits` summary that both prepare commands print."""
+    counts = ", ".join(f"{k} {v}" for k, v in s["counts"].items())
+    rate = f" at {s['images_per_s']:.1f} images/s" if s["images_per_s"] else ""
+    return f"prepared {s['out']}: {counts} images; built {s['built_images']}{rate}, reused {s['reused_shards']} shards"

@@ -1,0 +1,19 @@
+"""argparse value types shared by the commands' argument wiring (``mde.cli`` and the packages
+that mount their own commands), so no package imports the CLI on top for them."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def image_size(s: str) -> tuple[int, int] | None:
+    """``HxW`` (positive integers), or ``native``/``none`` for the source's own size (None)."""
+    if s in ("native", "none"):
+        return None
+    try:
+        h, w = (int(x) for x in s.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW like 256x512 or 'native', got {s!r}") from None
+    if h < 1 or w < 1:
+        raise argparse.ArgumentTypeError(f"size must be positive, got {s!r}")
+    return h, w
