@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use super::{MAX_IMAGE_PIXELS_ENV, Rgb8, decode_rgb8, max_image_pixels, read_bytes};
+use super::{Rgb8, check_declared_pixels, decode_rgb8, max_image_pixels, read_bytes};
 use crate::error::{CoreError, Result};
 
 /// Decode a baseline or progressive JPEG to RGB8 (grey is replicated, CMYK converted), with
@@ -27,16 +27,7 @@ fn decode_jpeg_limited(path: &Path, bytes: &[u8], max_pixels: u64) -> Result<Rgb
     let (w, h) = dec
         .dimensions()
         .ok_or_else(|| CoreError::format(path, "corrupt JPEG: no frame header"))?;
-    let pixels = (w as u64) * (h as u64);
-    if pixels > max_pixels {
-        return Err(CoreError::format(
-            path,
-            format!(
-                "JPEG declares {w}x{h} = {pixels} pixels, over the limit of {max_pixels} \
-                 (set {MAX_IMAGE_PIXELS_ENV} to allow larger images)"
-            ),
-        ));
-    }
+    check_declared_pixels(path, "JPEG", w as u64, h as u64, max_pixels)?;
     let data = dec.decode().map_err(bad)?;
     if data.len() != 3 * w * h {
         return Err(CoreError::format(

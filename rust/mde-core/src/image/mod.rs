@@ -65,6 +65,22 @@ fn decode(path: &Path, bytes: &[u8]) -> Result<(png::OutputInfo, Vec<u8>)> {
     decode_limited(path, bytes, max_image_pixels()?)
 }
 
+/// The image's header-declared size against the pixel limit, before anything is allocated for
+/// it (PNG and JPEG alike).
+pub(crate) fn check_declared_pixels(path: &Path, kind: &str, w: u64, h: u64, max_pixels: u64) -> Result<()> {
+    let pixels = w.saturating_mul(h);
+    if pixels > max_pixels {
+        return Err(CoreError::format(
+            path,
+            format!(
+                "{kind} declares {w}x{h} = {pixels} pixels, over the limit of {max_pixels} \
+                 (set {MAX_IMAGE_PIXELS_ENV} to allow larger images)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// [`decode`] with an explicit pixel limit, checked against the header's declared size before
 /// the image buffer is allocated.
 fn decode_limited(path: &Path, bytes: &[u8], max_pixels: u64) -> Result<(png::OutputInfo, Vec<u8>)> {
@@ -74,16 +90,7 @@ fn decode_limited(path: &Path, bytes: &[u8], max_pixels: u64) -> Result<(png::Ou
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(bad)?;
     let (w, h) = (reader.info().width, reader.info().height);
-    let pixels = u64::from(w) * u64::from(h);
-    if pixels > max_pixels {
-        return Err(CoreError::format(
-            path,
-            format!(
-                "PNG declares {w}x{h} = {pixels} pixels, over the limit of {max_pixels} \
-                 (set {MAX_IMAGE_PIXELS_ENV} to allow larger images)"
-            ),
-        ));
-    }
+    check_declared_pixels(path, "PNG", u64::from(w), u64::from(h), max_pixels)?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| CoreError::format(path, "PNG too large"))?;
