@@ -210,7 +210,7 @@ def _who(h: dict[str, Any]) -> str:
 
 
 def _is_rank0() -> bool:
-    from mde.train.ddp import env_world  # os-only module: no torch import
+    from mde.rank import env_world  # os-only module: no torch import
 
     return env_world().main
 

@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.filterwarnings("ignore::mde.model.wasp.WaspRateWarning
 
 from mde.cli import main as mde_main  # noqa: E402
 from mde.errors import EXIT_BAD_INPUT, InputError  # noqa: E402
-from mde.train import checkpoint as C  # noqa: E402
+from mde.format import checkpoint as C  # noqa: E402
 
 TINY = ["data.input_size=null", "train.epochs=1", "train.steps_per_epoch=2", "data.val_limit=4",
         "pseudo.batch_size=4", "pseudo.shard_rows=8", "train.progress=false",

@@ -651,7 +651,7 @@ def make_stand_in_checkpoint(path: Path, generation: int, name=None, input_size=
             "input_size": list(input_size), "generation": generation}
     if name:
         ckpt["name"] = name
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     save_atomic(ckpt, path)
     return path
@@ -686,7 +686,7 @@ def test_predictor_resizes_normalises_and_flips(stand_in_factory, tmp_path):
     rgb = np.random.default_rng(0).integers(0, 256, (75, 250, 3), dtype=np.uint8)
     # reference pipeline, written out by hand
     model = _stand_in_module()(4)
-    from mde.train.checkpoint import load as load_checkpoint
+    from mde.format.checkpoint import load as load_checkpoint
 
     model.load_state_dict(load_checkpoint(ck)["model"])
     model.eval()
@@ -852,7 +852,7 @@ def test_predict_and_evaluate_with_real_model(real_shard, tmp_path):
     from mde.eval.evaluate import evaluate
     from mde.eval.predict import predict
     from mde.eval.predictor import load_predictor
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # WASP rate warnings at this tiny input size

@@ -26,7 +26,7 @@ SIZE = (64, 128)
 def _checkpoint(path: Path, name: str):
     """Save an untrained ``name`` at 64×128 as a checkpoint; returns the path and the (eval) network."""
     from mde.model import create
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # WASP rate warnings at this tiny input size

@@ -368,7 +368,7 @@ def b0_checkpoint(tmp_path_factory) -> Path:
     import torch
 
     from mde.model import ModelConfig, create_from_config
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     path = tmp_path_factory.mktemp("ckpt") / "b0.safetensors"
     with warnings.catch_warnings():
@@ -433,7 +433,7 @@ def test_pillow_uses_the_same_limit(b0_checkpoint, tmp_path, capsys):
 def _bad_weights_checkpoint(path: Path, value: float) -> Path:
     import torch
 
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     w = torch.ones(3, 3)
     w[1, 2] = value
@@ -563,7 +563,7 @@ def test_checkpoint_metadata_of_the_wrong_type_or_size_is_refused(field, value, 
 
     import torch
 
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     ck = tmp_path / "meta.safetensors"
     meta = {"model_config": {"name": "effnet-b0-wasp"}, "model": {"w": torch.zeros(2)}, "input_size": [32, 64],

@@ -273,7 +273,7 @@ def test_hybrid_trains_from_the_cli_logs_its_terms_and_resumes_bitwise(tiny_data
     ref = tmp_path / "ref"
     train(TrainJob(config=full, sources=sources, out=ref, val_data=tiny_data))
     assert (b / "history.jsonl").read_bytes() == (ref / "history.jsonl").read_bytes()
-    from mde.train import checkpoint as ckpt_io
+    from mde.format import checkpoint as ckpt_io
 
     sa, sr = ckpt_io.load(b / "checkpoint.safetensors")["model"], ckpt_io.load(ref / "checkpoint.safetensors")["model"]
     assert all(torch.equal(sa[k], sr[k]) for k in sr)

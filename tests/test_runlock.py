@@ -257,7 +257,7 @@ def _train_argv(data: Path, out: Path, *extra: str) -> list[str]:
 @torch_needed
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_full_disk_during_a_checkpoint_write_exits_5_and_resume_completes(tiny_data, tmp_path, monkeypatch, capsys):
-    from mde.train.checkpoint import load
+    from mde.format.checkpoint import load
 
     out = tmp_path / "t"
     ck = out / "checkpoint.safetensors"

@@ -151,7 +151,7 @@ def test_train_checkpoint_contract_history_and_bitwise_resume(tiny_data, tmp_pat
     assert (tmp_path / "a" / "history.jsonl").read_text() == (tmp_path / "b" / "history.jsonl").read_text()
 
     # The checkpoint is a model file for mde.eval (predictor contract) and keeps the resume state.
-    from mde.train.checkpoint import load as load_checkpoint
+    from mde.format.checkpoint import load as load_checkpoint
 
     ck = load_checkpoint(tmp_path / "a" / "checkpoint.safetensors")
     for k in ("model_config", "model", "input_size", "name", "generation", "optimizer", "scheduler", "rng",
@@ -243,7 +243,7 @@ def test_sigterm_finishes_the_step_checkpoints_and_resumes(tiny_data, tmp_path):
     assert "rerun the command with --resume to continue" in err  # the same command (no --resume) would refuse
     prog = read_json(out / "progress.json")
     assert 2 <= prog["step"] < 9 and not prog["complete"]
-    from mde.train.checkpoint import load as load_checkpoint
+    from mde.format.checkpoint import load as load_checkpoint
 
     ck = load_checkpoint(out / "checkpoint.safetensors")
     assert ck["step"] == prog["step"] and not ck["complete"]

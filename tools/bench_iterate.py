@@ -58,7 +58,7 @@ def save_random_teacher(model: str, size: tuple[int, int], path: Path) -> Path:
     import torch
 
     from mde.model import create
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
 
     torch.manual_seed(0)
     m = create(model)
@@ -73,7 +73,7 @@ def plain_pseudo_label(teacher: Path, pngs: list[Path], out: Path, batch: int) -
     from PIL import Image
 
     from mde.model import create_from_config
-    from mde.train.checkpoint import load
+    from mde.format.checkpoint import load
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

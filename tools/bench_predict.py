@@ -40,7 +40,7 @@ import torch
 
 from mde.deploy.export import export_onnx
 from mde.model import create, list_models
-from mde.train.checkpoint import save_atomic
+from mde.format.checkpoint import save_atomic
 
 
 def _log(msg: str) -> None:

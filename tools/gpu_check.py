@@ -273,7 +273,7 @@ def section_pseudo_label(s: dict[str, Any], work: Path) -> dict[str, Any]:
     import torch
 
     from mde.model import create
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
     from mde.train.pseudo import PseudoJob, pseudo_label
 
     dev = _setup(s)

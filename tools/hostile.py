@@ -81,7 +81,7 @@ def build_fixture(root: Path) -> Fixture:
     import torch
 
     from mde.model import ModelConfig, create_from_config
-    from mde.train.checkpoint import save_atomic
+    from mde.format.checkpoint import save_atomic
     from mde.train.demo import make_dataset
 
     data = make_dataset(root / "base", drives=4, frames=4, image_size=(32, 64), seed=5)

@@ -1,7 +1,7 @@
 """Run a trained checkpoint on native RGB frames.
 
 Checkpoint contract (written by the training code, or by anyone with
-``mde.train.checkpoint.save_atomic(dict, path)``; read with :func:`load_checkpoint`, which parses
+``mde.format.checkpoint.save_atomic(dict, path)``; read with :func:`load_checkpoint`, which parses
 safetensors and JSON only and so never runs anything in the file)::
 
     {
@@ -213,7 +213,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         import torch  # noqa: F401
     except ImportError as exc:
         raise DependencyError(f"loading {path} needs torch and safetensors (pip install 'mde[train]')") from exc
-    from mde.train import checkpoint as ckpt_io
+    from mde.format import checkpoint as ckpt_io
 
     path = Path(path)
     if not path.exists():

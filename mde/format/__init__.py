@@ -5,7 +5,8 @@ writes or reads about them (``manifest.json``, checksums, names, row decoding) l
 Modules: :mod:`~mde.format.atomic` (atomic writes, sha256), :mod:`~mde.format.naming` (file
 names, split lookup), :mod:`~mde.format.manifest` (``manifest.json``), :mod:`~mde.format.rows`
 (decoding and iterating rows), :mod:`~mde.format.pseudo` (pseudo-label cells and generations),
-:mod:`~mde.format.inspect` (``mde inspect``).
+:mod:`~mde.format.inspect` (``mde inspect``), :mod:`~mde.format.checkpoint` (checkpoint files:
+safetensors + JSON; imported on its own, not re-exported here).
 """
 
 from mde.format.atomic import (

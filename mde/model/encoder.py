@@ -121,7 +121,7 @@ def _read_tensor_file(path: Path) -> Any:
 
     import torch
 
-    from mde.train import checkpoint as ckpt_io
+    from mde.format import checkpoint as ckpt_io
 
     with path.open("rb") as f:
         head = f.read(16)

@@ -5,7 +5,7 @@
 
 Modules: ``config`` (typed configs, presets, hashes), ``data`` (loader adapter), ``loop``
 (``train``: the ``Trainer``), ``state`` (``TrainState``, what a checkpoint holds), ``scalars``,
-``checkpoint``, ``ddp``, ``runtime`` (device, seeding, stop signal, progress, ``Callbacks``),
+``ddp``, ``runtime`` (device, seeding, stop signal, progress, ``Callbacks``),
 ``pseudo`` (pseudo-label generations; their files: mde.format.pseudo), ``iterate``, ``demo``, ``cli``.
 Importing this package does not import torch. See docs/training.md.
 """

@@ -1,5 +1,5 @@
 """``mde convert-checkpoint OLD.pt NEW``: a one-time conversion of a pickled checkpoint of an earlier
-mde (format 1, ``torch.save``) to the safetensors + JSON format (``mde.train.checkpoint``).
+mde (format 1, ``torch.save``) to the safetensors + JSON format (``mde.format.checkpoint``).
 
 The old file is read with ``torch.load(weights_only=True)``: torch's restricted unpickler builds
 tensors and plain containers and refuses every other global. Old mde checkpoints hold exactly one
@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from mde.errors import DependencyError, InputError, MissingInputError
+from mde.format import checkpoint as ckpt_io
 from mde.format.atomic import sha256_file
-from mde.train import checkpoint as ckpt_io
 
 __all__ = ["convert_checkpoint", "add_arguments", "run"]
 

@@ -1,4 +1,4 @@
-"""Distributed helpers: rank discovery (torchrun, SLURM), process-group setup, barriers.
+"""Distributed helpers: process-group setup, barriers, collectives (rank discovery: mde.rank).
 
 Launch with ``torchrun --standalone --nproc-per-node=G -m mde.cli train ...`` (or
 ``--rdzv-endpoint localhost:0`` to avoid port clashes). Backend: nccl on CUDA, gloo on CPU.
@@ -9,36 +9,12 @@ Without a launcher everything here is a no-op single process.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from typing import Any
+
+from mde.rank import DistInfo, env_world
 
 __all__ = ["DistInfo", "env_world", "setup", "teardown", "barrier", "is_main", "all_gather_object",
            "broadcast_object", "any_flag", "all_reduce_sum"]
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def env_world() -> DistInfo:
-    """Rank/world from torchrun's RANK/WORLD_SIZE/LOCAL_RANK, else SLURM's, else single."""
-    env = os.environ
-    if "WORLD_SIZE" in env and "RANK" in env:
-        return DistInfo(int(env["RANK"]), int(env["WORLD_SIZE"]), int(env.get("LOCAL_RANK", 0)))
-    if "SLURM_NTASKS" in env and "SLURM_PROCID" in env and int(env["SLURM_NTASKS"]) > 1:
-        return DistInfo(int(env["SLURM_PROCID"]), int(env["SLURM_NTASKS"]), int(env.get("SLURM_LOCALID", 0)))
-    return DistInfo()
 
 
 def _initialised() -> bool:

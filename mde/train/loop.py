@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError, RunInterrupted
+from mde.format import checkpoint as ckpt_io
 from mde.format import manifest_path, remove_stale_temps, sha256_file, write_json_atomic, write_lines_atomic
-from mde.train import checkpoint as ckpt_io
 from mde.train import ddp
 from mde.train.config import Config, lr_factor
 from mde.train.data import PairedLoader, SourceSpec, make_loader, training_size

@@ -9,7 +9,7 @@ from typing import Any
 
 from mde.errors import InputError
 from mde.format import Manifest
-from mde.train import checkpoint as ckpt_io
+from mde.format import checkpoint as ckpt_io
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
 

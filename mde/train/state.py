@@ -11,7 +11,7 @@ from typing import Any
 
 from mde import __version__
 from mde.errors import InputError
-from mde.train import checkpoint as ckpt_io
+from mde.format import checkpoint as ckpt_io
 
 __all__ = ["RunSpec", "TrainState", "RunFacts"]
 
@@ -52,7 +52,7 @@ class TrainState:
     history: list[dict[str, Any]] = field(default_factory=list)
 
     def to_checkpoint(self, spec: RunSpec, *, complete: bool, rng: list[dict[str, Any]]) -> dict[str, Any]:
-        """The checkpoint dict (``mde.train.checkpoint`` stores it as safetensors + JSON); ``rng``
+        """The checkpoint dict (``mde.format.checkpoint`` stores it as safetensors + JSON); ``rng``
         holds every rank's RNG states (``checkpoint.rng_state``)."""
         return {
             "format": ckpt_io.FORMAT, "version": ckpt_io.VERSION, "mde_version": __version__,
