@@ -107,7 +107,7 @@ def read_pseudo_py(w: Path):
 
 
 def read_eval(w: Path):
-    from mde.eval.data import iter_test_rows
+    from mde.scoring.testset import iter_test_rows
 
     for r in iter_test_rows(w / "prep"):
         yield digest(r["image"], r["depth"]) + r["key"]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mde.eval import crops, metrics
+from mde.scoring import crops, metrics
 from mde.errors import InputError, MissingInputError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -301,7 +301,7 @@ def test_gt_scored_against_itself_is_perfect():
 
 def test_resize_matches_torch_bilinear():
     need("torch")
-    from mde.eval.resize import resize_bilinear
+    from mde.scoring.resize import resize_bilinear
 
     rng = np.random.default_rng(1)
     for src, dst in [((256, 512), (375, 1242)), ((256, 512), (370, 1224)), ((400, 1300), (375, 1242)),
@@ -315,7 +315,7 @@ def test_resize_matches_torch_bilinear():
 
 
 def test_reader_reads_shards_in_manifest_order(tmp_path):
-    from mde.eval.data import iter_test_rows, read_test_info
+    from mde.scoring.testset import iter_test_rows, read_test_info
 
     rows = synthetic_rows(5, size=(6, 8), null_last=True)
     data = write_test_shards(tmp_path / "d", rows, per_shard=2)
@@ -342,7 +342,7 @@ def test_reader_reads_shards_in_manifest_order(tmp_path):
 
 
 def test_reader_errors_name_the_file(tmp_path):
-    from mde.eval.data import iter_test_rows
+    from mde.scoring.testset import iter_test_rows
 
     data = write_test_shards(tmp_path / "a", synthetic_rows(2, size=(4, 4)), manifest_rows=7)
     with pytest.raises(InputError, match="part-00000.arrow.*7 rows"):
@@ -491,8 +491,8 @@ def both_gt_data(tmp_path_factory) -> Path:
 
 def test_evaluate_reports_both_test_gt_variants_with_captions(both_gt_data, tmp_path, capsys):
     from mde.cli import main
-    from mde.eval.data import gt_variant_splits, iter_test_rows
-    from mde.eval.evaluate import score_frames
+    from mde.scoring.testset import gt_variant_splits, iter_test_rows
+    from mde.scoring.score import score_frames
 
     infos = gt_variant_splits(both_gt_data)
     assert [(i.split_dir.name, i.depth_source, i.rows) for i in infos] == [
@@ -544,7 +544,7 @@ def test_single_gt_dataset_still_evaluates(real_shard, tmp_path, capsys):
     """A dataset prepared before both GTs were kept has test/ only: one variant, as before; asking
     for the other is a clear error."""
     from mde.cli import main
-    from mde.eval.data import gt_variant_splits
+    from mde.scoring.testset import gt_variant_splits
 
     assert [i.split_dir.name for i in gt_variant_splits(real_shard)] == ["test"]
     np.savez(tmp_path / "p.npz", **{KEY_L: real_gt("image_02"), KEY_R: real_gt("image_03")})
@@ -564,8 +564,8 @@ def test_single_gt_dataset_still_evaluates(real_shard, tmp_path, capsys):
     ("annotated", "improved/annotated GT (KITTI depth completion)"),
 ])
 def test_caption_describes_the_gt_prepare_writes(source, desc):
-    from mde.eval.data import gt_kind
-    from mde.eval.evaluate import score_frames
+    from mde.scoring.testset import gt_kind
+    from mde.scoring.score import score_frames
     from mde.eval.tables import MetricsTable
 
     gt = np.full((375, 1242), 10.0)
@@ -886,7 +886,7 @@ def test_key_filename_helpers():
 
 
 def test_markdown_table_layout_matches_thesis_table_4_12():
-    from mde.eval.evaluate import score_frames
+    from mde.scoring.score import score_frames
     from mde.eval.tables import MetricsTable, TableRow, format_markdown
 
     gt = np.full((375, 1242), 10.0)

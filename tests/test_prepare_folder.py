@@ -72,7 +72,7 @@ def test_same_rows_as_prepare_kitti_on_real_frames(kitti_raw, tmp_path, size):
     assert man.depth_source == "lidar" and man.meta["layout"] == "folder-v1"
     # the stereo objectives' baseline: the date's (P_rect_02[0,3] - P_rect_03[0,3]) / fx for KITTI,
     # the sequence's calib.json for the folder; the same number
-    from mde.eval.stereo_depth import split_baselines
+    from mde.scoring.stereo_depth import split_baselines
 
     want = split_baselines(tmp_path / "k" / "labeled", [f"2011_09_26/{k}" for k in kitti])
     got = split_baselines(tmp_path / "f" / "labeled", list(folder))
@@ -240,7 +240,7 @@ def test_resume_after_a_partial_run(folder_world, tmp_path):
 
 
 def test_stereo_baseline_reaches_the_objectives(folder_world, tmp_path):
-    from mde.eval.stereo_depth import row_date, split_baselines
+    from mde.scoring.stereo_depth import row_date, split_baselines
     from mde.train.objectives.hybrid import PairGeometry
     from mde.train.data import SourceSpec
 

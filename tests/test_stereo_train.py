@@ -1,6 +1,6 @@
 """Tests of the stereo objective of ``mde train`` (issue 14 item 2): the config rules, the
 training loop on stereo pairs (loss going down, depth ordered like the exact depth, bitwise
-resume), depth from a disparity model (mde.eval.stereo_depth) and its refusals.
+resume), depth from a disparity model (mde.scoring.stereo_depth) and its refusals.
 
 Everything runs on CPU with a B0 on the tiny synthetic world (32×64, both cameras prepared).
 """
@@ -94,7 +94,7 @@ def test_iterate_refuses_the_stereo_objective(tiny_data, tmp_path):
 
 
 def test_disparity_to_depth_by_hand_and_baselines_from_the_raw_calibration(tiny_data):
-    from mde.eval.stereo_depth import disparity_to_depth, split_baselines
+    from mde.scoring.stereo_depth import disparity_to_depth, split_baselines
     from mde.synthetic import calib
 
     d = np.array([[0.1, 0.05], [0.2, 0.0]], np.float32)
@@ -117,7 +117,7 @@ def test_disparity_to_depth_by_hand_and_baselines_from_the_raw_calibration(tiny_
 def test_missing_calibration_names_the_file(tiny_data, tmp_path):
     import shutil
 
-    from mde.eval.stereo_depth import split_baselines
+    from mde.scoring.stereo_depth import split_baselines
 
     data = tmp_path / "data"
     shutil.copytree(tiny_data / "val", data / "val")
@@ -145,10 +145,10 @@ def test_stereo_run_lowers_the_photometric_loss_and_orders_depth_like_the_exact_
     """A tiny stereo run through the CLI: both train splits as pairs, the photometric loss falls,
     and the left disparity's depth ranks val pixels like the renderer's exact depth; the
     checkpoint scores on the Eigen-style test split as depth."""
-    from mde.eval.data import iter_test_rows
+    from mde.scoring.testset import iter_test_rows
     from mde.eval.evaluate import evaluate
     from mde.eval.predictor import load_predictor
-    from mde.eval.stereo_depth import disparity_to_depth, split_baselines
+    from mde.scoring.stereo_depth import disparity_to_depth, split_baselines
     from mde.study.pseudo_quality import exact_depth
 
     out = tmp_path / "stereo"

@@ -10,7 +10,7 @@ three models train the same steps at the same batch size on the same frames:
 * ``Supervised on lidar (B0)``        effnet-b0-wasp, SILog on the lidar depth of the same rows
 
 The stereo models read no depth; their depth is f·B/disparity with the baseline of the world's
-calibration (mde.eval.stereo_depth). Scored on the test drives' left frames at native size
+calibration (mde.scoring.stereo_depth). Scored on the test drives' left frames at native size
 against the **exact depth** the renderer used (full frame, every pixel with 1e-3 < Z < 80 m,
 no median scaling), and with ``mde evaluate``'s Garg crop against the annotated and the raw
 lidar GT. Also the Spearman rank correlation with the exact depth (mean over frames).
@@ -84,11 +84,11 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def score_exact(ckpt: Path, data: Path, world: Path) -> dict[str, float]:
     """Metrics against the exact depth on the test split's left frames, full frame."""
-    from mde.eval.data import iter_test_rows
-    from mde.eval.metrics import compute_metrics
+    from mde.scoring.testset import iter_test_rows
+    from mde.scoring.metrics import compute_metrics
     from mde.eval.predictor import load_predictor
-    from mde.eval.resize import resize_bilinear
-    from mde.eval.stereo_depth import depth_predictor
+    from mde.scoring.resize import resize_bilinear
+    from mde.scoring.stereo_depth import depth_predictor
     from mde.study.pseudo_quality import exact_depth
 
     pred = load_predictor(ckpt)

@@ -10,13 +10,14 @@ Main entry points::
     print(format_markdown(build_tables([res])))
 """
 
-from mde.eval.crops import PROTOCOLS, Box, eigen_box, garg_box, kb_crop_box, kb_garg_box, protocol_box
-from mde.eval.data import TestSetInfo, gt_variant_splits, iter_test_rows, read_test_info
-from mde.eval.evaluate import EvalResult, ProtocolResult, evaluate, evaluate_gt_variants, score_frames
-from mde.eval.metrics import METRIC_NAMES, TABLE_METRICS, compute_metrics
+from mde.eval.evaluate import EvalResult, evaluate, evaluate_gt_variants
 from mde.eval.predictions import key_to_filename, key_to_stem, open_predictions
 from mde.eval.predictor import Predictor, load_predictor
 from mde.eval.tables import MetricsTable, build_tables, format_csv, format_markdown, tables_to_json
+from mde.scoring.crops import PROTOCOLS, Box, eigen_box, garg_box, kb_crop_box, kb_garg_box, protocol_box
+from mde.scoring.metrics import METRIC_NAMES, TABLE_METRICS, compute_metrics
+from mde.scoring.score import ProtocolResult, score_frames
+from mde.scoring.testset import TestSetInfo, gt_variant_splits, iter_test_rows, read_test_info
 
 __all__ = [
     "PROTOCOLS", "Box", "garg_box", "eigen_box", "kb_crop_box", "kb_garg_box", "protocol_box",

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from mde.errors import EXIT_OK, InputError, MissingInputError
-from mde.eval.crops import PROTOCOL_DESCRIPTIONS, PROTOCOLS
+from mde.scoring.crops import PROTOCOL_DESCRIPTIONS, PROTOCOLS
 
 __all__ = [
     "EVALUATE_DESCRIPTION", "PREDICT_DESCRIPTION", "PLOT_DESCRIPTION",
@@ -218,8 +218,9 @@ def _open_source(kind: str, value: str, args: argparse.Namespace) -> Any:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     """Run ``mde evaluate``."""
-    from mde.eval.evaluate import evaluate_gt_variants, expand_protocols
+    from mde.eval.evaluate import evaluate_gt_variants
     from mde.eval.tables import build_tables, format_csv, format_markdown, write_outputs
+    from mde.scoring.score import expand_protocols
 
     sources = _sources(args)
     if not sources:
@@ -412,7 +413,7 @@ def run_predict(args: argparse.Namespace) -> int:
     gt_disp = None
     if args.gt_disparity:
         if args.stereo_calib is not None:
-            from mde.eval.stereo2015 import read_stereo_calibration
+            from mde.scoring.stereo_depth import read_stereo_calibration
 
             gt_disp = read_stereo_calibration(args.stereo_calib)
         elif args.focal is not None and args.baseline is not None:

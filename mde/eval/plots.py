@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import DependencyError, InputError
-from mde.eval.metrics import LOWER_IS_BETTER, TABLE_METRICS
+from mde.scoring.metrics import LOWER_IS_BETTER, TABLE_METRICS
 
 __all__ = [
     "new_figure",

@@ -33,7 +33,7 @@ from mde.eval.frames import Source, expand, video_frame_count, video_frames
 from mde.eval.grid import grid_figure, predict_grid_from_arrays
 from mde.eval.pointcloud import Intrinsics, write_ply
 from mde.eval.predictions import key_to_stem, read_depth_png, write_depth_png
-from mde.eval.resize import resize_bilinear
+from mde.scoring.resize import resize_bilinear
 
 __all__ = ["PredictOutput", "PredictRun", "raw_image_key", "find_annotated_gt", "load_rgb", "predict",
            "predict_run", "predict_grid", "predict_grid_from_arrays", "grid_figure"]

@@ -38,9 +38,11 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError
-from mde.eval.evaluate import EvalResult, ProtocolResult, _describe, _Scorer, expand_protocols, prediction_hw
-from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH, MetricAccumulator, _pixel_sums, clamp_prediction
-from mde.eval.resize import resize_bilinear
+from mde.eval.evaluate import EvalResult, describe_source
+from mde.scoring.metrics import MAX_DEPTH, MIN_DEPTH, MetricAccumulator, clamp_prediction, pixel_sums
+from mde.scoring.resize import resize_bilinear
+from mde.scoring.score import ProtocolResult, Scorer, expand_protocols, prediction_hw
+from mde.scoring.stereo_depth import read_stereo_calibration
 
 __all__ = [
     "GT_VARIANT",
@@ -147,27 +149,6 @@ def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> 
     return out
 
 
-def read_stereo_calibration(path: str | Path, left: int = 2, right: int = 3) -> tuple[float, float]:
-    """``(focal, baseline)`` from a ``calib_cam_to_cam`` file: focal = ``P_rect_02[0,0]``,
-    baseline = ``(P_rect_02[0,3] − P_rect_03[0,3]) / focal`` (metres)."""
-    from mde import _native
-
-    path = Path(path)
-    try:
-        vals = _native.read_calib(path)  # the KITTI calibration parser of the data pipeline
-    except (OSError, _native.MdeError) as exc:
-        raise InputError(f"{path}: cannot read calibration ({exc})") from exc
-    p_l, p_r = vals.get(f"P_rect_0{left}"), vals.get(f"P_rect_0{right}")
-    if not (isinstance(p_l, list) and len(p_l) == 12 and isinstance(p_r, list) and len(p_r) == 12):
-        raise InputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)")
-    m_l, m_r = np.array(p_l, np.float64).reshape(3, 4), np.array(p_r, np.float64).reshape(3, 4)
-    focal = float(m_l[0, 0])
-    baseline = float((m_l[0, 3] - m_r[0, 3]) / focal)
-    if not (focal > 0 and baseline > 0):
-        raise InputError(f"{path}: implausible focal {focal} / baseline {baseline}")
-    return focal, baseline
-
-
 def find_stereo2015_frames(stereo_dir: str | Path, gt: str = "occ") -> list[StereoFrame]:
     """Frames with both ``image_2/<id>_10.png`` and ``disp_<gt>_0/<id>_10.png``, sorted.
 
@@ -248,7 +229,7 @@ class _MonodepthScorer:
             ratio = float(np.median(g_depth) / np.median(p_depth))
             p_depth = np.clip(p_depth * ratio, self.min_depth, self.max_depth)
         bad = d1_bad_pixels(g_disp, p_disp)
-        self.acc.add(key, _pixel_sums(p_depth, g_depth), ratio)
+        self.acc.add(key, pixel_sums(p_depth, g_depth), ratio)
         self.d1.append(100.0 * float(bad.mean()))
         self.bad += int(bad.sum())
 
@@ -352,8 +333,8 @@ def evaluate_stereo2015(
     gt_name = "noc" if mono else protocol
     frames = find_stereo2015_frames(stereo_dir, gt_name)
     calib_path = Path(calib) if calib is not None else None
-    label, tdata, generation, kind, path, sha, flip = _describe(source)
-    scorer = _Scorer(crops, median_scaling=median_scaling,
+    label, tdata, generation, kind, path, sha, flip = describe_source(source)
+    scorer = Scorer(crops, median_scaling=median_scaling,
                      min_depth=min_depth, max_depth=max_depth, keep_per_image=keep_per_image)
     mono_scorer = _MonodepthScorer(min_depth=min_depth, max_depth=max_depth,
                                    median_scaling=median_scaling, keep_per_image=keep_per_image)

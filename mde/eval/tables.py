@@ -16,9 +16,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.eval.data import gt_description
 from mde.eval.evaluate import EvalResult
-from mde.eval.metrics import METRIC_NAMES, TABLE_METRICS
+from mde.scoring.metrics import METRIC_NAMES, TABLE_METRICS
+from mde.scoring.testset import gt_description
 
 __all__ = [
     "TableRow",

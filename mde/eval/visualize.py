@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mde.eval.metrics import MAX_DEPTH, MIN_DEPTH, clamp_prediction, valid_mask
+from mde.scoring.metrics import MAX_DEPTH, MIN_DEPTH, clamp_prediction, valid_mask
 
 __all__ = [
     "ERROR_KINDS",

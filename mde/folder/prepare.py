@@ -8,7 +8,7 @@ point per pixel), resize and packing as for KITTI frames (``mde._native.FolderPr
 
 Each split's manifest records its sequences' calibration, and ``baselines`` (metres per
 sequence), which is where the stereo and hybrid objectives read a folder dataset's baseline
-(:func:`mde.eval.stereo_depth.split_baselines`).
+(:func:`mde.scoring.stereo_depth.split_baselines`).
 """
 
 from __future__ import annotations

@@ -448,7 +448,7 @@ class Config:
             raise bad("pseudo.batch_size and pseudo.shard_rows must be ≥ 1")
         if it.generations < 0:
             raise bad("iterate.generations must be ≥ 0")
-        from mde.eval.crops import PROTOCOLS
+        from mde.scoring.crops import PROTOCOLS
 
         for pr in it.eval_protocols:
             if pr not in PROTOCOLS:

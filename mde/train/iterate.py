@@ -93,7 +93,8 @@ def _decide(fn: Any) -> Any:
 
 def load_eval_result(d: dict[str, Any]) -> Any:
     """Rebuild an ``EvalResult`` from ``EvalResult.to_dict()`` (for tables across reruns)."""
-    from mde.eval.evaluate import EvalResult, ProtocolResult
+    from mde.eval.evaluate import EvalResult
+    from mde.scoring.score import ProtocolResult
 
     d = dict(d)
     d.pop("n_excluded_null", None)
@@ -275,8 +276,8 @@ def iterate(job: IterateJob) -> dict[str, Any]:
 
 def _eval_splits(data: Path, split: str) -> list[str]:
     """The test GT variants scored: ``split`` and its improved-GT copy ``<split>-annotated``
-    (mde.eval.data.gt_variant_splits), those that exist."""
-    from mde.eval.data import gt_variant_splits
+    (mde.scoring.testset.gt_variant_splits), those that exist."""
+    from mde.scoring.testset import gt_variant_splits
 
     return [i.split_dir.name for i in gt_variant_splits(data, split)]
 
@@ -349,7 +350,7 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
 
 def _gt_paragraph(results: list[Any]) -> str:
     """One line on which test GT variants the tables score (one table per variant × protocol)."""
-    from mde.eval.data import gt_description
+    from mde.scoring.testset import gt_description
 
     seen: dict[tuple[str, str], int] = {}
     for r in results:

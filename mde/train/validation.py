@@ -25,7 +25,7 @@ class ValSet:
     """The first ``limit`` rows with GT of a val split, kept in memory."""
 
     def __init__(self, data_dir: Path, split: str, limit: int | None) -> None:
-        from mde.eval.data import iter_test_rows
+        from mde.scoring.testset import iter_test_rows
 
         self.keys: list[str] = []
         self.images: list[np.ndarray] = []
@@ -53,7 +53,7 @@ def validate(model: Any, val: ValSet, objective: Objective, *, device: str, size
     import torch
     import torch.nn.functional as F
 
-    from mde.eval.evaluate import score_frames
+    from mde.scoring.score import score_frames
 
     was_training = model.training
     model.eval()

@@ -70,8 +70,8 @@ class PairGeometry:
     """``fx/W`` of every key and the stereo baseline of every date of the training sources."""
 
     def __init__(self, sources: list[SourceSpec]) -> None:
-        from mde.eval.stereo_depth import row_date, split_baselines
         from mde.format import iter_rows
+        from mde.scoring.stereo_depth import row_date, split_baselines
 
         self.fx_over_w: dict[str, float] = {}
         self.baseline: dict[str, float] = {}

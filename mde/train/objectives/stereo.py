@@ -47,7 +47,7 @@ def refuse_pseudo_labels(sources: list[SourceSpec], what: str) -> None:
 
 def load_baselines(val: ValSet, data_dir: Any, split: str) -> None:
     """Each val date's stereo baseline (a disparity model's depth needs it)."""
-    from mde.eval.stereo_depth import split_baselines
+    from mde.scoring.stereo_depth import split_baselines
 
     if not len(val):
         return
@@ -95,7 +95,7 @@ class StereoObjective:
         load_baselines(val, data_dir, self.cfg.data.val_split)
 
     def val_depths(self, out: Any, val: ValSet, start: int) -> list[Any]:
-        from mde.eval.stereo_depth import disparity_to_depth, row_date
+        from mde.scoring.stereo_depth import disparity_to_depth, row_date
 
         disp = out[0][:, 0].float().cpu().numpy()  # the left disparity → depth on the GT grid
         return [disparity_to_depth(d, val.fx_over_w[start + j], val.baselines[row_date(val.keys[start + j])],

@@ -25,11 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import MissingInputError
-from mde.eval.resize import resize_bilinear
+from mde.errors import InputError, MissingInputError
 from mde.format import Manifest, manifest_path
+from mde.scoring.resize import resize_bilinear
 
-__all__ = ["row_date", "split_baselines", "disparity_to_depth", "depth_predictor", "MIN_DISPARITY"]
+__all__ = ["row_date", "read_stereo_calibration", "split_baselines", "disparity_to_depth", "depth_predictor",
+           "MIN_DISPARITY"]
 
 # A disparity below this (a fraction of the width) is treated as this: depth stays finite and
 # the evaluator's clamp to max_depth decides (1e-6 of 1242 px is ~300 km at KITTI's f·B).
@@ -42,6 +43,27 @@ def row_date(key: str) -> str:
     return key.split(" ", 1)[0].split("/", 1)[0]
 
 
+def read_stereo_calibration(path: str | Path, left: int = 2, right: int = 3) -> tuple[float, float]:
+    """``(focal, baseline)`` from a ``calib_cam_to_cam`` file: focal = ``P_rect_02[0,0]``,
+    baseline = ``(P_rect_02[0,3] − P_rect_03[0,3]) / focal`` (metres)."""
+    from mde import _native
+
+    path = Path(path)
+    try:
+        vals = _native.read_calib(path)  # the KITTI calibration parser of the data pipeline
+    except (OSError, _native.MdeError) as exc:
+        raise InputError(f"{path}: cannot read calibration ({exc})") from exc
+    p_l, p_r = vals.get(f"P_rect_0{left}"), vals.get(f"P_rect_0{right}")
+    if not (isinstance(p_l, list) and len(p_l) == 12 and isinstance(p_r, list) and len(p_r) == 12):
+        raise InputError(f"{path}: needs P_rect_0{left} and P_rect_0{right} (3×4)")
+    m_l, m_r = np.array(p_l, np.float64).reshape(3, 4), np.array(p_r, np.float64).reshape(3, 4)
+    focal = float(m_l[0, 0])
+    baseline = float((m_l[0, 3] - m_r[0, 3]) / focal)
+    if not (focal > 0 and baseline > 0):
+        raise InputError(f"{path}: implausible focal {focal} / baseline {baseline}")
+    return focal, baseline
+
+
 def split_baselines(split_dir: str | Path, keys: Iterable[str], baseline: float | None = None) -> dict[str, float]:
     """Baseline (metres) per recording date (folder datasets: per sequence) of ``keys``:
     ``baseline`` for all of them when given, else the manifest's ``baselines`` (prepare-folder),
@@ -51,8 +73,6 @@ def split_baselines(split_dir: str | Path, keys: Iterable[str], baseline: float 
         if not baseline > 0:
             raise ValueError(f"baseline must be > 0 metres, got {baseline}")
         return {d: float(baseline) for d in dates}
-    from mde.eval.stereo2015 import read_stereo_calibration
-
     man = Manifest.read(split_dir)
     listed = man.meta.get("baselines")
     if isinstance(listed, dict) and man.meta.get("layout"):

@@ -39,6 +39,7 @@ __all__ = [
     "compute_metrics",
     "PixelSums",
     "image_pixel_sums",
+    "pixel_sums",
     "mean_of",
     "MetricAccumulator",
 ]
@@ -123,7 +124,7 @@ class PixelSums:
         }
 
 
-def _pixel_sums(pred: np.ndarray, gt: np.ndarray) -> PixelSums:
+def pixel_sums(pred: np.ndarray, gt: np.ndarray) -> PixelSums:
     """Statistics of already-masked 1-D float64 arrays."""
     diff = pred - gt
     e = np.log(pred) - np.log(gt)
@@ -169,7 +170,7 @@ def image_pixel_sums(
     if median_scaling:
         ratio = float(np.median(g) / np.median(p))
         p = np.clip(p * ratio, min_depth, max_depth)
-    return _pixel_sums(p, g), ratio
+    return pixel_sums(p, g), ratio
 
 
 def compute_metrics(
