@@ -42,7 +42,7 @@ def shared_splits() -> Path:
 def tiny_data(tmp_path_factory) -> Path:
     """Synthetic world → prepared dataset at 32x64: 16 labeled, 24 unlabeled, 8 val, 6 test
     images; the training, iterate, study, checkpoint, run-lock and confidence tests' data."""
-    from mde.train.demo import make_dataset
+    from mde.loop.demo import make_dataset
 
     return make_dataset(tmp_path_factory.getbasetemp() / "mde-train-tiny", drives=6, frames=6,
                         image_size=(32, 64), seed=1)

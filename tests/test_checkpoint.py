@@ -191,7 +191,7 @@ def test_the_predictor_reads_a_checkpoint_whose_header_starts_with_0x80(tmp_path
     """tools/chaos.py found it: a safetensors file starts with its header length (u64 LE), and
     when that length's low byte is 0x80 (one checkpoint in ~256: here iterate's gen2 step-4 state)
     the file was taken for a bare pickle, so resuming, evaluating or pseudo-labelling refused it."""
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     conv = torch.nn.Conv2d(3, 4, 3)
     for pad in range(0, 512):
@@ -246,7 +246,7 @@ def test_malformed_files_are_input_errors(tmp_path):
 
 
 def test_old_checkpoint_is_refused_with_the_conversion_command(tmp_path):
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     old = tmp_path / "checkpoint.pt"
     write_old_checkpoint(old)
@@ -268,7 +268,7 @@ def test_the_conversion_hint_for_a_pickle_named_safetensors_is_a_command_that_wo
 
 
 def test_convert_old_checkpoint_keeps_weights_optimiser_and_rng(tmp_path, capsys):
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.train.state import TrainState
 
     old, new = tmp_path / "checkpoint.pt", tmp_path / "checkpoint.safetensors"

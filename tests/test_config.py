@@ -175,7 +175,7 @@ EXPECTED = {
 
 
 def _bundle(cfg: Config) -> dict:
-    from mde.train.iterate import _run_hash
+    from mde.loop.iterate import _run_hash
 
     gens = [cfg.for_generation(g) for g in range(3)]
     return {
@@ -254,15 +254,18 @@ def test_model_section_is_the_model_config():
 
 
 def _parse(cmd: str, argv: list[str]) -> argparse.Namespace:
-    from mde.train import cli
+    import importlib
 
+    cli = importlib.import_module({"train": "mde.train.cli", "pseudo": "mde.pseudo.cli", "iterate": "mde.loop.cli"}[cmd])
     p = argparse.ArgumentParser()
     getattr(cli, f"add_{cmd}_arguments")(p)
     return p.parse_args(argv)
 
 
 def test_command_flags_are_sugar_for_set():
-    from mde.train.cli import ITERATE_FLAGS, PSEUDO_FLAGS, build_config, pseudo_job
+    from mde.loop.cli import ITERATE_FLAGS
+    from mde.pseudo.cli import PSEUDO_FLAGS, pseudo_job
+    from mde.train.cli import build_config
 
     base = ["--teacher", "t.pt", "--data", "d", "--out", "o"]
     flags = _parse("pseudo", base + ["--batch-size", "3", "--shard-rows", "6", "--confidence", "--compression",

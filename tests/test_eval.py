@@ -660,7 +660,7 @@ def make_stand_in_checkpoint(path: Path, generation: int, name=None, input_size=
 @pytest.fixture
 def stand_in_factory(monkeypatch):
     """Route checkpoints with a stand-in config to the stand-in module (others to mde.model)."""
-    import mde.eval.predictor as predictor
+    import mde.predictor as predictor
 
     cls = _stand_in_module()
     original = predictor._create_model
@@ -678,7 +678,7 @@ def test_predictor_resizes_normalises_and_flips(stand_in_factory, tmp_path):
     torch = need("torch")
     import torch.nn.functional as F
 
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     ck = make_stand_in_checkpoint(tmp_path / "t.safetensors", 0)
     pred = load_predictor(ck)
@@ -735,7 +735,7 @@ def test_cli_evaluate_checkpoints_side_by_side(stand_in_factory, real_shard, tmp
     assert (tmp_path / "r.md").read_text().count("| Teacher |") == 4
     assert read_png(tmp_path / "m.png").ndim == 3
     # the figures equal the reference on the predictor's own outputs
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     p = load_predictor(t)
     per = [ref_metrics(torch_resize(p.predict(real_rgb(side)), (375, 1242)), real_gt(side),
@@ -851,7 +851,7 @@ def test_predict_and_evaluate_with_real_model(real_shard, tmp_path):
 
     from mde.eval.evaluate import evaluate
     from mde.eval.predict import predict
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.format.checkpoint import save_atomic
 
     with warnings.catch_warnings():

@@ -90,7 +90,7 @@ def _max_rel(got: np.ndarray, want: np.ndarray) -> float:
 
 
 def test_depth_export_agrees_with_torch_and_carries_its_preprocessing(depth_model, depth_export):
-    from mde.eval.predictor import IMAGENET_MEAN, IMAGENET_STD
+    from mde.predictor import IMAGENET_MEAN, IMAGENET_STD
     from mde.format.atomic import sha256_file
 
     depth_ckpt, net = depth_model
@@ -134,7 +134,7 @@ def test_onnx_preprocessing_matches_the_checkpoint_predictor(depth_ckpt, depth_o
     from mde.deploy.onnx_predictor import load_onnx_predictor
     from mde.deploy.preprocess import prepare_batch
     from mde.eval.predict import load_rgb
-    from mde.eval.predictor import IMAGENET_MEAN, IMAGENET_STD, load_predictor
+    from mde.predictor import IMAGENET_MEAN, IMAGENET_STD, load_predictor
 
     pred = load_predictor(depth_ckpt)
     rgb = load_rgb(frames / "a.png")

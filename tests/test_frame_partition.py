@@ -12,7 +12,7 @@ from test_hybrid import _keys
 def test_frame_partition_puts_labeled_and_unlabeled_frames_in_the_same_drives(tmp_path):
     from mde.format import Manifest
 
-    data = __import__("mde.train.demo", fromlist=["make_dataset"]).make_dataset(
+    data = __import__("mde.loop.demo", fromlist=["make_dataset"]).make_dataset(
         tmp_path, drives=5, frames=6, image_size=(32, 64), seed=2, partition="frame")
     drives = {}
     for split in ("labeled", "unlabeled", "val"):
@@ -21,5 +21,5 @@ def test_frame_partition_puts_labeled_and_unlabeled_frames_in_the_same_drives(tm
         assert keys, split
     assert drives["labeled"] & drives["unlabeled"], "frame partition: labeled and unlabeled share drives"
     with pytest.raises(Exception, match="partition must be drive or frame"):
-        __import__("mde.train.demo", fromlist=["make_dataset"]).make_dataset(
+        __import__("mde.loop.demo", fromlist=["make_dataset"]).make_dataset(
             tmp_path / "x", drives=5, frames=6, image_size=(32, 64), partition="scene")

@@ -445,7 +445,7 @@ def _bad_weights_checkpoint(path: Path, value: float) -> Path:
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
 def test_non_finite_weights_are_refused_by_evaluate_predict_and_the_loader(value, tmp_path, capsys):
-    from mde.eval.predictor import load_checkpoint
+    from mde.predictor import load_checkpoint
 
     ck = _bad_weights_checkpoint(tmp_path / "bad.safetensors", value)
     with pytest.raises(InputError, match=r"bad.safetensors: weight 'b.weight' holds 1 non-finite"):

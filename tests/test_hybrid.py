@@ -280,7 +280,7 @@ def test_hybrid_trains_from_the_cli_logs_its_terms_and_resumes_bitwise(tiny_data
 
 
 def test_hybrid_iterate_one_generation_with_filtering(tiny_data, tmp_path):
-    from mde.train.iterate import IterateJob, iterate
+    from mde.loop.iterate import IterateJob, iterate
 
     cfg = load_config("tiny", [*HYBRID, "train.epochs=1", "train.steps_per_epoch=3",
                                "iterate.student={train: {epochs: 1, steps_per_epoch: 3}, loss: {pseudo_drop_top: 0.1}}",

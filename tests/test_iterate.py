@@ -254,7 +254,7 @@ def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
     if objective == "hybrid":
         assert hist[0]["loss"] == pytest.approx(hist[0]["silog"] + hist[0]["photometric"] + 0.1 * hist[0]["smoothness"],
                                                 rel=1e-4)
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     assert load_predictor(out / "checkpoint.safetensors").input_size == (32, 64)
     shutil.rmtree(out)
@@ -263,7 +263,7 @@ def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
 def test_metrics_json_of_an_earlier_mde_still_reads(reference_run):
     """A metrics.json from before both test GTs were scored holds one ``result``: it still makes
     the tables, and counts as done for a dataset with one test GT."""
-    from mde.train.iterate import _metric_results, _metric_splits
+    from mde.loop.iterate import _metric_results, _metric_splits
 
     new = read_json(reference_run / "gen0" / "metrics.json")
     old = {"checkpoint_sha256": new["checkpoint_sha256"], "protocols": new["protocols"],

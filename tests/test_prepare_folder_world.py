@@ -21,7 +21,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::mde.model.wasp.WaspRateWarning"
 @pytest.fixture(scope="module")
 def demo_data(tmp_path_factory) -> Path:
     """3 drives x 3 frames: drive 1001 labeled, 1002 unlabeled, 1003 test (the world's choice)."""
-    from mde.train.demo import make_dataset
+    from mde.loop.demo import make_dataset
 
     return make_dataset(tmp_path_factory.mktemp("fdemo") / "demo", drives=3, frames=3, image_size=(32, 64),
                         seed=1, layout="folder")

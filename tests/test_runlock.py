@@ -280,7 +280,7 @@ def test_full_disk_during_a_checkpoint_write_exits_5_and_resume_completes(tiny_d
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_full_disk_during_a_pseudo_label_shard_exits_5_and_the_rerun_resumes(tiny_data, tmp_path, monkeypatch,
                                                                             capsys):
-    import mde.train.pseudo as pseudo
+    import mde.pseudo.label as pseudo
     from mde.format import sha256_file
     from mde.train.runtime import Callbacks
 

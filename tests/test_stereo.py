@@ -688,7 +688,7 @@ def test_table_4_5_layout_and_cli(stereo_root, tmp_path):
 
 
 def test_checkpoint_of_a_stereo_model_is_scored_as_disparity(stereo_root):
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.eval.stereo2015 import evaluate_stereo2015
     from mde.model import create
 

@@ -83,7 +83,7 @@ def test_table45_presets_are_the_thesis_schedule_with_the_stereo_objective():
 
 
 def test_iterate_refuses_the_stereo_objective(tiny_data, tmp_path):
-    from mde.train.iterate import IterateJob, iterate
+    from mde.loop.iterate import IterateJob, iterate
 
     cfg = load_config("tiny", STEREO)
     with pytest.raises(ConfigError, match="mde train"):
@@ -147,7 +147,7 @@ def test_stereo_run_lowers_the_photometric_loss_and_orders_depth_like_the_exact_
     checkpoint scores on the Eigen-style test split as depth."""
     from mde.scoring.testset import iter_test_rows
     from mde.eval.evaluate import evaluate
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.scoring.stereo_depth import disparity_to_depth, split_baselines
     from mde.study.pseudo_quality import exact_depth
 
@@ -258,7 +258,7 @@ def test_flip_of_a_disparity_model_is_monodepths_edge_blended_post_processing():
     """Left 5 % of the width from the mirrored image's disparity, right 5 % from the plain one,
     their mean in the middle, linear in between: checked by hand on a model whose output is
     known for an image and its mirror."""
-    from mde.eval.predictor import Predictor, monodepth_post_process
+    from mde.predictor import Predictor, monodepth_post_process
 
     w = 100
 

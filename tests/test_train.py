@@ -125,7 +125,7 @@ def _train(cfg, data, out, **kw):
 
 def test_train_checkpoint_contract_history_and_bitwise_resume(tiny_data, tmp_path):
     from mde.eval.plots import load_training_history
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     cfg = tiny_cfg("train.checkpoint_every=2", "model.noise=true", "train.keep_epochs=[1]")
     a = _train(cfg, tiny_data, tmp_path / "a", name="Noisy-Teacher")
@@ -269,7 +269,7 @@ def teacher(tiny_data, tmp_path_factory) -> Path:
 
 
 def _pseudo(teacher, data, out, **kw):
-    from mde.train.pseudo import PseudoJob, pseudo_label
+    from mde.pseudo.label import PseudoJob, pseudo_label
 
     kw.setdefault("batch_size", 4)
     kw.setdefault("shard_rows", 8)
@@ -277,7 +277,7 @@ def _pseudo(teacher, data, out, **kw):
 
 
 def test_pseudo_labels_read_back_equal_teacher_predictions(teacher, tiny_data, tmp_path, monkeypatch):
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.format import iter_rows, sha256_file
     from mde.format.pseudo import read_pseudo, read_shard_metadata
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Benchmarks of the iteration's moving parts.
 
-1. **Pseudo-labelling throughput** on CPU: frames/s of ``mde.train.pseudo.pseudo_label`` with a
+1. **Pseudo-labelling throughput** on CPU: frames/s of ``mde.pseudo.label.pseudo_label`` with a
    (randomly initialised) teacher over a synthetic unlabeled split (zstd shards, as prepare-kitti
    writes them), and the share of the time spent in the model vs reading/normalising inputs vs
    quantising/writing shards; against, in the same run, a plain torch loop over the same frames
@@ -109,7 +109,7 @@ def bench_pseudo(tmp: Path, frames: int, model: str, size: tuple[int, int], batc
 
     from mde.data.synth import key_of, synth_frame, write_split
     from mde.format.pseudo import read_pseudo
-    from mde.train.pseudo import PseudoJob, pseudo_label
+    from mde.pseudo.label import PseudoJob, pseudo_label
 
     h, w = size
     data = tmp / "data"

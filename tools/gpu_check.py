@@ -12,7 +12,7 @@ so one failure (a poisoned CUDA context included) still leaves the others to rep
                     (bf16 autocast + channels_last, Adam, SILog: the steps of mde.train.loop).
 ``train_loader``    the same steps fed by the Rust loader (mde.train.data.make_loader, training
                     augmentation) from the prepared 256×512 labeled and val shards.
-``pseudo_label``    mde.train.pseudo.pseudo_label frames/s over the unlabeled split with a random B7
+``pseudo_label``    mde.pseudo.label.pseudo_label frames/s over the unlabeled split with a random B7
                     teacher (fp32, as ``mde iterate`` labels; and with bf16 autocast).
 ``iterate_smoke``   ``mde iterate`` (the CLI, in the worker) for 2 generations on the GPU (B0, a few
                     steps per model), checked for a complete run with finite figures on both test GT
@@ -274,7 +274,7 @@ def section_pseudo_label(s: dict[str, Any], work: Path) -> dict[str, Any]:
 
     from mde.model import create
     from mde.format.checkpoint import save_atomic
-    from mde.train.pseudo import PseudoJob, pseudo_label
+    from mde.pseudo.label import PseudoJob, pseudo_label
 
     dev = _setup(s)
     torch.manual_seed(0)

@@ -82,7 +82,7 @@ def build_fixture(root: Path) -> Fixture:
 
     from mde.model import ModelConfig, create_from_config
     from mde.format.checkpoint import save_atomic
-    from mde.train.demo import make_dataset
+    from mde.loop.demo import make_dataset
 
     data = make_dataset(root / "base", drives=4, frames=4, image_size=(32, 64), seed=5)
     ckpt = root / "base" / "b0.safetensors"

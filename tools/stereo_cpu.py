@@ -86,7 +86,7 @@ def score_exact(ckpt: Path, data: Path, world: Path) -> dict[str, float]:
     """Metrics against the exact depth on the test split's left frames, full frame."""
     from mde.scoring.testset import iter_test_rows
     from mde.scoring.metrics import compute_metrics
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.scoring.resize import resize_bilinear
     from mde.scoring.stereo_depth import depth_predictor
     from mde.study.pseudo_quality import exact_depth
@@ -119,7 +119,7 @@ def run_one(key: str, seed: int, out: Path, data: Path, size: tuple[int, int], e
     import warnings
 
     from mde.eval.evaluate import evaluate
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
     from mde.train.config import Config
     from mde.train.data import SourceSpec
     from mde.train.loop import TrainJob, train

@@ -63,7 +63,7 @@ class ExportReport:
 def check_size(size: tuple[int, int], where: str) -> tuple[int, int]:
     """``size`` if the networks can run at it (multiples of 32, the encoder's stride, within the
     checkpoint loader's pixel limit); InputError naming ``where`` otherwise."""
-    from mde.eval.predictor import MAX_INPUT_PIXELS
+    from mde.predictor import MAX_INPUT_PIXELS
 
     h, w = size
     if h < 32 or w < 32 or h % 32 or w % 32 or h * w > MAX_INPUT_PIXELS:
@@ -137,7 +137,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, size: tuple[int, int
     require("torch", "mde export")
     onnx = require("onnx", "mde export")
     ort = require("onnxruntime", "mde export (its check)")
-    from mde.eval.predictor import IMAGENET_MEAN, IMAGENET_STD, default_name, load_checkpoint, model_from_checkpoint
+    from mde.predictor import IMAGENET_MEAN, IMAGENET_STD, default_name, load_checkpoint, model_from_checkpoint
 
     checkpoint, out = Path(checkpoint), Path(out)
     if out.suffix.lower() != ".onnx":

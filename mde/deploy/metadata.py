@@ -46,7 +46,7 @@ OUTPUT_UNITS = {"depth": "metres", "disparity": "fraction of the input width"}
 RESIZE = ("bilinear with antialiasing on [0, 1] floats, half-pixel centres "
           "(torch.nn.functional.interpolate(mode='bilinear', align_corners=False, antialias=True))")
 INPUT_RANGE = "uint8 RGB / 255 -> [0, 1], then (x - mean) / std per channel"
-_MAX_SIDE = 4096  # as the checkpoint loader's input limit (mde.eval.predictor.MAX_INPUT_PIXELS)
+_MAX_SIDE = 4096  # as the checkpoint loader's input limit (mde.predictor.MAX_INPUT_PIXELS)
 
 
 @dataclass(frozen=True)

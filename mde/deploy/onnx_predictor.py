@@ -1,4 +1,4 @@
-"""Run an ``mde export`` file with onnxruntime, as :class:`mde.eval.predictor.Predictor` runs a
+"""Run an ``mde export`` file with onnxruntime, as :class:`mde.predictor.Predictor` runs a
 checkpoint: same call (``predict`` / ``predict_batch`` on ``H×W×3`` uint8 RGB frames, output at
 the network's input size), preprocessing read from the file's metadata, no torch needed."""
 

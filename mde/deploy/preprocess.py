@@ -1,6 +1,6 @@
 """The checkpoint predictor's input pipeline in numpy, for running an exported model without torch.
 
-:class:`mde.eval.predictor.Predictor` scales a uint8 frame to [0, 1], resizes it with
+:class:`mde.predictor.Predictor` scales a uint8 frame to [0, 1], resizes it with
 ``F.interpolate(mode="bilinear", align_corners=False, antialias=True)`` and normalises it with
 ImageNet mean/std. The resize here computes the same weights: for output pixel ``i`` the centre
 ``c = (i + 0.5)·s`` in input pixels (``s = n_in / n_out``), a triangle filter of half-width

@@ -12,8 +12,8 @@ Main entry points::
 
 from mde.eval.evaluate import EvalResult, evaluate, evaluate_gt_variants
 from mde.eval.predictions import key_to_filename, key_to_stem, open_predictions
-from mde.eval.predictor import Predictor, load_predictor
 from mde.eval.tables import MetricsTable, build_tables, format_csv, format_markdown, tables_to_json
+from mde.predictor import Predictor, load_predictor
 from mde.scoring.crops import PROTOCOLS, Box, eigen_box, garg_box, kb_crop_box, kb_garg_box, protocol_box
 from mde.scoring.metrics import METRIC_NAMES, TABLE_METRICS, compute_metrics
 from mde.scoring.score import ProtocolResult, score_frames

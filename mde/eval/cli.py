@@ -206,7 +206,7 @@ def _sources(args: argparse.Namespace) -> list[tuple[str, str]]:
 
 def _open_source(kind: str, value: str, args: argparse.Namespace) -> Any:
     if kind == "checkpoint":
-        from mde.eval.predictor import load_predictor
+        from mde.predictor import load_predictor
 
         return load_predictor(value, flip=args.flip, device=args.device)
     from mde.eval.predictions import open_predictions

@@ -1,6 +1,6 @@
 """Score predictions against a prepared test split under one or more protocols (SPEC §3).
 
-Per test row with GT: get the prediction (from a :class:`~mde.eval.predictor.Predictor` or a
+Per test row with GT: get the prediction (from a :class:`~mde.predictor.Predictor` or a
 :class:`~mde.eval.predictions.PredictionStore`), resize it bilinearly to the GT's grid (values
 unchanged), and score every requested protocol's crop box on that one prediction (the per-image
 scorer is :mod:`mde.scoring.score`, which training's validation shares). Rows whose

@@ -62,7 +62,7 @@ def save_figure(fig: Any, out_png: str | Path, dpi: int = 100) -> Path:
 
 def _records_to_curves(records: Sequence[Mapping[str, Any]], where: str,
                        default_label: str | None = None) -> dict[str, tuple[list[float], list[float]]]:
-    from mde.eval.predictor import default_name
+    from mde.predictor import default_name
 
     curves: dict[str, list[tuple[float, float]]] = {}
     for i, r in enumerate(records):

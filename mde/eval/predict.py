@@ -136,7 +136,7 @@ def _load_model(c: Any, flip: bool, device: str) -> Any:
         from mde.deploy.onnx_predictor import load_onnx_predictor
 
         return load_onnx_predictor(c, flip=flip, device=device)
-    from mde.eval.predictor import load_predictor
+    from mde.predictor import load_predictor
 
     return load_predictor(c, flip=flip, device=device)
 

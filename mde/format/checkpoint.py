@@ -17,7 +17,7 @@ order differs between processes, and the file's bytes must not (pseudo-label pro
 resume test compare sha256). The JSON is written with sorted keys and the tensor table is sorted by
 safetensors, so equal content gives equal bytes whatever order the dicts were built in.
 
-Every checkpoint satisfies the predictor contract (``mde.eval.predictor``), so ``mde evaluate
+Every checkpoint satisfies the predictor contract (``mde.predictor``), so ``mde evaluate
 --checkpoint`` reads a training checkpoint directly; the resume state rides in the same file.
 Wall-clock times are kept out of it. Writes are atomic (``mde.format.atomic``: temp file in the
 same directory, fsync, rename). Pickled checkpoints of earlier versions are recognised and refused

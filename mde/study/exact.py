@@ -28,8 +28,8 @@ EXACT_CAPTION = ("GT `exact` (the synthetic world's rendered depth of the test d
 def exact_test_metrics(checkpoint: Path, test_dir: Path, world: Path, batch: int = 8) -> dict[str, float] | None:
     """Eigen metrics of ``checkpoint`` on the rows of ``test_dir`` against the exact depth (None
     when the world has no dense depth for them)."""
-    from mde.eval.predictor import load_predictor
     from mde.format import iter_rows
+    from mde.predictor import load_predictor
     from mde.scoring.score import score_frames
 
     cache = Path(checkpoint).parent / CACHE

@@ -66,7 +66,7 @@ class StudyRun:
 def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:
     if spec.data_path is not None:
         return spec.data_path
-    from mde.train.demo import make_dataset
+    from mde.loop.demo import make_dataset
 
     w = spec.world
     assert w is not None
@@ -78,7 +78,7 @@ def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:
 def model_keys(cfg: Config, data: Path) -> list[str]:
     """The content key of each generation of an iterate run of ``cfg`` on ``data``."""
     rows = split_rows(data)
-    from mde.train.iterate import model_name
+    from mde.loop.iterate import model_name
 
     it = cfg.iterate
     evals = {k: v for k, v in cfg.to_dict()["iterate"].items() if k.startswith("eval")}
@@ -119,7 +119,7 @@ def _is_done(gdir: Path) -> bool:
 
 
 def _run_one(job: StudyJob, data: Path, v: Any, seed: int, label: str) -> StudyRun:
-    from mde.train.iterate import IterateJob, iterate
+    from mde.loop.iterate import IterateJob, iterate
 
     out = Path(job.out)
     cfg = v.config(job.spec.base, seed)

@@ -43,7 +43,7 @@ __all__ = ["StudySpec", "Variant", "Comparison", "WorldSpec", "STUDY_PRESETS", "
 class WorldSpec:
     """A synthetic world laid out as the thesis's data: labeled : unlabeled = 1 : 6 by frames,
     unlabeled frames from drives the labeled set does not contain, val and test drives seen by
-    neither (see mde.train.demo.make_dataset)."""
+    neither (see mde.loop.demo.make_dataset)."""
 
     drives: int
     frames: int
@@ -117,7 +117,7 @@ class StudySpec:
     def row_name(self, model: str) -> str:
         if model in self.rows:
             return self.rows[model]
-        from mde.train.iterate import model_name
+        from mde.loop.iterate import model_name
 
         vname, g = split_model(model)
         it = self.variant(vname).config(self.base, 0).iterate
@@ -168,7 +168,7 @@ def derive_comparisons(spec: StudySpec) -> list[Comparison]:
 
 # --------------------------------------------------------------------------------------------
 
-# The demo's world (mde.train.demo): 2 labeled drives (16 left-camera frames with GT), 1 val,
+# The demo's world (mde.loop.demo): 2 labeled drives (16 left-camera frames with GT), 1 val,
 # 10 unlabeled (100 frames, 1 : 6.25), 4 unseen test drives.
 CPU_WORLD: dict[str, Any] = {"drives": 17, "frames": 10, "labeled_drives": 2, "val_drives": 1,
                              "image_size": [64, 128], "seed": 0, "sides": ["l"]}

@@ -1,12 +1,13 @@
-"""Training: supervised loop, pseudo-labelling, the teacher-student iteration and the demo.
+"""Training: the supervised loop of one model and what it runs on (config, data, runtime, DDP).
 
-    from mde.train import load_config, train, TrainJob, pseudo_label, PseudoJob, iterate, IterateJob
+    from mde.train import load_config, train, TrainJob
     cfg = load_config("tiny", ["train.epochs=3"])
 
 Modules: ``config`` (typed configs, presets, hashes), ``data`` (loader adapter), ``loop``
 (``train``: the ``Trainer``), ``state`` (``TrainState``, what a checkpoint holds), ``scalars``,
-``ddp``, ``runtime`` (device, seeding, stop signal, progress, ``Callbacks``),
-``pseudo`` (pseudo-label generations; their files: mde.format.pseudo), ``iterate``, ``demo``, ``cli``.
+``ddp``, ``runtime`` (device, seeding, stop signal, progress, ``Callbacks``), ``cli``
+(``mde train``). Pseudo-labelling is :mod:`mde.pseudo`, the teacher-student iteration and the
+demo :mod:`mde.loop`; checkpoint files are :mod:`mde.format.checkpoint`.
 Importing this package does not import torch. See docs/training.md.
 """
 
@@ -14,15 +15,11 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["Config", "load_config", "TrainJob", "train", "PseudoJob", "pseudo_label", "IterateJob", "iterate",
-           "run_demo"]
+__all__ = ["Config", "load_config", "TrainJob", "train"]
 
 _WHERE = {
     "Config": "mde.train.config", "load_config": "mde.train.config",
     "TrainJob": "mde.train.loop", "train": "mde.train.loop",
-    "PseudoJob": "mde.train.pseudo", "pseudo_label": "mde.train.pseudo",
-    "IterateJob": "mde.train.iterate", "iterate": "mde.train.iterate",
-    "run_demo": "mde.train.demo",
 }
 
 

@@ -1,7 +1,7 @@
 //! `manifest.json`, the table of contents of a split or pseudo-label generation directory.
 //!
 //! Three Python writers produce it: `mde prepare-kitti` (`mde/kitti/prepare.py`, a prepared
-//! split), `mde pseudo-label` (`mde/train/pseudo.py`, `kind: "pseudo-labels"`) and the test
+//! split), `mde pseudo-label` (`mde/pseudo/label.py`, `kind: "pseudo-labels"`) and the test
 //! fixtures of `mde/data/synth.py` (only `rows`, `complete` and `shards`). Only `shards` (each
 //! with its `file`) is common to all, so every other field is optional; provenance whose shape
 //! is the writer's own business (options, split lists, labelling config) stays JSON.

@@ -1,5 +1,5 @@
 //! File names inside a split or generation directory. Python writes the same names
-//! (`mde/kitti/prepare.py`, `mde/train/pseudo.py`); they sort in write order, so a directory
+//! (`mde/kitti/prepare.py`, `mde/pseudo/label.py`); they sort in write order, so a directory
 //! listing without a manifest still yields the rows in order.
 
 /// The split's manifest: shard list, row counts, sizes, checksums, provenance.

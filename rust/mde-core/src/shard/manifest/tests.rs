@@ -36,7 +36,7 @@ fn every_writer_parses() {
             PathBuf::from("d/part-00001.arrow")
         ]
     );
-    // mde/train/pseudo.py
+    // mde/pseudo/label.py
     let pseudo = serde_json::json!({
         "schema_version": 1, "mde_version": "0.1.0", "split": "pseudo", "kind": "pseudo-labels",
         "generation": 2, "source_split": "unlabeled", "source_dir": "/d/unlabeled",

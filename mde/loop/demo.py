@@ -145,8 +145,8 @@ def _prepare_folder_world(out: Path, info: Any, *, n_lab: int, val_drives: int, 
 
 def run_demo(out: Path = Path("mde-demo"), *, seed: int = 0, preset: str = "tiny", device: str = "auto",
              progress: bool = True, generations: int = 2, layout: str = "kitti") -> dict[str, Any]:
+    from mde.loop.iterate import IterateJob, iterate
     from mde.train.config import load_config
-    from mde.train.iterate import IterateJob, iterate
 
     if preset not in DEMO_PRESETS:
         from mde.errors import InputError

@@ -231,7 +231,7 @@ class PseudoLabeler:
         return None
 
     def _read_teacher(self) -> dict[str, Any]:
-        from mde.eval.predictor import load_checkpoint
+        from mde.predictor import load_checkpoint
 
         job = self.job
         ck = load_checkpoint(job.teacher)
@@ -324,7 +324,7 @@ class PseudoLabeler:
         self.total_here = int(sum(len(self.parts[p]) for p in self.todo))
 
     def _load_model(self, ck: dict[str, Any]) -> None:
-        from mde.eval.predictor import model_from_checkpoint
+        from mde.predictor import model_from_checkpoint
 
         job = self.job
         model = model_from_checkpoint(ck, f"--teacher {job.teacher}")

@@ -1,5 +1,9 @@
 """Run a trained checkpoint on native RGB frames.
 
+Its own module just above the model in the layers: training (row labels), pseudo-labelling (the
+teacher), ``mde export`` and evaluation all load checkpoints through it, and none of them may
+import another for it. ``mde.eval`` re-exports :func:`load_predictor` and :class:`Predictor`.
+
 Checkpoint contract (written by the training code, or by anyone with
 ``mde.format.checkpoint.save_atomic(dict, path)``; read with :func:`load_checkpoint`, which parses
 safetensors and JSON only and so never runs anything in the file)::

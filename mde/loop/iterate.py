@@ -38,13 +38,13 @@ from typing import Any
 from mde import __version__
 from mde.errors import ConfigError, InputError, MissingInputError
 from mde.format import MANIFEST, manifest_path, read_json_or_empty, remove_stale_temps, sha256_file, write_json_atomic
+from mde.pseudo.label import PseudoJob, pseudo_label, verify_generation
 from mde.train import ddp
 from mde.train.budget import describe_rule, generation_config, split_rows
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, train
 from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
-from mde.train.pseudo import PseudoJob, pseudo_label, verify_generation
 from mde.train.runtime import Callbacks, resolve_device
 
 log = logging.getLogger(__name__)
