@@ -465,28 +465,3 @@ def run_plot(args: argparse.Namespace) -> int:
         plot_metrics_per_generation(table, args.out)
     print(args.out)
     return EXIT_OK
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m mde.eval.cli evaluate|predict|plot ...``), errors handled as
-    ``mde``'s own."""
-    from mde.cli import run_command
-    from mde.log import setup_logging
-
-    parser = argparse.ArgumentParser(prog="python -m mde.eval.cli")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, desc, add, run in (
-        ("evaluate", EVALUATE_DESCRIPTION, add_evaluate_arguments, run_evaluate),
-        ("predict", PREDICT_DESCRIPTION, add_predict_arguments, run_predict),
-        ("plot", PLOT_DESCRIPTION, add_plot_arguments, run_plot),
-    ):
-        p = sub.add_parser(name, description=desc, formatter_class=argparse.RawDescriptionHelpFormatter)
-        add(p)
-        p.set_defaults(func=run)
-    args = parser.parse_args(argv)
-    setup_logging()
-    return run_command(f"mde {args.command}", args.func, args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

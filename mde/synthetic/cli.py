@@ -1,4 +1,4 @@
-"""``mde make-synthetic``: argument wiring (the lead mounts it as a sub-command)."""
+"""``mde make-synthetic``: argument wiring (mde.cli mounts it; ``python -m mde make-synthetic``)."""
 
 from __future__ import annotations
 
@@ -74,14 +74,3 @@ def run(args: argparse.Namespace) -> int:
     for key, path in info.split_files.items():
         print(f"  {key:>14}: {path}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    from mde.cli import run_command
-    from mde.log import setup_logging
-
-    parser = argparse.ArgumentParser(prog="python -m mde.synthetic")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    setup_logging()
-    return run_command("mde make-synthetic", run, args)
