@@ -11,15 +11,13 @@ import json
 import os
 import platform
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from mde.format import write_json_atomic, write_text_atomic
+from mde.study.runs import StudyRun
 from mde.study.spec import StudySpec, split_model
 from mde.study.stats import paired_difference, summarize
 from mde.train.budget import describe_rule
-
-if TYPE_CHECKING:
-    from mde.study.runner import StudyRun
 
 __all__ = ["collect", "write_report", "SHOWN", "LOWER_IS_BETTER"]
 

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from mde.format import read_json_or_empty, write_json_atomic
+from mde.study.runs import StudyRun
 from mde.study.spec import StudySpec
 from mde.train.budget import generation_config, split_rows
 from mde.train.config import Config, config_hash
@@ -52,15 +53,6 @@ class StudyJob:
     callbacks: Callbacks = field(default_factory=Callbacks)
     command: str | None = None  # the command line, for the report's header
     jobs: int = 1  # seeds run at once, each in its own process
-
-
-@dataclass
-class StudyRun:
-    variant: str
-    seed: int
-    run_dir: Path
-    keys: list[str]  # one per generation
-    trained: list[bool] = field(default_factory=list)  # per generation: trained by this call
 
 
 def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:

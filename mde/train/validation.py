@@ -12,38 +12,14 @@ import numpy as np
 
 from mde.errors import InputError
 from mde.train.data import normalize_images
+from mde.train.valset import ValSet
 
 if TYPE_CHECKING:
-    from mde.train.objectives import Objective
+    from mde.train.objectives.base import Objective
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ValSet", "validate", "missing_val_split"]
-
-
-class ValSet:
-    """The first ``limit`` rows with GT of a val split, kept in memory."""
-
-    def __init__(self, data_dir: Path, split: str, limit: int | None) -> None:
-        from mde.scoring.testset import iter_test_rows
-
-        self.keys: list[str] = []
-        self.images: list[np.ndarray] = []
-        self.depths: list[np.ndarray] = []
-        self.fx_over_w: list[float] = []  # a disparity model's depth is (fx/W)·B/d
-        self.baselines: dict[str, float] = {}  # per date; filled for a disparity model
-        for row in iter_test_rows(data_dir, split):
-            if row["depth"] is None:
-                continue
-            self.keys.append(row["key"])
-            self.images.append(np.array(row["image"]))
-            self.depths.append(np.array(row["depth"]))
-            self.fx_over_w.append(float(row["fx"]) / float(row["width"]))
-            if limit is not None and len(self.keys) >= limit:
-                break
-
-    def __len__(self) -> int:
-        return len(self.keys)
+__all__ = ["validate", "missing_val_split"]
 
 
 def validate(model: Any, val: ValSet, objective: Objective, *, device: str, size: tuple[int, int], amp: bool,

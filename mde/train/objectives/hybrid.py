@@ -29,10 +29,10 @@ import numpy as np
 from mde.errors import InputError
 from mde.train.config import Config
 from mde.train.data import SourceSpec
-from mde.train.objectives import Forward, RunContext
+from mde.train.objectives.base import Forward, RunContext
 from mde.train.objectives.stereo import ImageNet
 from mde.train.objectives.supervised import SupervisedObjective
-from mde.train.validation import ValSet
+from mde.train.valset import ValSet
 
 __all__ = ["HybridObjective", "HYBRID_TERMS", "with_stereo_sources", "PairGeometry", "train_data_label"]
 

@@ -14,8 +14,8 @@ import numpy as np
 from mde.errors import InputError
 from mde.train.config import Config
 from mde.train.data import IMAGENET_MEAN, IMAGENET_STD, SourceSpec
-from mde.train.objectives import Forward, RunContext
-from mde.train.validation import ValSet
+from mde.train.objectives.base import Forward, RunContext
+from mde.train.valset import ValSet
 
 __all__ = ["StereoObjective", "STEREO_TERMS", "ImageNet"]
 
