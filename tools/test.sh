@@ -7,7 +7,12 @@ echo "== cargo fmt / clippy"
 cargo fmt --all --check
 cargo clippy --locked --workspace --all-targets -q -- -D warnings
 echo "== cargo test (mde-core)"
-cargo test --locked -p mde-core
+# --workspace, not -p mde-core: cargo unifies dependency features over the selected packages, and
+# only the workspace's set matches the extension setup.sh just built, so the dependencies are
+# reused instead of rebuilt (-p mde-core rebuilt num-traits, syn, libc and all above them: ~8 min
+# of CPU). mde-py has no tests (test = false). --lib --tests: the examples are not built here
+# (clippy --all-targets has checked they compile; linking 7 example binaries cost ~7 min of CPU).
+PYO3_PYTHON=${PYO3_PYTHON:-$PWD/.venv/bin/python} cargo test --locked --workspace --lib --tests
 echo "== ruff / mypy (mde/; settings in pyproject.toml)"
 .venv/bin/python -m ruff check mde
 .venv/bin/python -m mypy
