@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from mde import __version__
 from mde.argtypes import image_size
+from mde.cpus import default_workers
 from mde.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -110,7 +111,7 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compression-level", type=int, metavar="N",
                    help="zstd level, 1-22 (default 1: camera frames are ~3%% larger than at zstd's usual 3, written ~3x faster)")
     p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
-    p.add_argument("--workers", type=int, default=min(len(os.sched_getaffinity(0)), 8), help="worker threads (default: available cores, at most 8)")
+    p.add_argument("--workers", type=int, default=default_workers(), help="worker threads (default: available cores, at most 8)")
     p.add_argument("--skip-missing", action="store_true", help="leave out images with missing files (listed in OUT/missing.txt) instead of failing")
     p.add_argument("--allow-overlap", action="store_true", help="allow train and test splits to share drives")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")

@@ -259,11 +259,13 @@ def test_split_proportions_for_default_world():
 
 # --- determinism and resume ----------------------------------------------------------------------
 
-def test_deterministic_same_seed(world: SyntheticInfo, tmp_path: Path):
-    again = make_synthetic(tmp_path / "again", drives=DRIVES, frames=FRAMES, seed=0, progress=False)
+def test_deterministic_same_seed_in_any_number_of_processes(world: SyntheticInfo, tmp_path: Path):
+    """The module's world rendered in this process; again with its drives in 2 processes."""
+    again = make_synthetic(tmp_path / "again", drives=DRIVES, frames=FRAMES, seed=0, progress=False, workers=2)
     a, b = _files(world.root), _files(again.root)
     assert a.keys() == b.keys()
     assert [k for k in a if a[k] != b[k]] == []
+    assert (again.files_written, again.frames_rendered) == (world.files_written, world.frames_rendered)
 
 
 def test_frames_do_not_depend_on_world_size(world: SyntheticInfo, tmp_path: Path):

@@ -35,12 +35,10 @@ NORMALIZE: dict[str, tuple[tuple[float, float, float], tuple[float, float, float
 
 
 def default_threads() -> int:
-    """``min(usable cores, 8)``."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        n = os.cpu_count() or 1
-    return max(1, min(n, 8))
+    """``min(usable cores, 8)`` (mde.cpus owns the rule)."""
+    from mde.cpus import default_workers
+
+    return default_workers()
 
 
 @dataclass(frozen=True)

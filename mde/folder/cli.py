@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from mde.argtypes import image_size
+from mde.cpus import default_workers
 from mde.errors import EXIT_OK
 
 DESCRIPTION = """\
@@ -77,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd", help="Arrow body compression (default zstd)")
     p.add_argument("--compression-level", type=int, metavar="N", help="zstd level, 1-22 (default 1)")
     p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
-    p.add_argument("--workers", type=int, default=min(len(os.sched_getaffinity(0)), 8),
+    p.add_argument("--workers", type=int, default=default_workers(),
                    help="worker threads (default: available cores, at most 8)")
     p.add_argument("--allow-overlap", action="store_true",
                    help="let training use the test sequences' frames too (test frames may then leak into training)")

@@ -16,11 +16,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from mde.cpus import default_workers
 from mde.errors import InputError, MissingInputError
 from mde.folder import checks
 from mde.folder.layout import Sequence, scan_root
@@ -57,7 +57,7 @@ class FolderPrepareConfig:
     depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
     batch_rows: int = DEFAULT_BATCH_ROWS
-    workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
+    workers: int = field(default_factory=default_workers)
     allow_overlap: bool = False
     progress: bool = True
 

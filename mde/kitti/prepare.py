@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from mde.cpus import default_workers
 from mde.errors import InputError, MissingInputError
 from mde.format import PREPARE_STATE
 from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call
@@ -55,7 +55,7 @@ class PrepareConfig:
     depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
     batch_rows: int = DEFAULT_BATCH_ROWS
-    workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
+    workers: int = field(default_factory=default_workers)
     skip_missing: bool = False
     allow_overlap: bool = False
     progress: bool = True

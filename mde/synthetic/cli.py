@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mde.cpus import default_workers
+
 from .generate import make_synthetic
 
 HELP = "write a small synthetic KITTI-format world (images, lidar, calibration, GT, splits)"
@@ -56,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layout", choices=["kitti", "folder"], default="kitti",
                         help="kitti (default): KITTI raw's tree; folder: the generic layout of "
                              "`mde prepare-folder` (docs/datasets.md)")
+    parser.add_argument("--workers", type=int, default=default_workers(), metavar="N",
+                        help="drives rendered at once, one process each (default: available cores, at "
+                             "most 8); the files do not depend on it")
     parser.add_argument("--no-progress", dest="progress", action="store_false",
                         help="no progress bar")
 
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``mde make-synthetic``: the summary on stdout; errors raise mde.errors classes."""
     info = make_synthetic(args.out, drives=args.drives, frames=args.frames, seed=args.seed,
                           annotated=args.annotated, progress=args.progress,
-                          layout=getattr(args, "layout", "kitti"))
+                          layout=getattr(args, "layout", "kitti"), workers=getattr(args, "workers", 1))
     n_frames = sum(len(v) for v in info.frames.values())
     print(f"synthetic world at {info.root}: {len(info.drives)} drives x "
           f"{n_frames // max(1, len(info.drives))} frames "

@@ -4,7 +4,10 @@ or in mde's generic folder layout (docs/datasets.md: one sequence per drive, wit
 from __future__ import annotations
 
 import json
+import multiprocessing
 import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -202,14 +205,78 @@ def _folder_calib_json() -> bytes:
     return (json.dumps(doc, indent=1) + "\n").encode()
 
 
+def _write_drive(out: Path, layout: str, seed: int, k: int, name: str, frames: int, annotated: bool,
+                 on_frame: Callable[[int], object] | None = None) -> tuple[int, int, int]:
+    """Render and write drive ``k``'s files that are missing: (written, skipped, rendered)."""
+    folder = layout == "folder"
+    date_dir = out / calib.DATE
+    written = skipped = rendered = 0
+    ddir = out / name if folder else date_dir / name
+    if folder:
+        written += write_if_changed(ddir / "calib.json", _folder_calib_json())
+    scene_gen = DriveScene(seed, k)
+    meta = _seq(seed, k, 6)
+    t0 = (13 * 3600 + 5 * 60 * k) * 1_000_000_000 + int(meta.integers(0, 10**9))
+    geo = (49.0 + float(meta.uniform(0.0, 0.03)), 8.4 + float(meta.uniform(0.0, 0.05)),
+           float(meta.uniform(-np.pi, np.pi)))
+    # per-frame trigger jitter, each frame from its own stream (independent of `frames`)
+    jitter = np.array([_seq(seed, k, 7, f).integers(-200_000, 200_000, 3)
+                       for f in range(frames)]).reshape(frames, 3)
+    stamps = [t0 + f * FRAME_DT_NS for f in range(frames)]
+    ts = {
+        "image_02/timestamps.txt": [s + int(j) for s, j in zip(stamps, jitter[:, 0])],
+        "image_03/timestamps.txt": [s + int(j) for s, j in zip(stamps, jitter[:, 1])],
+        "velodyne_points/timestamps.txt": [s + int(j) for s, j in zip(stamps, jitter[:, 2])],
+        "velodyne_points/timestamps_start.txt": [s - 51_000_000 for s in stamps],
+        "velodyne_points/timestamps_end.txt": [s + 52_000_000 for s in stamps],
+        "oxts/timestamps.txt": [s - 3_000_000 for s in stamps],
+    }
+    for rel, values in ts.items() if not folder else ():
+        written += write_if_changed(ddir / rel, "".join(_timestamp(v) + "\n"
+                                                        for v in values).encode())
+    for f in range(frames):
+        fn = f"{f:010d}"
+        want_gt = annotated and 0 < f < frames - 1
+        paths = _frame_paths(layout, out, ddir, name, fn, want_gt)
+        missing = {key for key, p in paths.items() if not p.exists()}
+        skipped += len(paths) - len(missing)
+        if missing:
+            rendered += 1
+            scene = scene_gen.frame_scene(f)
+            for c in CAMERAS:
+                if not missing & {f"img{c}", f"dense{c}", f"gt{c}"}:
+                    continue
+                img, depth = render_camera(scene, c, seed, k, f, with_image=f"img{c}" in missing)
+                if img is not None:
+                    write_png(paths[f"img{c}"], img)
+                    written += 1
+                if f"dense{c}" in missing:
+                    write_atomic(paths[f"dense{c}"], npy_bytes(depth))
+                    written += 1
+                if f"gt{c}" in missing:
+                    write_png(paths[f"gt{c}"], annotated_gt(depth, seed, k, f, c))
+                    written += 1
+            if "velo" in missing:
+                write_atomic(paths["velo"], render_lidar(scene, seed, k, f).tobytes())
+                written += 1
+            if "oxts" in missing and "oxts" in paths:
+                write_atomic(paths["oxts"], _oxts_line(scene_gen, f, geo).encode())
+                written += 1
+        if on_frame is not None:
+            on_frame(1)
+    return written, skipped, rendered
+
+
 def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 0,
-                   annotated: bool = True, progress: bool = True, layout: str = "kitti") -> SyntheticInfo:
+                   annotated: bool = True, progress: bool = True, layout: str = "kitti",
+                   workers: int = 1) -> SyntheticInfo:
     """Generate (or complete) a synthetic world under ``out``, in KITTI's raw layout or (``layout
     = "folder"``) in the generic folder layout of ``mde prepare-folder``: the same images, scans
     and GT (docs/synthetic.md).
 
-    Deterministic in ``seed``; files that already exist are kept (resume), every file is written
-    atomically. See docs/synthetic.md for the layout.
+    Deterministic in ``seed`` (and the same for any ``workers``: drives render in that many
+    processes); files that already exist are kept (resume), every file is written atomically.
+    See docs/synthetic.md for the layout.
     """
     if drives < 1 or frames < 1:
         raise InputError("drives and frames must be >= 1")
@@ -239,60 +306,29 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
     except ImportError:  # pragma: no cover - tqdm is a dependency
         bar = None
 
-    for k, name in enumerate(names):
-        ddir = out / name if folder else date_dir / name
-        if folder:
-            written += write_if_changed(ddir / "calib.json", _folder_calib_json())
-        scene_gen = DriveScene(seed, k)
-        meta = _seq(seed, k, 6)
-        t0 = (13 * 3600 + 5 * 60 * k) * 1_000_000_000 + int(meta.integers(0, 10**9))
-        geo = (49.0 + float(meta.uniform(0.0, 0.03)), 8.4 + float(meta.uniform(0.0, 0.05)),
-               float(meta.uniform(-np.pi, np.pi)))
-        # per-frame trigger jitter, each frame from its own stream (independent of `frames`)
-        jitter = np.array([_seq(seed, k, 7, f).integers(-200_000, 200_000, 3)
-                           for f in range(frames)]).reshape(frames, 3)
-        stamps = [t0 + f * FRAME_DT_NS for f in range(frames)]
-        ts = {
-            "image_02/timestamps.txt": [s + int(j) for s, j in zip(stamps, jitter[:, 0])],
-            "image_03/timestamps.txt": [s + int(j) for s, j in zip(stamps, jitter[:, 1])],
-            "velodyne_points/timestamps.txt": [s + int(j) for s, j in zip(stamps, jitter[:, 2])],
-            "velodyne_points/timestamps_start.txt": [s - 51_000_000 for s in stamps],
-            "velodyne_points/timestamps_end.txt": [s + 52_000_000 for s in stamps],
-            "oxts/timestamps.txt": [s - 3_000_000 for s in stamps],
-        }
-        for rel, values in ts.items() if not folder else ():
-            written += write_if_changed(ddir / rel, "".join(_timestamp(v) + "\n"
-                                                            for v in values).encode())
-        for f in range(frames):
-            fn = f"{f:010d}"
-            want_gt = annotated and 0 < f < frames - 1
-            paths = _frame_paths(layout, out, ddir, name, fn, want_gt)
-            missing = {key for key, p in paths.items() if not p.exists()}
-            skipped += len(paths) - len(missing)
-            if missing:
-                rendered += 1
-                scene = scene_gen.frame_scene(f)
-                for c in CAMERAS:
-                    if not missing & {f"img{c}", f"dense{c}", f"gt{c}"}:
-                        continue
-                    img, depth = render_camera(scene, c, seed, k, f, with_image=f"img{c}" in missing)
-                    if img is not None:
-                        write_png(paths[f"img{c}"], img)
-                        written += 1
-                    if f"dense{c}" in missing:
-                        write_atomic(paths[f"dense{c}"], npy_bytes(depth))
-                        written += 1
-                    if f"gt{c}" in missing:
-                        write_png(paths[f"gt{c}"], annotated_gt(depth, seed, k, f, c))
-                        written += 1
-                if "velo" in missing:
-                    write_atomic(paths["velo"], render_lidar(scene, seed, k, f).tobytes())
-                    written += 1
-                if "oxts" in missing and "oxts" in paths:
-                    write_atomic(paths["oxts"], _oxts_line(scene_gen, f, geo).encode())
-                    written += 1
-            if bar is not None:
-                bar.update(1)
+    n_workers = max(1, min(int(workers), drives))
+    args = [(out, layout, seed, k, name, frames, annotated) for k, name in enumerate(names)]
+    if n_workers == 1:
+        for a in args:
+            w, sk, r = _write_drive(*a, on_frame=bar.update if bar is not None else None)
+            written, skipped, rendered = written + w, skipped + sk, rendered + r
+    else:
+        # Drives are independent (every file is drawn from the (seed, drive, frame) streams), so
+        # each renders in its own process and the world is the same file for file. Spawned, not
+        # forked: the caller may hold torch's OpenMP threads, which a forked child must not touch.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_write_drive, *a) for a in args]
+            try:
+                for fut in as_completed(futures):
+                    w, sk, r = fut.result()
+                    written, skipped, rendered = written + w, skipped + sk, rendered + r
+                    if bar is not None:
+                        bar.update(frames)
+            except BaseException:  # the first failure (a full disk, Ctrl-C) stops the drives not yet begun
+                for fut in futures:
+                    fut.cancel()
+                raise
     if bar is not None:
         bar.close()
 

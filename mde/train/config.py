@@ -44,7 +44,6 @@ import copy
 import dataclasses
 import hashlib
 import json
-import os
 import re
 from dataclasses import field
 from pathlib import Path
@@ -698,4 +697,6 @@ def dump_yaml(cfg: Config) -> str:
 
 
 def default_threads() -> int:
-    return min(len(os.sched_getaffinity(0)), 8)
+    from mde.cpus import default_workers
+
+    return default_workers()

@@ -61,7 +61,7 @@ DEMO_NOTE = (
 def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
                  progress: bool = False, shard_rows: int = 64, labeled_drives: int | None = None,
                  val_drives: int = 1, sides: tuple[str, ...] = ("l", "r"), partition: str = "drive",
-                 layout: str = "kitti") -> Path:
+                 layout: str = "kitti", workers: int | None = None) -> Path:
     """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
 
     ``layout`` ``kitti`` renders the world in KITTI's raw layout and runs prepare-kitti (test GT
@@ -89,8 +89,10 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
     if layout not in ("kitti", "folder"):
         raise InputError(f"layout must be kitti or folder, got {layout!r}")
     world = out / "world"
+    from mde.cpus import default_workers
+
     info = make_synthetic(world, drives=drives, frames=frames, seed=seed, annotated=True, progress=progress,
-                          layout=layout)
+                          layout=layout, workers=default_workers() if workers is None else workers)
     date = info.date
     if partition not in ("drive", "frame"):
         raise InputError(f"partition must be drive or frame, got {partition!r}")
