@@ -252,7 +252,11 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
     if hasattr(_native, "write_png"):
         nd = tmp / f"pngn-{label}"
         nd.mkdir(exist_ok=True)
-        tw, _ = best(lambda: [_native.write_png(str(nd / f"{i:05d}.png"), q[i]) for i in range(n)])
+        def write_all() -> None:
+            for i in range(n):
+                _native.write_png(str(nd / f"{i:05d}.png"), q[i])
+
+        tw, _ = best(write_all)
         tr, _ = best(lambda: [_native.read_depth_png(str(nd / f"{i:05d}.png")) for i in range(n)])
         size = sum((nd / f"{i:05d}.png").stat().st_size for i in range(n)) / n
         out["png_native"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n, "bytes": size}

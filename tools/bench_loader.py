@@ -285,16 +285,16 @@ def main(argv: list[str] | None = None) -> int:
         per = n // args.shard_rows
         res["peak_rss_mb"] = {}
         for k in args.rss_scales:
-            d = root / f"rss_{k}x"
-            write_split(d, n * k, args.height, args.width, shard_rows=args.shard_rows, batch_rows=16,
+            rss_dir = root / f"rss_{k}x"
+            write_split(rss_dir, n * k, args.height, args.width, shard_rows=args.shard_rows, batch_rows=16,
                         frames=[frames[i % n] for i in range(n * k)])
-            m = peak_rss(d, t1)
-            gb = sum(f.stat().st_size for f in d.glob("*.arrow")) / 2**30
+            m = peak_rss(rss_dir, t1)
+            gb = sum(f.stat().st_size for f in rss_dir.glob("*.arrow")) / 2**30
             res["peak_rss_mb"][f"{k}x"] = {"shards": per * k, "rows": n * k, "dataset_gb": round(gb, 3),
                                            "peak_mb": round(m["peak_mb"], 1), "after_import_mb": round(m["base_mb"], 1),
                                            "after_open_mb": round(m["opened_mb"], 1)}
             rows.append((f"peak RSS streaming {per * k} uncompressed shards ({gb:.2f} GB)", m["peak_mb"], None))
-            shutil.rmtree(d)
+            shutil.rmtree(rss_dir)
         peaks = [v["peak_mb"] for v in res["peak_rss_mb"].values()]
         res["rss_growth_mb"] = round(max(peaks) - min(peaks), 1)
         res["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
@@ -307,9 +307,9 @@ def main(argv: list[str] | None = None) -> int:
           f"the data decode to {res['decoded_mb']} MB")
     print("bytes per frame: " + ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in bpf.items()))
     print(f"{'configuration':<72} {'value':>16} {'CPU/sample':>12}")
-    for name, v, cpu in rows:
-        unit = "MB" if name.startswith("peak") else "samples/s"
-        print(f"{name:<72} {v:>9.1f} {unit:<9} {'' if cpu is None else f'{cpu:7.2f} ms':>10}")
+    for label, value, cpu_ms in rows:
+        unit = "MB" if label.startswith("peak") else "samples/s"
+        print(f"{label:<72} {value:>9.1f} {unit:<9} {'' if cpu_ms is None else f'{cpu_ms:7.2f} ms':>10}")
     for k in [k for k in res if k.endswith("_speedup")]:
         print(f"{k:<72} {res[k]:>9.2f} x")
     print(json.dumps(res))

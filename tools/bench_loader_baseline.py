@@ -12,6 +12,7 @@ import random
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,9 +36,9 @@ class PngDataset:
         from PIL import Image, ImageEnhance
 
         rng = random.Random((self.seed, self.epoch, i).__hash__())
-        im = Image.open(self.files[i][0])
+        im: Image.Image = Image.open(self.files[i][0])
         im.load()
-        d = Image.open(self.files[i][1])
+        d: Image.Image = Image.open(self.files[i][1])
         d.load()
         w, h = im.size
         if rng.random() < 0.5:  # crop-rescale, scale U(0.8, 1)
@@ -45,11 +46,11 @@ class PngDataset:
             cw, ch = round(s * w), round(s * h)
             left, top = rng.randrange(w - cw + 1), rng.randrange(h - ch + 1)
             box = (left, top, left + cw, top + ch)
-            im = im.resize((w, h), Image.BILINEAR, box=box)
-            d = d.resize((w, h), Image.NEAREST, box=box)
+            im = im.resize((w, h), Image.Resampling.BILINEAR, box=box)
+            d = d.resize((w, h), Image.Resampling.NEAREST, box=box)
         angle = rng.uniform(-2.5, 2.5)
-        im = im.rotate(angle, resample=Image.BILINEAR)
-        d = d.rotate(angle, resample=Image.NEAREST)
+        im = im.rotate(angle, resample=Image.Resampling.BILINEAR)
+        d = d.rotate(angle, resample=Image.Resampling.NEAREST)
         if rng.random() < 0.5:
             im = im.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
             d = d.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
@@ -87,13 +88,13 @@ def bench_dataloader(files: list[tuple[str, str]], workers: int, batch: int, epo
     from torch.utils.data import DataLoader
 
     torch.set_num_threads(1)
-    ds = PngDataset(files)
-    dl = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=workers, drop_last=True,
+    ds: Any = PngDataset(files)  # a map-style Dataset (torch is imported only here)
+    dl: DataLoader = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=workers, drop_last=True,
                     persistent_workers=workers > 0, prefetch_factor=2 if workers else None,
                     worker_init_fn=_worker_init)
     for _ in dl:  # warm-up: starts the workers, fills the page cache
         pass
-    pids = [w.pid for w in dl._iterator._workers] if workers else []
+    pids = [w.pid for w in getattr(dl._iterator, "_workers")] if workers else []  # private: the worker pids
 
     def cpu_s() -> float:
         return time.process_time() + sum(_proc_cpu_s(p) for p in pids)

@@ -143,7 +143,8 @@ def bench_train_step(short: str, batch: int, hw: tuple[int, int], warmup: int, i
                      noise: bool, threads: int | None) -> dict[str, object]:
     """mde's Trainer.step on ShardLoader batches vs a plain DataLoader(PIL) + torch loop, CPU."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import bench_loader  # the PNG Dataset with the "student" augmentation in PIL + numpy
+    import bench_loader  # prepare-kitti's default record-batch size
+    import bench_loader_baseline  # the PNG Dataset with the "student" augmentation in PIL + numpy
     from torch.utils.data import DataLoader
 
     from mde.data import ShardLoader
@@ -177,22 +178,27 @@ def bench_train_step(short: str, batch: int, hw: tuple[int, int], warmup: int, i
 
     with tempfile.TemporaryDirectory(prefix="mde-bench-step-") as td:
         root = Path(td)
-        # root/shards_zstd: zstd level 1, 16-row batches (prepare-kitti's default); root/png: the
-        # same frames as RGB + 16-bit depth PNG files.
-        _, files = bench_loader.make_data(root, n, hw[0], hw[1], shard_rows=64)
+        # root/shards_zstd: zstd level 1 over prepare-kitti's default record batches; root/png:
+        # the same frames as RGB + 16-bit depth PNG files.
+        from mde.data.synth import synth_frame, write_split
+
+        frames = [synth_frame(i, hw[0], hw[1], density=0.2) for i in range(n)]
+        write_split(root / "shards_zstd", n, hw[0], hw[1], shard_rows=64, frames=frames, compression="zstd",
+                    batch_rows=bench_loader.prepare_default_batch_rows())
+        files = bench_loader_baseline.make_pngs(root / "png", frames)
         _log(f"train step {name}: mde Trainer.step, {warmup} warm-up + {iters} timed steps, batch {batch}")
         tr = Trainer(TrainJob(config=cfg, sources=[SourceSpec(root / "shards_zstd")], out=root / "run"))
         assert tr.build() is None
         # The Trainer's loader as built, but with a decoded-column cache smaller than the data:
-        # these few frames would sit in the default 256 MB cache, a KITTI split does not, so
-        # there nearly every sample decompresses its record batch (see tools/bench_loader.py).
-        tr.loader = _NativeAdapter(ShardLoader(
+        # these few frames would sit in the default 256 MB cache, a KITTI split does not
+        # (see tools/bench_loader.py).
+        tr.loader = cast(Any, _NativeAdapter(ShardLoader(
             [str(root / "shards_zstd")], batch, augment="student", seed=cfg.train.seed, shuffle=True,
-            drop_last=True, threads=cfg.data.threads, prefetch=cfg.data.prefetch, normalize="imagenet", cache_mb=1))
+            drop_last=True, threads=cfg.data.threads, prefetch=cfg.data.prefetch, normalize="imagenet", cache_mb=1)))
         lr = tr.state.optimizer.param_groups[0]["lr"]
         it = tr.loader.epoch(0)
         mde_s, mde_wait = timed(lambda: next(it), lambda b: tr.step(b, lr))
-        it.close()  # a generator: stops the loader's producer thread
+        cast(Any, it).close()  # a generator: stops the loader's producer thread
         tr.progress.close()
         tr.scalars.close()
 
@@ -202,8 +208,9 @@ def bench_train_step(short: str, batch: int, hw: tuple[int, int], warmup: int, i
         o, lo = cfg.optim, cfg.loss
         opt = torch.optim.Adam(model.parameters(), lr=o.lr, betas=(o.betas[0], o.betas[1]), eps=o.eps,
                                weight_decay=o.weight_decay)
-        dl = DataLoader(bench_loader.PngDataset(files), batch_size=batch, shuffle=True, num_workers=1,
-                        drop_last=True, prefetch_factor=2, worker_init_fn=bench_loader._worker_init)
+        ds: Any = bench_loader_baseline.PngDataset(files)
+        dl: DataLoader = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=1,
+                        drop_last=True, prefetch_factor=2, worker_init_fn=bench_loader_baseline._worker_init)
         dit = iter(dl)
 
         def plain_step(b: dict[str, torch.Tensor]) -> None:

@@ -105,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     dev = torch.device("cuda" if cuda else "cpu")
     variant = a.variant or ("b7" if cuda else "b0")
     batches = [int(b) for b in (a.batches or ("4,8" if cuda else "2")).split(",")]
-    hw = tuple(int(v) for v in (a.size or ("256x512" if cuda else "64x128")).lower().split("x"))
+    h, w = (int(v) for v in (a.size or ("256x512" if cuda else "64x128")).lower().split("x"))
+    hw = (h, w)
     warmup = a.warmup if a.warmup is not None else (5 if cuda else 1)
     iters = a.iters if a.iters is not None else (20 if cuda else 2)
     bf16 = channels_last = cuda
@@ -124,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
             res[key] = samples_per_s(name, batch, hw, dev, bf16, channels_last, warmup, iters)
             figures[f"{key}_b{batch}_samples_per_s"] = res[key]
         for key in ("monodepth", "monodepth_wasp"):
-            r = None if res[key] is None or res["depth"] is None else res[key] / res["depth"]
+            num, den = res[key], res["depth"]
+            r = None if num is None or den is None else num / den
             figures[f"{key}_b{batch}_vs_depth"] = r
         rows.append((batch, res))
 

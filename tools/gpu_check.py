@@ -73,6 +73,7 @@ def log(msg: str) -> None:
 
 def settings(a: argparse.Namespace) -> dict[str, Any]:
     """Sizes of the run: the real check, or toy sizes on CPU (--cpu-dry-run)."""
+    s: dict[str, Any]
     if a.cpu_dry_run:
         s = {"device": "cpu", "model": "effnet-b0-wasp", "size": [64, 128], "batch": 2, "steps": 3,
              "warmup": 1, "drives": 4, "frames": 3, "pseudo_batch": 4, "pseudo_min_s": 0, "smoke_model": "effnet-b0-wasp",

@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     args = [x for x in (argv if argv is not None else sys.argv[1:]) if x != "--report-only"]
     cmd = "PYTHONPATH=. .venv/bin/python tools/stereo_cpu.py " + " ".join(shlex.quote(x) for x in args)
     seeds = [int(s) for s in a.seeds.split(",")]
-    size = tuple(int(v) for v in a.size.lower().split("x"))
+    h, w = (int(v) for v in a.size.lower().split("x"))
+    size = (h, w)
     t0 = time.perf_counter()
     if a.report_only:
         prev = json.loads((a.out / "results.json").read_text())
