@@ -543,7 +543,7 @@ def _hostile_world(d: Path, f: Fixture, kind: str) -> list[str]:
         pts[::7] = np.nan
         replace(scan, pts.tobytes())
     elif kind == "calib missing P_rect_02":
-        replace(calib, "".join(l for l in calib.read_text().splitlines(True) if not l.startswith("P_rect_02")))
+        replace(calib, "".join(ln for ln in calib.read_text().splitlines(True) if not ln.startswith("P_rect_02")))
     elif kind == "calib not numbers":
         replace(calib, calib.read_text().replace("P_rect_02: ", "P_rect_02: x y z "))
     elif kind == "calib non-UTF-8":

@@ -38,6 +38,7 @@ import numpy as np
 
 from mde.errors import DependencyError, InputError, MissingInputError
 from mde.format.atomic import sha256_file
+from mde.format.checkpoint_meta import MAX_INPUT_PIXELS, check_model_meta
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -48,6 +49,7 @@ __all__ = [
     "monodepth_post_process",
     "default_name",
     "default_train_data",
+    "MAX_INPUT_PIXELS",
 ]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -245,32 +247,8 @@ def _check_finite(state: Any, where: str) -> None:
                                  "the checkpoint is damaged or its training diverged, refusing to use it")
 
 
-# The largest network input a checkpoint may declare: 4096×4096, 8× KITTI's 256×512 in each side
-# (a forward pass allocates activations in proportion, so a hostile header must not decide it).
-MAX_INPUT_PIXELS = 4096 * 4096
-
-
 def _validate(ckpt: Any, where: str) -> None:
-    if not isinstance(ckpt, Mapping):
-        raise InputError(f"{where}: checkpoint is a {type(ckpt).__name__}, expected a dict")
-    missing = [k for k in ("model_config", "model", "input_size") if k not in ckpt]
-    if missing:
-        raise InputError(f"{where}: checkpoint lacks {missing}")
-    size = ckpt["input_size"]
-    ok = (isinstance(size, Sequence) and not isinstance(size, str) and len(size) == 2
-          and all(isinstance(x, int) and not isinstance(x, bool) for x in size))
-    if not ok or any(x < 32 or x % 32 for x in size) or size[0] * size[1] > MAX_INPUT_PIXELS:
-        shown = repr(size)[:60]
-        raise InputError(f"{where}: input_size must be [H, W], integer multiples of 32 with H·W ≤ {MAX_INPUT_PIXELS} "
-                         f"(what a trained model runs at), got {shown}")
-    if not isinstance(ckpt["model_config"], Mapping):
-        raise InputError(f"{where}: model_config must be a mapping, got {type(ckpt['model_config']).__name__}")
-    gen = ckpt.get("generation")
-    if gen is not None and (not isinstance(gen, int) or isinstance(gen, bool) or not 0 <= gen < 10_000):
-        raise InputError(f"{where}: generation must be a whole number ≥ 0 or null, got {repr(gen)[:40]}")
-    for key in ("name", "train_data"):
-        if ckpt.get(key) is not None and not isinstance(ckpt[key], str):
-            raise InputError(f"{where}: {key} must be a string, got {type(ckpt[key]).__name__}")
+    check_model_meta(ckpt, where)  # one schema for every reader of the contract
 
 
 def load_predictor(

@@ -9,6 +9,7 @@ from typing import Any
 
 from mde.errors import InputError
 from mde.format import Manifest
+from mde.format.checkpoint_meta import check_resume_meta, check_run_identity
 from mde.train import checkpoint as ckpt_io
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
@@ -60,6 +61,7 @@ def find_resume(out: Path, cfg: Config, chash: str, fingerprint: str, *, resume:
     if not resume:
         raise InputError(f"{out} already holds {ckpt_io.FILE_NAME}; pass --resume to continue it, or use a new --out")
     ck = ckpt_io.load(ck_path)
+    check_run_identity(ck, ck_path)
     stale = ck.get("config_hash") != chash or ck.get("data_fingerprint") != fingerprint
     if stale and restart_stale:
         if main:
@@ -76,4 +78,5 @@ def find_resume(out: Path, cfg: Config, chash: str, fingerprint: str, *, resume:
             f"{ck_path} was trained on different data (fingerprint {str(ck.get('data_fingerprint'))[:12]} "
             f"!= {fingerprint[:12]}); use a new --out"
         )
+    check_resume_meta(ck, ck_path)
     return ck

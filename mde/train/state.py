@@ -11,6 +11,7 @@ from typing import Any
 
 from mde import __version__
 from mde.errors import InputError
+from mde.format.checkpoint_meta import check_resume_meta
 from mde.train import checkpoint as ckpt_io
 
 __all__ = ["RunSpec", "TrainState", "RunFacts"]
@@ -132,38 +133,10 @@ class RunFacts:
 
 
 def _resume_fields(ck: dict[str, Any], where: str | Path) -> dict[str, Any]:
-    """The resume counters of ``ck``, checked: what a crafted file could make crash later."""
-    def bad(field: str, want: str) -> InputError:
-        return InputError(f"{where}: resume field {field!r} must be {want}, got {str(ck.get(field))[:80]!r}")
-
-    out: dict[str, Any] = {}
-    for k in ("epoch", "batch", "step"):
-        v = ck.get(k)
-        if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2 ** 53:
-            raise bad(k, "a whole number >= 0")
-        out[k] = v
-    el = ck.get("epoch_loss")
-    if (not isinstance(el, (list, tuple)) or len(el) != 3
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in el)
-            or not all(isinstance(x, int) and x >= 0 for x in el[1:])):
-        raise bad("epoch_loss", "[loss sum, batches, skipped]: a number and two whole numbers")
-    out["epoch_loss"] = (float(el[0]), int(el[1]), int(el[2]))
-    terms = ck.get("epoch_terms", {})
-    if not isinstance(terms, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                              for v in terms.values()):
-        raise bad("epoch_terms", "a mapping of term name to number")
-    out["epoch_terms"] = {str(k): float(v) for k, v in terms.items()}
-    hist = ck.get("history", [])
-    if not isinstance(hist, list) or not all(isinstance(r, dict) for r in hist):
-        raise bad("history", "a list of epoch records")
-    out["history"] = list(hist)
-    for k in ("optimizer", "scheduler"):
-        if not isinstance(ck.get(k), dict):
-            raise bad(k, "a mapping (the optimiser / scheduler state)")
-    opt = ck["optimizer"]
-    if not isinstance(opt.get("param_groups"), list) or not isinstance(opt.get("state"), dict):
-        raise bad("optimizer", "a torch optimiser state (state, param_groups)")
-    rngs = ck.get("rng")
-    if not isinstance(rngs, list) or not rngs or not all(isinstance(r, dict) for r in rngs):
-        raise bad("rng", "a non-empty list of per-rank RNG states")
-    return out
+    """The resume counters of ``ck``, checked (mde.format.checkpoint_meta): what a crafted file
+    could make crash later."""
+    meta = check_resume_meta(ck, where)
+    loss_sum, loss_n, skipped = meta.epoch_loss
+    return {"epoch": meta.epoch, "batch": meta.batch, "step": meta.step,
+            "epoch_loss": (float(loss_sum), loss_n, skipped),
+            "epoch_terms": {str(k): float(v) for k, v in meta.epoch_terms.items()}, "history": list(ck.get("history", []))}
