@@ -85,6 +85,15 @@ class _Inside:
                              "inside its folder")
 
 
+def _utf8(name: str) -> bool:
+    """Whether a file name read from the OS is real text (undecodable bytes arrive as surrogates)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _files(inside: _Inside, d: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
     """stem -> file of ``d`` with one of ``suffixes`` (case-insensitive); hidden files skipped."""
     out: dict[str, Path] = {}
@@ -105,6 +114,9 @@ def _files(inside: _Inside, d: Path, suffixes: tuple[str, ...]) -> dict[str, Pat
             raise InputError(f"{p}: not a regular file")
         if re.search(r"\s", stem) or not stem:
             raise InputError(f"{p}: a frame name may not be empty or hold white space (it becomes part of a row key)")
+        if not _utf8(stem):  # a row key and lists/frames.tsv are UTF-8 text
+            shown = str(p).encode("utf-8", "backslashreplace").decode()  # the message must be text too
+            raise InputError(f"{shown}: a frame name must be valid UTF-8 (it becomes part of a row key)")
         if stem in out:
             raise InputError(f"{p}: frame {stem!r} has two files ({out[stem].name} and {e.name}); keep one")
         out[stem] = p
@@ -170,8 +182,10 @@ def scan_sequence(inside: _Inside, seq_dir: Path) -> Sequence:
 def scan_root(root: Path) -> list[Sequence]:
     """Every sequence under ``root`` (sorted by name), with its calibration and frames."""
     root = Path(root)
-    if not root.is_dir():
-        raise MissingInputError(f"{root}: not a directory")
+    if not root.exists():
+        raise MissingInputError(f"{root}: not found")
+    if not root.is_dir():  # there, but no folder: bad input (2), as predict --folder answers it
+        raise InputError(f"{root}: not a directory (--root is the dataset folder)")
     inside = _Inside(root)
     seqs = []
     with os.scandir(root) as it:

@@ -141,8 +141,9 @@ def _prepare(cfg: FolderPrepareConfig) -> dict[str, Any]:
     from mde import _native
 
     cfg.root, cfg.out = Path(cfg.root), Path(cfg.out)
-    if not cfg.root.is_dir():
-        raise MissingInputError(f"{cfg.root}: not a directory (the dataset folder, docs/datasets.md)")
+    if not cfg.root.is_dir():  # a file there is bad input (2), nothing there missing input (3)
+        cls = InputError if cfg.root.exists() else MissingInputError
+        raise cls(f"{cfg.root}: not a directory (the dataset folder, docs/datasets.md)")
     _check_options(cfg)
     seqs = scan_root(cfg.root)
     by_name = {s.name: s for s in seqs}
