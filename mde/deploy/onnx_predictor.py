@@ -58,7 +58,12 @@ class OnnxPredictor:
         else:
             y = np.concatenate([self.session.run([c.output_name], {c.input_name: x[i:i + 1]})[0]
                                 for i in range(x.shape[0])])
-        return np.asarray(y, np.float32)[:, 0]
+        y = np.asarray(y, np.float32)
+        h, w = c.input_size
+        if y.ndim != 4 or y.shape[1:] != (1, h, w):  # a foreign graph: never read its channel 0 as depth
+            raise InputError(f"{self.path}: the graph's output {c.output_name!r} is {list(y.shape)}, its metadata "
+                             f"says N×1×{h}×{w} ({c.kind})")
+        return y[:, 0]
 
     def predict_batch(self, images: Sequence[np.ndarray], flip: bool | None = None) -> np.ndarray:
         """``N × h × w`` float32 depth in metres (or disparity, see :attr:`kind`) at input size."""

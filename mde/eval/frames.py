@@ -101,6 +101,8 @@ def video_frames(path: str | Path, every: int = 1) -> Iterator[tuple[int, np.nda
     av, container = _open(path)
     try:
         stream = container.streams.video[0]
+        if stream.codec_context is None:  # a codec FFmpeg cannot name (a damaged header): nothing to decode with
+            raise InputError(f"{path}: its video stream has no decoder (an unknown codec or a damaged header)")
         w, h = int(stream.codec_context.width or 0), int(stream.codec_context.height or 0)
         limit = _native.max_image_pixels()
         if w * h > limit:
