@@ -1,6 +1,6 @@
 """The hostile-input campaign (tools/hostile.py) at CI size: one case of every class through the
 real CLI, judged as the full campaign judges (documented exit code, no traceback, nothing in the
-canary tree opened or changed, no hang). The full campaign (~285 cases) is
+canary tree opened or changed, no hang). The full campaign (~400 cases) is
 `python tools/hostile.py`; its table is in docs/hostile.md."""
 
 from __future__ import annotations
@@ -20,7 +20,9 @@ def test_one_case_of_every_class_passes(tmp_path):
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
     assert set(figures["classes"]) >= {"help", "checkpoint", "config", "manifest", "shard", "image", "kitti", "lock",
-                                       "output", "signal", "disk-full"}
+                                       "output", "signal", "disk-full",
+                                       # the commands added later: prepare-folder, export, predict --folder / video / onnx
+                                       "folder", "export", "predict-folder", "video", "onnx"}
     assert figures["cases"] == len(figures["classes"]) and figures["passed"] + figures["skipped"] == figures["cases"]
     for k in ("tracebacks", "escapes", "hangs", "undocumented_exit", "unexpected_exit"):
         assert figures[k] == 0, (k, out.stdout[-4000:])

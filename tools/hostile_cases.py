@@ -734,6 +734,487 @@ def _retarget(argv: list[str], out: Path) -> list[str]:
     return argv
 
 
+# --- the deployment and own-data commands: prepare-folder, export, predict --folder / video / onnx --------------
+
+FOLDER_H, FOLDER_W = 12, 20
+
+
+def folder_world(root: Path, sequences: tuple[str, ...] = ("seq_a", "seq_b", "seq_c"), frames: int = 3) -> Path:
+    """A tiny dataset in mde's folder layout (docs/datasets.md): each sequence a calib.json, three
+    12x20 frames in image/ with depth/ PNGs (uint16, m x 256) and lidar scans. Cheap to write, so
+    every case makes its own."""
+    from mde import _native
+
+    rng = np.random.default_rng(0)
+    t = [[0.0, -1.0, 0.0, 0.05], [0.0, 0.0, -1.0, -0.1], [1.0, 0.0, 0.0, -0.2], [0.0, 0.0, 0.0, 1.0]]
+    for s in sequences:
+        d = root / s
+        for sub in ("image", "depth", "lidar"):
+            (d / sub).mkdir(parents=True, exist_ok=True)
+        (d / "calib.json").write_text(json.dumps({"K": [[10.0, 0.0, 9.5], [0.0, 10.0, 5.5], [0.0, 0.0, 1.0]],
+                                                  "size": [FOLDER_H, FOLDER_W], "T_cam_lidar": t}))
+        for f in range(frames):
+            stem = f"{f:04d}"
+            _native.write_png(d / "image" / f"{stem}.png",
+                              rng.integers(0, 256, (FOLDER_H, FOLDER_W, 3), dtype=np.uint8))
+            depth = np.where(rng.random((FOLDER_H, FOLDER_W)) < 0.3, rng.integers(256, 20000, (FOLDER_H, FOLDER_W)), 0)
+            _native.write_png(d / "depth" / f"{stem}.png", depth.astype(np.uint16))
+            pts = np.column_stack([rng.uniform(2, 30, 200), rng.uniform(-6, 6, 200), rng.uniform(-2, 1, 200),
+                                   rng.uniform(0, 1, 200)]).astype("<f4")
+            (d / "lidar" / f"{stem}.bin").write_bytes(pts.tobytes())
+    return root
+
+
+def _folder_argv(root: Path, out: Path) -> list[str]:
+    return ["prepare-folder", "--root", str(root), "--out", str(out), "--image-size", "8x16", "--no-progress",
+            "--test-sequences", "seq_c", "--labeled-sequences", "seq_a,seq_b"]
+
+
+def _calib(meta: dict[str, Any] | None = None, **over: Any) -> str:
+    doc: dict[str, Any] = {"K": [[10.0, 0.0, 9.5], [0.0, 10.0, 5.5], [0.0, 0.0, 1.0]], "size": [FOLDER_H, FOLDER_W]}
+    doc.update(over)
+    return json.dumps({k: v for k, v in doc.items() if v is not None} if meta is None else meta)
+
+
+def _mp4(path: Path, frames: int = 4, w: int = 64, h: int = 32, fmt: str = "mp4", codec: str = "mpeg4") -> Path:
+    """A short real video (PyAV), for the cases that damage one."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w", format=fmt) as c:
+        s = c.add_stream(codec, rate=10)
+        s.width, s.height, s.pix_fmt = w, h, "yuvj420p" if codec == "mjpeg" else "yuv420p"
+        rng = np.random.default_rng(1)
+        for _ in range(frames):
+            frame = av.VideoFrame.from_ndarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), format="rgb24")
+            for pkt in s.encode(frame):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    return path
+
+
+def flipped(b: bytes) -> bytes:
+    """``b`` with every 37th byte of its last two thirds flipped (an mp4's moov header too)."""
+    a = bytearray(b)
+    for i in range(len(a) // 3, len(a) - 8, 37):
+        a[i] ^= 0x5A
+    return bytes(a)
+
+
+def _avi_declaring(path: Path, w: int, h: int) -> Path:
+    """An MJPEG AVI whose headers (avih, strh, strf) and JPEG frames declare ``w × h``."""
+    _mp4(path, frames=2, fmt="avi", codec="mjpeg")
+    b = bytearray(path.read_bytes())
+    i = b.find(b"avih")
+    b[i + 8 + 32:i + 8 + 40] = struct.pack("<II", w, h)  # dwWidth, dwHeight
+    i = b.find(b"strf")
+    b[i + 8 + 4:i + 8 + 12] = struct.pack("<ii", w, h)  # BITMAPINFOHEADER biWidth, biHeight
+    j = 0
+    while (j := b.find(b"\xff\xc0", j + 1)) > 0:  # every frame's SOF0
+        b[j + 5:j + 9] = struct.pack(">HH", h, w)
+    path.write_bytes(bytes(b))
+    return path
+
+
+def tiny_onnx(path: Path, meta: dict[str, str] | None = None, *, size: tuple[int, int] = (32, 64),
+              out_channels: int = 1, external: Path | None = None) -> Path:
+    """A small valid ONNX graph in mde's export contract (depth = the mean of the input's
+    channels, ReduceMean), with mde's metadata (``meta`` replaces it), built with onnx.helper:
+    no tracing. ``external`` makes its one initializer external data at that location."""
+    from onnx import TensorProto, helper
+
+    from mde.deploy.metadata import build_metadata
+
+    h, w = size
+    nodes = [helper.make_node("ReduceMean", ["image", "axes"], ["m"], keepdims=1),
+             helper.make_node("Add", ["m", "bias"], ["mb"]),
+             helper.make_node("Tile", ["mb", "reps"], ["depth"])]
+    axes = helper.make_tensor("axes", TensorProto.INT64, [1], [1])
+    reps = helper.make_tensor("reps", TensorProto.INT64, [4], [1, out_channels, 1, 1])
+    bias = helper.make_tensor("bias", TensorProto.FLOAT, [1], [1.0])
+    if external is not None:  # the bias's 4 bytes from a file beside (or not beside) the model
+        bias.ClearField("float_data")
+        bias.data_location = TensorProto.EXTERNAL
+        for k, v in {"location": str(external), "offset": "0", "length": "4"}.items():
+            e = bias.external_data.add()
+            e.key, e.value = k, v
+    graph = helper.make_graph(nodes, "tiny", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, h, w])],
+                              [helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, out_channels, h, w])],
+                              initializer=[axes, reps, bias])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    if meta is None:
+        meta = build_metadata(kind="depth", input_size=size, mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225),
+                              dynamic_batch=False, model="tiny", name="tiny", checkpoint_sha256="0" * 64,
+                              version="0", max_depth=80.0)
+    helper.set_model_props(model, meta)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(model.SerializeToString())
+    return path
+
+
+def _onnx_meta(**over: str | None) -> dict[str, str]:
+    from mde.deploy.metadata import build_metadata
+
+    meta = build_metadata(kind="depth", input_size=(32, 64), mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225),
+                          dynamic_batch=False, model="tiny", name="tiny", checkpoint_sha256="0" * 64, version="0",
+                          max_depth=80.0)
+    for k, v in over.items():  # mde_input_size="..." sets mde.input_size; None removes it
+        key = "mde." + k.removeprefix("mde_")
+        if v is None:
+            meta.pop(key, None)
+        else:
+            meta[key] = v
+    return meta
+
+
+def _hostile_folder(d: Path, f: Fixture, kind: str) -> list[str]:
+    """prepare-folder on a fresh tiny folder world with one bad file (or bad paths)."""
+    root = folder_world(d / "root")
+    seq = root / "seq_b"
+    frame = seq / "image" / "0001.png"
+    out = d / "out"
+    calibs = {
+        "calib not JSON": "{K: 1",
+        "calib nested 100k deep": nested_json(100_000),
+        "calib a list": "[1, 2]",
+        "calib NaN in K": _calib().replace("10.0", "NaN", 1),
+        "calib Infinity in K": _calib().replace("10.0", "Infinity", 1),
+        "calib 1e999 in K": _calib().replace("10.0", "1e999", 1),
+        "calib a 5000-digit number": _calib().replace("10.0", "9" * 5000, 1),
+        "calib size 100000^2": _calib(size=[100_000, 100_000]),
+        "calib size of strings": _calib(size=["12", "20"]),
+        "calib K 2x2": _calib(K=[[1.0, 0.0], [0.0, 1.0]]),
+        "calib K of strings": _calib(K=[["a"] * 3] * 3),
+        "calib missing K": _calib(K=None),
+        "calib unknown key": _calib(k=[1]),
+        "calib baseline NaN": _calib().replace("}", ', "baseline": NaN}'),
+    }
+    if kind in calibs:
+        replace(seq / "calib.json", calibs[kind])
+    elif kind == "calib non-UTF-8":
+        replace(seq / "calib.json", b'{"K": "\xff\xfe"}')
+    elif kind == "calib 10 MB of spaces":
+        replace(seq / "calib.json", b" " * 10_000_000 + _calib().encode())
+    elif kind == "calib a symlink into the canary":
+        (seq / "calib.json").unlink()
+        _symlink(seq / "calib.json", f.canary / "manifest.json")
+    elif kind == "calib a directory":
+        (seq / "calib.json").unlink()
+        (seq / "calib.json").mkdir()
+    elif kind == "calib missing":
+        (seq / "calib.json").unlink()
+    elif kind == "frame PNG declaring 100000^2":
+        replace(frame, png(100_000, 100_000))
+    elif kind == "frame JPEG declaring 60000^2":
+        frame.unlink()
+        replace(frame.with_suffix(".jpg"), jpeg_declaring(60_000, 60_000))
+    elif kind == "frame PNG truncated":
+        replace(frame, frame.read_bytes()[:60])
+    elif kind == "frame text named .png":
+        replace(frame, b"hello, not an image\n")
+    elif kind == "frame empty":
+        replace(frame, b"")
+    elif kind == "frame a FIFO":
+        frame.unlink()
+        os.mkfifo(frame)
+    elif kind == "frame a symlink into the canary":
+        frame.unlink()
+        _symlink(frame, f.canary / "frame.png")
+    elif kind == "image/ a symlink into the canary":
+        shutil.rmtree(seq / "image")
+        _symlink(seq / "image", f.canary / "drive_sync")
+    elif kind == "sequence a symlink into the canary":
+        shutil.rmtree(seq)
+        _symlink(seq, f.canary / "drive_sync")
+    elif kind == "non-UTF-8 frame name":
+        os.rename(frame, os.fsencode(seq / "image") + b"/\xff\xfe.png")
+    elif kind == "non-UTF-8 sequence name":
+        os.rename(seq, os.fsencode(root) + b"/seq_\xff")
+    elif kind == "depth 8-bit RGB":
+        replace(seq / "depth" / "0001.png", png(FOLDER_W, FOLDER_H, body=b"\x00" * (FOLDER_H * (1 + FOLDER_W * 3))))
+    elif kind == "depth declaring 100000^2":
+        replace(seq / "depth" / "0001.png", png(100_000, 100_000, bit_depth=16, colour=0))
+    elif kind == "depth of another size":
+        replace(seq / "depth" / "0001.png", png(FOLDER_W * 2, FOLDER_H, bit_depth=16, colour=0,
+                                                body=b"\x00" * (FOLDER_H * (1 + FOLDER_W * 4))))
+    elif kind == "lidar odd size":  # --gt lidar: a frame's depth PNG would take precedence over its scan
+        replace(seq / "lidar" / "0001.bin", (seq / "lidar" / "0001.bin").read_bytes()[:-5])
+        return [*_folder_argv(root, out), "--gt", "lidar"]
+    elif kind == "lidar NaN":
+        pts = np.frombuffer((seq / "lidar" / "0001.bin").read_bytes(), "<f4").copy()
+        pts[::5] = np.nan
+        replace(seq / "lidar" / "0001.bin", pts.tobytes())
+        return [*_folder_argv(root, out), "--gt", "lidar"]
+    elif kind == "root missing":
+        return _folder_argv(d / "absent", out)
+    elif kind == "root a file":
+        return _folder_argv(_write(d / "file", "x"), out)
+    elif kind == "root empty":
+        return _folder_argv(_mkdir(d / "empty"), out)
+    elif kind == "--out a file":
+        out = _write(d / "file", "x")
+    elif kind == "--out under a file":
+        out = _write(d / "file", "x") / "out"
+    elif kind == "--out under /proc":
+        out = Path("/proc/mde-hostile/out")
+    elif kind == "--out inside the root":
+        out = root / "seq_a" / "prepared"
+    elif kind.startswith("--test-sequences "):  # the user's own @FILE is read: its entries are the case
+        body = {"--test-sequences @FILE non-UTF-8": b"seq_\xff\n", "--test-sequences @FILE with ../":
+                b"../canary/split\n", "--test-sequences @FILE of 100000 entries": b"seq_c/x\n" * 100_000}[kind]
+        argv = _folder_argv(root, out)
+        argv[argv.index("--test-sequences") + 1] = f"@{_write_bytes(d / 'list.txt', body)}"
+        return argv
+    else:
+        raise AssertionError(kind)
+    return _folder_argv(root, out)
+
+
+# calibration and file errors are bad input (2); what does not exist is 3; an --out the kernel
+# cannot make is 3 or 5; the user's own @FILE is theirs to name (read, then its entries refused)
+FOLDER_KINDS = {
+    "calib not JSON": (BAD,), "calib nested 100k deep": (BAD,), "calib a list": (BAD,), "calib NaN in K": (BAD,),
+    "calib Infinity in K": (BAD,), "calib 1e999 in K": (BAD,), "calib a 5000-digit number": (BAD,),
+    "calib size 100000^2": (BAD,), "calib size of strings": (BAD,), "calib K 2x2": (BAD,),
+    "calib K of strings": (BAD,), "calib missing K": (BAD,), "calib unknown key": (BAD,),
+    "calib baseline NaN": (BAD,), "calib non-UTF-8": (BAD,), "calib 10 MB of spaces": (OK, BAD),
+    "calib a symlink into the canary": (BAD,), "calib a directory": (BAD,), "calib missing": (MISSING,),
+    "frame PNG declaring 100000^2": (BAD,), "frame JPEG declaring 60000^2": (BAD,), "frame PNG truncated": (BAD,),
+    "frame text named .png": (BAD,), "frame empty": (BAD,), "frame a FIFO": (BAD,),
+    "frame a symlink into the canary": (BAD,), "image/ a symlink into the canary": (BAD,),
+    "sequence a symlink into the canary": (BAD,), "non-UTF-8 frame name": (BAD,),
+    "non-UTF-8 sequence name": (BAD,), "depth 8-bit RGB": (BAD,), "depth declaring 100000^2": (BAD,),
+    "depth of another size": (BAD,), "lidar odd size": (BAD,), "lidar NaN": (BAD,), "root missing": (MISSING,),
+    "root a file": (BAD,), "root empty": (BAD,), "--out a file": (BAD,), "--out under a file": (BAD,),
+    "--out under /proc": (MISSING, IO), "--out inside the root": (OK, BAD),
+    "--test-sequences @FILE non-UTF-8": (BAD,), "--test-sequences @FILE with ../": (BAD,),
+    "--test-sequences @FILE of 100000 entries": (BAD,),
+}
+
+
+def folder_cases() -> list[Case]:
+    return [Case("folder", f"prepare-folder: {k}", lambda d, f, k=k: _hostile_folder(d, f, k), c, timeout=300)
+            for k, c in FOLDER_KINDS.items()]
+
+
+def _export_argv(d: Path, ckpt: Path, *extra: str, onnx: Path | None = None) -> list[str]:
+    return ["export", str(ckpt), "--onnx", str(onnx or d / "m.onnx"), "--check-samples", "1", *extra]
+
+
+def export_cases() -> list[Case]:
+    """``mde export`` with bad sizes, hostile checkpoints and outputs it cannot write."""
+    sizes = {"junk": "big", "100000x100000": "100000x100000", "33x65": "33x65", "0x0": "0x0", "-32x64": "-32x64",
+             "4096x8192": "4096x8192", "a 5000-digit side": "9" * 5000 + "x64", "64x64x64": "64x64x64"}
+    out = [Case("export", f"export --size {k}", lambda d, f, v=v: _export_argv(d, f.checkpoint, "--size", v), (BAD,))
+           for k, v in sizes.items()]
+    ckpts: dict[str, tuple[Callable[[Path, Fixture], Path], tuple[int, ...]]] = {
+        "random bytes": (lambda d, f: _ckpt(d, os.urandom(4096)), (BAD,)),
+        "a pickle": (lambda d, f: _ckpt(d, __import__("pickle").dumps({"model": {}})), (BAD,)),
+        "input_size 100000^2": (lambda d, f: _ckpt(d, safetensors_with(
+            f.checkpoint, lambda m: {**m, "input_size": [100_000, 100_000]})), (BAD,)),
+        "metadata nested 100k deep": (lambda d, f: _ckpt(d, safetensors_with(
+            f.checkpoint, lambda m: nested_json(100_000))), (BAD,)),
+        "NaN weights": (lambda d, f: _ckpt(d, tensor_edit(f.checkpoint, fill=float("nan"))), (BAD,)),
+        "model_config of another size": (lambda d, f: _ckpt(d, safetensors_with(
+            f.checkpoint, lambda m: {**m, "model_config": {**m["model_config"], "name": "effnet-b1-wasp"}})), (BAD,)),
+        "missing": (lambda d, f: d / "absent.safetensors", (MISSING,)),
+        "a directory": (lambda d, f: _mkdir(d / "ck.safetensors"), (BAD,)),
+    }
+    out += [Case("export", f"export a checkpoint: {k}", lambda d, f, m=m: _export_argv(d, m(d, f)), c)
+            for k, (m, c) in ckpts.items()]
+    outs: dict[str, tuple[Callable[[Path, Fixture], Path], tuple[int, ...]]] = {
+        "a directory": (lambda d, f: _mkdir(d / "m.onnx"), (BAD,)),
+        "not named .onnx": (lambda d, f: d / "m.safetensors", (BAD,)),
+        "under a file": (lambda d, f: _write(d / "file", "x") / "m.onnx", (BAD,)),
+        "under /proc": (lambda d, f: Path("/proc/mde-hostile/m.onnx"), (MISSING, IO)),
+        "the checkpoint itself renamed .onnx": (lambda d, f: Path(str(shutil.copy(f.checkpoint, d / "ck.onnx"))),
+                                                (OK, BAD)),
+    }
+    out += [Case("export", f"export --onnx {k}", lambda d, f, m=m: _export_argv(d, f.checkpoint, onnx=m(d, f)), c,
+                 timeout=300) for k, (m, c) in outs.items()]
+    out.append(Case("export", "export --check-samples 0", lambda d, f: [
+        "export", str(f.checkpoint), "--onnx", str(d / "m.onnx"), "--check-samples", "0"], (BAD,)))
+    return out
+
+
+def _predict(d: Path, f: Fixture, *inputs: str, model: Path | None = None, out: Path | None = None) -> list[str]:
+    return ["predict", "--checkpoint", str(model or f.checkpoint), "--out", str(out or d / "pred"), "--no-progress",
+            *inputs]
+
+
+def predict_folder_cases() -> list[Case]:
+    """``mde predict --folder DIR`` on hostile folders."""
+    def folder(d: Path, kind: str, f: Fixture) -> Path:
+        from mde import _native
+
+        p = _mkdir(d / "frames")
+        if kind == "an empty folder":
+            return p
+        if kind == "a missing folder":
+            return d / "absent"
+        if kind == "a file":
+            return _write(d / "file.png", "x")
+        _native.write_png(p / "a.png", np.zeros((32, 64, 3), np.uint8))
+        if kind == "a link out into the canary":
+            _symlink(p / "b.png", f.canary / "frame.png")
+        elif kind == "a link to a directory out":
+            _symlink(p / "c.png", f.canary / "outdir")
+        elif kind == "a folder of junk":
+            (p / "a.png").unlink()
+            for i, data in enumerate((b"", b"junk", os.urandom(100), png(64, 32)[:50])):
+                replace(p / f"j{i}.png", data)
+        elif kind == "a FIFO named .png":
+            os.mkfifo(p / "b.png")
+        elif kind == "a folder named .png":
+            _mkdir(p / "b.png")
+        elif kind == "a PNG declaring 100000^2":
+            replace(p / "b.png", png(100_000, 100_000))
+        elif kind == "a JPEG declaring 60000^2":
+            replace(p / "b.jpg", jpeg_declaring(60_000, 60_000))
+        elif kind == "a non-UTF-8 file name":
+            _native.write_png(Path(os.fsdecode(os.fsencode(p) + b"/\xff\xfe.png")), np.zeros((32, 64, 3), np.uint8))
+        elif kind == "a dangling link":
+            _symlink(p / "b.png", d / "nowhere.png")
+        elif kind == "one image":
+            pass
+        elif kind == "only hidden files":
+            (p / "a.png").rename(p / ".a.png")
+        else:
+            raise AssertionError(kind)
+        return p
+
+    kinds = {"an empty folder": (BAD,), "a link out into the canary": (BAD,), "a missing folder": (MISSING,),
+             "a file": (BAD,), "a link to a directory out": (BAD,), "a folder of junk": (BAD,),
+             "a FIFO named .png": (OK, BAD), "a folder named .png": (OK,), "a PNG declaring 100000^2": (BAD,),
+             "a JPEG declaring 60000^2": (BAD,), "a non-UTF-8 file name": (OK, BAD), "a dangling link": (OK, BAD),
+             "only hidden files": (BAD,)}
+    out = [Case("predict-folder", f"predict --folder {k}",
+                lambda d, f, k=k: _predict(d, f, "--folder", str(folder(d, k, f))), c) for k, c in kinds.items()]
+    out += [Case("predict-folder", "predict --folder, --out a file", lambda d, f: _predict(
+                d, f, "--folder", str(folder(d, "one image", f)), out=_write(d / "o", "x")), (BAD,)),
+            Case("predict-folder", "predict --folder, --out under /proc", lambda d, f: _predict(
+                d, f, "--folder", str(folder(d, "one image", f)), out=Path("/proc/mde-hostile")), (MISSING, IO)),
+            Case("predict-folder", "predict --folder, --out inside it", lambda d, f: _predict(
+                d, f, "--folder", str(folder(d, "one image", f)), out=d / "frames" / "pred"), (OK, BAD))]
+    return out
+
+
+def video_cases() -> list[Case]:
+    """``mde predict`` on hostile video files (PyAV)."""
+    def video(d: Path, kind: str) -> Path:
+        if kind == "garbage bytes named .mp4":
+            return _write_bytes(d / "v.mp4", os.urandom(8192))
+        if kind == "a text file named .mp4":
+            return _write(d / "v.mp4", "hello, not a video\n")
+        if kind == "an empty .mp4":
+            return _write_bytes(d / "v.mp4", b"")
+        if kind == "missing":
+            return d / "absent.mkv"
+        if kind == "a directory named .mp4":
+            return _mkdir(d / "v.mp4")
+        if kind == "a FIFO named .mp4":
+            os.mkfifo(d / "v.mp4")
+            return d / "v.mp4"
+        v = _mp4(d / "full.mp4", frames=6)
+        if kind == "truncated":
+            return _write_bytes(d / "v.mp4", v.read_bytes()[: v.stat().st_size // 2])
+        if kind == "header only":
+            return _write_bytes(d / "v.mp4", v.read_bytes()[:64])
+        if kind == "bytes flipped":
+            return _write_bytes(d / "v.mp4", flipped(v.read_bytes()))
+        if kind == "an mp4 named .png":
+            return Path(shutil.copy(v, d / "v.png"))
+        if kind == "an MJPEG AVI declaring 60000^2":
+            return _avi_declaring(d / "v.avi", 60_000, 60_000)
+        raise AssertionError(kind)
+
+    kinds = {"garbage bytes named .mp4": (BAD,), "a text file named .mp4": (BAD,), "an empty .mp4": (BAD,),
+             "missing": (MISSING,), "a directory named .mp4": (BAD,), "a FIFO named .mp4": (BAD,),
+             "truncated": (OK, BAD), "header only": (BAD,), "bytes flipped": (OK, BAD), "an mp4 named .png": (BAD,),
+             "an MJPEG AVI declaring 60000^2": (BAD,)}
+    out = [Case("video", f"predict a video: {k}", lambda d, f, k=k: _predict(d, f, str(video(d, k))), c)
+           for k, c in kinds.items()]
+    out.append(Case("video", "predict a video: --every 0", lambda d, f: _predict(
+        d, f, "--every", "0", str(_mp4(d / "v.mp4"))), (BAD,)))
+    out.append(Case("video", "predict a video: --grid", lambda d, f: _predict(
+        d, f, "--grid", str(_mp4(d / "v.mp4"))), (BAD,)))
+    return out
+
+
+def onnx_cases() -> list[Case]:
+    """``mde predict`` with hostile ``.onnx`` models (small graphs made with onnx.helper)."""
+    bad_meta = {
+        "input_size 100000x100000": _onnx_meta(mde_input_size="100000x100000"),
+        "input_size junk": _onnx_meta(mde_input_size="x" * 10_000),
+        "input_size 0x0": _onnx_meta(mde_input_size="0x0"),
+        "input_size a 5000-digit side": _onnx_meta(mde_input_size="9" * 5000 + "x64"),
+        "mean of two numbers": _onnx_meta(mde_mean="[0.5, 0.5]"),
+        "mean NaN": _onnx_meta(mde_mean="[NaN, 0, 0]"),
+        "std zero": _onnx_meta(mde_std="[0, 1, 1]"),
+        "std nested 100k deep": _onnx_meta(mde_std=nested_json(100_000)),
+        "kind unknown": _onnx_meta(mde_kind="normals"),
+        "format version from the future": _onnx_meta(mde_format_version="99"),
+        "input name another": _onnx_meta(mde_input_name="pixels"),
+        "output name another": _onnx_meta(mde_output_name="nope"),
+        "dynamic_batch junk": _onnx_meta(mde_dynamic_batch="maybe"),
+        "no mde.input_size": _onnx_meta(mde_input_size=None),
+    }
+    models: dict[str, tuple[Callable[[Path, Fixture], Path], tuple[int, ...]]] = {
+        "random bytes named .onnx": (lambda d, f: _write_bytes(d / "m.onnx", os.urandom(4096)), (BAD,)),
+        "an empty .onnx": (lambda d, f: _write_bytes(d / "m.onnx", b""), (BAD,)),
+        "a text file named .onnx": (lambda d, f: _write(d / "m.onnx", "ir_version: 8\n"), (BAD,)),
+        "a valid tiny export": (lambda d, f: tiny_onnx(d / "m.onnx"), (OK,)),
+        "an onnx without mde metadata": (lambda d, f: tiny_onnx(d / "m.onnx", meta={}), (BAD,)),
+        "another program's metadata": (lambda d, f: tiny_onnx(d / "m.onnx", meta={"format": "x"}), (BAD,)),
+        "truncated": (lambda d, f: _write_bytes(d / "m.onnx", tiny_onnx(d / "full.onnx").read_bytes()[:200]), (BAD,)),
+        "graph input of another size": (lambda d, f: tiny_onnx(d / "m.onnx", _onnx_meta(), size=(64, 64)), (BAD,)),
+        "graph output of 3 channels": (lambda d, f: tiny_onnx(d / "m.onnx", out_channels=3), (BAD,)),
+        "external data in the canary": (lambda d, f: tiny_onnx(d / "m.onnx", external=f.canary / "secret.txt"),
+                                        (BAD,)),
+        "external data ../ out": (lambda d, f: tiny_onnx(d / "m.onnx", external=Path("../../canary/secret.txt")),
+                                  (BAD,)),
+        "external data beside it": (lambda d, f: tiny_onnx(d / "m.onnx", external=Path(
+            _write_bytes(d / "bias.bin", struct.pack("<f", 1.0)).name)), (OK,)),
+        "external data a link beside it into the canary": (lambda d, f: tiny_onnx(d / "m.onnx", external=Path(
+            _symlink(d / "bias.bin", f.canary / "secret.txt").name)), (BAD,)),
+        "a sparse 3 GB file": (lambda d, f: _sparse(d / "m.onnx", 3 << 30), (BAD,)),
+        "a directory named .onnx": (lambda d, f: _mkdir(d / "m.onnx"), (BAD,)),
+        "missing": (lambda d, f: d / "absent.onnx", (MISSING,)),
+        "a FIFO named .onnx": (lambda d, f: _fifo(d / "m.onnx"), (BAD,)),
+    }
+    for k, meta in bad_meta.items():
+        models[f"metadata {k}"] = (lambda d, f, meta=meta: tiny_onnx(d / "m.onnx", meta), (BAD,))
+    out = [Case("onnx", f"predict --checkpoint x.onnx: {k}", lambda d, f, m=m: _predict(d, f, str(f.image),
+                                                                                        model=m(d, f)), c)
+           for k, (m, c) in models.items()]
+    out.append(Case("onnx", "predict --checkpoint x.onnx: --flip on a depth model", lambda d, f: _predict(
+        d, f, "--flip", str(f.image), model=tiny_onnx(d / "m.onnx")), (OK, BAD)))
+    out.append(Case("onnx", "predict --checkpoint x.onnx: a video", lambda d, f: _predict(
+        d, f, str(_mp4(d / "v.mp4")), model=tiny_onnx(d / "m.onnx")), (OK,)))
+    return out
+
+
+def _sparse(p: Path, size: int) -> Path:
+    with open(p, "wb") as fh:
+        fh.truncate(size)
+    return p
+
+
+def _fifo(p: Path) -> Path:
+    os.mkfifo(p)
+    return p
+
+
+DEPLOY_CLASSES = ("folder", "export", "predict-folder", "video", "onnx")
+
+
 def all_cases() -> list[Case]:
     return (help_cases() + checkpoint_cases() + config_cases() + manifest_cases() + image_cases() + kitti_cases()
-            + lock_cases() + output_cases() + signal_cases() + disk_full_cases())
+            + lock_cases() + output_cases() + signal_cases() + disk_full_cases() + deploy_cases())
+
+
+def deploy_cases() -> list[Case]:
+    """The classes of the commands added after the first campaign (DEPLOY_CLASSES)."""
+    return folder_cases() + export_cases() + predict_folder_cases() + video_cases() + onnx_cases()
