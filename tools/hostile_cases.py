@@ -192,7 +192,7 @@ def checkpoint_cases() -> list[Case]:
         "Inf weights": lambda d, f: _ckpt(d, tensor_edit(f.checkpoint, fill=float("inf"))),
         "a tensor retyped I64": lambda d, f: _ckpt(d, tensor_edit(f.checkpoint, dtype="I64")),
         "a tensor missing": lambda d, f: _ckpt(d, tensor_edit(f.checkpoint, drop=True)),
-        "a directory": lambda d, f: (d / "ck.safetensors").mkdir() or d / "ck.safetensors",
+        "a directory": lambda d, f: _mkdir(d / "ck.safetensors"),
         "missing": lambda d, f: d / "absent.safetensors",
     }
     codes = {"missing": (MISSING,)}

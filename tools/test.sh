@@ -13,8 +13,8 @@ echo "== cargo test (mde-core)"
 # of CPU). mde-py has no tests (test = false). --lib --tests: the examples are not built here
 # (clippy --all-targets has checked they compile; linking 7 example binaries cost ~7 min of CPU).
 PYO3_PYTHON=${PYO3_PYTHON:-$PWD/.venv/bin/python} cargo test --locked --workspace --lib --tests
-echo "== ruff / mypy (mde/; settings in pyproject.toml)"
-.venv/bin/python -m ruff check mde
+echo "== ruff / mypy (mde/ and tools/; settings in pyproject.toml)"
+.venv/bin/python -m ruff check mde tools
 .venv/bin/python -m mypy
 echo "== stubtest mde._native"
 .venv/bin/python -m mypy.stubtest mde._native
