@@ -57,8 +57,8 @@ def log(msg: str) -> None:
 def save_random_teacher(model: str, size: tuple[int, int], path: Path) -> Path:
     import torch
 
-    from mde.model import create
     from mde.format.checkpoint import save_atomic
+    from mde.model import create
 
     torch.manual_seed(0)
     m = create(model)
@@ -72,8 +72,8 @@ def plain_pseudo_label(teacher: Path, pngs: list[Path], out: Path, batch: int) -
     import torch
     from PIL import Image
 
-    from mde.model import create_from_config
     from mde.format.checkpoint import load
+    from mde.model import create_from_config
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -252,7 +252,11 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
     if hasattr(_native, "write_png"):
         nd = tmp / f"pngn-{label}"
         nd.mkdir(exist_ok=True)
-        tw, _ = best(lambda: [_native.write_png(str(nd / f"{i:05d}.png"), q[i]) for i in range(n)])
+        def write_all() -> None:
+            for i in range(n):
+                _native.write_png(str(nd / f"{i:05d}.png"), q[i])
+
+        tw, _ = best(write_all)
         tr, _ = best(lambda: [_native.read_depth_png(str(nd / f"{i:05d}.png")) for i in range(n)])
         size = sum((nd / f"{i:05d}.png").stat().st_size for i in range(n)) / n
         out["png_native"] = {"write_ms": 1e3 * tw / n, "read_ms": 1e3 * tr / n, "bytes": size}

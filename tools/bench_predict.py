@@ -39,8 +39,8 @@ import onnxruntime as ort
 import torch
 
 from mde.deploy.export import export_onnx
-from mde.model import create, list_models
 from mde.format.checkpoint import save_atomic
+from mde.model import create, list_models
 
 
 def _log(msg: str) -> None:

@@ -84,11 +84,11 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def score_exact(ckpt: Path, data: Path, world: Path) -> dict[str, float]:
     """Metrics against the exact depth on the test split's left frames, full frame."""
-    from mde.scoring.testset import iter_test_rows
-    from mde.scoring.metrics import compute_metrics
     from mde.predictor import load_predictor
+    from mde.scoring.metrics import compute_metrics
     from mde.scoring.resize import resize_bilinear
     from mde.scoring.stereo_depth import depth_predictor
+    from mde.scoring.testset import iter_test_rows
     from mde.study.pseudo_quality import exact_depth
 
     pred = load_predictor(ckpt)
@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     args = [x for x in (argv if argv is not None else sys.argv[1:]) if x != "--report-only"]
     cmd = "PYTHONPATH=. .venv/bin/python tools/stereo_cpu.py " + " ".join(shlex.quote(x) for x in args)
     seeds = [int(s) for s in a.seeds.split(",")]
-    size = tuple(int(v) for v in a.size.lower().split("x"))
+    h, w = (int(v) for v in a.size.lower().split("x"))
+    size = (h, w)
     t0 = time.perf_counter()
     if a.report_only:
         prev = json.loads((a.out / "results.json").read_text())

@@ -16,11 +16,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from mde.cpus import default_workers
 from mde.errors import InputError, MissingInputError
 from mde.folder import checks
 from mde.folder.layout import Sequence, scan_root
@@ -57,7 +57,7 @@ class FolderPrepareConfig:
     depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
     shard_rows: int = 512
     batch_rows: int = DEFAULT_BATCH_ROWS
-    workers: int = field(default_factory=lambda: min(len(os.sched_getaffinity(0)), 8))
+    workers: int = field(default_factory=default_workers)
     allow_overlap: bool = False
     progress: bool = True
 
@@ -141,8 +141,9 @@ def _prepare(cfg: FolderPrepareConfig) -> dict[str, Any]:
     from mde import _native
 
     cfg.root, cfg.out = Path(cfg.root), Path(cfg.out)
-    if not cfg.root.is_dir():
-        raise MissingInputError(f"{cfg.root}: not a directory (the dataset folder, docs/datasets.md)")
+    if not cfg.root.is_dir():  # a file there is bad input (2), nothing there missing input (3)
+        cls = InputError if cfg.root.exists() else MissingInputError
+        raise cls(f"{cfg.root}: not a directory (the dataset folder, docs/datasets.md)")
     _check_options(cfg)
     seqs = scan_root(cfg.root)
     by_name = {s.name: s for s in seqs}
