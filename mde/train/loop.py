@@ -47,8 +47,7 @@ from mde.train.resume import data_fingerprint, find_resume
 from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
 from mde.train.scalars import Scalars
 from mde.train.state import RunFacts, RunSpec, TrainState
-from mde.train.validation import missing_val_split, validate
-from mde.train.valset import ValSet
+from mde.train.validation import ValSet, missing_val_split, validate
 
 log = logging.getLogger(__name__)
 

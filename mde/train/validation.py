@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["validate", "missing_val_split"]
+__all__ = ["validate", "missing_val_split", "ValSet"]  # ValSet: what validate() takes (owned by valset)
 
 
 def validate(model: Any, val: ValSet, objective: Objective, *, device: str, size: tuple[int, int], amp: bool,
