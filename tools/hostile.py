@@ -1,6 +1,6 @@
 """Hostile-input campaign: the real CLI on hundreds of hand-made bad inputs (issue 22).
 
-    python tools/hostile.py                       # every case (~250), a table per class, a JSON line
+    python tools/hostile.py                       # every case (406), a table per class, a JSON line
     python tools/hostile.py --classes image,lock  # some classes
     python tools/hostile.py --per-class 2         # the CI-sized sample (tests/test_hostile_campaign.py)
 
