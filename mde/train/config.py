@@ -694,9 +694,3 @@ def dump_yaml(cfg: Config) -> str:
     import yaml
 
     return yaml.safe_dump(json.loads(json.dumps(dataclasses.asdict(cfg))), sort_keys=False)
-
-
-def default_threads() -> int:
-    from mde.cpus import default_workers
-
-    return default_workers()
