@@ -7,8 +7,9 @@
 Above training in the layers: a generation's provenance is the teacher's config hash
 (``mde.train.config``) and the job runs on training's runtime (device, threads, stop signal,
 DDP ranks); training reads generations only through their files (``mde.format.pseudo``).
-Modules: ``label`` (the job), ``cli`` (``mde pseudo-label``). Importing this package does not
-import torch.
+Modules: ``label`` (the run), ``job`` (what it is asked and reports), ``confidence`` (the
+confidence column), ``generation`` (a generation directory's checks), ``cli``
+(``mde pseudo-label``). Importing this package does not import torch.
 """
 
 from __future__ import annotations

@@ -29,8 +29,6 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,7 +49,15 @@ from mde.format import (
     write_json_atomic,
 )
 from mde.format.atomic import storage_error
-from mde.format.rows import shard_keys
+from mde.pseudo.confidence import (
+    CONFIDENCE_FORMULA,
+    confidence_formula,
+    confidence_kind,
+    is_stochastic,
+    label_confidence,
+)
+from mde.pseudo.generation import check_complete, refuse_overlap, verify_generation
+from mde.pseudo.job import PseudoJob, PseudoResult
 from mde.train import ddp
 from mde.train.config import canonical_json, config_hash
 from mde.train.data import normalize_images
@@ -61,71 +67,6 @@ __all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFID
 
 PROGRESS = ".progress"
 DEPTH_SCALE = 256
-CONFIDENCE_FORMULA = "clip(1 - 4*|d - flip(f(flip(x)))| / d, 0, 1)"
-MC_CONFIDENCE_FORMULA = "clip(1 - 4*std_k(f_k(x)) / mean_k(f_k(x)), 0, 1) over {k} passes with dropout on"
-
-
-def confidence_kind(confidence: bool | str) -> str | None:
-    """``pseudo.confidence`` as None, ``"flip"`` or ``"mc_dropout"``."""
-    if confidence is True or confidence == "flip":
-        return "flip"
-    if confidence is False or confidence is None:
-        return None
-    if confidence == "mc_dropout":
-        return "mc_dropout"
-    raise InputError(f"pseudo.confidence must be false, true, flip or mc_dropout, got {confidence!r}")
-
-
-def _confidence_formula(job: PseudoJob) -> str | None:
-    kind = confidence_kind(job.confidence)
-    if kind == "mc_dropout":
-        return MC_CONFIDENCE_FORMULA.format(k=job.mc_passes)
-    return CONFIDENCE_FORMULA if kind == "flip" else None
-
-
-@dataclass
-class PseudoJob:
-    teacher: Path
-    data: Path  # a prepared dataset directory (holding ``split``), or the split directory itself
-    out: Path
-    split: str = "unlabeled"
-    generation: int | None = None  # default: the teacher's generation + 1
-    batch_size: int = 8
-    shard_rows: int = 512
-    # False, True / "flip" (flip consistency) or "mc_dropout" (mc_passes passes, dropout on)
-    confidence: bool | str = False
-    mc_passes: int = 8
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
-    device: str = "auto"
-    amp: bool = False
-    threads: int | None = None  # torch intra-op threads (labels' last bits depend on it on CPU)
-    progress: bool = True
-    overwrite: bool = False
-    # Called on every rank after each finished shard with (shard path, rank); see
-    # mde.train.runtime.Callbacks.
-    on_shard_written: Callable[[Path, int], None] | None = None
-
-
-@dataclass
-class PseudoResult:
-    out: Path
-    rows: int
-    shards: int
-    fingerprint: str
-    generation: int
-    already_complete: bool = False
-    labeled_here: int = 0
-    seconds: float = 0.0
-    timings: dict[str, float] = field(default_factory=dict)  # read, model, write seconds (this rank)
-
-
-def _refuse_overlap(out: Path, source: Path) -> None:
-    """A generation is written beside the split it labels, never into it (or around it): its
-    manifest and shards would replace the split's own."""
-    o, src = Path(os.path.realpath(out)), Path(os.path.realpath(source))
-    if o == src or src in o.parents or o in src.parents:
-        raise InputError(f"--out {out} overlaps the split it labels ({source}); write the pseudo-labels to their "
-                         "own directory, e.g. runs/gen1/pseudo")
 
 
 def _split_dir(data: Path, split: str) -> Path:
@@ -142,40 +83,9 @@ def open_writer(path: Path, height: int, width: int, *, compression: Literal["zs
     return _native.PseudoWriter(str(path), height, width, compression=compression, metadata=metadata)
 
 
-def _label_confidence(job: PseudoJob) -> Any:
-    """The confidence entry of the labelling config: True for flip (as before mc_dropout existed,
-    so earlier generations keep their fingerprint), the kind and passes for mc_dropout."""
-    kind = confidence_kind(job.confidence)
-    if kind == "mc_dropout":
-        return {"kind": "mc_dropout", "passes": int(job.mc_passes)}
-    return kind == "flip"
-
-
-def _is_stochastic(m: Any) -> bool:
-    import torch.nn as nn
-
-    if isinstance(m, nn.modules.dropout._DropoutNd):
-        return m.p > 0
-    return type(m).__name__ == "DropPath" and float(getattr(m, "drop_prob", 0.0)) > 0
-
-
 def _source_epoch() -> int:
     v = os.environ.get("SOURCE_DATE_EPOCH")
     return int(v) if v and v.isdigit() else int(time.time())
-
-
-def verify_generation(out: Path, *, deep: bool = False) -> Manifest | None:
-    """The manifest of a complete generation whose shards are all present (and, with ``deep``,
-    match their sha256), else None."""
-    if not manifest_path(out).is_file():
-        return None
-    try:
-        man = Manifest.read(out)
-    except InputError:
-        return None
-    if not man.complete or not all(c.ok for c in man.verify(out, deep=deep)):
-        return None
-    return man
 
 
 def pseudo_label(job: PseudoJob) -> PseudoResult:
@@ -219,7 +129,7 @@ class PseudoLabeler:
         if not Path(job.teacher).is_file():
             raise InputError(f"--teacher {job.teacher}: not a checkpoint file")
         self.split_dir = _split_dir(job.data, job.split)
-        _refuse_overlap(self.out, self.split_dir)
+        refuse_overlap(self.out, self.split_dir)
         ck = self._read_teacher()
         self._read_source(ck)
         done = self._existing_generation()
@@ -250,7 +160,7 @@ class PseudoLabeler:
         self.stored = tuple(rows.manifest.stored_size or rows.image(0).shape[:2])
         self.keys_hash = config_hash(rows.keys)
         self.label_cfg = {"split_keys_sha256": self.keys_hash, "input_size": list(self.in_size),
-                          "stored_size": list(self.stored), "confidence": _label_confidence(job), "depth_scale": DEPTH_SCALE,
+                          "stored_size": list(self.stored), "confidence": label_confidence(job), "depth_scale": DEPTH_SCALE,
                           "precision": "bf16" if job.amp else "fp32"}
         self.fingerprint = config_hash([ck.get("data_fingerprint", ""), self.ck_sha, canonical_json(self.label_cfg)])
 
@@ -336,7 +246,7 @@ class PseudoLabeler:
             "checkpoint_sha256": self.ck_sha, "config_hash": str(ck.get("config_hash", "")),
             "fingerprint": self.fingerprint, "time": _source_epoch(), "rank": self.rank, "world_size": self.world,
             "depth_scale": DEPTH_SCALE, "height": int(self.stored[0]), "width": int(self.stored[1]),
-            "mde_version": __version__, "confidence": _confidence_formula(job),
+            "mde_version": __version__, "confidence": confidence_formula(job),
         }
 
     # --- labelling ----------------------------------------------------------------------------
@@ -398,7 +308,7 @@ class PseudoLabeler:
         row, so a resumed or re-run labelling writes the same confidences."""
         import torch
 
-        stochastic = [m for m in self.model.modules() if _is_stochastic(m)]
+        stochastic = [m for m in self.model.modules() if is_stochastic(m)]
         if not stochastic:
             raise InputError(f"{self.job.teacher}: pseudo.confidence = mc_dropout needs a teacher with dropout or "
                              "stochastic depth (a noisy teacher: iterate.teacher_noise = true, model.dropout > 0)")
@@ -461,7 +371,7 @@ class PseudoLabeler:
                 raise InputError(f"{sp}: rank {r} labelled under another plan; rerun to finish the generation")
             entries += s["shards"]
         entries.sort(key=lambda e: e["file"])
-        _check_complete(out, entries, self.rows.keys)
+        check_complete(out, entries, self.rows.keys)
         provenance = {
             "schema_version": 1, "mde_version": __version__, "split": "pseudo", "kind": "pseudo-labels",
             "generation": self.generation, "source_split": job.split, "source_dir": str(self.split_dir),
@@ -470,24 +380,12 @@ class PseudoLabeler:
             "config_hash": self.meta_base["config_hash"], "fingerprint": self.fingerprint, "labeling": self.label_cfg,
             "depth_source": "pseudo", "depth_scale": DEPTH_SCALE, "stored_size": list(self.stored),
             "options": {"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
-            "confidence": _confidence_formula(job),
+            "confidence": confidence_formula(job),
             "plan": {"rows": len(self.rows), "n_shards": len(entries), "keys_sha256": self.keys_hash},
         }
         Manifest(shards=[ShardEntry.from_dict(e) for e in entries], rows=sum(e["rows"] for e in entries),
                  complete=True, null_depth_keys=[], meta=provenance).write_atomic(out)
         shutil.rmtree(self.prog, ignore_errors=True)
-
-
-def _check_complete(out: Path, entries: list[dict[str, Any]], keys: list[str]) -> None:
-    """Every key of the source split exactly once across the shards (read back from the files)."""
-    seen: list[str] = []
-    for e in entries:
-        seen += shard_keys(out / e["file"])
-    if len(seen) != len(set(seen)):
-        raise InputError(f"{out}: a key was written twice across the shards")
-    if set(seen) != set(keys):
-        missing = sorted(set(keys) - set(seen))
-        raise InputError(f"{out}: {len(missing)} source rows have no pseudo-label (e.g. {missing[:1]}); rerun")
 
 
 def ck_name(path: Path, model: Any) -> str:
