@@ -130,7 +130,7 @@ class Predictor:
         for img in images:
             a = np.asarray(img)
             if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
-                raise ValueError(f"expected an H×W×3 uint8 RGB image, got {a.dtype} {a.shape}")
+                raise InputError(f"expected an H×W×3 uint8 RGB image, got {a.dtype} {a.shape}")
             t = torch.tensor(a, device=self.device).permute(2, 0, 1).float().div_(255.0)
             if t.shape[1:] != (h, w):
                 t = F.interpolate(t[None], size=(h, w), mode="bilinear", align_corners=False,

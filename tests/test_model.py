@@ -90,14 +90,14 @@ def test_paper_rates_warn_once_at_256x512() -> None:
 def test_input_not_multiple_of_32_raises(hw: tuple[int, int]) -> None:
     with torch.device("meta"):
         model = create(B0)
-    with pytest.raises(ValueError, match="multiples of 32"):
+    with pytest.raises(InputError, match="multiples of 32"):
         model(torch.empty(1, 3, *hw, device="meta"))
 
 
 def test_wrong_channel_count_raises() -> None:
     with torch.device("meta"):
         model = create(B0)
-    with pytest.raises(ValueError, match=r"N×3×H×W"):
+    with pytest.raises(InputError, match=r"N×3×H×W"):
         model(torch.empty(1, 1, 64, 64, device="meta"))
 
 

@@ -16,6 +16,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from mde.errors import InputError
+
 __all__ = ["resize_weights", "resize_antialiased", "prepare_batch"]
 
 
@@ -50,7 +52,7 @@ def prepare_batch(images: Sequence[np.ndarray], size: tuple[int, int], mean: Seq
     for img in images:
         a = np.asarray(img)
         if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
-            raise ValueError(f"expected an H×W×3 uint8 RGB image, got {a.dtype} {a.shape}")
+            raise InputError(f"expected an H×W×3 uint8 RGB image, got {a.dtype} {a.shape}")
         x = resize_antialiased(a.astype(np.float32) / np.float32(255.0), size)
         out.append(((x - m) / s).transpose(2, 0, 1))
     return np.ascontiguousarray(np.stack(out), dtype=np.float32)

@@ -167,7 +167,7 @@ def _table_rows(table: Any) -> tuple[list[str], list[dict[str, float]], str]:
     if isinstance(table, Mapping) and "rows" in table:
         return ([r["model"] for r in table["rows"]], [r["metrics"] for r in table["rows"]],
                 str(table.get("caption", "")))
-    raise TypeError("expected a MetricsTable or its JSON dict (one entry of the JSON 'tables')")
+    raise InputError("expected a MetricsTable or its JSON dict (one entry of the JSON 'tables')")
 
 
 def plot_metrics_per_generation(table: Any, out_png: str | Path,

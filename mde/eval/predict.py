@@ -160,7 +160,7 @@ def _resolve_gt(images: Sequence[Path], gt: Any) -> list[Path | None]:
         return [Path(gt[str(im)]) if str(im) in gt else None for im in images]
     gts = list(gt)
     if len(gts) != len(images):
-        raise ValueError(f"gt lists {len(gts)} entries for {len(images)} images")
+        raise InputError(f"gt lists {len(gts)} entries for {len(images)} images")
     return [None if g is None else Path(g) for g in gts]
 
 

@@ -57,7 +57,7 @@ def stem_to_key(stem: str) -> str:
     The drive contains underscores, so the last two ``_``-fields are frame and side."""
     date, sep, rest = stem.partition("__")
     if not sep:
-        raise ValueError(f"{stem!r} is not a key stem (no '__')")
+        raise InputError(f"{stem!r} is not a key stem (no '__')")
     drive, frame, side = rest.rsplit("_", 2)
     return f"{date}/{drive} {frame} {side}"
 

@@ -101,7 +101,7 @@ def expand_stereo_protocols(names: Iterable[str] | str | None) -> tuple[str, ...
     for n in names:
         for p in STEREO_PROTOCOLS if n == "all" else (n,):
             if p not in STEREO_PROTOCOLS:
-                raise ValueError(f"unknown stereo protocol {p!r}; choose from {STEREO_PROTOCOLS} or 'all'")
+                raise InputError(f"unknown stereo protocol {p!r}; choose from {STEREO_PROTOCOLS} or 'all'")
             if p not in out:
                 out.append(p)
     return tuple(out)
@@ -320,7 +320,7 @@ def evaluate_stereo2015(
     from mde import _native
 
     if protocol not in STEREO_PROTOCOLS:
-        raise ValueError(f"unknown stereo protocol {protocol!r}; choose from {STEREO_PROTOCOLS}")
+        raise InputError(f"unknown stereo protocol {protocol!r}; choose from {STEREO_PROTOCOLS}")
     pkind = _prediction_kind(source, prediction_kind)
     mono = protocol == "monodepth"
     crops = expand_protocols(protocols)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mde.errors import InputError
 from mde.scoring.metrics import MAX_DEPTH, MIN_DEPTH, clamp_prediction, valid_mask
 
 __all__ = [
@@ -117,7 +118,7 @@ def error_map(
     if kind not in ERROR_KINDS:
         raise ValueError(f"error kind must be one of {tuple(ERROR_KINDS)}, got {kind!r}")
     if pred.shape != gt.shape:
-        raise ValueError(f"prediction {pred.shape} and GT {gt.shape} differ in shape")
+        raise InputError(f"prediction {pred.shape} and GT {gt.shape} differ in shape")
     mask = valid_mask(gt, min_depth, max_depth)
     p = clamp_prediction(pred, min_depth, max_depth)
     g = np.where(mask, gt, 1.0).astype(np.float64)

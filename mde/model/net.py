@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from mde.errors import InputError
 from mde.model.config import ModelConfig
 from mde.model.decoder import DepthDecoder
 from mde.model.encoder import EfficientNetEncoder
@@ -20,10 +21,10 @@ def count_parameters(module: nn.Module) -> int:
 def check_input(x: Tensor) -> None:
     """ValueError unless ``x`` is N×3×H×W with H and W multiples of the encoder stride."""
     if x.dim() != 4 or x.shape[1] != 3:
-        raise ValueError(f"expected images of shape N×3×H×W, got {tuple(x.shape)}")
+        raise InputError(f"expected images of shape N×3×H×W, got {tuple(x.shape)}")
     h, w = int(x.shape[-2]), int(x.shape[-1])
     if h % STRIDE or w % STRIDE:
-        raise ValueError(
+        raise InputError(
             f"input height and width must be multiples of {STRIDE} (the encoder's output "
             f"stride), got {h}×{w}; resize or pad, e.g. to 256×512"
         )

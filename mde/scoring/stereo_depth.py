@@ -71,7 +71,7 @@ def split_baselines(split_dir: str | Path, keys: Iterable[str], baseline: float 
     dates = sorted({row_date(k) for k in keys})
     if baseline is not None:
         if not baseline > 0:
-            raise ValueError(f"baseline must be > 0 metres, got {baseline}")
+            raise InputError(f"baseline must be > 0 metres, got {baseline}")
         return {d: float(baseline) for d in dates}
     man = Manifest.read(split_dir)
     listed = man.meta.get("baselines")
