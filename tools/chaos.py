@@ -55,17 +55,10 @@ The output is a table (one row per kill), a summary, and as the last line one JS
 from __future__ import annotations
 
 import argparse
-import contextlib
-import csv
-import hashlib
-import io
 import json
-import os
 import random
 import shutil
-import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -76,268 +69,22 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))  # its other modules, also when loaded by path (tests)
+
+# Four jobs, one module each (kept out of the docstring, which is --help): the world and the
+# commands (chaos_world.py), running and killing (chaos_run.py), the artefacts compared
+# (chaos_artefacts.py), and the campaign here.
+from chaos_artefacts import EXCLUDED, NORMALISED, compare, digests  # noqa: E402
+from chaos_run import run_cmd  # noqa: E402
+from chaos_world import PRESETS, Preset, build_world, command  # noqa: E402
 
 STAGES = ("prepare-kitti", "train", "pseudo-label", "iterate")
 NEEDS = {"prepare-kitti": (), "train": ("prepare-kitti",), "pseudo-label": ("prepare-kitti", "train"),
          "iterate": ("prepare-kitti",)}
-EXCLUDED = {
-    ".mde.lock": "the advisory run lock (holder pid, start time)",
-    "train.json": "run facts by design: device, epoch wall times, steps resumed from",
-    "tb/": "TensorBoard event files carry wall-clock times",
-    "*.log": "logs",
-}
-NORMALISED = {
-    "prepare.json": "without its 'created' timestamp",
-    "run.json": "without 'created' and each step's 'seconds' and 'resumed_from'",
-    "scalars.csv": "without the elapsed_s column",
-}
-
-
-@dataclass(frozen=True)
-class Preset:
-    drives: int
-    frames: int
-    image_size: tuple[int, int]
-    shard_rows: int  # prepare-kitti rows per shard
-    epochs: int
-    steps_per_epoch: int
-    checkpoint_every: int
-    pseudo_shard_rows: int
-
-
-PRESETS = {
-    # ~13 minutes for 20 kills on a busy 2-core machine (iterate is ~50 s of it per kill).
-    "tiny": Preset(drives=6, frames=6, image_size=(32, 64), shard_rows=4, epochs=2, steps_per_epoch=4,
-                   checkpoint_every=2, pseudo_shard_rows=8),
-    # For the test: the smallest world that still has labeled, unlabeled, val and test drives.
-    "micro": Preset(drives=4, frames=4, image_size=(32, 64), shard_rows=2, epochs=2, steps_per_epoch=1,
-                    checkpoint_every=1, pseudo_shard_rows=4),
-}
 
 
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-# --- the world and the commands -------------------------------------------------------------------
-
-
-def build_world(work: Path, p: Preset, seed: int) -> dict[str, Path]:
-    """The synthetic KITTI world and the split files prepare-kitti reads (as ``mde demo``: labeled
-    and val drives keep only frames with annotated GT; the last unlabeled drive is val)."""
-    from mde.format import write_lines_atomic
-    from mde.synthetic import make_synthetic
-
-    world = work / "world"
-    info = make_synthetic(world / "kitti", drives=p.drives, frames=p.frames, seed=seed, annotated=True, progress=False)
-    date = info.date
-    labeled = [f"{date}/{d}" for d in info.labeled_drives]
-    others = [f"{date}/{d}" for d in info.train_drives if d not in info.labeled_drives]
-    val = others[-1:] if len(others) >= 2 else []
-    lines = []
-    for d in info.train_drives:
-        dd = f"{date}/{d}"
-        keep = info.annotated_frames.get(d, []) if dd in labeled or dd in val else info.frames[d]
-        lines += [f"{dd} {f:010d} l" for f in keep]
-    splits = world / "splits"
-    write_lines_atomic(splits / "train.txt", lines)
-    write_lines_atomic(splits / "labeled_drives.txt", labeled)
-    write_lines_atomic(splits / "val_drives.txt", val)
-    return {"raw": world / "kitti", "annotated": world / "kitti" / "data_depth_annotated",
-            "train": splits / "train.txt", "test": Path(info.split_files["test"]),
-            "labeled": splits / "labeled_drives.txt", "val": splits / "val_drives.txt"}
-
-
-def config_sets(p: Preset) -> list[str]:
-    sets = [
-        "data.input_size=null", "data.val_limit=4",
-        f"train.epochs={p.epochs}", f"train.steps_per_epoch={p.steps_per_epoch}",
-        f"train.checkpoint_every={p.checkpoint_every}", "train.log_every=1",
-        f"iterate.student.train.epochs={p.epochs}", f"iterate.student.train.steps_per_epoch={p.steps_per_epoch}",
-        "pseudo.batch_size=4", f"pseudo.shard_rows={p.pseudo_shard_rows}", "iterate.eval_protocols=[garg]",
-    ]
-    return sum((["--set", s] for s in sets), [])
-
-
-def command(stage: str, out: Path, work: Path, world: dict[str, Path], p: Preset) -> list[str]:
-    mde = [sys.executable, "-m", "mde.cli", "-q"]
-    data = work / "ref" / "prepare-kitti"
-    if stage == "prepare-kitti":
-        h, w = p.image_size
-        return mde + ["prepare-kitti", "--raw", str(world["raw"]), "--annotated", str(world["annotated"]),
-                      "--train-split", str(world["train"]), "--test-split", str(world["test"]),
-                      "--labeled-drives", str(world["labeled"]), "--val-drives", str(world["val"]),
-                      "--image-size", f"{h}x{w}", "--test-gt", "annotated", "--shard-rows", str(p.shard_rows),
-                      "--workers", "1", "--no-progress", "--out", str(out)]
-    common = ["--config", "tiny", "--no-progress", *config_sets(p)]
-    if stage == "train":
-        return mde + ["train", "--data", str(data), "--out", str(out), "--resume", *common]
-    if stage == "pseudo-label":
-        teacher = work / "ref" / "train" / "checkpoint.safetensors"
-        return mde + ["pseudo-label", "--teacher", str(teacher), "--data", str(data), "--out", str(out), *common]
-    if stage == "iterate":
-        return mde + ["iterate", "--data", str(data), "--out", str(out), "--generations", "2", *common]
-    raise ValueError(stage)
-
-
-def child_env() -> dict[str, str]:
-    e = dict(os.environ)
-    e["PYTHONPATH"] = str(ROOT) + (os.pathsep + e["PYTHONPATH"] if e.get("PYTHONPATH") else "")
-    e["SOURCE_DATE_EPOCH"] = "1700000000"  # the pseudo-label shards' "time" field
-    e["PYTHONWARNINGS"] = "ignore"
-    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        e.setdefault(k, "1")
-    return e
-
-
-# --- running and killing ---------------------------------------------------------------------------
-
-
-def _group_alive(pgid: int) -> bool:
-    """Whether a process of group ``pgid`` that is not a zombie remains (from /proc)."""
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{d}/stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rfind(")") + 2:].split()  # state ppid pgrp ...
-        if len(fields) > 2 and int(fields[2]) == pgid and fields[0] != "Z":
-            return True
-    return False
-
-
-@dataclass
-class RunOutcome:
-    rc: int | None  # None: killed
-    seconds: float  # wall time
-    killed: bool
-    cpu_s: float = 0.0  # user + system time of the process and the children it waited for
-    first_write_s: float | None = None  # when a file other than the lock first appeared under ``watch``
-    first_write_cpu_s: float | None = None  # the CPU time the run had used by then
-
-
-def _has_output(d: Path | None) -> bool:
-    if d is None or not d.is_dir():
-        return False
-    for _, _, files in os.walk(d):
-        if any(f != ".mde.lock" for f in files):
-            return True
-    return False
-
-
-_TICK = os.sysconf("SC_CLK_TCK")
-
-
-def _cpu_of(pid: int) -> float:
-    """CPU seconds (user + system, all threads, plus children it waited for) of a live process."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return 0.0
-    f = stat[stat.rfind(")") + 2:].split()
-    return (int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])) / _TICK
-
-
-def run_cmd(cmd: list[str], log: Path, *, kill_at: float | None = None, clock: str = "wall", timeout: float = 900.0,
-            watch: Path | None = None) -> RunOutcome:
-    """Run ``cmd`` in its own process group; SIGKILL the whole group once it has run ``kill_at``
-    seconds (``clock="wall"``) or used ``kill_at`` CPU seconds (``clock="cpu"``), and wait until
-    none of the group is left. Any run is killed after ``timeout`` wall seconds (rc 124). With
-    ``watch``, note when (wall and CPU) the first output file appears there."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    first: float | None = None
-    first_cpu: float | None = None
-    killed = timed_out = False
-    with log.open("w") as f:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, env=child_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
-                                cwd=str(ROOT))
-        while True:  # wait4 rather than Popen.wait: the rusage is the CPU time it spent
-            pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
-            dt = time.perf_counter() - t0
-            if pid:
-                break
-            if first is None and watch is not None and _has_output(watch):
-                first, first_cpu = dt, _cpu_of(proc.pid)
-            timed_out = dt >= timeout
-            if kill_at is not None and not timed_out:
-                killed = (dt if clock == "wall" else _cpu_of(proc.pid)) >= kill_at
-            if killed or timed_out:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                pid, status, ru = os.wait4(proc.pid, 0)
-                dt = time.perf_counter() - t0
-                deadline = time.monotonic() + 30
-                while _group_alive(proc.pid) and time.monotonic() < deadline:
-                    time.sleep(0.02)
-                break
-            time.sleep(0.01)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-    out = RunOutcome(proc.returncode, dt, killed=False, cpu_s=ru.ru_utime + ru.ru_stime, first_write_s=first,
-                     first_write_cpu_s=first_cpu)
-    if timed_out:
-        out.rc = 124
-    elif killed:
-        out.rc, out.killed = None, True
-    return out
-
-
-# --- artefacts -----------------------------------------------------------------------------------
-
-
-def _excluded(rel: str) -> bool:
-    name = rel.rsplit("/", 1)[-1]
-    return name in (".mde.lock", "train.json") or rel.startswith("tb/") or "/tb/" in rel or name.endswith(".log")
-
-
-def _normalised(rel: str, data: bytes) -> bytes:
-    name = rel.rsplit("/", 1)[-1]
-    if name == "prepare.json":
-        d = json.loads(data)
-        d.pop("created", None)
-        return json.dumps(d, sort_keys=True).encode()
-    if name == "run.json":
-        d = json.loads(data)
-        d.pop("created", None)
-        for s in d.get("steps", {}).values():
-            s.pop("seconds", None)
-            s.pop("resumed_from", None)
-        return json.dumps(d, sort_keys=True).encode()
-    if name == "scalars.csv":
-        rows = list(csv.reader(io.StringIO(data.decode())))
-        if rows and "elapsed_s" in rows[0]:
-            i = rows[0].index("elapsed_s")
-            rows = [r[:i] + r[i + 1:] for r in rows]
-        return "\n".join(",".join(r) for r in rows).encode()
-    return data
-
-
-def digests(out: Path) -> dict[str, str]:
-    """sha256 of every compared file under ``out`` (relative posix path → hex)."""
-    res: dict[str, str] = {}
-    if not out.is_dir():
-        return res
-    for p in sorted(out.rglob("*")):
-        if not p.is_file():
-            continue
-        rel = p.relative_to(out).as_posix()
-        if _excluded(rel):
-            continue
-        try:
-            data = _normalised(rel, p.read_bytes())
-        except (OSError, ValueError):  # vanished, or a half-written file where a temp name was not used
-            data = b"\0unreadable"
-        res[rel] = hashlib.sha256(data).hexdigest()
-    return res
-
-
-def compare(ref: dict[str, str], got: dict[str, str]) -> tuple[list[str], list[str]]:
-    """(reference files missing or different, files the reference lacks)."""
-    differing = sorted(k for k in ref if got.get(k) != ref[k])
-    stray = sorted(k for k in got if k not in ref)
-    return differing, stray
 
 
 # --- the campaign --------------------------------------------------------------------------------
