@@ -3,6 +3,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
+# Cargo reruns PyO3's build scripts, and rebuilds pyo3, numpy, mde-core and mde-py, when their
+# PYO3_* environment differs from the one maturin built the extension with: give clippy and
+# cargo test the same (maturin's interpreter config and extension-module mode; nothing here links
+# or runs Python).
+export PYO3_PYTHON=${PYO3_PYTHON:-$PWD/.venv/bin/python}
+pyo3_config=$(ls target/maturin/pyo3-config-*.txt 2>/dev/null | head -n 1 || true)
+if [ -n "$pyo3_config" ]; then
+  export PYO3_CONFIG_FILE=${PYO3_CONFIG_FILE:-$PWD/$pyo3_config}
+  export PYO3_BUILD_EXTENSION_MODULE=${PYO3_BUILD_EXTENSION_MODULE:-1}
+fi
 echo "== cargo fmt / clippy"
 cargo fmt --all --check
 cargo clippy --locked --workspace --all-targets -q -- -D warnings
@@ -12,7 +22,7 @@ echo "== cargo test (mde-core)"
 # reused instead of rebuilt (-p mde-core rebuilt num-traits, syn, libc and all above them: ~8 min
 # of CPU). mde-py has no tests (test = false). --lib --tests: the examples are not built here
 # (clippy --all-targets has checked they compile; linking 7 example binaries cost ~7 min of CPU).
-PYO3_PYTHON=${PYO3_PYTHON:-$PWD/.venv/bin/python} cargo test --locked --workspace --lib --tests
+cargo test --locked --workspace --lib --tests
 echo "== ruff / mypy (mde/ and tools/; settings in pyproject.toml)"
 .venv/bin/python -m ruff check mde tools
 .venv/bin/python -m mypy

@@ -189,7 +189,7 @@ fn main() {
     let mut args = std::env::args().skip(1);
     let rows: usize = args.next().map_or(64, |s| s.parse().unwrap());
     let rounds: usize = args.next().map_or(5, |s| s.parse().unwrap());
-    let dir = tempfile::tempdir().unwrap();
+    let dir = mde_core::scratch::ScratchDir::new();
     let shards = [
         (
             "prepared, uncompressed",

@@ -43,7 +43,7 @@ fn main() {
     };
     let n = maps.len() / (h * w);
     let keys: Vec<String> = (0..n).map(|i| format!("k{i}")).collect();
-    let dir = tempfile::tempdir().unwrap();
+    let dir = mde_core::scratch::ScratchDir::new();
     let p = dir.path().join("p.arrow");
     let enc = PseudoWriter::create(&p, h, w, Compression::Zstd, HashMap::new())
         .unwrap()

@@ -15,6 +15,8 @@ pub mod project;
 pub mod pseudo;
 pub mod resize;
 pub mod rng;
+#[doc(hidden)]
+pub mod scratch;
 pub mod shard;
 
 pub use error::{CoreError, Result};

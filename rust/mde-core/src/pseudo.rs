@@ -339,7 +339,7 @@ mod tests {
 
     #[test]
     fn roundtrip_abort_and_schema_consistency() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         for (i, c) in [Compression::None, Compression::Lz4, Compression::Zstd]
             .into_iter()
             .enumerate()

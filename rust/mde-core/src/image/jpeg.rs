@@ -76,7 +76,7 @@ mod tests {
             .to_string();
         assert!(e.contains("cut.jpg") && e.contains("corrupt JPEG"), "{e}");
         // read_image_rgb8 tells the formats apart by content: PNG bytes under a .jpg name work.
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let f = dir.path().join("frame.jpg");
         let img = Rgb8 {
             width: 2,

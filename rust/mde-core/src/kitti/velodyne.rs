@@ -118,7 +118,7 @@ mod tests {
         }
         assert_eq!(parse_velodyne(p, &ok).unwrap(), vec![[1.0, 2.0, 3.0, 0.5]]);
         // The file reader (no intermediate byte buffer) agrees and names the file on errors.
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let f = dir.path().join("0000000001.bin");
         let mut many = Vec::new();
         for i in 0..1001 {

@@ -259,7 +259,7 @@ mod tests {
 
     #[test]
     fn cutmix_off_is_bit_identical() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let specs = sources(dir.path());
         let o = LoaderOptions {
             confidence: true,
@@ -285,7 +285,7 @@ mod tests {
 
     #[test]
     fn cutmix_pastes_pre_cutmix_donor_boxes_between_pseudo_labelled_samples() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let specs = sources(dir.path());
         let area = [0.05, 0.5];
         let o = LoaderOptions {
@@ -317,7 +317,7 @@ mod tests {
 
     #[test]
     fn cutmix_is_reproducible_and_seeded() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let specs = sources(dir.path());
         let cfg = cutmix(0.5, [0.02, 0.4], AugmentConfig::default_preset());
         let streamed = open(
@@ -377,7 +377,7 @@ mod tests {
 
     #[test]
     fn cutmix_in_pair_mode_pastes_one_box_into_both_views() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let pair_keys = |p: &str, n: usize| -> Vec<String> {
             (0..n)
                 .flat_map(|f| [format!("{p} {f:010} l"), format!("{p} {f:010} r")])

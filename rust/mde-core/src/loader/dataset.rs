@@ -409,7 +409,7 @@ mod tests {
 
     #[test]
     fn truncated_shard_is_named() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         write_split(dir.path(), 10, 5, 5, Compression::Zstd, true);
         let p = dir.path().join("part-00001.arrow");
         let b = std::fs::read(&p).unwrap();
@@ -423,7 +423,7 @@ mod tests {
 
     #[test]
     fn a_symlink_leading_out_of_the_split_is_refused() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let split = dir.path().join("split");
         let outside = dir.path().join("outside");
         write_split(&split, 6, 3, 3, Compression::None, true);
@@ -445,7 +445,7 @@ mod tests {
 
     #[test]
     fn manifest_gates_the_split() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         write_split(dir.path(), 6, 3, 3, Compression::None, false);
         let man = dir.path().join("manifest.json");
         let good = std::fs::read_to_string(&man).unwrap();

@@ -111,7 +111,7 @@ mod tests {
 
     #[test]
     fn pairs_join_within_a_source_and_count_the_rest() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let (a, b) = (dir.path().join("a"), dir.path().join("b"));
         // a: frames 0..4 both sides (right rows first, interleaved), 4 left only, 5 right only,
         // a duplicate left of frame 1 and a key without a side.
@@ -179,7 +179,7 @@ mod tests {
     /// One draw per pair: both views get the same colour parameters.
     #[test]
     fn flip_swap_and_one_draw_per_pair() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let a = dir.path().join("a");
         let keys: Vec<String> = (0..6)
             .flat_map(|f| [format!("d {f:010} l"), format!("d {f:010} r")])

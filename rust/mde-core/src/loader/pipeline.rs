@@ -420,7 +420,7 @@ mod tests {
 
     #[test]
     fn reads_every_codec_and_row() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         // The last: uncompressed, each image and depth cell a zstd frame (the per-cell layout).
         for (ci, c) in [
             Compression::None,

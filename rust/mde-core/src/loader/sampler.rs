@@ -232,7 +232,7 @@ mod tests {
 
     #[test]
     fn ranks_are_disjoint_and_deterministic() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         write_split(dir.path(), 31, 8, 3, Compression::None, false);
         let src = [source(dir.path())];
         let mut all = Vec::new();
@@ -260,7 +260,7 @@ mod tests {
 
     #[test]
     fn quasi_order_reads_record_batches_together() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         // 2 shards of 20 rows in batches of 4: row r is in record batch r / 4.
         write_split(dir.path(), 40, 20, 4, Compression::None, false);
         let src = [source(dir.path())];
@@ -314,7 +314,7 @@ mod tests {
         assert_eq!(apportion(10, &[1.0, 1.0, 1.0]), vec![4, 3, 3]);
         assert_eq!(apportion(7, &[1.0, 6.0]), vec![1, 6]);
         assert_eq!(apportion(5, &[0.0, 1.0]), vec![0, 5]);
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         write_split(&dir.path().join("a"), 4, 4, 4, Compression::None, false);
         write_split(&dir.path().join("b"), 20, 10, 4, Compression::None, false);
         let src = [source(&dir.path().join("a")), source(&dir.path().join("b"))];

@@ -208,7 +208,7 @@ P_rect_02: 5 0 3.5 0.4 0 5 2.5 0.002 0 0 1 0.0027\n";
 
     #[test]
     fn frame_errors_name_the_file() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let img = dir.path().join("a.png");
         let rgb = Rgb8 {
             width: 4,

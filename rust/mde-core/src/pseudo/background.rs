@@ -174,7 +174,7 @@ mod tests {
 
     #[test]
     fn same_file_as_the_direct_writer_and_no_file_when_aborted() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let (h, w) = (3, 4);
         let depth: Vec<f32> = (0..5 * h * w).map(|v| v as f32 * 0.37).collect();
         let conf: Vec<f32> = (0..5 * h * w).map(|v| (v % 7) as f32 / 6.0).collect();

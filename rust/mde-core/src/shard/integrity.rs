@@ -265,7 +265,7 @@ mod tests {
 
     #[test]
     fn hash_matches_a_known_digest() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let p = dir.path().join("x");
         std::fs::write(&p, b"abc").unwrap();
         assert_eq!(
@@ -276,7 +276,7 @@ mod tests {
 
     #[test]
     fn checks_size_digest_once_and_names_the_file() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let p = dir.path().join("part-00000.arrow");
         std::fs::write(&p, vec![7u8; 3 << 20]).unwrap();
         let good = Expected {
@@ -328,7 +328,7 @@ mod tests {
 
     #[test]
     fn listed_reads_the_manifest_beside_the_file() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::scratch::ScratchDir::new();
         let p = dir.path().join("a.arrow");
         std::fs::write(&p, b"abc").unwrap();
         assert_eq!(listed(&p).unwrap(), None);

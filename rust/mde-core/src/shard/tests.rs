@@ -27,7 +27,7 @@ fn sample(i: i32, depth: Option<Vec<u16>>) -> Sample {
 
 #[test]
 fn roundtrip_all_codecs_and_atomicity() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     for c in [Compression::None, Compression::Lz4, Compression::Zstd] {
         let p = dir.path().join(format!("{c:?}.arrow"));
         let rows = vec![sample(1, Some(vec![1, 2, 3, 4, 5, 65535])), sample(2, None)];
@@ -50,7 +50,7 @@ fn roundtrip_all_codecs_and_atomicity() {
 
 #[test]
 fn background_writer_matches_and_cleans_up() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let rows: Vec<Sample> = (0..7).map(|i| sample(i, Some(vec![i as u16; 6]))).collect();
     let direct = dir.path().join("direct.arrow");
     let mut w = ShardWriter::create_with_level(
@@ -141,7 +141,7 @@ fn background_writer_matches_and_cleans_up() {
 
 #[test]
 fn truncation_is_detected() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let p = dir.path().join("t.arrow");
     let mut w = ShardWriter::create(&p, sample_schema(true, HashMap::new()), Compression::None).unwrap();
     w.write_samples(&[sample(1, Some(vec![7; 6]))]).unwrap();

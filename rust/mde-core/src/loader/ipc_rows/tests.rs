@@ -152,7 +152,7 @@ fn same_as_arrow(path: &Path) -> usize {
 
 #[test]
 fn rows_match_arrow_rs_on_every_shard_kind() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let mut checked = 0;
     for c in CODECS {
         let p = dir.path().join(format!("prepared-{c:?}.arrow"));
@@ -253,7 +253,7 @@ fn failure(path: &Path, bytes: &[u8]) -> String {
 
 #[test]
 fn corrupt_footer_and_blocks_are_errors_naming_the_file() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let p = dir.path().join("s.arrow");
     prepared(&p, Compression::None, 8, 4, true);
     let good = std::fs::read(&p).unwrap();
@@ -291,7 +291,7 @@ fn corrupt_footer_and_blocks_are_errors_naming_the_file() {
 
 #[test]
 fn corrupt_buffers_and_offsets_are_errors_naming_the_file() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let p = dir.path().join("s.arrow");
     prepared(&p, Compression::None, 4, 2, true);
     let good = std::fs::read(&p).unwrap();
@@ -329,7 +329,7 @@ fn corrupt_buffers_and_offsets_are_errors_naming_the_file() {
 
 #[test]
 fn corrupt_compressed_lengths_are_errors_not_aborts() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let bad = dir.path().join("bad.arrow");
     for c in [Compression::Lz4, Compression::Zstd] {
         let p = dir.path().join(format!("{c:?}.arrow"));
@@ -358,7 +358,7 @@ fn corrupt_compressed_lengths_are_errors_not_aborts() {
 /// panic (this profile checks overflow too) or an out-of-bounds access.
 #[test]
 fn random_corruption_is_an_error_or_harmless_never_a_panic() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     let mut state = 0x9e37_79b9_7f4a_7c15u64;
     let mut next = move |n: usize| {
         state ^= state << 13;

@@ -96,7 +96,7 @@ fn broken_manifests_are_named() {
             .contains("corrupt manifest")
     );
     // A directory without a manifest is a missing input, not a shard error.
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::scratch::ScratchDir::new();
     assert!(matches!(
         Manifest::read(dir.path()),
         Err(CoreError::NotFound { .. })
