@@ -476,12 +476,16 @@ def test_mixing_weights(tmp_path):
 
 def test_codecs_give_identical_batches(tmp_path):
     out = []
-    # Arrow body compression in 4-row and 1-row record batches, and per-cell zstd frames.
-    for c, rows, cells in ((None, 4, False), ("lz4", 4, False), ("zstd", 4, False), ("zstd", 1, False),
-                           (None, 4, True)):
+    # Arrow body compression in 4-row and 1-row record batches, and per-cell zstd frames. 1-row
+    # zstd twice: decoded columns cached (1 MB holds these small frames), and with no cache
+    # (cache_mb 0), where every cell is decompressed straight into the sample's buffer.
+    for c, rows, cells, cache in ((None, 4, False, 1), ("lz4", 4, False, 1), ("zstd", 4, False, 1),
+                                  ("zstd", 1, False, 1), ("zstd", 1, False, 0), (None, 4, True, 1)):
         d = tmp_path / f"{c}-{rows}-{cells}"
-        write_split(d, 30, H, W, shard_rows=10, batch_rows=rows, compression=c, cell_zstd=cells, null_depth_every=7)
-        out.append(list(ShardLoader(d, 6, augment="student", cache_mb=1)))
+        if not d.exists():
+            write_split(d, 30, H, W, shard_rows=10, batch_rows=rows, compression=c, cell_zstd=cells,
+                        null_depth_every=7)
+        out.append(list(ShardLoader(d, 6, augment="student", cache_mb=cache)))
     assert len(out[0]) == 5
     for other in out[1:]:
         for x, y in zip(out[0], other, strict=True):

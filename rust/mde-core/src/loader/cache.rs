@@ -85,6 +85,11 @@ impl ColCache {
         })
     }
 
+    /// Whether the decoded columns held reach the budget (the next insertion evicts).
+    pub(super) fn full(&self) -> bool {
+        self.inner.lock().unwrap().bytes >= self.budget
+    }
+
     /// Keeps the newest entry even when it alone exceeds the budget (it is about to be read).
     pub(super) fn insert(&self, k: ColKey, v: Arc<VarCol>) {
         let mut g = self.inner.lock().unwrap();

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use super::cache::Runtime;
 use super::dataset::{Dataset, locate_in};
-use super::ipc_rows::{CellBuf, Col, VarCol, read_var_row, sherr};
+use super::ipc_rows::{CellBuf, Codec, Col, VarCol, read_one_row_zstd, read_var_row, sherr};
 use crate::augment::pack_depth_confidence;
 use crate::error::Result;
 use crate::resize::{SparseResize, resize_sparse};
@@ -44,6 +44,8 @@ pub(super) enum RowDepth {
 }
 
 thread_local! {
+    /// The compressed bytes of a one-row column being decoded (see [`read_one_row_zstd`]).
+    static RAW: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
     pub(super) static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
 }
 
@@ -66,10 +68,18 @@ impl Dataset {
         let f = rt.files.get(file, &sf.path)?;
         match b.codec {
             None => read_var_row(&f, &sf.path, c, row, buf),
-            Some(_) => {
+            Some(codec) => {
                 let key = (file, batch, col as usize);
                 let vc = match rt.cols.get(&key) {
                     Some(v) => v,
+                    // A one-row column is only read again in a later epoch. Once the cache is
+                    // full the data does not fit it, and an LRU cache of a shuffled order would
+                    // hit only cache/data of those reads while paying for every insertion: decode
+                    // straight into the sample's buffer instead, keeping what the cache holds.
+                    None if codec == Codec::Zstd && c.len == 1 && rt.cols.full() => {
+                        return RAW
+                            .with(|raw| read_one_row_zstd(&f, &sf.path, c, &mut raw.borrow_mut(), buf));
+                    }
                     None => {
                         let v = Arc::new(VarCol::read(&f, &sf.path, c, b.codec)?);
                         rt.cols.insert(key, v.clone());

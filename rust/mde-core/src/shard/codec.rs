@@ -164,6 +164,26 @@ pub fn image_is_zstd(value: Option<&str>) -> std::result::Result<bool, String> {
     }
 }
 
+thread_local! {
+    static DECOMPRESSOR: std::cell::RefCell<Option<zstd::bulk::Decompressor<'static>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` with this thread's zstd decompression context. One per thread, made once: a fresh
+/// context per call (what `zstd::bulk::decompress` does) allocates and initialises its
+/// workspace every time, and the loader decompresses several buffers per sample.
+pub fn with_decompressor<R>(
+    f: impl FnOnce(&mut zstd::bulk::Decompressor<'static>) -> std::io::Result<R>,
+) -> std::io::Result<R> {
+    DECOMPRESSOR.with(|cell| {
+        let mut slot = cell.borrow_mut();
+        if slot.is_none() {
+            *slot = Some(zstd::bulk::Decompressor::new()?);
+        }
+        f(slot.as_mut().expect("just made"))
+    })
+}
+
 /// Decompress one zstd frame that must hold exactly `len` bytes into `out`. The frame's header
 /// is checked before `len` bytes are allocated: `len` comes from a row's height and width,
 /// which a corrupt file can make absurd.
@@ -181,7 +201,7 @@ pub fn unzstd(frame: &[u8], len: usize, out: &mut Vec<u8>) -> Result<()> {
         )));
     }
     out.resize(len, 0); // overwritten by the frame (or an error): no clearing pass
-    let got = zstd::bulk::decompress_to_buffer(frame, &mut out[..])
+    let got = with_decompressor(|d| d.decompress_to_buffer(frame, &mut out[..]))
         .map_err(|e| CoreError::Invalid(format!("zstd cell: {e} (corrupt, or not {len} bytes)")))?;
     if got != len {
         return Err(CoreError::Invalid(format!(

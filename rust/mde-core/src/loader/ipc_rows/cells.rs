@@ -7,6 +7,7 @@ use std::path::Path;
 
 use super::{Codec, ColLoc, Kind, Range, read_at, sherr};
 use crate::error::Result;
+use crate::shard::codec::with_decompressor;
 
 /// Above this a claimed uncompressed length is not allocated up front: a corrupt length would
 /// otherwise be an allocation failure (an abort), not an error. Real buffers are a batch's
@@ -34,9 +35,8 @@ fn decompress(path: &Path, raw: Vec<u8>, codec: Option<Codec>) -> Result<Vec<u8>
         return Err(sherr(path, format!("invalid uncompressed length {n} (corrupt)")));
     };
     let out = match codec {
-        Codec::Zstd if n <= PREALLOC_LIMIT => {
-            zstd::bulk::decompress(&raw[8..], n).map_err(|e| sherr(path, format!("zstd: {e} (corrupt)")))?
-        }
+        Codec::Zstd if n <= PREALLOC_LIMIT => with_decompressor(|d| d.decompress(&raw[8..], n))
+            .map_err(|e| sherr(path, format!("zstd: {e} (corrupt)")))?,
         Codec::Zstd => {
             let d = zstd::stream::read::Decoder::new(&raw[8..])
                 .map_err(|e| sherr(path, format!("zstd: {e} (corrupt)")))?;
@@ -248,6 +248,112 @@ pub(crate) fn read_var_row(
             ),
         )
     })?;
+    buf.finish();
+    Ok(true)
+}
+
+/// Row 0 of a variable-width column of a *one-row zstd* batch, decompressed straight into
+/// `buf`; `raw` is a reusable buffer for the compressed bytes. Returns false for a null.
+///
+/// For one-row batches (prepare-kitti's default) the column is the cell, so nothing is gained
+/// by keeping a decoded column: this skips its allocation (page faults of a fresh buffer of
+/// the cell's size), the copy out of it, and the cache's bookkeeping. The checks are those of
+/// [`VarCol::read`] and [`VarCol::get`], and a cell the two paths both accept has the same bytes.
+pub(crate) fn read_one_row_zstd(
+    f: &File,
+    path: &Path,
+    c: &ColLoc,
+    raw: &mut Vec<u8>,
+    buf: &mut impl CellBuf,
+) -> Result<bool> {
+    let Kind::Var { wide } = c.kind else {
+        return Err(sherr(path, "a fixed-width column read as variable-width"));
+    };
+    if c.len != 1 {
+        return Err(sherr(path, format!("a batch of {} rows read as one row", c.len)));
+    }
+    let codec = Some(Codec::Zstd);
+    if c.nulls > 0 {
+        let validity = read_buffer(f, path, c.bufs[0], codec)?;
+        if validity.first().is_some_and(|b| b & 1 == 0) {
+            return Ok(false);
+        }
+    }
+    let offsets = read_buffer(f, path, c.bufs[1], codec)?;
+    let w = if wide { 8 } else { 4 };
+    let (a, b) = match (offsets.get(..w), offsets.get(w..2 * w)) {
+        (Some(a), Some(b)) if wide => (le_i64(a), le_i64(b)),
+        (Some(a), Some(b)) => (le_i32(a) as i64, le_i32(b) as i64),
+        _ => return Err(sherr(path, "row 0: offsets out of range (corrupt)")),
+    };
+    let r = c.bufs[2];
+    if r.len == 0 {
+        return if a == 0 && b == 0 {
+            buf.bytes_mut(0, path)?;
+            buf.finish();
+            Ok(true)
+        } else {
+            Err(sherr(path, "row 0: offsets out of range (corrupt)"))
+        };
+    }
+    // r.len is bounded by the file's size when the index is parsed.
+    raw.resize(r.len as usize, 0);
+    f.read_exact_at(raw, r.off).map_err(|e| {
+        sherr(
+            path,
+            format!(
+                "cannot read {} bytes at offset {} (truncated file?): {e}",
+                r.len, r.off
+            ),
+        )
+    })?;
+    if raw.len() < 8 {
+        return Err(sherr(
+            path,
+            "compressed buffer shorter than its length prefix (corrupt)",
+        ));
+    }
+    let n = le_i64(&raw[..8]);
+    let in_range = |len: usize| 0 <= a && a <= b && b as u64 <= len as u64;
+    if n == -1 {
+        // Stored uncompressed (the writer found no gain).
+        let body = &raw[8..];
+        if !in_range(body.len()) {
+            return Err(sherr(path, "row 0: offsets out of range (corrupt)"));
+        }
+        buf.bytes_mut((b - a) as usize, path)?
+            .copy_from_slice(&body[a as usize..b as usize]);
+        buf.finish();
+        return Ok(true);
+    }
+    let n = match usize::try_from(n) {
+        Ok(n) if n <= PREALLOC_LIMIT && a == 0 && b as u64 == n as u64 => n,
+        // A cell that is not the whole buffer, or a buffer too large to trust its length:
+        // the general path (it decodes the column, then checks the offsets against it).
+        _ => {
+            let col = VarCol {
+                validity: Vec::new(),
+                offsets,
+                values: decompress(path, std::mem::take(raw), codec)?,
+                wide,
+                nulls: 0,
+                len: 1,
+            };
+            let cell = col.get(path, 0)?.expect("no validity: not null");
+            buf.bytes_mut(cell.len(), path)?.copy_from_slice(cell);
+            buf.finish();
+            return Ok(true);
+        }
+    };
+    let dst = buf.bytes_mut(n, path)?;
+    let got = with_decompressor(|d| d.decompress_to_buffer(&raw[8..], dst))
+        .map_err(|e| sherr(path, format!("zstd: {e} (corrupt)")))?;
+    if got != n {
+        return Err(sherr(
+            path,
+            format!("decompressed {got} bytes, expected {n} (corrupt)"),
+        ));
+    }
     buf.finish();
     Ok(true)
 }

@@ -30,7 +30,7 @@ use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
-pub(crate) use cells::{CellBuf, VarCol, read_i32_col, read_var_row};
+pub(crate) use cells::{CellBuf, VarCol, read_i32_col, read_one_row_zstd, read_var_row};
 pub(crate) use index::parse_shard;
 
 use crate::error::{CoreError, Result};
@@ -147,7 +147,8 @@ pub(crate) fn read_at(f: &File, path: &Path, off: u64, len: u64) -> Result<Vec<u
 }
 
 /// One shard opened for row reads with exactly the loader's primitives but none of its caches:
-/// a cell of a compressed batch decompresses that batch's column on every call. For timings
+/// a cell of a compressed batch decompresses that batch's column on every call (a one-row zstd
+/// batch through the loader's direct path, as when its cache is full). For timings
 /// (`examples/ipc_reader_timing.rs`) and tests, not a stable API.
 #[doc(hidden)]
 #[derive(Debug)]
@@ -193,6 +194,7 @@ impl RowReader {
         let c = batch.col(path, col)?;
         match batch.codec {
             None => read_var_row(&self.file, path, c, r, buf),
+            Some(Codec::Zstd) if c.len == 1 => read_one_row_zstd(&self.file, path, c, &mut Vec::new(), buf),
             Some(_) => match VarCol::read(&self.file, path, c, batch.codec)?.get(path, r)? {
                 None => Ok(false),
                 Some(v) => {

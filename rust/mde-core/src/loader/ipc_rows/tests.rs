@@ -21,12 +21,24 @@ const CODECS: [Compression; 3] = [Compression::None, Compression::Lz4, Compressi
 /// A prepared shard: batches of `per_batch` rows of 7x11 images whose bytes differ per row and
 /// pixel, depth null on every third row (or no depth column at all).
 fn prepared(path: &Path, c: Compression, n: usize, per_batch: usize, depth: bool) {
+    prepared_with(path, c, n, per_batch, depth, |i, j| (i * 31 + j * 7) as u8);
+}
+
+/// [`prepared`] with the image bytes `pixel(row, byte)`.
+fn prepared_with(
+    path: &Path,
+    c: Compression,
+    n: usize,
+    per_batch: usize,
+    depth: bool,
+    pixel: impl Fn(usize, usize) -> u8,
+) {
     let (h, w) = (7usize, 11usize);
     let mut wr = ShardWriter::create(path, sample_schema(depth, HashMap::new()), c).unwrap();
     let rows: Vec<Sample> = (0..n)
         .map(|i| {
             let key = format!("drive_{i:03} {i:010} {}", if i % 2 == 0 { "l" } else { "r" });
-            let image = (0..h * w * 3).map(|j| (i * 31 + j * 7) as u8).collect();
+            let image = (0..h * w * 3).map(|j| pixel(i, j)).collect();
             let depth =
                 (depth && i % 3 != 2).then(|| (0..h * w).map(|j| (i * 1000 + j * 13) as u16).collect());
             sample(key, i as i32, (h, w), image, depth)
@@ -158,6 +170,10 @@ fn rows_match_arrow_rs_on_every_shard_kind() {
         let p = dir.path().join(format!("prepared-{c:?}.arrow"));
         prepared(&p, c, 17, 4, true);
         assert_eq!(same_as_arrow(&p), 5, "{c:?}: rows 2, 5, 8, 11, 14 have no depth");
+        // One row per batch (prepare-kitti's default): zstd's cells take the direct path.
+        let p = dir.path().join(format!("one-row-{c:?}.arrow"));
+        prepared(&p, c, 7, 1, true);
+        assert_eq!(same_as_arrow(&p), 2, "{c:?}: rows 2, 5 have no depth");
         let p = dir.path().join(format!("unlabeled-{c:?}.arrow"));
         prepared(&p, c, 9, 16, false);
         same_as_arrow(&p);
@@ -331,19 +347,27 @@ fn corrupt_buffers_and_offsets_are_errors_naming_the_file() {
 fn corrupt_compressed_lengths_are_errors_not_aborts() {
     let dir = crate::scratch::ScratchDir::new();
     let bad = dir.path().join("bad.arrow");
-    for c in [Compression::Lz4, Compression::Zstd] {
-        let p = dir.path().join(format!("{c:?}.arrow"));
-        prepared(&p, c, 4, 2, true);
+    // Two-row and one-row batches (the latter decoded by the direct path under zstd).
+    for (c, rows) in [
+        (Compression::Lz4, 2),
+        (Compression::Zstd, 2),
+        (Compression::Zstd, 1),
+    ] {
+        let p = dir.path().join(format!("{c:?}-{rows}.arrow"));
+        // A row's 231 bytes of the usual pattern do not compress (the writer would store them
+        // as they are): images of few values here.
+        prepared_with(&p, c, 4, rows, true, |i, j| ((i + j / 16) % 3) as u8);
         let good = std::fs::read(&p).unwrap();
         let (bufs, meta) = buffers0(&good);
         let body = meta.end;
         // Each compressed buffer starts with its uncompressed length; the image values of batch
-        // 0 hold 462 bytes. Claim (far) more, or less.
+        // 0 hold 231 bytes a row. Claim (far) more, or less.
         // The image column's three buffers come before the depth column's (the last three).
         let (vo, _) = bufs[bufs.len() - 4];
         let at = body + vo as usize;
-        assert_eq!(good[at..at + 8], 462i64.to_le_bytes(), "{c:?}");
-        for claim in [1i64 << 62, 1 << 33, 461, -7] {
+        let size = 231 * rows as i64;
+        assert_eq!(good[at..at + 8], size.to_le_bytes(), "{c:?}");
+        for claim in [1i64 << 62, 1 << 33, size - 1, size + 1, -7] {
             let mut b = good.clone();
             b[at..at + 8].copy_from_slice(&claim.to_le_bytes());
             let e = failure(&bad, &b);
@@ -369,8 +393,9 @@ fn random_corruption_is_an_error_or_harmless_never_a_panic() {
     let (mut tried, mut failed) = (0, 0);
     for (ci, c) in CODECS.into_iter().enumerate() {
         type Write = Box<dyn Fn(&Path)>;
-        let kinds: [(&str, Write); 3] = [
+        let kinds: [(&str, Write); 4] = [
             ("prepared", Box::new(move |p| prepared(p, c, 10, 3, true))),
+            ("one-row", Box::new(move |p| prepared(p, c, 6, 1, true))),
             ("pseudo", Box::new(move |p| pseudo(p, c, 7, true))),
             ("wide", Box::new(move |p| wide(p, c, 9))),
         ];
