@@ -31,29 +31,39 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mde import __version__
 from mde.errors import ConfigError, InputError, MissingInputError
-from mde.format import MANIFEST, manifest_path, read_json_or_empty, remove_stale_temps, sha256_file, write_json_atomic
-from mde.pseudo.label import PseudoJob, pseudo_label, verify_generation
+from mde.format import MANIFEST, manifest_path, remove_stale_temps, sha256_file, write_json_atomic
+from mde.format.ledger import (
+    DONE,
+    METRICS,
+    RUN_FILE,
+    EvalDone,
+    PseudoDone,
+    RunRecord,
+    TrainDone,
+    parse_record,
+    read_record,
+    write_record,
+)
+from mde.loop.steps import Ledger, Step, run_step
+from mde.pseudo.label import PseudoJob, PseudoResult, pseudo_label, verify_generation
 from mde.train import ddp
-from mde.train.budget import describe_rule, generation_config, split_rows
+from mde.train.budget import Budget, describe_rule, generation_configs, split_rows
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
-from mde.train.loop import CHECKPOINT, TrainJob, data_fingerprint, train
+from mde.train.loop import CHECKPOINT, TrainJob, TrainResult, data_fingerprint, train
 from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
 from mde.train.runtime import Callbacks, resolve_device
 
 log = logging.getLogger(__name__)
 
 __all__ = ["IterateJob", "iterate", "model_name", "load_eval_result", "RUN_FILE"]
-
-RUN_FILE = "run.json"
-DONE = "done.json"
-METRICS = "metrics.json"
 
 
 @dataclass
@@ -75,20 +85,10 @@ def model_name(generation: int, teacher_noise: bool, teacher_budget: str = "own"
     return f"Student-{generation}"
 
 
-def _say(msg: str) -> None:
-    if ddp.is_main():
-        log.info(f"[iterate] {msg}")
-
-
 def _run_hash(cfg: Config) -> str:
     d = cfg.hashed_dict()
     d["iterate"].pop("generations", None)
     return config_hash(d)
-
-
-def _decide(fn: Any) -> Any:
-    """Evaluate ``fn`` on rank 0 and share its answer (file checks must agree across ranks)."""
-    return ddp.broadcast_object(fn() if ddp.is_main() else None)
 
 
 def load_eval_result(d: dict[str, Any]) -> Any:
@@ -106,23 +106,17 @@ def load_eval_result(d: dict[str, Any]) -> Any:
     return EvalResult(protocols=protocols, **d)
 
 
-def iterate(job: IterateJob) -> dict[str, Any]:
-    cfg = job.config
-    if job.device is not None or job.progress is not None:
-        ov: dict[str, Any] = {"train": {}}
-        if job.device is not None:
-            ov["train"]["device"] = job.device
-        if job.progress is not None:
-            ov["train"]["progress"] = job.progress
-        cfg = cfg.replace(ov, where="iterate options")
-    student_objective = (cfg.iterate.student.get("train") or {}).get("objective", cfg.train.objective)
-    if "stereo" in (cfg.train.objective, student_objective):
-        raise ConfigError("train.objective = stereo: mde iterate trains depth models on GT and pseudo-labels; "
-                          "train a stereo model with `mde train` (e.g. --config modified-monodepth)")
-    G = cfg.iterate.generations if job.generations is None else int(job.generations)
-    if G < 0:
-        raise InputError("--generations must be ≥ 0")
-    data, run = Path(job.data), Path(job.out)
+def _job_config(job: IterateJob) -> Config:
+    """The job's config with its device and progress overrides."""
+    ov: dict[str, Any] = {}
+    if job.device is not None:
+        ov["device"] = job.device
+    if job.progress is not None:
+        ov["progress"] = job.progress
+    return job.config.replace({"train": ov}, where="iterate options") if ov else job.config
+
+
+def _check_data(data: Path, cfg: Config, G: int) -> None:
     if not data.is_dir():
         raise MissingInputError(f"--data {data}: no such directory")
     need = ["labeled", cfg.iterate.eval_split]
@@ -132,140 +126,166 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         if not manifest_path(data / s).is_file():
             raise MissingInputError(f"{data / s}: missing (no {s}/{MANIFEST}); prepare the dataset with "
                                     "`mde prepare-kitti` first")
-    info = ddp.setup(cfg.train.device)
-    t_start = time.perf_counter()
 
-    # --- run.json: refuse a changed config; remember what was asked ---------------------------
+
+def _open_ledger(run: Path, cfg: Config, data: Path, G: int, main: bool) -> Ledger:
+    """run.json: a changed config is refused; rank 0 records what was asked (and removes the
+    temp files of writes a killed run left: run.json, done.json, metrics.json, ...)."""
     rhash = _run_hash(cfg)
-    run_info = read_json_or_empty(run / RUN_FILE)
-    if run_info and run_info.get("run_hash") != rhash:
-        from mde.train.resume import changed_keys as _changed_keys
+    before = read_record(run / RUN_FILE, RunRecord)
+    if before is not None and before.run_hash != rhash:
+        from mde.train.resume import changed_keys
 
         try:
-            old = Config.from_dict(run_info.get("config", {})).hashed_dict()
+            old = Config.from_dict(before.config).hashed_dict()
         except InputError:
-            old = run_info.get("config", {})
-        changed = _changed_keys(old, cfg.hashed_dict())
+            old = before.config
+        changed = changed_keys(old, cfg.hashed_dict())
         raise InputError(
             f"{run} was started with a different config (changed: {', '.join(changed) or 'unknown'}); "
             "rerun with the same config to resume, or use a new --out"
         )
-    if info.main:  # temp files of writes a killed run left (run.json, done.json, metrics.json, ...)
+    record = RunRecord(
+        format="mde-run", version=1, mde_version=__version__, config=cfg.to_dict(), run_hash=rhash, data=str(data),
+        generations=max(G, before.generations if before else 0), steps=before.steps if before else {},
+        created=before.created if before else time.time(),
+    )
+    if main:
         for d in [run, *sorted(run.glob("gen*")), *sorted(run.glob("gen*/pseudo"))]:
             remove_stale_temps(d)
-        run_info = {
-            "format": "mde-run", "version": 1, "mde_version": __version__,
-            "config": cfg.to_dict(), "run_hash": rhash, "data": str(data),
-            "generations": max(G, int(run_info.get("generations", 0))),
-            "steps": run_info.get("steps", {}), "created": run_info.get("created", time.time()),
-        }
-        write_json_atomic(run / RUN_FILE, run_info)
+        write_record(run / RUN_FILE, record)
     ddp.barrier()
+    return Ledger(run / RUN_FILE, record, main)
 
-    def record(step: str, **kw: Any) -> None:
-        if info.main:
-            run_info["steps"][step] = {**run_info["steps"].get(step, {}), **kw}
-            write_json_atomic(run / RUN_FILE, run_info)
 
-    labeled = SourceSpec(data / "labeled")
-    device = resolve_device(cfg.train.device, info.local_rank)
-    rows = split_rows(data)
-    results = []
-    for g in range(G + 1):
-        gcfg, budget = generation_config(cfg, g, rows)
-        gdir = run / f"gen{g}"
-        name = model_name(g, cfg.iterate.teacher_noise, cfg.iterate.teacher_budget)
-        sources = [labeled]
-        # --- pseudo-labels of generation g (by the model of g−1) ---------------------------
+def _checkpoint_sha(gdir: Path) -> str | None:
+    """The checkpoint sha256 that generation ``gdir``'s training marker holds."""
+    rec = read_record(gdir / DONE, TrainDone)
+    return rec.checkpoint_sha256 if rec else None
+
+
+@dataclass
+class _Run:
+    """What every step of one iterate run reads."""
+
+    job: IterateJob
+    cfg: Config
+    data: Path
+    run: Path
+    plan: list[tuple[Config, Budget]]  # generation_configs: each generation's config and budget
+    device: Any
+
+
+def _pseudo_step(r: _Run, g: int, gcfg: Config) -> Step[PseudoDone, PseudoResult]:
+    """Generation ``g``'s pseudo-labels, by the model of g − 1; input the teacher's checkpoint hash."""
+    pdir = r.run / f"gen{g}" / "pseudo"
+    teacher = r.run / f"gen{g - 1}" / CHECKPOINT
+    teacher_sha = _checkpoint_sha(r.run / f"gen{g - 1}")
+    cfg, p = r.cfg, r.cfg.pseudo
+
+    def outputs() -> dict[str, Any] | None:
+        return None if verify_generation(pdir) is None else {"manifest_sha256": sha256_file(manifest_path(pdir))}
+
+    def run() -> PseudoResult:
+        return pseudo_label(PseudoJob(
+            teacher=teacher, data=r.data, out=pdir, split="unlabeled", generation=g,
+            batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, mc_passes=p.mc_passes,
+            compression=p.compression, device=cfg.train.device, threads=gcfg.train.threads,
+            progress=cfg.train.progress, overwrite=True, on_shard_written=r.job.callbacks.on_shard_written,
+        ))
+
+    def record(res: PseudoResult) -> tuple[PseudoDone, dict[str, Any]]:
+        done = PseudoDone(step="pseudo", generation=g, teacher=str(teacher), teacher_sha256=teacher_sha,
+                          fingerprint=res.fingerprint, manifest_sha256=sha256_file(manifest_path(pdir)))
+        return done, {"rows": res.rows}
+
+    return Step(f"pseudo-{g}", pdir / DONE, PseudoDone, {"teacher_sha256": teacher_sha}, outputs, run, record,
+                kept=f"gen {g}: pseudo-labels by {model_name(g - 1, cfg.iterate.teacher_noise)} done, kept",
+                doing=f"gen {g}: pseudo-labelling {r.data / 'unlabeled'} with {teacher}")
+
+
+def _train_step(r: _Run, g: int, gcfg: Config, budget: Budget, name: str) -> Step[TrainDone, TrainResult]:
+    """Generation ``g``'s training from scratch; inputs its config's hash and its data's fingerprint."""
+    gdir = r.run / f"gen{g}"
+    sources = [SourceSpec(r.data / "labeled")]
+    if g >= 1:
+        sources.append(SourceSpec(r.data / "unlabeled", depth_from=gdir / "pseudo", weight=gcfg.data.pseudo_weight))
+    sources = with_stereo_sources(gcfg, r.data, sources)
+    inputs = {"config_hash": gcfg.hash(), "data_fingerprint": data_fingerprint(sources)}
+    ck = gdir / CHECKPOINT
+
+    def outputs() -> dict[str, Any] | None:
+        return {"checkpoint_sha256": sha256_file(ck)} if ck.is_file() else None
+
+    def run() -> TrainResult:
+        return train(TrainJob(config=gcfg, sources=sources, out=gdir, val_data=r.data, name=name, generation=g,
+                              train_data=train_data_label(gcfg, g), resume=True, restart_stale=True,
+                              on_step=r.job.callbacks.on_step))
+
+    def record(tr: TrainResult) -> tuple[TrainDone, dict[str, Any]]:
+        return TrainDone(step="train", generation=g, name=name, **inputs, checkpoint_sha256=tr.sha256,
+                         steps=tr.steps), {"steps": tr.steps, "resumed_from": tr.resumed_from}
+
+    return Step(f"train-{g}", gdir / DONE, TrainDone, inputs, outputs, run, record,
+                kept=f"gen {g}: {name} trained, kept ({ck})",
+                doing=f"gen {g}: training {name} from scratch on {' + '.join(_describe(s) for s in sources)} "
+                      f"({budget.epochs} epochs × {budget.batches_per_epoch} batches = {budget.steps} steps)")
+
+
+def _eval_step(r: _Run, g: int, name: str) -> Step[EvalDone, list[Any]]:
+    """Generation ``g``'s scores on every test GT variant (rank 0); inputs its checkpoint's hash,
+    the protocols and the splits scored."""
+    gdir = r.run / f"gen{g}"
+    it = r.cfg.iterate
+    ck_sha, protocols, splits = _checkpoint_sha(gdir), list(it.eval_protocols), _eval_splits(r.data, it.eval_split)
+
+    def run() -> list[Any]:
+        from mde.eval import evaluate, load_predictor
+
+        pred = load_predictor(gdir / CHECKPOINT, device=r.device)
+        return [evaluate(pred, r.data, protocols=it.eval_protocols, split=s, batch_size=max(1, r.cfg.pseudo.batch_size),
+                         progress=False) for s in splits]
+
+    def record(evs: list[Any]) -> tuple[EvalDone, dict[str, Any]]:
+        return EvalDone(checkpoint_sha256=ck_sha, protocols=protocols, splits=splits,
+                        results=[ev.to_dict() for ev in evs]), {}
+
+    inputs = {"checkpoint_sha256": ck_sha, "protocols": protocols, "splits": splits}
+    return Step(f"eval-{g}", gdir / METRICS, EvalDone, inputs, lambda: {}, run, record,
+                kept=f"gen {g}: test metrics kept",
+                doing=f"gen {g}: evaluating {name} on {', '.join(str(r.data / s) for s in splits)}",
+                every_rank=False)
+
+
+def _steps(r: _Run) -> Iterator[Step[Any, Any]]:
+    """The run's steps in order: per generation its pseudo-labels (g ≥ 1), training, evaluation.
+    A step is made when it is next, from the markers the steps before it left."""
+    it = r.cfg.iterate
+    for g, (gcfg, budget) in enumerate(r.plan):
+        name = model_name(g, it.teacher_noise, it.teacher_budget)
         if g >= 1:
-            pdir = gdir / "pseudo"
-            teacher = run / f"gen{g - 1}" / CHECKPOINT
-            teacher_sha = read_json_or_empty(run / f"gen{g - 1}" / DONE).get("checkpoint_sha256")
+            yield _pseudo_step(r, g, gcfg)
+        yield _train_step(r, g, gcfg, budget, name)
+        yield _eval_step(r, g, name)
 
-            def pseudo_done() -> bool:
-                d = read_json_or_empty(pdir / DONE)
-                man = verify_generation(pdir)
-                return bool(man and d.get("teacher_sha256") == teacher_sha
-                            and d.get("manifest_sha256") == sha256_file(manifest_path(pdir)))
 
-            if _decide(pseudo_done):
-                _say(f"gen {g}: pseudo-labels by {model_name(g - 1, cfg.iterate.teacher_noise)} done, kept")
-            else:
-                _say(f"gen {g}: pseudo-labelling {data / 'unlabeled'} with {teacher}")
-                t = time.perf_counter()
-                p = cfg.pseudo
-                res = pseudo_label(PseudoJob(
-                    teacher=teacher, data=data, out=pdir, split="unlabeled", generation=g,
-                    batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, mc_passes=p.mc_passes,
-                    compression=p.compression, device=cfg.train.device, threads=gcfg.train.threads,
-                    progress=cfg.train.progress,
-                    overwrite=True, on_shard_written=job.callbacks.on_shard_written,
-                ))
-                if info.main:
-                    write_json_atomic(pdir / DONE, {
-                        "step": "pseudo", "generation": g, "teacher": str(teacher), "teacher_sha256": teacher_sha,
-                        "fingerprint": res.fingerprint, "manifest_sha256": sha256_file(manifest_path(pdir)),
-                    })
-                record(f"pseudo-{g}", seconds=round(time.perf_counter() - t, 2), rows=res.rows)
-                ddp.barrier()
-            sources = [labeled, SourceSpec(data / "unlabeled", depth_from=pdir, weight=gcfg.data.pseudo_weight)]
-
-        # --- training of generation g ----------------------------------------------------
-        sources = with_stereo_sources(gcfg, data, sources)
-        fp = data_fingerprint(sources)
-
-        def train_done() -> bool:
-            d = read_json_or_empty(gdir / DONE)
-            ck = gdir / CHECKPOINT
-            return bool(d and ck.is_file() and d.get("config_hash") == gcfg.hash()
-                        and d.get("data_fingerprint") == fp and d.get("checkpoint_sha256") == sha256_file(ck))
-
-        if _decide(train_done):
-            _say(f"gen {g}: {name} trained, kept ({gdir / CHECKPOINT})")
-        else:
-            _say(f"gen {g}: training {name} from scratch on {' + '.join(_describe(s) for s in sources)} "
-                 f"({budget.epochs} epochs × {budget.batches_per_epoch} batches = {budget.steps} steps)")
-            t = time.perf_counter()
-            tr = train(TrainJob(config=gcfg, sources=sources, out=gdir, val_data=data, name=name, generation=g,
-                                train_data=train_data_label(gcfg, g), resume=True,
-                                restart_stale=True, on_step=job.callbacks.on_step))
-            if info.main:
-                write_json_atomic(gdir / DONE, {
-                    "step": "train", "generation": g, "name": name, "config_hash": gcfg.hash(),
-                    "data_fingerprint": fp, "checkpoint_sha256": tr.sha256, "steps": tr.steps,
-                })
-            record(f"train-{g}", seconds=round(time.perf_counter() - t, 2), steps=tr.steps,
-                   resumed_from=tr.resumed_from)
-            ddp.barrier()
-
-        # --- evaluation of generation g on the test split (rank 0) ---------------------------
-        ck_sha = read_json_or_empty(gdir / DONE).get("checkpoint_sha256")
-        eval_splits = _eval_splits(data, cfg.iterate.eval_split)
-
-        def eval_done() -> bool:
-            m = read_json_or_empty(gdir / METRICS)
-            return bool(m and m.get("checkpoint_sha256") == ck_sha and
-                        m.get("protocols") == list(cfg.iterate.eval_protocols) and
-                        _metric_splits(m) == eval_splits)
-
-        if _decide(eval_done):
-            _say(f"gen {g}: test metrics kept")
-        elif info.main:
-            from mde.eval import evaluate, load_predictor
-
-            t = time.perf_counter()
-            _say(f"gen {g}: evaluating {name} on {', '.join(str(data / s) for s in eval_splits)}")
-            pred = load_predictor(gdir / CHECKPOINT, device=device)
-            evs = [evaluate(pred, data, protocols=cfg.iterate.eval_protocols, split=s,
-                            batch_size=max(1, cfg.pseudo.batch_size), progress=False) for s in eval_splits]
-            write_json_atomic(gdir / METRICS, {"checkpoint_sha256": ck_sha,
-                                               "protocols": list(cfg.iterate.eval_protocols),
-                                               "splits": eval_splits,
-                                               "results": [ev.to_dict() for ev in evs]})
-            record(f"eval-{g}", seconds=round(time.perf_counter() - t, 2))
-        ddp.barrier()
-        results.append(gdir)
-
+def iterate(job: IterateJob) -> dict[str, Any]:
+    cfg = _job_config(job)
+    G = cfg.iterate.generations if job.generations is None else int(job.generations)
+    if G < 0:
+        raise InputError("--generations must be ≥ 0")
+    data, run = Path(job.data), Path(job.out)
+    _check_data(data, cfg, G)
+    plan = generation_configs(cfg, split_rows(data), G)
+    if any(gcfg.train.objective == "stereo" for gcfg, _ in plan):
+        raise ConfigError("train.objective = stereo: mde iterate trains depth models on GT and pseudo-labels; "
+                          "train a stereo model with `mde train` (e.g. --config modified-monodepth)")
+    info = ddp.setup(cfg.train.device)
+    t_start = time.perf_counter()
+    ledger = _open_ledger(run, cfg, data, G, info.main)
+    r = _Run(job, cfg, data, run, plan, resolve_device(cfg.train.device, info.local_rank))
+    for step in _steps(r):
+        run_step(step, ledger)
     summary: dict[str, Any] = {}
     if info.main:
         summary = write_results(run, G, cfg, note=job.note)
@@ -284,14 +304,19 @@ def _eval_splits(data: Path, split: str) -> list[str]:
 
 def _metric_splits(m: dict[str, Any]) -> list[str]:
     """The splits a ``metrics.json`` scored (one ``result`` of an earlier mde: its split)."""
-    if "splits" in m:
-        return list(m["splits"])
-    return [Path(m.get("result", {}).get("data_dir", "")).name]
+    return parse_record(m, EvalDone, METRICS).splits
 
 
 def _metric_results(m: dict[str, Any]) -> list[Any]:
     """The ``EvalResult`` of every GT variant in a ``metrics.json`` (old files: one ``result``)."""
-    return [load_eval_result(r) for r in (m["results"] if "results" in m else [m["result"]])]
+    return [load_eval_result(r) for r in parse_record(m, EvalDone, METRICS).results]
+
+
+def _metric_results_at(path: Path) -> list[Any]:
+    rec = read_record(path, EvalDone)
+    if rec is None:
+        raise MissingInputError(f"{path}: missing (the generation was not evaluated)")
+    return [load_eval_result(r) for r in rec.results]
 
 
 def _describe(s: SourceSpec) -> str:
@@ -303,7 +328,7 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
     from mde.eval.tables import build_tables, format_markdown, tables_to_json
 
-    per_gen = [_metric_results(read_json_or_empty(run / f"gen{g}" / METRICS)) for g in range(G + 1)]
+    per_gen = [_metric_results_at(run / f"gen{g}" / METRICS) for g in range(G + 1)]
     results = [r for rs in per_gen for r in rs]
     tables = build_tables(results)
     gens = []

@@ -17,7 +17,7 @@ from mde.format import write_json_atomic, write_text_atomic
 from mde.study.runs import StudyRun
 from mde.study.spec import StudySpec, split_model
 from mde.study.stats import paired_difference, summarize
-from mde.train.budget import describe_rule
+from mde.train.budget import describe_rule, generation_configs, split_rows
 
 __all__ = ["collect", "write_report", "SHOWN", "LOWER_IS_BETTER"]
 
@@ -215,12 +215,14 @@ def _pseudo_section(spec: StudySpec, runs: list[StudyRun], out: Path, data: Path
     from mde.study.pseudo_quality import BANDS, loss_pixel_shares, pseudo_label_quality
 
     rows: list[dict[str, Any]] = []
+    train_rows = split_rows(data)
     for r in runs:
         for g in range(1, len(r.keys)):
             pdir = r.run_dir / f"gen{g}" / "pseudo"
             # one label set per teacher (students of one teacher read the same labels)
             if (pdir / "manifest.json").is_file() and not any(x["teacher"] == r.keys[g - 1] for x in rows):
-                gl = spec.variant(r.variant).config(spec.base, r.seed).for_generation(g).loss
+                cfg = spec.variant(r.variant).config(spec.base, r.seed)
+                gl = generation_configs(cfg, train_rows, g)[g][0].loss
                 select = None if gl.confidence == "off" else (gl.confidence, float(gl.confidence_threshold),
                                                               float(gl.confidence_keep))
                 q = pseudo_label_quality(pdir, out / "world", select)

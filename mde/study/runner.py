@@ -27,10 +27,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mde.format import read_json_or_empty, write_json_atomic
+from mde.format import read_json_or_empty, sha256_file, write_json_atomic
+from mde.format.ledger import DONE, METRICS, EvalDone, TrainDone, current, read_record
 from mde.study.runs import StudyRun
 from mde.study.spec import StudySpec
-from mde.train.budget import generation_config, split_rows
+from mde.train.budget import Budget, TrainRows, generation_configs, split_rows
 from mde.train.config import Config, config_hash
 from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, data_fingerprint
@@ -70,6 +71,10 @@ def prepare_data(spec: StudySpec, out: Path, progress: bool) -> Path:
 def model_keys(cfg: Config, data: Path) -> list[str]:
     """The content key of each generation of an iterate run of ``cfg`` on ``data``."""
     rows = split_rows(data)
+    return _model_keys(cfg, data, rows, generation_configs(cfg, rows, cfg.iterate.generations))
+
+
+def _model_keys(cfg: Config, data: Path, rows: TrainRows, plan: list[tuple[Config, Budget]]) -> list[str]:
     from mde.loop.iterate import model_name
 
     it = cfg.iterate
@@ -77,8 +82,7 @@ def model_keys(cfg: Config, data: Path) -> list[str]:
     fp_lab = data_fingerprint([SourceSpec(data / "labeled")])
     fp_unl = data_fingerprint([SourceSpec(data / "unlabeled")]) if rows.unlabeled else None
     keys: list[str] = []
-    for g in range(it.generations + 1):
-        gcfg, _ = generation_config(cfg, g, rows)
+    for g, (gcfg, _) in enumerate(plan):
         item: dict[str, Any] = {"generation": g, "train": gcfg.hash(), "labeled": fp_lab, "eval": evals,
                                 "name": model_name(g, it.teacher_noise, it.teacher_budget)}
         if g == 0 and gcfg.train.objective == "hybrid":  # its stereo terms read the unlabeled frames too
@@ -105,9 +109,14 @@ def _link(link: Path, target: Path) -> None:
     os.replace(tmp, link)  # atomic: a kill leaves either no link or the whole link
 
 
-def _is_done(gdir: Path) -> bool:
-    d = read_json_or_empty(gdir / "done.json")
-    return bool(d) and (gdir / CHECKPOINT).is_file() and (gdir / "metrics.json").is_file()
+def _is_done(gdir: Path, train_hash: str) -> bool:
+    """A trained and scored model: iterate's done check of its training (the config's hash and
+    the checkpoint's) and its scores of that checkpoint."""
+    ck = gdir / CHECKPOINT
+    done = current(gdir / DONE, TrainDone, {"config_hash": train_hash},
+                   lambda: {"checkpoint_sha256": sha256_file(ck)} if ck.is_file() else None)
+    scores = read_record(gdir / METRICS, EvalDone) if done else None
+    return bool(done and scores and scores.checkpoint_sha256 == done.checkpoint_sha256)
 
 
 def _run_one(job: StudyJob, data: Path, v: Any, seed: int, label: str) -> StudyRun:
@@ -115,7 +124,9 @@ def _run_one(job: StudyJob, data: Path, v: Any, seed: int, label: str) -> StudyR
 
     out = Path(job.out)
     cfg = v.config(job.spec.base, seed)
-    keys = model_keys(cfg, data)
+    rows = split_rows(data)
+    plan = generation_configs(cfg, rows, cfg.iterate.generations)
+    keys = _model_keys(cfg, data, rows, plan)
     run_dir = out / "runs" / v.name / f"seed{seed}-{config_hash(cfg.hashed_dict())[:8]}"
     run_dir.mkdir(parents=True, exist_ok=True)
     done_before = []
@@ -123,7 +134,7 @@ def _run_one(job: StudyJob, data: Path, v: Any, seed: int, label: str) -> StudyR
         target = out / "models" / k
         target.mkdir(parents=True, exist_ok=True)
         _link(run_dir / f"gen{g}", target)
-        done_before.append(_is_done(target))
+        done_before.append(_is_done(target, plan[g][0].hash()))
     r = StudyRun(v.name, seed, run_dir, keys)
     if all(done_before) and (run_dir / "results.json").is_file():
         log.info(f"[study] {label} {v.name} seed {seed}: done, kept")

@@ -31,7 +31,8 @@ from pathlib import Path
 from mde.errors import InputError
 from mde.train.config import Config
 
-__all__ = ["Budget", "TrainRows", "epoch_batches", "generation_config", "describe_rule", "split_rows"]
+__all__ = ["Budget", "TrainRows", "epoch_batches", "generation_config", "generation_configs", "describe_rule",
+           "split_rows"]
 
 
 @dataclass(frozen=True)
@@ -112,26 +113,38 @@ def _stretch(gcfg: Config, target_steps: int, own: Budget, where: str) -> tuple[
     return gcfg, Budget(epochs, own.batches_per_epoch)
 
 
+def generation_configs(cfg: Config, rows: TrainRows, last: int) -> list[tuple[Config, Budget]]:
+    """Generations 0 … ``last``: each one's training config (``Config.for_generation``, then the
+    budget rule) and its budget. The one place the per-generation rule is applied: each
+    generation's config is made once, and the teacher's own budget (the students' target under
+    ``train.budget = steps``) and Student-1's (the teacher's under ``iterate.teacher_budget =
+    student``) once each."""
+    equal = cfg.iterate.teacher_budget == "student"
+    if equal and rows.unlabeled < 1:
+        raise InputError("iterate.teacher_budget = student needs the unlabeled split "
+                         "(the student's set decides the budget)")
+    base = [cfg.for_generation(g) for g in range(max(last, 1 if equal else 0) + 1)]
+    teacher = _own_budget(base[0], _teacher_rows(base[0], rows))
+    students = [_student(s, rows, teacher) for s in base[1:]]
+    if equal:
+        if teacher.batches_per_epoch < 1:
+            raise InputError(f"the labeled split ({rows.labeled} rows) is smaller than one batch")
+        first = _stretch(base[0], students[0][1].steps, teacher, "iterate.teacher_budget = student")
+    else:
+        first = (base[0], teacher)
+    return [first, *students][: last + 1]
+
+
 def generation_config(cfg: Config, generation: int, rows: TrainRows) -> tuple[Config, Budget]:
     """Generation ``generation``'s training config with the budget rule applied, and its budget."""
-    if generation == 0:
-        gcfg = cfg.for_generation(0)
-        train_rows = _teacher_rows(gcfg, rows)
-        if cfg.iterate.teacher_budget == "student":
-            if rows.unlabeled < 1:
-                raise InputError("iterate.teacher_budget = student needs the unlabeled split "
-                                 "(the student's set decides the budget)")
-            target = generation_config(cfg, 1, rows)[1].steps
-            own = _own_budget(gcfg, train_rows)
-            if own.batches_per_epoch < 1:
-                raise InputError(f"the labeled split ({rows.labeled} rows) is smaller than one batch")
-            return _stretch(gcfg, target, own, "iterate.teacher_budget = student")
-        return gcfg, _own_budget(gcfg, train_rows)
+    return generation_configs(cfg, rows, generation)[generation]
+
+
+def _student(gcfg: Config, rows: TrainRows, teacher: Budget) -> tuple[Config, Budget]:
+    """A student's config (``gcfg``: its ``for_generation``) under the budget rule; ``teacher``
+    is the teacher's own budget."""
     train_rows = rows.labeled + rows.unlabeled
-    gcfg = cfg.for_generation(generation)
     if gcfg.train.budget == "steps":
-        t0 = cfg.for_generation(0)
-        teacher = _own_budget(t0, _teacher_rows(t0, rows))
         gcfg = gcfg.replace({"train": {"epochs": teacher.epochs, "steps_per_epoch": teacher.batches_per_epoch}},
                             where="train.budget = steps")
         target = teacher.steps
