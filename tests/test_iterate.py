@@ -150,6 +150,24 @@ def test_rerun_recomputes_nothing_and_refuses_a_changed_config(reference_run, ti
     assert p.returncode == 2 and "different config" in p.stderr and "train.seed" in p.stderr
 
 
+def test_a_malformed_marker_or_run_json_is_refused_naming_file_and_field(reference_run, tiny_data, tmp_path):
+    """A done marker or run.json that is no record mde wrote (edited, say) stops the rerun with
+    exit 2 naming the file and the field; it is not read as "not done" and overwritten."""
+    run = tmp_path / "run"
+    shutil.copytree(reference_run, run, symlinks=True)
+    marker = run / "gen1" / "done.json"
+    marker.write_text(json.dumps({**read_json(marker), "checkpoint_sha256": 5}))
+    ck = run / "gen0" / "checkpoint.safetensors"
+    before = ck.stat().st_mtime_ns
+    p = subprocess.run(iterate_cmd(tmp_path, tiny_data, run), env=env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and f"{marker}: field 'checkpoint_sha256'" in p.stderr, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr and ck.stat().st_mtime_ns == before
+    assert read_json(marker)["checkpoint_sha256"] == 5  # left as it was
+    (run / "run.json").write_text("[1, 2]")
+    p = subprocess.run(iterate_cmd(tmp_path, tiny_data, run), env=env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and f"{run / 'run.json'}: a JSON list" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_sigkill_mid_training_and_mid_pseudo_then_rerun_matches(reference_run, tiny_data, tmp_path):
     run = tmp_path / "run"
     # 1) SIGKILL in the middle of the teacher's training (after a few checkpointed steps).

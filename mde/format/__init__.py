@@ -6,7 +6,8 @@ Modules: :mod:`~mde.format.atomic` (atomic writes, sha256), :mod:`~mde.format.na
 names, split lookup), :mod:`~mde.format.manifest` (``manifest.json``), :mod:`~mde.format.rows`
 (decoding and iterating rows), :mod:`~mde.format.pseudo` (pseudo-label cells and generations),
 :mod:`~mde.format.inspect` (``mde inspect``), :mod:`~mde.format.checkpoint` (checkpoint files:
-safetensors + JSON; imported on its own, not re-exported here).
+safetensors + JSON) and :mod:`~mde.format.ledger` (an iterate run's ``run.json`` and done
+markers), each imported on its own, not re-exported here.
 """
 
 from mde.format.atomic import (

@@ -19,9 +19,13 @@ The run directory keeps everything::
     RUN/plots/training_loss.png      loss per epoch per generation (thesis Fig. 4.5)
     RUN/plots/metrics_per_generation.png
 
-Rerunning the same command resumes: a step is finished when its output and its done marker,
-holding the hashes of its inputs and outputs, exist and agree; finished steps are never
-recomputed, an unfinished training resumes from its last checkpoint, an unfinished
+The run is a sequence of steps (mde.loop.steps): per generation its pseudo-labels (g ≥ 1), its
+training and its evaluation, each made from the markers the steps before it left, with the
+per-generation configs made once up front (mde.train.budget.generation_configs).
+
+Rerunning the same command resumes: a step is finished when its output and its done marker
+(mde.format.ledger), holding the hashes of its inputs and outputs, exist and agree; finished
+steps are never recomputed, an unfinished training resumes from its last checkpoint, an unfinished
 pseudo-labelling from its last shard. A changed config is refused (use a new RUN), except
 ``iterate.generations``: raising it continues a finished run.
 """
