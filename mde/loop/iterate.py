@@ -33,7 +33,6 @@ pseudo-labelling from its last shard. A changed config is refused (use a new RUN
 from __future__ import annotations
 
 import json
-import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -64,8 +63,6 @@ from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, TrainJob, TrainResult, data_fingerprint, train
 from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
 from mde.train.runtime import Callbacks, resolve_device
-
-log = logging.getLogger(__name__)
 
 __all__ = ["IterateJob", "iterate", "model_name", "load_eval_result", "RUN_FILE"]
 

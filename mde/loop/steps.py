@@ -22,7 +22,7 @@ from mde.errors import MdeError
 from mde.format.ledger import RunRecord, current, write_record
 from mde.train import ddp
 
-log = logging.getLogger("mde.loop.iterate")
+log = logging.getLogger(__name__)
 
 __all__ = ["Step", "Ledger", "run_step", "decide", "say"]
 
