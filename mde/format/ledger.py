@@ -32,7 +32,7 @@ from mde.errors import InputError
 from mde.format.atomic import write_json_atomic
 from mde.format.checkpoint_meta import shown
 
-__all__ = ["RUN_FILE", "DONE", "METRICS", "RunRecord", "TrainDone", "PseudoDone", "EvalDone", "read_record",
+__all__ = ["RUN_FILE", "DONE", "METRICS", "RunRecord", "TrainDone", "PseudoDone", "EvalDone", "parse_record", "read_record",
            "write_record", "current"]
 
 RUN_FILE = "run.json"
