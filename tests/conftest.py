@@ -13,6 +13,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("MDE_SHARED_DATA", ROOT.parent / "shared" / "data"))
 IN_CI = os.environ.get("CI", "").lower() == "true"
+# MDE_FULL_TESTS=1: the long campaigns (the SIGKILL study, --jobs, the gpu_check dry run) at
+# their full size; by default, and in CI, they run smaller with the same assertions on what
+# they still exercise (tools/test.sh).
+FULL = os.environ.get("MDE_FULL_TESTS", "") == "1"
 
 
 def _need(p: Path) -> Path:
@@ -36,6 +40,12 @@ def kitti_annotated() -> Path:
 @pytest.fixture(scope="session")
 def shared_splits() -> Path:
     return _need(SHARED / "splits")
+
+
+@pytest.fixture(scope="session")
+def full() -> bool:
+    """Whether the long campaigns run at full size (``MDE_FULL_TESTS=1``)."""
+    return FULL
 
 
 @pytest.fixture(scope="session")

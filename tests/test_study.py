@@ -120,11 +120,14 @@ def env() -> dict[str, str]:
     return e
 
 
-def test_study_shares_teachers_reports_and_resumes_after_sigkill(tiny_data: Path, tmp_path: Path):
+def test_study_shares_teachers_reports_and_resumes_after_sigkill(tiny_data: Path, tmp_path: Path, full: bool):
+    # Full size: two seeds (different teachers per seed, a paired difference of two); by default
+    # one seed, which still shares its teacher between variants, resumes and reports.
+    seeds = (0, 1) if full else (0,)
     spec_file = tmp_path / "study.json"
     spec_file.write_text(json.dumps(tiny_spec(tiny_data)))
     out = tmp_path / "study"
-    cmd = [sys.executable, "-m", "mde.cli", "study", "--config", str(spec_file), "--seeds", "0,1",
+    cmd = [sys.executable, "-m", "mde.cli", "study", "--config", str(spec_file), "--seeds", ",".join(map(str, seeds)),
            "--out", str(out), "--no-progress"]
     # Kill the first call once its first model is finished (its done marker exists), then rerun.
     p = subprocess.Popen(cmd, cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -148,31 +151,35 @@ def test_study_shares_teachers_reports_and_resumes_after_sigkill(tiny_data: Path
     for k, mtime in finished.items():
         assert (out / "models" / k / "checkpoint.safetensors").stat().st_mtime_ns == mtime
     doc = json.loads((out / "study.json").read_text())
-    # 2 seeds × (noisy: teacher + student; teacher-only: the same teacher) = 4 models, not 6.
+    # Per seed (noisy: teacher + student; teacher-only: the same teacher) 2 models, not 3.
+    n_models = 2 * len(seeds)
     models = {k for run in doc["runs"] for k in run["models"]}
-    assert len(models) == 4 and len(list((out / "models").glob("*"))) == 4
+    assert len(models) == n_models and len(list((out / "models").glob("*"))) == n_models
     runs = {(r["variant"], r["seed"]): r for r in doc["runs"]}
-    for s in (0, 1):
+    for s in seeds:
         assert runs[("noisy", s)]["models"][0] == runs[("teacher-only", s)]["models"][0]
-    assert runs[("noisy", 0)]["models"][0] != runs[("noisy", 1)]["models"][0]
-    # Trainings over both calls: each of the 4 models once (counted from the runs' records).
+    if len(seeds) > 1:
+        assert runs[("noisy", 0)]["models"][0] != runs[("noisy", 1)]["models"][0]
+    # Trainings over both calls: each model once (counted from the runs' records).
     trainings = 0
     for run in doc["runs"]:
         steps = json.loads((Path(run["run_dir"]) / "run.json").read_text())["steps"]
         trainings += sum(1 for k in steps if k.startswith("train-"))
-    assert trainings == 4
+    assert trainings == n_models
     # A third call trains nothing.
     r3 = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=600)
     assert r3.returncode == 0 and "0 model(s) trained by this call" in r3.stdout
     # The report: captions with seeds, budget rule, GT and protocol; a paired difference per seed.
     md = (out / "summary.md").read_text()
     t = doc["tables"][0]
-    assert t["caption"].startswith("2 seeds (0, 1)") and "budget rule `epochs`" in t["caption"]
+    want_seeds = "2 seeds (0, 1)" if len(seeds) > 1 else "1 seed (0)"
+    assert t["caption"].startswith(want_seeds) and "budget rule `epochs`" in t["caption"]
     assert "GT `annotated`" in t["caption"] and "protocol `garg`" in t["caption"]
     assert t["caption"] in md
     diff = next(d for d in t["differences"] if d["a"] == "noisy/gen1" and d["b"] == "noisy/gen0")
     per_seed = t["per_seed"]
-    for i, s in enumerate((0, 1)):
+    assert len(diff["metrics"]["abs_rel"]["diffs"]) == len(seeds)
+    for i, s in enumerate(seeds):
         want = per_seed["noisy/gen1"][str(s)]["abs_rel"] - per_seed["noisy/gen0"][str(s)]["abs_rel"]
         assert diff["metrics"]["abs_rel"]["diffs"][i] == pytest.approx(want)
     assert (out / "plots" / "metrics_per_generation.png").stat().st_size > 1000

@@ -30,10 +30,13 @@ echo "== stubtest mde._native"
 .venv/bin/python -m mypy.stubtest mde._native
 echo "== pytest"
 # Test files run in parallel, one file per worker (module fixtures are built once), one worker
-# per core up to 4; each worker's torch keeps to one thread so workers do not oversubscribe
-# the cores. MDE_TEST_WORKERS=0 runs everything in this process (a debugger, -s, -x).
+# per core and one more, up to 4: a worker spends about a third of its time waiting on the
+# subprocesses its tests start (commands, SIGKILLs, DDP ranks), so cores + 1 keeps them busy
+# (2 cores: pytest 508 s with 3 workers against 648 s with 2). Each worker's torch keeps to one
+# thread. MDE_TEST_WORKERS=0 runs everything in this process (a debugger, -s, -x).
+# MDE_FULL_TESTS=1 runs the long campaigns at full size (tests/conftest.py, README).
 # pytest's exit 5 ("no tests collected") is non-zero and fails this script, as it should.
-workers=${MDE_TEST_WORKERS:-$(.venv/bin/python -c 'import os; print(max(1, min(len(os.sched_getaffinity(0)), 4)))')}
+workers=${MDE_TEST_WORKERS:-$(.venv/bin/python -c 'import os; print(min(len(os.sched_getaffinity(0)) + 1, 4))')}
 if [ "$workers" -gt 1 ]; then
   OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} .venv/bin/python -m pytest -n "$workers" --dist loadfile "$@"
 else
