@@ -65,6 +65,7 @@ struct ColCacheInner {
     map: HashMap<ColKey, (Arc<VarCol>, u64)>,
     tick: u64,
     bytes: usize,
+    evicted: bool,
 }
 
 impl ColCache {
@@ -85,9 +86,11 @@ impl ColCache {
         })
     }
 
-    /// Whether the decoded columns held reach the budget (the next insertion evicts).
+    /// Whether an insertion has had to evict: the columns read do not all fit the budget.
+    /// (Sticky: after an eviction the bytes held drop below the budget again, which says
+    /// nothing about whether the data fits.)
     pub(super) fn full(&self) -> bool {
-        self.inner.lock().unwrap().bytes >= self.budget
+        self.inner.lock().unwrap().evicted
     }
 
     /// Keeps the newest entry even when it alone exceeds the budget (it is about to be read).
@@ -112,6 +115,7 @@ impl ColCache {
             };
             if let Some((v, _)) = g.map.remove(&old) {
                 g.bytes -= v.bytes();
+                g.evicted = true;
             }
         }
     }
@@ -133,5 +137,26 @@ impl Runtime {
             files: FileCache::new(64),
             cols: ColCache::new(cache_bytes),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn col(bytes: usize) -> Arc<VarCol> {
+        Arc::new(VarCol::test_filled(bytes))
+    }
+
+    #[test]
+    fn full_once_an_insertion_has_evicted_and_stays_so() {
+        let c = ColCache::new(100);
+        c.insert((0, 0, 0), col(60));
+        assert!(!c.full(), "60 of 100 bytes: nothing evicted");
+        c.insert((0, 1, 0), col(60));
+        assert!(c.full(), "120 > 100: the first column went");
+        assert!(c.get(&(0, 0, 0)).is_none() && c.get(&(0, 1, 0)).is_some());
+        // 60 bytes held now, under the budget, and still full: the data did not fit.
+        assert!(c.full());
     }
 }

@@ -72,10 +72,11 @@ impl Dataset {
                 let key = (file, batch, col as usize);
                 let vc = match rt.cols.get(&key) {
                     Some(v) => v,
-                    // A one-row column is only read again in a later epoch. Once the cache is
-                    // full the data does not fit it, and an LRU cache of a shuffled order would
-                    // hit only cache/data of those reads while paying for every insertion: decode
-                    // straight into the sample's buffer instead, keeping what the cache holds.
+                    // A one-row column is only read again in a later epoch. Once the cache has
+                    // had to evict, the data does not fit it, and an LRU cache of a shuffled
+                    // order would hit only cache/data of those reads while paying for every
+                    // insertion: decode straight into the sample's buffer instead, keeping what
+                    // the cache holds.
                     None if codec == Codec::Zstd && c.len == 1 && rt.cols.full() => {
                         return RAW
                             .with(|raw| read_one_row_zstd(&f, &sf.path, c, &mut raw.borrow_mut(), buf));

@@ -111,6 +111,22 @@ impl VarCol {
         })
     }
 
+    /// A column of one row holding `bytes` value bytes (for the cache's tests).
+    #[cfg(test)]
+    pub(crate) fn test_filled(bytes: usize) -> Self {
+        Self {
+            validity: Vec::new(),
+            offsets: [0i32, bytes as i32]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+            values: vec![0; bytes.saturating_sub(8)],
+            wide: false,
+            nulls: 0,
+            len: 1,
+        }
+    }
+
     /// Decoded bytes held (what the column cache budgets).
     pub(crate) fn bytes(&self) -> usize {
         self.validity.len() + self.offsets.len() + self.values.len()
