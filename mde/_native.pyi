@@ -45,6 +45,8 @@ __all__ = [
     "resize_depth",
     "resize_image",
     "shard_format_version",
+    "imagenet_mean",
+    "imagenet_std",
     "shard_hashes_computed",
     "verify_shard",
     "write_png",
@@ -53,6 +55,9 @@ __all__ = [
 __version__: str
 build_profile: str
 shard_format_version: int
+# ImageNet's RGB mean and std in [0, 1] (mde_core::augment::IMAGENET_MEAN / IMAGENET_STD).
+imagenet_mean: tuple[float, float, float]
+imagenet_std: tuple[float, float, float]
 
 _Path = str | PathLike[str]
 

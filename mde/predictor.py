@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from mde import _native
 from mde.errors import DependencyError, InputError, MissingInputError
 from mde.format.atomic import sha256_file
 from mde.format.checkpoint_meta import MAX_INPUT_PIXELS, check_model_meta
@@ -56,8 +57,9 @@ __all__ = [
     "MAX_INPUT_PIXELS",
 ]
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+# The constants' one definition is the Rust core's (mde_core::augment::IMAGENET_MEAN).
+IMAGENET_MEAN = _native.imagenet_mean
+IMAGENET_STD = _native.imagenet_std
 
 
 def _create_model(model_config: Mapping[str, Any]) -> Any:

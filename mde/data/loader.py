@@ -26,12 +26,13 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from mde import _native
 from mde.cpus import default_workers as default_threads  # the loader's name for the rule mde.cpus owns
 
 from .augment import AugmentSpec, resolve
 
 NORMALIZE: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]] | None] = {
-    "imagenet": ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
+    "imagenet": (_native.imagenet_mean, _native.imagenet_std),  # defined once, in the Rust core
     "none": None,
 }
 

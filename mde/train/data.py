@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from mde import _native
 from mde.errors import MissingInputError
 from mde.format import Manifest
 from mde.format.integrity import check_shard
@@ -25,8 +26,9 @@ from mde.format.rows import open_shard
 __all__ = ["SourceSpec", "make_loader", "PairedLoader", "split_size", "training_size", "IMAGENET_MEAN", "IMAGENET_STD",
            "normalize_images"]
 
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+# The constants' one definition is the Rust core's (mde_core::augment::IMAGENET_MEAN).
+IMAGENET_MEAN = np.array(_native.imagenet_mean, np.float32)
+IMAGENET_STD = np.array(_native.imagenet_std, np.float32)
 
 
 @dataclass(frozen=True)

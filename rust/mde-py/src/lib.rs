@@ -55,6 +55,10 @@ mod _native {
             },
         )?;
         m.add("shard_format_version", mde_core::shard::FORMAT_VERSION)?;
+        // Tuples, as typed in _native.pyi (an array would arrive as a list).
+        let triple = |a: [f64; 3]| (a[0], a[1], a[2]);
+        m.add("imagenet_mean", triple(mde_core::augment::IMAGENET_MEAN))?;
+        m.add("imagenet_std", triple(mde_core::augment::IMAGENET_STD))?;
         super::errors::register(m)
     }
 }

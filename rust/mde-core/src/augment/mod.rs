@@ -48,7 +48,7 @@ mod warp;
 
 pub use config::{AugmentConfig, CropDepth, DEFAULT_CUTMIX_AREA};
 pub use params::{AugmentParams, CropBox};
-pub use photometric::{Normalize, color_lut, normalize_planar};
+pub use photometric::{IMAGENET_MEAN, IMAGENET_STD, Normalize, color_lut, normalize_planar};
 pub use pipeline::{
     ScaleDepth, augment_depth, augment_depth_confidence_with, augment_depth_map, augment_depth_map_with,
     augment_depth_metres_with, augment_image, augment_image_with, pack_depth_confidence,

@@ -10,10 +10,24 @@ pub struct Normalize {
     pub std: [f32; 3],
 }
 
+/// ImageNet's per-channel mean and standard deviation of RGB in [0, 1]: the one definition
+/// mde has. Python takes them from `mde._native` (`imagenet_mean`, `imagenet_std`) for the
+/// predictor, the export's metadata and the numpy normalisation.
+pub const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
+
 impl Normalize {
     pub const IMAGENET: Self = Self {
-        mean: [0.485, 0.456, 0.406],
-        std: [0.229, 0.224, 0.225],
+        mean: [
+            IMAGENET_MEAN[0] as f32,
+            IMAGENET_MEAN[1] as f32,
+            IMAGENET_MEAN[2] as f32,
+        ],
+        std: [
+            IMAGENET_STD[0] as f32,
+            IMAGENET_STD[1] as f32,
+            IMAGENET_STD[2] as f32,
+        ],
     };
 }
 
@@ -118,6 +132,13 @@ mod tests {
     use super::super::augment_image;
     use super::super::testing::frame;
     use super::*;
+
+    #[test]
+    fn imagenet_f32_is_the_nearest_f32_of_each_decimal() {
+        // The f64 constants cast to f32 equal the f32 literals the loader used before.
+        assert_eq!(Normalize::IMAGENET.mean, [0.485f32, 0.456, 0.406]);
+        assert_eq!(Normalize::IMAGENET.std, [0.229f32, 0.224, 0.225]);
+    }
 
     #[test]
     fn photometric_identity_and_normalised_lut() {
