@@ -172,7 +172,7 @@ thread_local! {
 /// Runs `f` with this thread's zstd decompression context. One per thread, made once: a fresh
 /// context per call (what `zstd::bulk::decompress` does) allocates and initialises its
 /// workspace every time, and the loader decompresses several buffers per sample.
-pub fn with_decompressor<R>(
+pub(crate) fn with_decompressor<R>(
     f: impl FnOnce(&mut zstd::bulk::Decompressor<'static>) -> std::io::Result<R>,
 ) -> std::io::Result<R> {
     DECOMPRESSOR.with(|cell| {

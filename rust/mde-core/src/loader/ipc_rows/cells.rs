@@ -344,18 +344,14 @@ pub(crate) fn read_one_row_zstd(
     }
     let n = match usize::try_from(n) {
         Ok(n) if n <= PREALLOC_LIMIT && a == 0 && b as u64 == n as u64 => n,
-        // A cell that is not the whole buffer, or a buffer too large to trust its length:
-        // the general path (it decodes the column, then checks the offsets against it).
+        // A cell that is not the whole buffer, or a buffer too large to trust its length
+        // (neither written by mde): the general path, which decodes the column and checks the
+        // offsets against it.
         _ => {
-            let col = VarCol {
-                validity: Vec::new(),
-                offsets,
-                values: decompress(path, std::mem::take(raw), codec)?,
-                wide,
-                nulls: 0,
-                len: 1,
+            let col = VarCol::read(f, path, c, codec)?;
+            let Some(cell) = col.get(path, 0)? else {
+                return Ok(false);
             };
-            let cell = col.get(path, 0)?.expect("no validity: not null");
             buf.bytes_mut(cell.len(), path)?.copy_from_slice(cell);
             buf.finish();
             return Ok(true);
