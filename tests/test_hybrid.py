@@ -72,6 +72,47 @@ def test_exact_depth_reaches_the_photometric_floor_and_a_wrong_scale_does_not():
     assert float(_photometric(depth * 1e4, left, right).photometric) > 0.02
 
 
+def test_photometric_scales_widen_the_capture_range():
+    """``loss.photometric_scales``: the exact depth still scores best, and at 1.5× the exact
+    depth (a disparity 4 px short of 13) the coarse scales' gradient points back to it where
+    the full size alone points away (this texture's 3-tap blur gives it a basin of ~1 px)."""
+    from mde.stereo.photometric import depth_photometric
+
+    h, w = 32, 128
+    depth = np.full((2, 1, h, w), 3.0, np.float32)  # d = 0.58·0.54/3·128 ≈ 13 px
+    left, right = _pair(depth)
+
+    def at(factor: float, scales: int) -> tuple[float, float]:
+        z = torch.tensor(float(np.log(factor)), requires_grad=True)
+        ph = depth_photometric(torch.from_numpy(depth) * torch.exp(z), torch.from_numpy(left),
+                               torch.from_numpy(right), torch.full((2,), FX_OVER_W), torch.full((2,), BASELINE),
+                               scales=scales)
+        ph.photometric.backward()
+        assert z.grad is not None
+        return float(ph.photometric.detach()), float(z.grad)
+
+    floor4 = at(1.0, 4)[0]
+    assert floor4 < 0.1  # downsampled views are not exactly a pair: a floor above 0, not far
+    for f in (0.9, 1.1, 1.5, 2.0):
+        assert at(f, 4)[0] > floor4 + 0.1, f
+    # d(loss)/d(log depth) > 0 at 1.5×: lowering the depth lowers the loss
+    assert at(1.5, 4)[1] > 0 > at(1.5, 1)[1]
+    assert at(0.9, 4)[1] < 0 < at(1.1, 4)[1]
+    with pytest.raises(ValueError, match="3×3"):
+        at(1.0, 6)  # 32 rows / 2^5 = 1
+
+
+def test_photometric_scales_is_a_hybrid_key():
+    cfg = load_config(None, ["train.objective=hybrid", "loss.photometric_scales=4"])
+    assert cfg.loss.photometric_scales == 4
+    with pytest.raises(ConfigError, match="photometric_scales"):
+        load_config(None, ["loss.photometric_scales=2"])  # supervised
+    with pytest.raises(ConfigError, match="photometric_scales"):
+        load_config(None, ["train.objective=hybrid", "loss.photometric_scales=0"])
+    # at its default it is not part of the config hash: existing models keep their keys
+    assert Config().hash() == load_config(None, ["loss.photometric_scales=1"]).hash()
+
+
 def test_pixels_sampling_outside_the_partner_are_left_out():
     from mde.stereo.photometric import depth_to_disparity
 

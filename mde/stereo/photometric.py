@@ -11,9 +11,15 @@ Pixels whose sample position falls outside the right image are left out of both 
 the reconstruction repeats the border column (:func:`mde.stereo.sample_horizontal`), which says
 nothing about the depth. A 3×3 SSIM window counts only when all nine of its pixels are inside.
 
+With ``scales`` n > 1 (``loss.photometric_scales``) the appearance term is also computed on the
+views and the disparity area-downsampled by 2, 4, … 2^(n−1) and averaged over the n scales. The
+depth head has one output, so the coarse scales see that same depth averaged: where a pixel's
+disparity is a pixel or less (the top of a 64×128 frame), a match at half or a quarter of the
+size still moves it, and the mean of the fine scale's gradient alone does not.
+
 The regulariser is Monodepth's edge-aware smoothness on the *mean-normalised* disparity
 ``d / mean(d)`` per image (Monodepth2's normalisation), so it does not pull the depth scale, which
-the lidar and pseudo-label terms fix. One scale only: the depth head has one output.
+the lidar and pseudo-label terms fix; it is taken at the full size only.
 """
 
 from __future__ import annotations
@@ -52,27 +58,40 @@ def _masked_mean(value: Tensor, mask: Tensor) -> Tensor:
     return (value * m).sum() / m.sum().clamp_min(1.0)
 
 
+def _appearance(disp: Tensor, il: Tensor, ir: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """(masked appearance term, in-bounds mask) of the left view rebuilt from ``ir`` with ``disp``."""
+    w = il.shape[-1]
+    x = torch.arange(w, device=il.device, dtype=disp.dtype).view(1, 1, 1, w) - disp * w
+    inside = ((x >= 0) & (x <= w - 1)).to(torch.float32)
+    est = warp_left(ir, disp)
+    l1 = (il - est).abs().mean(dim=1, keepdim=True)
+    ds = dssim(est, il).mean(dim=1, keepdim=True)  # (H−2)×(W−2): valid 3×3 positions
+    inside3 = -F.max_pool2d(-inside, 3, 1)  # a window counts when all nine pixels are inside
+    return alpha * _masked_mean(ds, inside3) + (1.0 - alpha) * _masked_mean(l1, inside), inside
+
+
 def depth_photometric(depth: Tensor, left: Tensor, right: Tensor, fx_over_width: Tensor, baseline: Tensor,
-                      *, alpha: float = 0.85, smoothness_axes: str = "xy") -> DepthPhotometric:
+                      *, alpha: float = 0.85, smoothness_axes: str = "xy", scales: int = 1) -> DepthPhotometric:
     """The left view reconstructed from ``right`` with the disparity of ``depth`` (see the module
     docstring). ``left``/``right`` are N×3×H×W RGB in [0, 1], ``depth`` N×1×H×W metres at the same
-    size. Computed in fp32, also under autocast."""
+    size. Computed in fp32, also under autocast. ``inside`` is the full size's in-bounds share."""
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be N×1×H×W, got {tuple(depth.shape)}")
     if left.shape != right.shape or left.shape[0] != depth.shape[0] or left.shape[-2:] != depth.shape[-2:]:
         raise ValueError(f"left {tuple(left.shape)}, right {tuple(right.shape)} and depth {tuple(depth.shape)} "
                          "must share N, H and W")
+    h, w = left.shape[-2:]
+    if scales < 1 or (h >> (scales - 1)) < 3 or (w >> (scales - 1)) < 3:
+        raise ValueError(f"{scales} photometric scales of a {h}×{w} image leave less than 3×3 at the coarsest")
     with torch.autocast(device_type=left.device.type, enabled=False):
         z, il, ir = depth.float(), left.float(), right.float()
         disp = depth_to_disparity(z, fx_over_width.float(), baseline.float())
-        w = il.shape[-1]
-        x = torch.arange(w, device=il.device, dtype=disp.dtype).view(1, 1, 1, w) - disp * w
-        inside = ((x >= 0) & (x <= w - 1)).to(torch.float32)
-        est = warp_left(ir, disp)
-        l1 = (il - est).abs().mean(dim=1, keepdim=True)
-        ds = dssim(est, il).mean(dim=1, keepdim=True)  # (H−2)×(W−2): valid 3×3 positions
-        inside3 = -F.max_pool2d(-inside, 3, 1)  # a window counts when all nine pixels are inside
-        photometric = alpha * _masked_mean(ds, inside3) + (1.0 - alpha) * _masked_mean(l1, inside)
+        photometric, inside = _appearance(disp, il, ir, alpha)
+        for s in range(1, scales):
+            size = (h >> s, w >> s)
+            down = [F.interpolate(t, size=size, mode="area") for t in (disp, il, ir)]
+            photometric = photometric + _appearance(down[0], down[1], down[2], alpha)[0]
+        photometric = photometric / scales
         norm = disp / disp.mean(dim=(2, 3), keepdim=True).clamp_min(1e-12)
         smooth = smoothness_loss(norm, il, smoothness_axes)
     return DepthPhotometric(photometric, smooth, inside.mean())

@@ -74,6 +74,8 @@ def check_config(cfg: Sections, where: str = "config") -> None:
         raise bad(f"loss.pseudo_drop_top must be in [0, 1), got {lo.pseudo_drop_top}")
     if not (lo.photometric_weight >= 0 and lo.smoothness_weight >= 0):
         raise bad("loss.photometric_weight and loss.smoothness_weight must be ≥ 0")
+    if not 1 <= lo.photometric_scales <= 6:
+        raise bad(f"loss.photometric_scales must be 1 to 6, got {lo.photometric_scales}")
     if not 0 <= lo.pseudo_top < 1 or (lo.pseudo_coverage == "top") != (lo.pseudo_top > 0):
         raise bad("loss.pseudo_top must be in (0, 1) with loss.pseudo_coverage = top, and 0 otherwise")
     if not 0 <= lo.confidence_threshold <= 1:
@@ -121,6 +123,7 @@ def _check_objective(cfg: Sections, bad: Any) -> None:
     m, lo, d, obj = cfg.model, cfg.loss, cfg.data, cfg.train.objective
     hybrid_only = {"loss.photometric_weight": (lo.photometric_weight, 1.0),
                    "loss.smoothness_weight": (lo.smoothness_weight, 0.1),
+                   "loss.photometric_scales": (lo.photometric_scales, 1),
                    "data.stereo_splits": (d.stereo_splits, None)}
     if obj != "hybrid":
         set_ = [k for k, (v, default) in hybrid_only.items() if v != default]

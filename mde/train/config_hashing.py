@@ -43,6 +43,7 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("loss", "smoothness_axes"): "xy",
     ("loss", "pseudo_drop_top"): 0.0,
     ("loss", "photometric_weight"): 1.0,
+    ("loss", "photometric_scales"): 1,
     ("loss", "smoothness_weight"): 0.1,
     ("data", "stereo_splits"): None,
 }

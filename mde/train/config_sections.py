@@ -156,6 +156,10 @@ class LossSection:
     # smoothness (mde.stereo.photometric; the stereo objective keeps Monodepth's own weights).
     photometric_weight: Number = 1.0
     smoothness_weight: Number = 0.1
+    # Scales of the hybrid photometric term: 1 = the full size only; n = also the images and the
+    # depth's disparity area-downsampled by 2, 4, … 2^(n−1), the appearance averaged over scales
+    # (a wider capture range where a pixel's disparity is a pixel or less; the head has one output).
+    photometric_scales: StrictInt = 1
 
 
 @dataclass(frozen=True, config=STRICT)

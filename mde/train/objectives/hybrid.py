@@ -129,7 +129,8 @@ class HybridObjective:
         pred = forward(self.imagenet(left))
         silog = self.depth.depth_loss(pred, b)
         fx_over_w, baseline = self.geometry(list(b["keys"]), self.device)
-        ph = depth_photometric(pred.float(), left, right, fx_over_w, baseline, smoothness_axes=lo.smoothness_axes)
+        ph = depth_photometric(pred.float(), left, right, fx_over_w, baseline, smoothness_axes=lo.smoothness_axes,
+                               scales=int(lo.photometric_scales))
         total = silog + float(lo.photometric_weight) * ph.photometric + float(lo.smoothness_weight) * ph.smoothness
         parts = torch.stack([silog.detach().float(), ph.photometric.detach(), ph.smoothness.detach()]).tolist()
         return total, dict(zip(HYBRID_TERMS, parts))
