@@ -190,7 +190,7 @@ def test_pseudo_drop_top_in_the_batch_loss():
 def test_hybrid_config_rules_and_defaults():
     cfg = load_config("tiny", ["train.objective=hybrid"])
     assert cfg.data.resolved_augment(cfg.model.noise, "hybrid") == "monodepth"
-    assert (cfg.loss.photometric_weight, cfg.loss.smoothness_weight, cfg.data.stereo_splits) == (1.0, 0.1, None)
+    assert (cfg.loss.photometric_weight, cfg.loss.smoothness_weight, cfg.data.stereo_splits) == (20.0, 0.1, None)
     with pytest.raises(ConfigError, match="predicts disparity"):
         load_config("tiny", ["train.objective=hybrid", "model.name=monodepth-effnet-b0"])
     with pytest.raises(ConfigError, match="no confidence maps"):
@@ -288,7 +288,7 @@ def test_hybrid_trains_from_the_cli_logs_its_terms_and_resumes_bitwise(tiny_data
     for rec in hist:
         assert {"silog", "photometric", "smoothness", "val_abs_rel"} <= set(rec)
         # every step's loss is SILog + 1 · photometric + 0.1 · smoothness, so the epoch means are too
-        assert rec["loss"] == pytest.approx(rec["silog"] + rec["photometric"] + 0.1 * rec["smoothness"], rel=1e-5)
+        assert rec["loss"] == pytest.approx(rec["silog"] + 20 * rec["photometric"] + 0.1 * rec["smoothness"], rel=1e-5)
         assert 0 < rec["photometric"] < 1 and rec["silog"] > 0
     assert hist[-1]["steps"] == 12
 

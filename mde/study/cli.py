@@ -10,7 +10,8 @@ from mde.errors import EXIT_OK, InputError
 from mde.runlock import hold
 
 # The preset names without importing the spec module (it loads the training config).
-STUDY_PRESET_NAMES = ("cpu-study", "cpu-levers", "cpu-hybrid", "cpu-hybrid-frame", "thesis-study")
+STUDY_PRESET_NAMES = ("cpu-study", "cpu-levers", "cpu-hybrid", "cpu-hybrid-frame", "cpu-hybrid-weights",
+                      "thesis-study")
 
 __all__ = ["add_study_arguments", "run_study_command"]
 
@@ -28,7 +29,8 @@ a new run. Output: OUT/summary.md, OUT/study.json, OUT/plots/.
 Presets: cpu-study (B0 64x128 on a synthetic world laid out 1 : 6, ~45 min for 3 seeds on
 2 CPU cores), cpu-levers (the student levers of issue 13 on that world), cpu-hybrid and
 cpu-hybrid-frame (stereo-hybrid teachers and students against their equal-budget controls, on a
-two-camera world partitioned by drive or by frame), thesis-study (B7 at 256x512, the thesis's
+two-camera world partitioned by drive or by frame), cpu-hybrid-weights (the one-seed probe of
+loss.photometric_weight and loss.photometric_scales that chose the default), thesis-study (B7 at 256x512, the thesis's
 schedule; needs --data and a GPU). --variants runs a subset of a study's variants.
 
 examples:

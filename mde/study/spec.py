@@ -320,6 +320,33 @@ STUDY_PRESETS["cpu-hybrid"] = _hybrid_study(HYBRID_WORLD, levers=True)
 STUDY_PRESETS["cpu-hybrid-frame"] = _hybrid_study({**HYBRID_WORLD, "partition": "frame"}, levers=False)
 
 
+def _weights_probe() -> dict[str, Any]:
+    """The one-seed probe that chose loss.photometric_weight's default: hybrid teachers at
+    photometric weights 1-100 (and 4 photometric scales, and 3× the steps at weight 5), each with a
+    one-epoch student, which exists only so that the study pseudo-labels the unlabeled frames and
+    scores the teacher's labels by row band against the exact depth."""
+    def variant(weight: float, scales: int = 1, long: bool = False) -> dict[str, Any]:
+        s: dict[str, Any] = {"train": {"objective": "hybrid"}, "loss": {"photometric_weight": weight},
+                             "iterate": {"student": {"train": {"epochs": 1}}}}
+        if scales > 1:
+            s["loss"]["photometric_scales"] = scales
+        if long:  # 24 epochs, the lr schedule stretched 3× (the crude probe's 672 steps, about)
+            s["train"]["epochs"] = 24
+            s["optim"] = {"lr_decay_start": 15, "lr_decay_every": 3}
+        return {"set": s}
+
+    variants = {"w1": variant(1), "w5": variant(5), "w20": variant(20), "w50": variant(50), "w100": variant(100),
+                "w20-s4": variant(20, scales=4), "w50-s4": variant(50, scales=4), "w5-long": variant(5, long=True)}
+    rows = {f"{v}/gen0": f"Noisy-Teacher (hybrid, {v})" for v in variants}
+    rows.update({f"{v}/gen1": f"Student-1 (hybrid, {v}, 1 epoch: labels only)" for v in variants})
+    return {"base": "cpu-study", "generations": 1, "data": {"world": HYBRID_WORLD}, "variants": variants,
+            "rows": rows, "comparisons": [{"a": f"{v}/gen0", "b": "w1/gen0", "label": f"{rows[v + '/gen0']} − weight 1"}
+                                          for v in variants if v != "w1"]}
+
+
+STUDY_PRESETS["cpu-hybrid-weights"] = _weights_probe()
+
+
 def load_study(source: str | Path | dict[str, Any], *, data: Path | None = None,
                overrides: list[str] | None = None) -> StudySpec:
     """A study from a preset name, a file or a mapping; ``data`` (``--data``) replaces its data

@@ -121,7 +121,7 @@ def _check_objective(cfg: Sections, bad: Any) -> None:
     """The model must predict what the objective trains, and a key of another objective's loss
     is an error rather than silently ignored."""
     m, lo, d, obj = cfg.model, cfg.loss, cfg.data, cfg.train.objective
-    hybrid_only = {"loss.photometric_weight": (lo.photometric_weight, 1.0),
+    hybrid_only = {"loss.photometric_weight": (lo.photometric_weight, 20.0),
                    "loss.smoothness_weight": (lo.smoothness_weight, 0.1),
                    "loss.photometric_scales": (lo.photometric_scales, 1),
                    "data.stereo_splits": (d.stereo_splits, None)}

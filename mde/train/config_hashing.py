@@ -42,7 +42,7 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("train", "objective"): "supervised",
     ("loss", "smoothness_axes"): "xy",
     ("loss", "pseudo_drop_top"): 0.0,
-    ("loss", "photometric_weight"): 1.0,
+    ("loss", "photometric_weight"): 20.0,  # 1.0 before the default changed: a hybrid config at 1 now hashes it
     ("loss", "photometric_scales"): 1,
     ("loss", "smoothness_weight"): 0.1,
     ("data", "stereo_splits"): None,

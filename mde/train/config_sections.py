@@ -154,7 +154,10 @@ class LossSection:
     pseudo_drop_top: Number = 0.0
     # train.objective = hybrid: SILog + photometric_weight · photometric + smoothness_weight ·
     # smoothness (mde.stereo.photometric; the stereo objective keeps Monodepth's own weights).
-    photometric_weight: Number = 1.0
+    # 20 makes the two terms of one size (SILog ≈ 1.2-2, photometric ≈ 0.07 per pixel); at 1
+    # the photometric term was 4 % of the loss and the top of the frame stayed unlearned
+    # (docs/results/cpu-hybrid.md: the weight probe and the 5-seed study).
+    photometric_weight: Number = 20.0
     smoothness_weight: Number = 0.1
     # Scales of the hybrid photometric term: 1 = the full size only; n = also the images and the
     # depth's disparity area-downsampled by 2, 4, … 2^(n−1), the appearance averaged over scales
