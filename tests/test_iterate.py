@@ -270,7 +270,7 @@ def test_ddp_training_two_processes(tiny_data, tmp_path, objective):
         assert hist[0]["loss"] == pytest.approx(hist[0]["appearance"] + 0.1 * hist[0]["smoothness"]
                                                 + hist[0]["lr_consistency"], rel=1e-4)
     if objective == "hybrid":
-        assert hist[0]["loss"] == pytest.approx(hist[0]["silog"] + hist[0]["photometric"] + 0.1 * hist[0]["smoothness"],
+        assert hist[0]["loss"] == pytest.approx(hist[0]["silog"] + 20 * hist[0]["photometric"] + 0.1 * hist[0]["smoothness"],
                                                 rel=1e-4)
     from mde.predictor import load_predictor
 

@@ -184,15 +184,14 @@ def run_study(job: StudyJob) -> dict[str, Any]:
         for s in job.seeds:
             by_seed[s] = _run_seed(job, data, s, firsts[s], n_runs)
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from mde.processes import process_pool
 
         # Progress bars of parallel children would interleave; each logs its runs instead.
         child = StudyJob(spec=spec, seeds=job.seeds, out=out, device=job.device, progress=False,
                          command=job.command)
         level = logging.getLogger("mde").getEffectiveLevel()
-        # spawn, not fork: the parent may hold torch and native thread pools.
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+        # Ctrl-C or SIGTERM stops every seed's run at its step (mde.processes), not after it.
+        with process_pool(jobs, "mde study") as ex:
             futs = {s: ex.submit(_run_seed_in_child, child, data, s, firsts[s], n_runs, level) for s in job.seeds}
             for s, f in futs.items():
                 by_seed[s] = f.result()

@@ -4,16 +4,16 @@ or in mde's generic folder layout (docs/datasets.md: one sequence per drive, wit
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from mde.errors import InputError
+from mde.processes import process_pool
 
 from . import calib
 from .fileio import npy_bytes, write_atomic, write_if_changed, write_png
@@ -314,21 +314,15 @@ def make_synthetic(out: Path, *, drives: int = 8, frames: int = 12, seed: int = 
             written, skipped, rendered = written + w, skipped + sk, rendered + r
     else:
         # Drives are independent (every file is drawn from the (seed, drive, frame) streams), so
-        # each renders in its own process and the world is the same file for file. Spawned, not
-        # forked: the caller may hold torch's OpenMP threads, which a forked child must not touch.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+        # each renders in its own process and the world is the same file for file. The first
+        # failure (a full disk, Ctrl-C) stops the drives begun and not yet begun (mde.processes).
+        with process_pool(n_workers, "make-synthetic") as pool:
             futures = [pool.submit(_write_drive, *a) for a in args]
-            try:
-                for fut in as_completed(futures):
-                    w, sk, r = fut.result()
-                    written, skipped, rendered = written + w, skipped + sk, rendered + r
-                    if bar is not None:
-                        bar.update(frames)
-            except BaseException:  # the first failure (a full disk, Ctrl-C) stops the drives not yet begun
-                for fut in futures:
-                    fut.cancel()
-                raise
+            for fut in as_completed(futures):
+                w, sk, r = fut.result()
+                written, skipped, rendered = written + w, skipped + sk, rendered + r
+                if bar is not None:
+                    bar.update(frames)
     if bar is not None:
         bar.close()
 
