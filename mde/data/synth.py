@@ -86,10 +86,11 @@ def write_split(
     import pyarrow as pa
 
     from mde.format import Manifest, ShardEntry, part_name, sha256_file
+    from mde.format.provenance import ManifestMeta, shard_format_version
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"mde": json.dumps({"split": "synthetic", "format_version": 1})}
+    meta = {"mde": json.dumps({"split": "synthetic", "format_version": shard_format_version()})}
     if cell_zstd:
         if compression is not None:
             raise ValueError("cell_zstd shards have no Arrow body compression")
@@ -133,7 +134,7 @@ def write_split(
                 w.write_batch(pa.record_batch([pa.array(cols[f.name], f.type) for f in schema], schema=schema))
         rows = min(n, start + shard_rows) - start
         entries.append(ShardEntry(index=s, file=name, rows=rows, bytes=path.stat().st_size, sha256=sha256_file(path)))
-    Manifest(shards=entries, rows=n, complete=True, meta={"split": "synthetic"}).write_atomic(out)
+    Manifest(shards=entries, rows=n, complete=True, meta=ManifestMeta.synthetic().to_dict()).write_atomic(out)
     return keys
 
 
@@ -153,13 +154,15 @@ def write_pseudo_split(
     uint8)."""
     from mde import _native
     from mde.format import Manifest, ShardEntry, pseudo_name, sha256_file
+    from mde.format.provenance import shard_format_version
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n, h, w = depth.shape
     if n != len(keys):
         raise ValueError(f"{len(keys)} keys for {n} depth maps")
-    meta = {"mde": json.dumps(metadata or {"format_version": 1, "generation": 1, "height": h, "width": w})}
+    meta = {"mde": json.dumps(metadata or {"format_version": shard_format_version(), "generation": 1,
+                                           "height": h, "width": w})}
     entries, paths = [], []
     parts = list(range(0, n, shard_rows))
     for s, start in enumerate(parts):

@@ -26,6 +26,7 @@ from mde.folder import checks
 from mde.folder.layout import Sequence, scan_root
 from mde.folder.plan import DEPTH_PNG, LIDAR, FolderPlan, GtChoice, RowSource, plan_folder
 from mde.format import PREPARE_STATE
+from mde.format.provenance import ManifestMeta
 from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call, write_splits
 from mde.runlock import hold
 
@@ -166,19 +167,18 @@ def _prepare(cfg: FolderPrepareConfig) -> dict[str, Any]:
     check_resume(cfg.out, cfg.out / PREPARE_STATE, opts)
     info = {"layout": LAYOUT, "root": str(cfg.root), **plan.info, "sequences": _sequence_info(seqs)}
 
-    def manifest_meta(p: PlannedSplit) -> dict[str, Any]:
+    def manifest_meta(p: PlannedSplit) -> ManifestMeta:
         used = sorted({plan.rows[k].frame.sequence for k in p.keys})
-        return {
-            "source_root": str(cfg.root),
-            "layout": LAYOUT,
-            "options": opts,
-            "sequences": used,
-            # where the stereo and hybrid objectives read a folder dataset's baseline from
-            "baselines": {n: by_name[n].calib.baseline for n in used if by_name[n].calib.baseline is not None},
-            "calibration": {n: by_name[n].calib.as_json() for n in used},
-            "depth_rows": plan.info["depth_rows"].get(p.name, {}),  # type: ignore[attr-defined]
-            "depth_precedence": "depth/ over lidar/ where both exist" if cfg.gt == "auto" else f"--gt {cfg.gt}",
-        }
+        return ManifestMeta.folder_source(
+            source_root=str(cfg.root),
+            layout=LAYOUT,
+            options=opts,
+            sequences=used,
+            baselines={n: by_name[n].calib.baseline for n in used if by_name[n].calib.baseline is not None},
+            calibration={n: by_name[n].calib.as_json() for n in used},
+            depth_rows=plan.info["depth_rows"].get(p.name, {}),  # type: ignore[attr-defined]
+            depth_precedence="depth/ over lidar/ where both exist" if cfg.gt == "auto" else f"--gt {cfg.gt}",
+        )
 
     def open_shard(p: PlannedSplit, path: Path, metadata: dict[str, str]) -> _Shard:
         w = _native.FolderPrepareWriter(

@@ -1,9 +1,11 @@
 """``manifest.json``: what a split or pseudo-label directory holds, and the check that it still does.
 
-Three writers share the file: ``mde prepare-kitti`` (prepared splits), ``mde pseudo-label``
-(generations) and :mod:`mde.data.synth` (test data). They agree on ``shards`` (one entry per
-Arrow file: ``file``, ``rows``, ``bytes``, ``sha256``, …), ``rows`` and ``complete``, and each
-adds its own provenance (options, plan, fingerprint, …), kept here in :attr:`Manifest.meta`.
+Three writers share the file: ``mde prepare-kitti`` / ``prepare-folder`` (prepared splits),
+``mde pseudo-label`` (generations) and :mod:`mde.data.synth` (test data). They agree on
+``shards`` (one entry per Arrow file: ``file``, ``rows``, ``bytes``, ``sha256``, …), ``rows`` and
+``complete``; each builds its provenance (options, plan, fingerprint, …) as a typed
+:class:`~mde.format.provenance.ManifestMeta`, kept here as JSON in :attr:`Manifest.meta`
+(:attr:`Manifest.provenance` types it again), and all write through :meth:`Manifest.write_atomic`.
 
 The bytes of a manifest are hashed downstream (``source_manifest_sha256``, iterate's done
 records), so writing is deterministic: ``json.dumps(indent=2)`` with keys in the order the
@@ -22,6 +24,7 @@ from mde.errors import MissingInputError, ShardError
 from mde.format.atomic import sha256_file, write_json_atomic
 from mde.format.naming import MANIFEST
 from mde.format.paths import check_entry_names, leads_out, resolve_entry
+from mde.format.provenance import CORE_KEYS, ManifestMeta
 
 __all__ = ["Manifest", "ShardEntry", "ShardCheck", "manifest_path"]
 
@@ -87,8 +90,6 @@ class ShardCheck:
     problem: str = ""
 
 
-_CORE = ("rows", "complete", "shards", "null_depth_keys")
-
 
 @dataclass
 class Manifest:
@@ -137,7 +138,7 @@ class Manifest:
             rows=d.get("rows"),
             complete=d.get("complete"),
             null_depth_keys=d.get("null_depth_keys"),
-            meta={k: v for k, v in d.items() if k not in _CORE},
+            meta={k: v for k, v in d.items() if k not in CORE_KEYS},
             key_order=tuple(d),
         )
 
@@ -169,6 +170,11 @@ class Manifest:
     def total_rows(self) -> int:
         """Rows of the listed shards (what ``rows`` says once the writer finished)."""
         return sum(e.rows or 0 for e in self.shards)
+
+    @property
+    def provenance(self) -> ManifestMeta:
+        """:attr:`meta` typed (ShardError when its ``plan`` is not one)."""
+        return ManifestMeta.from_dict(self.meta)
 
     @property
     def split(self) -> str | None:

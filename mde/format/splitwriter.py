@@ -24,6 +24,7 @@ from mde.errors import InputError, ShardError
 from mde.format.atomic import remove_stale_temps, sha256_file, write_json_atomic, write_lines_atomic
 from mde.format.manifest import Manifest, ShardEntry, manifest_path
 from mde.format.naming import MANIFEST, part_name
+from mde.format.provenance import DEPTH_SCALE, ManifestMeta, Plan, shard_format_version
 
 __all__ = ["PlannedSplit", "ShardSink", "keys_hash", "check_resume", "write_splits", "new_manifest"]
 
@@ -99,21 +100,12 @@ def check_resume(out: Path, state_path: Path, opts: dict[str, Any],
     )
 
 
-def new_manifest(p: PlannedSplit, n_shards: int, meta: dict[str, Any]) -> Manifest:
-    """An empty manifest of ``p`` with the writer's provenance ``meta`` (source, options, ...)."""
-    from mde import _native
-
-    return Manifest(rows=0, complete=False, shards=[], null_depth_keys=[], meta={
-        "schema_version": _native.shard_format_version,
-        "mde_version": __version__,
-        "split": p.name,
-        **meta,
-        "depth_source": p.depth,
-        **({"gt_kind": p.gt_kind, "missing_gt_keys": list(p.missing_gt)} if p.gt_kind else {}),
-        "stored_size": list(p.size) if p.size else None,
-        "plan": {"rows": len(p.keys), "n_shards": n_shards, "keys_sha256": keys_hash(p.keys),
-                 **({"inputs_sha256": p.inputs_sha256} if p.inputs_sha256 else {})},
-    })
+def new_manifest(p: PlannedSplit, n_shards: int, source: ManifestMeta) -> Manifest:
+    """An empty manifest of ``p`` with the writer's provenance ``source`` (its input, options, ...)."""
+    plan = Plan(rows=len(p.keys), n_shards=n_shards, keys_sha256=keys_hash(p.keys), inputs_sha256=p.inputs_sha256)
+    meta = source.prepared_split(split=p.name, depth_source=p.depth, stored_size=p.size, plan=plan,
+                                 gt_kind=p.gt_kind, missing_gt_keys=p.missing_gt)
+    return Manifest(rows=0, complete=False, shards=[], null_depth_keys=[], meta=meta.to_dict())
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:
@@ -135,7 +127,7 @@ def write_splits(
     plans: Sequence[PlannedSplit],
     *,
     state: dict[str, Any],
-    manifest_meta: Callable[[PlannedSplit], dict[str, Any]],
+    manifest_meta: Callable[[PlannedSplit], ManifestMeta],
     open_shard: Callable[[PlannedSplit, Path, dict[str, str]], ShardSink],
     compression: str,
     shard_rows: int,
@@ -149,8 +141,6 @@ def write_splits(
     ``state`` becomes ``OUT/prepare.json`` (with ``mde_version`` and ``created``); ``extra_lists``
     are further ``OUT/<name>`` line files; ``open_shard(plan, path, metadata)`` opens the writer
     of one shard, which is fed ``step`` keys at a time. Returns counts and timings."""
-    from mde import _native
-
     out.mkdir(parents=True, exist_ok=True)
     for d in (out, out / "lists"):  # temp files of writes a killed run left (the caller holds OUT's lock)
         remove_stale_temps(d)
@@ -189,10 +179,10 @@ def write_splits(
             d = out / p.name
             name = part_name(i)
             meta = {
-                "format_version": _native.shard_format_version,
+                "format_version": shard_format_version(),
                 "split": p.name,
                 "depth_source": p.depth,
-                "depth_scale": 256,
+                "depth_scale": DEPTH_SCALE,
                 "compression": compression,
                 "shard_index": i,
                 "mde_version": __version__,

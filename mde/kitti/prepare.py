@@ -22,6 +22,7 @@ from typing import Any, Literal
 from mde.cpus import default_workers
 from mde.errors import InputError, MissingInputError
 from mde.format import PREPARE_STATE
+from mde.format.provenance import ManifestMeta
 from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split, subset_frames
 from mde.runlock import hold
@@ -312,10 +313,10 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     return {**summary, "skipped": {k: len(v) for k, v in skipped.items()}}
 
 
-def _manifest_meta(cfg: PrepareConfig, info: dict[str, Any]) -> dict[str, Any]:
-    return {
-        "source_root": str(cfg.raw),
-        "annotated_root": str(cfg.annotated) if cfg.annotated else None,
-        "split_lists": {"train": info["train_split"], "test": info["test_split"]},
-        "options": cfg.fingerprint_options(),
-    }
+def _manifest_meta(cfg: PrepareConfig, info: dict[str, Any]) -> ManifestMeta:
+    return ManifestMeta.kitti_source(
+        source_root=str(cfg.raw),
+        annotated_root=str(cfg.annotated) if cfg.annotated else None,
+        split_lists={"train": info["train_split"], "test": info["test_split"]},
+        options=cfg.fingerprint_options(),
+    )

@@ -49,6 +49,7 @@ from mde.format import (
     write_json_atomic,
 )
 from mde.format.atomic import storage_error
+from mde.format.provenance import DEPTH_SCALE, PSEUDO_LABELS_KIND, ManifestMeta, Plan, shard_format_version
 from mde.pseudo.confidence import (
     CONFIDENCE_FORMULA,
     confidence_formula,
@@ -66,7 +67,6 @@ from mde.train.runtime import Progress, StopFlag, resolve_device, setup_torch
 __all__ = ["PseudoJob", "PseudoResult", "PseudoLabeler", "pseudo_label", "CONFIDENCE_FORMULA", "verify_generation"]
 
 PROGRESS = ".progress"
-DEPTH_SCALE = 256
 
 
 def _split_dir(data: Path, split: str) -> Path:
@@ -240,7 +240,7 @@ class PseudoLabeler:
         model = model_from_checkpoint(ck, f"--teacher {job.teacher}")
         self.model = model.to(self.device).eval()
         self.meta_base = {
-            "format_version": 1, "kind": "pseudo-labels", "split": "pseudo", "source_split": job.split,
+            "format_version": shard_format_version(), "kind": PSEUDO_LABELS_KIND, "split": "pseudo", "source_split": job.split,
             "depth_source": "pseudo", "compression": job.compression,
             "generation": self.generation, "model": ck_name(job.teacher, model), "teacher_generation": self.teacher_gen,
             "checkpoint_sha256": self.ck_sha, "config_hash": str(ck.get("config_hash", "")),
@@ -372,19 +372,18 @@ class PseudoLabeler:
             entries += s["shards"]
         entries.sort(key=lambda e: e["file"])
         check_complete(out, entries, self.rows.keys)
-        provenance = {
-            "schema_version": 1, "mde_version": __version__, "split": "pseudo", "kind": "pseudo-labels",
-            "generation": self.generation, "source_split": job.split, "source_dir": str(self.split_dir),
-            "source_manifest_sha256": sha256_file(manifest_path(self.split_dir)),
-            "teacher": str(job.teacher), "checkpoint_sha256": self.ck_sha, "teacher_generation": self.teacher_gen,
-            "config_hash": self.meta_base["config_hash"], "fingerprint": self.fingerprint, "labeling": self.label_cfg,
-            "depth_source": "pseudo", "depth_scale": DEPTH_SCALE, "stored_size": list(self.stored),
-            "options": {"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
-            "confidence": confidence_formula(job),
-            "plan": {"rows": len(self.rows), "n_shards": len(entries), "keys_sha256": self.keys_hash},
-        }
+        provenance = ManifestMeta.pseudo_generation(
+            generation=self.generation, source_split=job.split, source_dir=str(self.split_dir),
+            source_manifest_sha256=sha256_file(manifest_path(self.split_dir)),
+            teacher=str(job.teacher), checkpoint_sha256=self.ck_sha, teacher_generation=self.teacher_gen,
+            config_hash=self.meta_base["config_hash"], fingerprint=self.fingerprint, labeling=self.label_cfg,
+            stored_size=self.stored,
+            options={"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
+            confidence=confidence_formula(job),
+            plan=Plan(rows=len(self.rows), n_shards=len(entries), keys_sha256=self.keys_hash),
+        )
         Manifest(shards=[ShardEntry.from_dict(e) for e in entries], rows=sum(e["rows"] for e in entries),
-                 complete=True, null_depth_keys=[], meta=provenance).write_atomic(out)
+                 complete=True, null_depth_keys=[], meta=provenance.to_dict()).write_atomic(out)
         shutil.rmtree(self.prog, ignore_errors=True)
 
 
