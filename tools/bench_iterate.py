@@ -189,6 +189,7 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
     from PIL import Image
 
     from mde import _native
+    from mde.format import Manifest, ShardEntry
     from mde.format.pseudo import quantize_depth, read_pseudo
 
     n = len(maps)
@@ -220,7 +221,7 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
         # From float metres (what pseudo-labelling passes; quantised in Rust) beside it.
         tm, _ = best(lambda: write(maps))
         tw, cw = best(lambda: write(q))
-        (d / "manifest.json").write_text(json.dumps({"shards": [{"file": path.name}]}))
+        Manifest(shards=[ShardEntry(file=path.name)]).write_atomic(d)  # the one manifest writer
         # Like for like with PIL's uint16 arrays: the native reader returns the uint16 maps.
         # `read_pseudo` (a dict of float32 metres, pyarrow + numpy decode) is reported beside it.
         tr, cr = best(lambda: _native.read_pseudo(str(path)))

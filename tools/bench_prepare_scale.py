@@ -102,7 +102,8 @@ def bench_pseudo(split: Path, world: Path, tmp: Path, maps: int) -> dict[str, fl
     depth = np.stack([np.load(dense[i % len(dense)])[yy, xx] for i in range(n)]).astype(np.float32)
     depth[depth <= 0] = 80.0
     keys = [f"k{i:06d}" for i in range(n)]
-    meta = {"mde": json.dumps({"format_version": 1, "generation": 1, "height": 256, "width": 512})}
+    meta = {"mde": json.dumps({"format_version": _native.shard_format_version, "generation": 1, "height": 256,
+                              "width": 512})}
     p = tmp / "pseudo-00000-of-00001-00000.arrow"
     t = time.perf_counter()
     w = _native.PseudoWriter(str(p), 256, 512, compression="zstd", metadata=meta)
