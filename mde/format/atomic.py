@@ -2,7 +2,9 @@
 
 A reader, or a run killed mid-write, must see the old file or the new one, never a mix: data goes
 to a temp name in the target's directory (same filesystem, so the rename is atomic), is fsynced,
-then renamed over the target.
+then renamed over the target. Symlinks are replaced the same way (:func:`replace_symlink_atomic`).
+Every temp name is :func:`temp_sibling`'s ``.NAME.<random>.tmp``: hidden, never matching a
+reader's glob (``*.arrow``, ``*.png``), and what :func:`remove_stale_temps` clears.
 
 A write that fails for want of space or permission raises :class:`~mde.errors.StorageError`
 (exit 5) naming the file, with the temp file removed and the previous file untouched, so a rerun
@@ -15,13 +17,13 @@ import errno
 import hashlib
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any
 
 from mde.errors import StorageError, StoragePermissionError
 
-__all__ = ["sha256_file", "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic",
+__all__ = ["sha256_file", "temp_sibling", "write_bytes_atomic", "replace_symlink_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic",
            "json_text", "read_json_or_empty", "storage_error", "remove_stale_temps", "STORAGE_ERRNOS"]
 
 # errnos that say "the storage refused", not "mde has a bug": no space, over quota, read-only
@@ -60,24 +62,72 @@ def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+def temp_sibling(path: str | Path) -> Path:
+    """A fresh temp name beside ``path``: ``.NAME.<8 random hex>.tmp`` (the one temp-name style)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+
+
+def _created(path: Path, make: Any) -> Path:
+    """``make(tmp)`` on a fresh :func:`temp_sibling` of ``path``, another name if that one exists."""
+    for _ in range(100):
+        tmp = temp_sibling(path)
+        try:
+            make(tmp)
+            return tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{path}: no free temp name beside it")
+
+
+def write_bytes_atomic(path: str | Path, data: bytes, *, fsync: bool = True, mode: int = 0o600) -> None:
     """Temp file in the same directory, fsync, rename: readers see the old or the new file.
 
+    ``fsync=False`` for files that are cheap to remake and whose writer clears its temp files on
+    a rerun (the synthetic world): a power cut may then leave an empty file under the real name.
+    ``mode``: the new file's permissions before the umask (0o600 = private, as ``mkstemp``).
     StorageError (exit 5) on a full disk or a permission failure; the temp file is removed."""
     path = Path(path)
-    tmp: str | None = None
+    tmp: Path | None = None
+    fd = -1
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+
+    def create(t: Path) -> None:
+        nonlocal fd
+        fd = os.open(t, flags, mode)
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        tmp = _created(path, create)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException as e:
         if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
         mapped = storage_error(e, path)
+        if mapped is not None and mapped is not e:
+            raise mapped from e
+        raise
+
+
+def replace_symlink_atomic(link: str | Path, target: str) -> None:
+    """Point ``link`` at ``target`` (kept as given, e.g. relative): a new link under a temp name,
+    renamed over ``link``, so a reader or a kill sees the old link or the new one, never none.
+    Replaces a symlink or nothing; a real file or directory at ``link`` is the caller's to refuse
+    (``os.replace`` would overwrite a file)."""
+    link = Path(link)
+    tmp: Path | None = None
+    try:
+        tmp = _created(link, lambda t: os.symlink(target, t))
+        os.replace(tmp, link)
+    except BaseException as e:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        mapped = storage_error(e, link)
         if mapped is not None and mapped is not e:
             raise mapped from e
         raise
@@ -85,9 +135,9 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 def remove_stale_temps(directory: str | Path) -> list[Path]:
     """Delete the temp files that writes killed mid-way left in ``directory`` (the
-    ``.NAME.<random>.tmp`` files of :func:`write_bytes_atomic`; not recursive); returns them.
+    ``.NAME.<random>.tmp`` files and links of :func:`temp_sibling`; not recursive); returns them.
 
-    A SIGKILL between mkstemp and the rename leaves one behind (as big as the file: a checkpoint),
+    A SIGKILL between creating the temp file and the rename leaves one behind (as big as the file: a checkpoint),
     and no later write reuses its random name. Call this only while holding the directory's run
     lock (:mod:`mde.runlock`): then no live writer can be mid-write there."""
     removed: list[Path] = []
@@ -96,7 +146,7 @@ def remove_stale_temps(directory: str | Path) -> list[Path]:
     except (FileNotFoundError, NotADirectoryError):
         return removed
     for f in entries:
-        if f.name.startswith(".") and f.name.endswith(".tmp") and f.is_file():
+        if f.name.startswith(".") and f.name.endswith(".tmp") and (f.is_symlink() or f.is_file()):
             f.unlink(missing_ok=True)
             removed.append(f)
     return removed

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from mde.format import read_json_or_empty, sha256_file, write_json_atomic
+from mde.format.atomic import replace_symlink_atomic
 from mde.format.ledger import DONE, METRICS, EvalDone, TrainDone, current, read_record
 from mde.study.runs import StudyRun
 from mde.study.spec import StudySpec
@@ -99,14 +100,9 @@ def _link(link: Path, target: Path) -> None:
     if link.is_symlink():
         if os.readlink(link) == rel:
             return
-        link.unlink()
     elif link.exists():
         raise FileExistsError(f"{link}: expected a link to {target}, found a real file or directory")
-    tmp = link.with_name(f".{link.name}.tmp{os.getpid()}")
-    if tmp.is_symlink():
-        tmp.unlink()
-    os.symlink(rel, tmp)
-    os.replace(tmp, link)  # atomic: a kill leaves either no link or the whole link
+    replace_symlink_atomic(link, rel)  # a kill leaves the old link or the new one
 
 
 def _is_done(gdir: Path, train_hash: str) -> bool:

@@ -1,8 +1,8 @@
 """Atomic, deterministic file writing for the synthetic world: PNG (8-bit RGB, 16-bit grey), .npy, text.
 
 PNGs are encoded by the Rust core (``mde._native.write_png``), so bytes depend only on the pixel
-data. Every write goes to a temp name in the target directory and is renamed into place, so a
-killed run never leaves a half-written file under a real name. Unlike mde.format.atomic these
+data. Every write goes through :mod:`mde.format.atomic` (a temp name in the target directory,
+renamed into place), so a killed run never leaves a half-written file under a real name. These
 writes skip fsync: the world is regenerated from its seed, and a resumed run removes temp files a
 killed one left.
 """
@@ -10,22 +10,20 @@ killed one left.
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 
+from mde.format.atomic import write_bytes_atomic
+
+# The core's temp marker (``NAME.tmp-<pid>``, mde_core::image::tmp_name); mde before the one
+# temp-name style also wrote ``.NAME.tmp-<pid>``. Both are cleared like today's ``.NAME.<r>.tmp``.
 TMP_MARK = ".tmp-"
-
-
-def temp_name(path: Path) -> Path:
-    """Hidden temp sibling of ``path``; never matches ``*.png`` / ``*.bin`` / ``*.npy`` globs."""
-    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
 
 
 def _remove_stale(path: Path) -> None:
     """Temp files of ``path`` left by a killed run (ours are hidden; the core's are not)."""
-    for pattern in (f".{path.name}{TMP_MARK}*", f"{path.name}{TMP_MARK}*"):
+    for pattern in (f".{path.name}.*.tmp", f".{path.name}{TMP_MARK}*", f"{path.name}{TMP_MARK}*"):
         for stale in path.parent.glob(pattern):
             try:
                 stale.unlink()
@@ -34,19 +32,10 @@ def _remove_stale(path: Path) -> None:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale(path)
-    tmp = temp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+    """``data`` under ``path``, atomically, without fsync, with the umask's permissions."""
+    if path.parent.is_dir():
+        _remove_stale(path)
+    write_bytes_atomic(path, data, fsync=False, mode=0o666)
 
 
 def write_if_changed(path: Path, data: bytes) -> bool:
