@@ -174,7 +174,7 @@ def _prepare(cfg: FolderPrepareConfig) -> dict[str, Any]:
             layout=LAYOUT,
             options=opts,
             sequences=used,
-            baselines={n: by_name[n].calib.baseline for n in used if by_name[n].calib.baseline is not None},
+            baselines={n: b for n in used if (b := by_name[n].calib.baseline) is not None},
             calibration={n: by_name[n].calib.as_json() for n in used},
             depth_rows=plan.info["depth_rows"].get(p.name, {}),  # type: ignore[attr-defined]
             depth_precedence="depth/ over lidar/ where both exist" if cfg.gt == "auto" else f"--gt {cfg.gt}",

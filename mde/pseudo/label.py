@@ -376,7 +376,7 @@ class PseudoLabeler:
             generation=self.generation, source_split=job.split, source_dir=str(self.split_dir),
             source_manifest_sha256=sha256_file(manifest_path(self.split_dir)),
             teacher=str(job.teacher), checkpoint_sha256=self.ck_sha, teacher_generation=self.teacher_gen,
-            config_hash=self.meta_base["config_hash"], fingerprint=self.fingerprint, labeling=self.label_cfg,
+            config_hash=str(self.meta_base["config_hash"]), fingerprint=self.fingerprint, labeling=self.label_cfg,
             stored_size=self.stored,
             options={"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
             confidence=confidence_formula(job),
