@@ -23,8 +23,9 @@ from typing import Any
 
 from mde.errors import StorageError, StoragePermissionError
 
-__all__ = ["sha256_file", "temp_sibling", "write_bytes_atomic", "replace_symlink_atomic", "write_text_atomic", "write_json_atomic", "write_lines_atomic",
-           "json_text", "read_json_or_empty", "storage_error", "remove_stale_temps", "STORAGE_ERRNOS"]
+__all__ = ["sha256_file", "temp_sibling", "write_bytes_atomic", "replace_symlink_atomic", "write_text_atomic",
+           "write_json_atomic", "write_lines_atomic", "json_text", "read_json_or_empty", "storage_error",
+           "remove_stale_temps", "STORAGE_ERRNOS"]
 
 # errnos that say "the storage refused", not "mde has a bug": no space, over quota, read-only
 # file system, file too large; and the two permission ones.
@@ -137,8 +138,8 @@ def remove_stale_temps(directory: str | Path) -> list[Path]:
     """Delete the temp files that writes killed mid-way left in ``directory`` (the
     ``.NAME.<random>.tmp`` files and links of :func:`temp_sibling`; not recursive); returns them.
 
-    A SIGKILL between creating the temp file and the rename leaves one behind (as big as the file: a checkpoint),
-    and no later write reuses its random name. Call this only while holding the directory's run
+    A SIGKILL between creating the temp file and the rename leaves one behind (as big as the file:
+    a checkpoint), and no later write reuses its random name. Call this only while holding the directory's run
     lock (:mod:`mde.runlock`): then no live writer can be mid-write there."""
     removed: list[Path] = []
     try:
