@@ -173,15 +173,15 @@ def test_the_predictor_and_resume_readers_use_the_schema(tmp_path):
     from mde.format.checkpoint import rng_state
     from mde.train.config import Config
 
-    run = tmp_path / "run"
+    run, training = tmp_path / "run", Config().training_dict()
     run.mkdir()
     save_atomic({**model_meta(), "model": {"w": torch.zeros(2)}, "config": [1, 2]}, run / "checkpoint.safetensors")
     with pytest.raises(InputError, match="resume field 'config' must be a mapping"):
-        resume.find_resume(run, Config(), "h", "f", resume=True, restart_stale=False, main=True, name="x")
+        resume.find_resume(run, training, "h", "f", resume=True, restart_stale=False, main=True, name="x")
     good = {**model_meta(), **resume_meta(), "model": {"w": torch.zeros(2)}, "rng": [rng_state()]}
     save_atomic({**good, "step": "many", "config_hash": "h", "data_fingerprint": "f"}, run / "checkpoint.safetensors")
     with pytest.raises(InputError, match="resume field 'step' must be a whole number"):
-        resume.find_resume(run, Config(), "h", "f", resume=True, restart_stale=False, main=True, name="x")
+        resume.find_resume(run, training, "h", "f", resume=True, restart_stale=False, main=True, name="x")
     # another run's checkpoint with damaged counters is still discarded when asked to
     save_atomic({**good, "step": "many"}, run / "checkpoint.safetensors")
-    assert resume.find_resume(run, Config(), "h", "f", resume=True, restart_stale=True, main=True, name="x") is None
+    assert resume.find_resume(run, training, "h", "f", resume=True, restart_stale=True, main=True, name="x") is None

@@ -294,7 +294,7 @@ def test_hybrid_trains_from_the_cli_logs_its_terms_and_resumes_bitwise(tiny_data
 
     # a resume after a kill mid-epoch writes the same history and checkpoint
     from mde.train.loop import TrainJob, train
-    from mde.train.objectives.hybrid import with_stereo_sources
+    from mde.train.budget import with_stereo_sources
 
     class Stop(Exception):
         pass

@@ -21,7 +21,8 @@ The run directory keeps everything::
 
 The run is a sequence of steps (mde.loop.steps): per generation its pseudo-labels (g ≥ 1), its
 training and its evaluation, each made from the markers the steps before it left, with the
-per-generation configs made once up front (mde.train.budget.generation_configs).
+run resolved once up front (mde.train.budget.plan_run: each generation's config, hashes,
+sources and budget); the steps read the plan's fields and do not call back into the config.
 
 Rerunning the same command resumes: a step is finished when its output and its done marker
 (mde.format.ledger), holding the hashes of its inputs and outputs, exist and agree; finished
@@ -57,11 +58,10 @@ from mde.format.ledger import (
 from mde.loop.steps import Ledger, Step, run_step
 from mde.pseudo.label import PseudoJob, PseudoResult, pseudo_label, verify_generation
 from mde.train import ddp
-from mde.train.budget import Budget, describe_rule, generation_configs, split_rows
-from mde.train.config import Config, config_hash
+from mde.train.budget import GenerationPlan, RunPlan, plan_run
+from mde.train.config import Config
 from mde.train.data import SourceSpec
 from mde.train.loop import CHECKPOINT, TrainJob, TrainResult, data_fingerprint, train
-from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
 from mde.train.runtime import Callbacks, resolve_device
 
 __all__ = ["IterateJob", "iterate", "model_name", "load_eval_result", "RUN_FILE"]
@@ -84,12 +84,6 @@ def model_name(generation: int, teacher_noise: bool, teacher_budget: str = "own"
         name = "Noisy-Teacher" if teacher_noise else "Teacher"
         return name + " (equal budget)" if teacher_budget == "student" else name
     return f"Student-{generation}"
-
-
-def _run_hash(cfg: Config) -> str:
-    d = cfg.hashed_dict()
-    d["iterate"].pop("generations", None)
-    return config_hash(d)
 
 
 def load_eval_result(d: dict[str, Any]) -> Any:
@@ -129,10 +123,10 @@ def _check_data(data: Path, cfg: Config, G: int) -> None:
                                     "`mde prepare-kitti` first")
 
 
-def _open_ledger(run: Path, cfg: Config, data: Path, G: int, main: bool) -> Ledger:
+def _open_ledger(run: Path, plan: RunPlan, data: Path, G: int, main: bool) -> Ledger:
     """run.json: a changed config is refused; rank 0 records what was asked (and removes the
     temp files of writes a killed run left: run.json, done.json, metrics.json, ...)."""
-    rhash = _run_hash(cfg)
+    rhash = plan.run_hash
     before = read_record(run / RUN_FILE, RunRecord)
     if before is not None and before.run_hash != rhash:
         from mde.train.resume import changed_keys
@@ -141,13 +135,13 @@ def _open_ledger(run: Path, cfg: Config, data: Path, G: int, main: bool) -> Ledg
             old = Config.from_dict(before.config).hashed_dict()
         except InputError:
             old = before.config
-        changed = changed_keys(old, cfg.hashed_dict())
+        changed = changed_keys(old, plan.resolved.hashed)
         raise InputError(
             f"{run} was started with a different config (changed: {', '.join(changed) or 'unknown'}); "
             "rerun with the same config to resume, or use a new --out"
         )
     record = RunRecord(
-        format="mde-run", version=1, mde_version=__version__, config=cfg.to_dict(), run_hash=rhash, data=str(data),
+        format="mde-run", version=1, mde_version=__version__, config=plan.resolved.as_dict, run_hash=rhash, data=str(data),
         generations=max(G, before.generations if before else 0), steps=before.steps if before else {},
         created=before.created if before else time.time(),
     )
@@ -173,7 +167,7 @@ class _Run:
     cfg: Config
     data: Path
     run: Path
-    plan: list[tuple[Config, Budget]]  # generation_configs: each generation's config and budget
+    plan: RunPlan
     device: Any
 
 
@@ -205,23 +199,20 @@ def _pseudo_step(r: _Run, g: int, gcfg: Config) -> Step[PseudoDone, PseudoResult
                 doing=f"gen {g}: pseudo-labelling {r.data / 'unlabeled'} with {teacher}")
 
 
-def _train_step(r: _Run, g: int, gcfg: Config, budget: Budget, name: str) -> Step[TrainDone, TrainResult]:
+def _train_step(r: _Run, p: GenerationPlan, name: str) -> Step[TrainDone, TrainResult]:
     """Generation ``g``'s training from scratch; inputs its config's hash and its data's fingerprint."""
+    g, budget, sources = p.generation, p.budget, list(p.sources)
     gdir = r.run / f"gen{g}"
-    sources = [SourceSpec(r.data / "labeled")]
-    if g >= 1:
-        sources.append(SourceSpec(r.data / "unlabeled", depth_from=gdir / "pseudo", weight=gcfg.data.pseudo_weight))
-    sources = with_stereo_sources(gcfg, r.data, sources)
-    inputs = {"config_hash": gcfg.hash(), "data_fingerprint": data_fingerprint(sources)}
+    inputs = {"config_hash": p.resolved.hash, "data_fingerprint": data_fingerprint(sources)}
     ck = gdir / CHECKPOINT
 
     def outputs() -> dict[str, Any] | None:
         return {"checkpoint_sha256": sha256_file(ck)} if ck.is_file() else None
 
     def run() -> TrainResult:
-        return train(TrainJob(config=gcfg, sources=sources, out=gdir, val_data=r.data, name=name, generation=g,
-                              train_data=train_data_label(gcfg, g), resume=True, restart_stale=True,
-                              on_step=r.job.callbacks.on_step))
+        return train(TrainJob(config=p.config, sources=sources, out=gdir, val_data=r.data, name=name, generation=g,
+                              train_data=p.train_data, resume=True, restart_stale=True,
+                              on_step=r.job.callbacks.on_step, resolved=p.resolved))
 
     def record(tr: TrainResult) -> tuple[TrainDone, dict[str, Any]]:
         return TrainDone(step="train", generation=g, name=name, **inputs, checkpoint_sha256=tr.sha256,
@@ -262,11 +253,12 @@ def _steps(r: _Run) -> Iterator[Step[Any, Any]]:
     """The run's steps in order: per generation its pseudo-labels (g ≥ 1), training, evaluation.
     A step is made when it is next, from the markers the steps before it left."""
     it = r.cfg.iterate
-    for g, (gcfg, budget) in enumerate(r.plan):
+    for p in r.plan.generations:
+        g = p.generation
         name = model_name(g, it.teacher_noise, it.teacher_budget)
         if g >= 1:
-            yield _pseudo_step(r, g, gcfg)
-        yield _train_step(r, g, gcfg, budget, name)
+            yield _pseudo_step(r, g, p.config)
+        yield _train_step(r, p, name)
         yield _eval_step(r, g, name)
 
 
@@ -277,19 +269,19 @@ def iterate(job: IterateJob) -> dict[str, Any]:
         raise InputError("--generations must be ≥ 0")
     data, run = Path(job.data), Path(job.out)
     _check_data(data, cfg, G)
-    plan = generation_configs(cfg, split_rows(data), G)
-    if any(gcfg.train.objective == "stereo" for gcfg, _ in plan):
+    plan = plan_run(cfg, data, run, G)
+    if any(p.config.train.objective == "stereo" for p in plan.generations):
         raise ConfigError("train.objective = stereo: mde iterate trains depth models on GT and pseudo-labels; "
                           "train a stereo model with `mde train` (e.g. --config modified-monodepth)")
     info = ddp.setup(cfg.train.device)
     t_start = time.perf_counter()
-    ledger = _open_ledger(run, cfg, data, G, info.main)
+    ledger = _open_ledger(run, plan, data, G, info.main)
     r = _Run(job, cfg, data, run, plan, resolve_device(cfg.train.device, info.local_rank))
     for step in _steps(r):
         run_step(step, ledger)
     summary: dict[str, Any] = {}
     if info.main:
-        summary = write_results(run, G, cfg, note=job.note)
+        summary = write_results(run, G, plan, note=job.note)
         summary["seconds"] = time.perf_counter() - t_start
     ddp.barrier()
     return summary
@@ -324,8 +316,9 @@ def _describe(s: SourceSpec) -> str:
     return f"{s.path.name} (pseudo: {s.depth_from})" if s.depth_from else s.path.name
 
 
-def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> dict[str, Any]:
+def write_results(run: Path, G: int, plan: RunPlan, note: str | None = None) -> dict[str, Any]:
     """RUN/results.md + results.json + plots from the generations' metrics.json files."""
+    cfg = plan.config
     from mde.eval.plots import plot_metrics_per_generation, plot_training_curves
     from mde.eval.tables import build_tables, format_markdown, tables_to_json
 
@@ -345,7 +338,7 @@ def write_results(run: Path, G: int, cfg: Config, note: str | None = None) -> di
     lines = [
         "# mde iterate: results", "",
         f"Teacher {'with' if cfg.iterate.teacher_noise else 'without'} noise, {G} student generation(s); "
-        f"every model `{cfg.model.name}` trained from scratch; {describe_rule(cfg)}. "
+        f"every model `{cfg.model.name}` trained from scratch; {plan.rule}. "
         f"One seed (`train.seed` {cfg.train.seed}). Test split `{cfg.iterate.eval_split}`, "
         "scored with mde.eval: prediction at the input size, bilinear resize to the GT grid, no median "
         "scaling, no flip, cap 80 m, mean over images; each caption states the crop and the GT.", "",

@@ -21,6 +21,12 @@ teacher's own set includes the unlabeled frames it learns from by their stereo t
 
 Step counts use the single-process batch count (``rows // batch_size`` with drop_last, capped by
 ``train.steps_per_epoch``); under DDP each rank's count is the same up to rounding.
+
+:func:`plan_run` resolves an iterate run once, here where the per-generation rule is applied:
+each generation's config, its hashes and dicts, its resolved pseudo weight, its sources (the
+hybrid objective's stereo splits included), its table label and its budget, and the rule's
+caption, as a :class:`RunPlan`. The steps that follow read its fields, so the config flows one
+way: loaded, planned, trained (issue 23).
 """
 
 from __future__ import annotations
@@ -29,10 +35,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mde.errors import InputError
-from mde.train.config import Config
+from mde.train.config import Config, ResolvedConfig, config_hash
+from mde.train.data import SourceSpec
 
-__all__ = ["Budget", "TrainRows", "epoch_batches", "generation_config", "generation_configs", "describe_rule",
-           "split_rows"]
+__all__ = ["Budget", "TrainRows", "GenerationPlan", "RunPlan", "epoch_batches", "generation_config",
+           "generation_configs", "describe_rule", "plan_run", "split_rows", "train_data_label", "with_stereo_sources"]
 
 
 @dataclass(frozen=True)
@@ -170,3 +177,73 @@ def describe_rule(cfg: Config) -> str:
     if cfg.iterate.teacher_budget == "student":
         rule += "; the teacher takes Student-1's number of steps on the labeled frames only (equal-budget control)"
     return rule
+
+
+# --- the run's plan ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GenerationPlan:
+    """What generation ``generation`` of an iterate run trains with and on."""
+
+    generation: int
+    config: Config
+    resolved: ResolvedConfig
+    budget: Budget
+    sources: tuple[SourceSpec, ...]  # labeled, the pseudo-labelled unlabeled (g ≥ 1), stereo splits
+    train_data: str  # the tables' "train data" cell
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """An iterate run resolved once: its own config (run.json) and each generation's plan."""
+
+    config: Config
+    resolved: ResolvedConfig
+    run_hash: str  # run.json's: the hashed config without iterate.generations, which may grow
+    generations: tuple[GenerationPlan, ...]
+    rule: str  # describe_rule: the caption's sentence for the budget rule
+
+
+def plan_run(cfg: Config, data: Path, run: Path, last: int) -> RunPlan:
+    """Generations 0 … ``last`` of an iterate run of ``cfg`` on ``data`` into ``run``."""
+    gens = generation_configs(cfg, split_rows(data), last)
+    own, *per_gen = [c.resolved() for c in (cfg, *(g for g, _ in gens))]
+    hashed = dict(own.hashed, iterate={k: v for k, v in own.hashed["iterate"].items() if k != "generations"})
+    plans = []
+    for g, ((gcfg, budget), res) in enumerate(zip(gens, per_gen)):
+        sources = [SourceSpec(Path(data) / "labeled")]
+        if g >= 1:
+            sources.append(SourceSpec(Path(data) / "unlabeled", depth_from=Path(run) / f"gen{g}" / "pseudo",
+                                      weight=gcfg.data.pseudo_weight))
+        plans.append(GenerationPlan(g, gcfg, res, budget, tuple(with_stereo_sources(gcfg, data, sources)),
+                                    train_data_label(gcfg, g)))
+    return RunPlan(cfg, own, config_hash(hashed), tuple(plans), describe_rule(cfg))
+
+
+def with_stereo_sources(cfg: Config, data: Path, sources: list[SourceSpec]) -> list[SourceSpec]:
+    """``sources`` plus the splits of ``data.stereo_splits`` that are not a source already (a
+    student's pseudo-labelled unlabeled split stays one source), as sources without depth. Only
+    the hybrid objective has stereo splits; ``None`` means ``unlabeled`` where prepared (as in
+    :func:`_teacher_rows`)."""
+    if cfg.train.objective != "hybrid":
+        return sources
+    names = cfg.data.stereo_splits
+    if names is None:
+        names = ["unlabeled"] if (Path(data) / "unlabeled" / "manifest.json").is_file() else []
+    have = {Path(s.path).resolve() for s in sources}
+    out = list(sources)
+    for name in names:
+        p = Path(data) / name
+        if not (p / "manifest.json").is_file():
+            raise InputError(f"data.stereo_splits: {p} is not a prepared split (no manifest.json)")
+        if p.resolve() not in have:
+            out.append(SourceSpec(p))
+            have.add(p.resolve())
+    return out
+
+
+def train_data_label(cfg: Config, generation: int) -> str:
+    """The tables' "train data" cell of a generation."""
+    label = "GT" if generation == 0 else "unl. + GT"
+    return label + " + stereo" if cfg.train.objective == "hybrid" else label

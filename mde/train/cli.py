@@ -1,6 +1,7 @@
 """``mde train`` (mounted by mde.cli), and the config flags every training-side command shares:
-``mde pseudo-label`` (mde.pseudo.cli) and ``mde iterate`` / ``mde demo`` (mde.loop.cli) build
-their config with :func:`build_config` and :func:`add_config` from here.
+``mde pseudo-label`` (mde.pseudo.cli) and ``mde iterate`` / ``mde demo`` (mde.loop.cli) take
+their config flags from :func:`add_config` and the overlay they stand for from
+:func:`config_overlay` here, and load the config with it directly (mde.train.config.load_config).
 
 Heavy imports (torch, timm) happen inside the run functions, so ``mde --help`` stays fast.
 """
@@ -9,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from mde.errors import EXIT_OK, MissingInputError
 from mde.runlock import hold
 
-__all__ = ["add_train_arguments", "run_train", "add_config", "build_config", "flag_overrides", "job_callbacks",
+__all__ = ["add_train_arguments", "run_train", "add_config", "build_config", "config_overlay", "flag_overrides",
+           "job_callbacks",
            "need_dir", "teardown", "CONFIG_HELP", "RUN_FLAGS", "TRAIN_FLAGS"]
 
 CONFIG_HELP = ("YAML/TOML config file, or a preset name: thesis (default: B7, noisy teacher), "
@@ -74,11 +77,19 @@ def flag_overrides(a: argparse.Namespace, flags: dict[str, str]) -> dict[str, di
     return out
 
 
-def build_config(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS):  # -> Config
-    """--config ⊕ --set ⊕ the command's flags (a flag wins over a --set of the same key)."""
-    from mde.train.config import deep_merge, load_config, parse_overrides
+def config_overlay(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS) -> dict[str, Any]:
+    """--set ⊕ the command's flags (a flag wins over a --set of the same key), as the overlay of
+    ``load_config(a.config, ...)``."""
+    from mde.train.config import deep_merge, parse_overrides
 
-    return load_config(a.config, deep_merge(parse_overrides(a.overrides), flag_overrides(a, flags)))
+    return deep_merge(parse_overrides(a.overrides), flag_overrides(a, flags))
+
+
+def build_config(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS):  # -> Config
+    """--config ⊕ --set ⊕ the command's flags."""
+    from mde.train.config import load_config
+
+    return load_config(a.config, config_overlay(a, flags))
 
 
 def job_callbacks(a: argparse.Namespace):  # -> Callbacks
@@ -121,12 +132,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_train(a: argparse.Namespace) -> int:
     from mde.predictor import default_name
-    from mde.train.config import dump_yaml
+    from mde.train.budget import train_data_label, with_stereo_sources
+    from mde.train.config import dump_yaml, load_config
     from mde.train.data import SourceSpec
     from mde.train.loop import TrainJob, train
-    from mde.train.objectives.hybrid import train_data_label, with_stereo_sources
 
-    cfg = build_config(a, TRAIN_FLAGS)
+    cfg = load_config(a.config, config_overlay(a, TRAIN_FLAGS))
     if a.print_config:
         print(dump_yaml(cfg), end="")
         return EXIT_OK

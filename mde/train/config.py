@@ -81,6 +81,7 @@ __all__ = [
     "PseudoSection",
     "IterateSection",
     "Config",
+    "ResolvedConfig",
     "PRESETS",
     "load_config",
     "parse_overrides",
@@ -162,6 +163,13 @@ class Config:
     def hash(self) -> str:
         return config_hash(self.training_dict())
 
+    def resolved(self) -> ResolvedConfig:
+        """Everything a run derives from its config, made once, so that the steps that follow
+        (iterate's plan, the trainer) read fields instead of calling back into the config."""
+        training = self.training_dict()
+        return ResolvedConfig(config=self, as_dict=self.to_dict(), hashed=self.hashed_dict(), training=training,
+                              hash=config_hash(training), pseudo_weight=self.pseudo_weight())
+
     # -- derived configs -------------------------------------------------------------------
     def for_generation(self, generation: int) -> Config:
         """Generation 0 = the teacher (``iterate.teacher_noise``); g ≥ 1 = a student: the
@@ -189,6 +197,19 @@ class Config:
             if student.loss.confidence != "off" and not self.pseudo.confidence:
                 raise ConfigError(f"{where}: iterate.student: loss.confidence = {student.loss.confidence} reads the "
                                   "pseudo-labels' confidence: set pseudo.confidence = flip or mc_dropout")
+
+
+@dataclasses.dataclass(frozen=True)
+class ResolvedConfig:
+    """A config with what is derived from it (``Config.resolved``). The dicts are shared by every
+    reader: never mutate them."""
+
+    config: Config
+    as_dict: dict[str, Any]  # Config.to_dict: run.json's and config.json's record
+    hashed: dict[str, Any]  # Config.hashed_dict
+    training: dict[str, Any]  # Config.training_dict: what determines a trained model
+    hash: str  # Config.hash: the training dict's hash
+    pseudo_weight: float  # Config.pseudo_weight: loss.pseudo_weight with "auto" resolved
 
 
 # Each section's default factory is its class.

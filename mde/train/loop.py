@@ -29,8 +29,7 @@ import math
 import shutil
 import time
 import warnings
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +39,9 @@ from mde.errors import InputError, RunInterrupted
 from mde.format import checkpoint as ckpt_io
 from mde.format import manifest_path, remove_stale_temps, sha256_file, write_json_atomic, write_lines_atomic
 from mde.train import ddp
-from mde.train.config import Config, lr_factor
+from mde.train.config import lr_factor
 from mde.train.data import PairedLoader, SourceSpec, make_loader, training_size
+from mde.train.job import TrainJob, TrainResult
 from mde.train.objectives import RunContext, build_objective
 from mde.train.resume import data_fingerprint, find_resume
 from mde.train.runtime import Progress, StopFlag, resolve_device, seed_all, setup_torch
@@ -56,35 +56,6 @@ __all__ = ["TrainJob", "TrainResult", "TrainState", "Trainer", "train", "resolve
 
 CHECKPOINT = ckpt_io.FILE_NAME
 HISTORY = "history.jsonl"
-
-
-@dataclass
-class TrainJob:
-    config: Config
-    sources: list[SourceSpec]
-    out: Path
-    val_data: Path | None = None  # a prepared dataset dir holding config.data.val_split
-    name: str = "model"
-    generation: int = 0
-    train_data: str = "GT"
-    resume: bool = True
-    # A checkpoint of another config or other data is discarded (iterate, after an upstream
-    # step was redone) instead of refused.
-    restart_stale: bool = False
-    # Called on rank 0 after every optimiser step with (step, loss); see mde.train.runtime.Callbacks.
-    on_step: Callable[[int, float], None] | None = None
-
-
-@dataclass
-class TrainResult:
-    checkpoint: Path
-    sha256: str
-    steps: int
-    epochs: int
-    history: list[dict[str, Any]]
-    resumed_from: list[int] = field(default_factory=list)
-    seconds: float = 0.0
-    already_complete: bool = False
 
 
 def train(job: TrainJob) -> TrainResult:
@@ -104,11 +75,14 @@ class Trainer:
 
     def __init__(self, job: TrainJob) -> None:
         self.job, self.cfg = job, job.config
+        self.resolved = job.resolved or job.config.resolved()
+        if self.resolved.config != job.config:
+            raise ValueError("TrainJob.resolved is not its config's")
         self.t0 = time.perf_counter()
         self.out = Path(job.out)
         self.ck_path = self.out / CHECKPOINT
         self.stop = StopFlag()
-        self.objective = build_objective(self.cfg)
+        self.objective = build_objective(self.cfg.train.objective, self.cfg.loss)
         self._terms: dict[str, float] = {}  # the parts of the last step's loss (objective.terms)
 
     def run(self) -> TrainResult:
@@ -138,17 +112,17 @@ class Trainer:
         self.device = resolve_device(t.device, self.dist.local_rank)
         setup_torch(self.device, threads=t.threads, deterministic=t.deterministic)
         self.size = training_size(self.job.sources, self.cfg.data.input_size)
-        self.fingerprint, self.chash = data_fingerprint(self.job.sources), self.cfg.hash()
+        self.fingerprint, self.chash = data_fingerprint(self.job.sources), self.resolved.hash
         if self.main:  # a run killed mid-write left them (the command holds OUT's lock)
             for f in remove_stale_temps(self.out):
                 log.info(f"{self.job.name}: removed {f.name}, the temp file of a killed write")
-        resume = find_resume(self.out, self.cfg, self.chash, self.fingerprint, resume=self.job.resume,
+        resume = find_resume(self.out, self.resolved.training, self.chash, self.fingerprint, resume=self.job.resume,
                              restart_stale=self.job.restart_stale, main=self.main, name=self.job.name)
         if resume is not None and resume.get("complete"):
             return self._already_complete(resume)
         self._build_loader()
-        self.objective.setup(RunContext(self.cfg, self.job.sources, self.device, self.main, self.job.name,
-                                        isinstance(self.loader, PairedLoader)))
+        self.objective.setup(RunContext(self.job.sources, self.device, self.main, self.job.name,
+                                        isinstance(self.loader, PairedLoader), self.resolved.pseudo_weight))
         self.state = self._build_model(resume)
         self.net = self._wrap_ddp()
         self.val = self._load_val()
@@ -223,7 +197,7 @@ class Trainer:
             opt, lambda e: lr_factor(e, o.lr_decay_start, o.lr_decay_every, o.lr_decay_factor))
         self.amp = t.amp == "bf16" or (t.amp == "auto" and self.cuda)
         j = self.job
-        self.spec = RunSpec(model_cfg.to_dict(), self.size, j.name, j.generation, j.train_data, cfg.training_dict(),
+        self.spec = RunSpec(model_cfg.to_dict(), self.size, j.name, j.generation, j.train_data, self.resolved.training,
                             self.chash, self.fingerprint, self.n_batches, self.dist.world_size)
         if resume is not None:
             return TrainState.from_checkpoint(resume, model, opt, sched, self.dist.rank,
@@ -266,7 +240,7 @@ class Trainer:
         if self.main:
             self.out.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.out / "config.json", {
-                "config": self.cfg.to_dict(), "config_hash": self.chash, "data_fingerprint": self.fingerprint,
+                "config": self.resolved.as_dict, "config_hash": self.chash, "data_fingerprint": self.fingerprint,
                 "sources": [{"path": str(s.path), "depth_from": str(s.depth_from) if s.depth_from else None,
                              "weight": s.weight} for s in job.sources],
                 "name": job.name, "generation": job.generation, "input_size": list(self.size),

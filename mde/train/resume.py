@@ -11,7 +11,7 @@ from mde.errors import InputError
 from mde.format import Manifest
 from mde.format import checkpoint as ckpt_io
 from mde.format.checkpoint_meta import check_resume_meta, check_run_identity
-from mde.train.config import Config, config_hash
+from mde.train.config import config_hash
 from mde.train.data import SourceSpec
 
 log = logging.getLogger(__name__)
@@ -49,10 +49,11 @@ def changed_keys(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list
 
 
 
-def find_resume(out: Path, cfg: Config, chash: str, fingerprint: str, *, resume: bool, restart_stale: bool,
-                main: bool, name: str) -> dict[str, Any] | None:
+def find_resume(out: Path, training: dict[str, Any], chash: str, fingerprint: str, *, resume: bool,
+                restart_stale: bool, main: bool, name: str) -> dict[str, Any] | None:
     """The checkpoint in ``out`` to continue, if any; refuses one of another config or other data
-    (unless ``restart_stale``: then it is discarded)."""
+    (unless ``restart_stale``: then it is discarded). ``training`` is the run's
+    ``Config.training_dict`` and ``chash`` its hash (the refusal names the keys that changed)."""
     ck_path = Path(out) / ckpt_io.FILE_NAME
     if not ck_path.is_file():
         if (Path(out) / ckpt_io.LEGACY_FILE_NAME).is_file():  # never start afresh beside it unasked
@@ -68,7 +69,7 @@ def find_resume(out: Path, cfg: Config, chash: str, fingerprint: str, *, resume:
             log.warning(f"{name}: {ck_path} belongs to another config or other data; starting afresh")
         return None
     if ck.get("config_hash") != chash:
-        changed = changed_keys(ck.get("config", {}), cfg.training_dict())
+        changed = changed_keys(ck.get("config", {}), training)
         raise InputError(
             f"{ck_path} was trained with a different config (changed: {', '.join(changed) or 'unknown'}); "
             "rerun with the same config to resume, or use a new --out"

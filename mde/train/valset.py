@@ -20,6 +20,7 @@ class ValSet:
     def __init__(self, data_dir: Path, split: str, limit: int | None) -> None:
         from mde.scoring.testset import iter_test_rows
 
+        self.split = split
         self.keys: list[str] = []
         self.images: list[np.ndarray] = []
         self.depths: list[np.ndarray] = []

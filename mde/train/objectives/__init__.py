@@ -25,22 +25,22 @@ from typing import TYPE_CHECKING
 from mde.train.objectives.base import OBJECTIVES, Forward, Objective, RunContext
 
 if TYPE_CHECKING:
-    from mde.train.config import Config
+    from mde.train.config_sections import LossSection
 
 __all__ = ["Objective", "RunContext", "Forward", "build_objective", "OBJECTIVES"]
 
 
-def build_objective(cfg: Config) -> Objective:
-    """The objective ``cfg.train.objective`` names."""
-    name = cfg.train.objective
+def build_objective(name: str, loss: LossSection) -> Objective:
+    """The objective ``train.objective`` names, with the run's loss settings (an objective reads
+    the loss section only; what it derives from the rest comes resolved in its RunContext)."""
     if name == "stereo":
         from mde.train.objectives.stereo import StereoObjective
 
-        return StereoObjective(cfg)
+        return StereoObjective(loss)
     if name == "hybrid":
         from mde.train.objectives.hybrid import HybridObjective
 
-        return HybridObjective(cfg)
+        return HybridObjective(loss)
     from mde.train.objectives.supervised import SupervisedObjective
 
-    return SupervisedObjective(cfg)
+    return SupervisedObjective(loss)

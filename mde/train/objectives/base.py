@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 if TYPE_CHECKING:
-    from mde.train.config import Config
     from mde.train.data import SourceSpec
     from mde.train.valset import ValSet
 
@@ -23,12 +22,12 @@ OBJECTIVES = ("supervised", "stereo", "hybrid")
 class RunContext:
     """What an objective may read of its run once the loader exists."""
 
-    cfg: Config
     sources: list[SourceSpec]
     device: str
     main: bool  # rank 0 (logs)
     name: str  # the model's display name (logs)
     paired_batches: bool  # the loader is a PairedLoader (data.unlabeled_ratio > 0)
+    pseudo_weight: float  # loss.pseudo_weight resolved (Config.pseudo_weight)
 
 
 Forward = Callable[[Any], Any]  # the network under the run's autocast / memory format

@@ -21,49 +21,21 @@ evaluation and pseudo-labelling are those of any depth model.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mde.errors import InputError
-from mde.train.config import Config
+from mde.train.config_sections import LossSection
 from mde.train.data import SourceSpec
 from mde.train.objectives.base import Forward, RunContext
 from mde.train.objectives.stereo import ImageNet
 from mde.train.objectives.supervised import SupervisedObjective
 from mde.train.valset import ValSet
 
-__all__ = ["HybridObjective", "HYBRID_TERMS", "with_stereo_sources", "PairGeometry", "train_data_label"]
+__all__ = ["HybridObjective", "HYBRID_TERMS", "PairGeometry"]
 
 HYBRID_TERMS = ("silog", "photometric", "smoothness")
-
-
-def with_stereo_sources(cfg: Config, data: Path, sources: list[SourceSpec]) -> list[SourceSpec]:
-    """``sources`` plus the splits of ``data.stereo_splits`` that are not a source already (a
-    student's pseudo-labelled unlabeled split stays one source), as sources without depth. Only
-    the hybrid objective has stereo splits; ``None`` means ``unlabeled`` where prepared."""
-    if cfg.train.objective != "hybrid":
-        return sources
-    names = cfg.data.stereo_splits
-    if names is None:
-        names = ["unlabeled"] if (Path(data) / "unlabeled" / "manifest.json").is_file() else []
-    have = {Path(s.path).resolve() for s in sources}
-    out = list(sources)
-    for name in names:
-        p = Path(data) / name
-        if not (p / "manifest.json").is_file():
-            raise InputError(f"data.stereo_splits: {p} is not a prepared split (no manifest.json)")
-        if p.resolve() not in have:
-            out.append(SourceSpec(p))
-            have.add(p.resolve())
-    return out
-
-
-def train_data_label(cfg: Config, generation: int) -> str:
-    """The tables' "train data" cell of a generation."""
-    label = "GT" if generation == 0 else "unl. + GT"
-    return label + " + stereo" if cfg.train.objective == "hybrid" else label
 
 
 class PairGeometry:
@@ -100,9 +72,9 @@ class HybridObjective:
     pairs = True
     normalize = "none"  # the photometric term compares RGB in [0, 1]
 
-    def __init__(self, cfg: Config) -> None:
-        self.cfg = cfg
-        self.depth = SupervisedObjective(cfg)
+    def __init__(self, loss: LossSection) -> None:
+        self.lo = loss
+        self.depth = SupervisedObjective(loss)
         self.imagenet = ImageNet()
         self.geometry: PairGeometry | None = None
         self.device = "cpu"
@@ -124,7 +96,7 @@ class HybridObjective:
         from mde.stereo.photometric import depth_photometric
 
         assert self.geometry is not None
-        lo = self.cfg.loss
+        lo = self.lo
         right = torch.from_numpy(np.asarray(b["image_right"])).to(self.device, non_blocking=True)
         pred = forward(self.imagenet(left))
         silog = self.depth.depth_loss(pred, b)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError
-from mde.train.config import Config
+from mde.train.config_sections import LossSection
 from mde.train.data import IMAGENET_MEAN, IMAGENET_STD, SourceSpec
 from mde.train.objectives.base import Forward, RunContext
 from mde.train.valset import ValSet
@@ -63,12 +63,11 @@ class StereoObjective:
     pairs = True
     normalize = "none"  # the photometric loss compares RGB in [0, 1]
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, loss: LossSection) -> None:
         from mde.stereo import StereoLossConfig
 
-        self.cfg = cfg
         # Monodepth's loss constants, with the config's choice of smoothness axes
-        self.loss_config = StereoLossConfig(smoothness_axes=cfg.loss.smoothness_axes)
+        self.loss_config = StereoLossConfig(smoothness_axes=loss.smoothness_axes)
         self.imagenet = ImageNet()
         self.device = "cpu"
 
@@ -92,7 +91,7 @@ class StereoObjective:
         return terms.total, dict(zip(STEREO_TERMS, parts))
 
     def prepare_val(self, val: ValSet, data_dir: Any) -> None:
-        load_baselines(val, data_dir, self.cfg.data.val_split)
+        load_baselines(val, data_dir, val.split)
 
     def val_depths(self, out: Any, val: ValSet, start: int) -> list[Any]:
         from mde.scoring.stereo_depth import disparity_to_depth, row_date

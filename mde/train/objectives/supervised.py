@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from mde.errors import InputError
-from mde.train.config import Config
+from mde.train.config_sections import LossSection
 from mde.train.data import SourceSpec
 from mde.train.objectives.base import Forward, RunContext
 from mde.train.valset import ValSet
@@ -27,8 +27,9 @@ class SupervisedObjective:
     pairs = False
     normalize = "imagenet"
 
-    def __init__(self, cfg: Config) -> None:
-        self.cfg = cfg
+    def __init__(self, loss: LossSection) -> None:
+        self.lo = loss
+        self.pseudo_weight = 1.0  # setup: the run's resolved loss.pseudo_weight
         self.top_fraction = 0.0
         self.pseudo_lut = np.zeros(2, dtype=bool)
         self.confidence = False
@@ -40,7 +41,7 @@ class SupervisedObjective:
     def wants_confidence(self, sources: list[SourceSpec]) -> bool:
         # Confidence maps only when the loss reads them (and there are pseudo-labels to have
         # them): the thesis's batches stay as they were.
-        return self.cfg.loss.confidence != "off" and any(s.depth_from is not None for s in sources)
+        return self.lo.confidence != "off" and any(s.depth_from is not None for s in sources)
 
     def setup(self, ctx: RunContext) -> None:
         self.device = ctx.device
@@ -52,11 +53,11 @@ class SupervisedObjective:
         self.pseudo_lut = np.zeros(max(len(ctx.sources), 2), dtype=bool)
         self.pseudo_lut[pseudo] = True
         self.top_fraction = self._top_fraction(ctx, bool(pseudo))
-        self.pseudo_weight = self.cfg.pseudo_weight()
+        self.pseudo_weight = ctx.pseudo_weight
 
     def _top_fraction(self, ctx: RunContext, has_pseudo: bool) -> float:
         """Rows of a pseudo-label left out of the loss (``loss.pseudo_coverage``), as a fraction."""
-        lo = self.cfg.loss
+        lo = self.lo
         if lo.pseudo_coverage == "top":
             return float(lo.pseudo_top)
         if lo.pseudo_coverage == "gt_rows" and has_pseudo:
@@ -78,7 +79,7 @@ class SupervisedObjective:
 
         from mde.model import silog_loss
 
-        dev, lo = self.device, self.cfg.loss
+        dev, lo = self.device, self.lo
         y = torch.from_numpy(np.asarray(b["depth"])).to(dev, non_blocking=True)
         if (lo.balance == "pooled" and self.top_fraction == 0 and not self.confidence
                 and lo.pseudo_drop_top == 0):
