@@ -141,8 +141,8 @@ def _open_ledger(run: Path, plan: RunPlan, data: Path, G: int, main: bool) -> Le
             "rerun with the same config to resume, or use a new --out"
         )
     record = RunRecord(
-        format="mde-run", version=1, mde_version=__version__, config=plan.resolved.as_dict, run_hash=rhash, data=str(data),
-        generations=max(G, before.generations if before else 0), steps=before.steps if before else {},
+        format="mde-run", version=1, mde_version=__version__, config=plan.resolved.as_dict, run_hash=rhash,
+        data=str(data), generations=max(G, before.generations if before else 0), steps=before.steps if before else {},
         created=before.created if before else time.time(),
     )
     if main:
