@@ -175,11 +175,11 @@ EXPECTED = {
 
 
 def _bundle(cfg: Config) -> dict:
-    from mde.loop.iterate import _run_hash
+    from mde.train.budget import run_hash
 
     gens = [cfg.for_generation(g) for g in range(3)]
     return {
-        "to_dict": cfg.to_dict(), "hash": cfg.hash(), "run_hash": _run_hash(cfg),
+        "to_dict": cfg.to_dict(), "hash": cfg.hash(), "run_hash": run_hash(cfg.resolved()),
         "gens": [{"to_dict": g.to_dict(), "training_dict": g.training_dict(), "hash": g.hash(),
                   "model_config": g.model.model_config().to_dict()} for g in gens],
     }

@@ -39,7 +39,7 @@ from mde.train.config import Config, ResolvedConfig, config_hash
 from mde.train.data import SourceSpec
 
 __all__ = ["Budget", "TrainRows", "GenerationPlan", "RunPlan", "epoch_batches", "generation_config",
-           "generation_configs", "describe_rule", "plan_run", "split_rows", "train_data_label", "with_stereo_sources"]
+           "generation_configs", "describe_rule", "plan_run", "run_hash", "split_rows", "train_data_label", "with_stereo_sources"]
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,6 @@ def plan_run(cfg: Config, data: Path, run: Path, last: int) -> RunPlan:
     """Generations 0 … ``last`` of an iterate run of ``cfg`` on ``data`` into ``run``."""
     gens = generation_configs(cfg, split_rows(data), last)
     own, *per_gen = [c.resolved() for c in (cfg, *(g for g, _ in gens))]
-    hashed = dict(own.hashed, iterate={k: v for k, v in own.hashed["iterate"].items() if k != "generations"})
     plans = []
     for g, ((gcfg, budget), res) in enumerate(zip(gens, per_gen)):
         sources = [SourceSpec(Path(data) / "labeled")]
@@ -218,7 +217,14 @@ def plan_run(cfg: Config, data: Path, run: Path, last: int) -> RunPlan:
                                       weight=gcfg.data.pseudo_weight))
         plans.append(GenerationPlan(g, gcfg, res, budget, tuple(with_stereo_sources(gcfg, data, sources)),
                                     train_data_label(gcfg, g)))
-    return RunPlan(cfg, own, config_hash(hashed), tuple(plans), describe_rule(cfg))
+    return RunPlan(cfg, own, run_hash(own), tuple(plans), describe_rule(cfg))
+
+
+def run_hash(resolved: ResolvedConfig) -> str:
+    """run.json's hash of a run's config: its hashed dict without ``iterate.generations``, so that
+    raising the generations continues a run."""
+    h = resolved.hashed
+    return config_hash(dict(h, iterate={k: v for k, v in h["iterate"].items() if k != "generations"}))
 
 
 def with_stereo_sources(cfg: Config, data: Path, sources: list[SourceSpec]) -> list[SourceSpec]:
