@@ -83,7 +83,8 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/stereo/loss.py", "sample_horizontal", "ValueError"): (2, f"{INTERNAL}: the loss's own tensors"),
     ("mde/stereo/loss.py", "split_disparities", "ValueError"): (1, f"{INTERNAL}: mde's disparity networks"),
     ("mde/stereo/loss.py", "stereo_loss", "ValueError"): (3, f"{INTERNAL}: the trainer's batches and network"),
-    ("mde/stereo/photometric.py", "depth_photometric", "ValueError"): (2, f"{INTERNAL}: the trainer's batches"),
+    ("mde/stereo/photometric.py", "depth_photometric", "ValueError"): (3, f"{GUARDED} (shapes: the trainer's batches; "
+                                                                        "scales: HybridObjective.setup)"),
     # study
     ("mde/study/runner.py", "run_study", "ValueError"): (1, f"{API}: the CLI sets no callbacks"),
     ("mde/study/stats.py", "t_quantile_975", "ValueError"): (1, f"{INTERNAL}: the report asks for df ≥ 1"),
@@ -92,6 +93,7 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     # train
     ("mde/train/config_sections.py", "ModelSection._check_name", "ValueError"): (2, f"{PYDANTIC} (model.name)"),
     ("mde/train/config_sections.py", "DataSection._canonical_augment", "ValueError"): (1, f"{PYDANTIC} (data.augment)"),
+    ("mde/train/loop.py", "Trainer.__init__", "ValueError"): (1, f"{API}: TrainJob.resolved is built by budget.plan_run"),
     ("mde/train/objective.py", "confidence_mask", "ValueError"): (1, f"{INTERNAL}: batch_loss passes the mode"),
     ("mde/train/objective.py", "batch_loss", "ValueError"): (2, f"{GUARDED} (loss.balance; the loader reads confidence)"),
 }

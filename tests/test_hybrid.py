@@ -337,3 +337,12 @@ def test_hybrid_iterate_one_generation_with_filtering(tiny_data, tmp_path):
     for g in (0, 1):
         rec = _history(run / f"gen{g}")[-1]
         assert {"silog", "photometric", "smoothness"} <= set(rec) and rec["steps"] == 3
+
+
+def test_too_many_photometric_scales_for_the_training_size_is_a_config_error(tiny_data, tmp_path, capfd):
+    # tiny_data is 32×64: 4 scales leave 4×8, 5 leave 2×4 (less than the 3×3 SSIM window)
+    rc = mde_main(["train", "--data", str(tiny_data), "--out", str(tmp_path / "r"), "--config", "tiny",
+                   "--set", "train.epochs=1", "--set", "train.steps_per_epoch=1", "--set", "loss.photometric_scales=5",
+                   *sum((["--set", s] for s in HYBRID), [])])
+    err = capfd.readouterr().err
+    assert rc == ConfigError.exit_code and "photometric_scales = 5" in err and "3×3" in err and "Traceback" not in err

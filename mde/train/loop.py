@@ -122,7 +122,8 @@ class Trainer:
             return self._already_complete(resume)
         self._build_loader()
         self.objective.setup(RunContext(self.job.sources, self.device, self.main, self.job.name,
-                                        isinstance(self.loader, PairedLoader), self.resolved.pseudo_weight))
+                                        isinstance(self.loader, PairedLoader), self.resolved.pseudo_weight,
+                                        (int(self.size[0]), int(self.size[1]))))
         self.state = self._build_model(resume)
         self.net = self._wrap_ddp()
         self.val = self._load_val()

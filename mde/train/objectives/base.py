@@ -28,6 +28,7 @@ class RunContext:
     name: str  # the model's display name (logs)
     paired_batches: bool  # the loader is a PairedLoader (data.unlabeled_ratio > 0)
     pseudo_weight: float  # loss.pseudo_weight resolved (Config.pseudo_weight)
+    size: tuple[int, int]  # the training batches' H × W
 
 
 Forward = Callable[[Any], Any]  # the network under the run's autocast / memory format

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from mde.errors import InputError
+from mde.errors import ConfigError, InputError
 from mde.train.config_sections import LossSection
 from mde.train.data import SourceSpec
 from mde.train.objectives.base import Forward, RunContext
@@ -87,6 +87,11 @@ class HybridObjective:
 
     def setup(self, ctx: RunContext) -> None:
         self.device = ctx.device
+        scales = int(self.lo.photometric_scales)
+        h, w = ctx.size
+        if (h >> (scales - 1)) < 3 or (w >> (scales - 1)) < 3:
+            raise ConfigError(f"loss.photometric_scales = {scales}: the {h}×{w} training images at 1/{2 ** (scales - 1)} "
+                              "leave less than 3×3 pixels for the SSIM window; use fewer scales")
         self.depth.setup(ctx)
         self.geometry = PairGeometry(ctx.sources)
 
