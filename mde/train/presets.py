@@ -72,7 +72,9 @@ PRESETS["cpu-study"] = {
 }
 
 # Issue 21: the thesis (B7, noisy teacher, 2 noisy students, its schedule) with every generation
-# trained on the hybrid objective: SILog on lidar GT / pseudo-labels plus the stereo
-# photometric and smoothness terms of the depth over the whole frame, the unlabeled frames
-# feeding the teacher's stereo terms (docs/results/cpu-hybrid.md; prepare both cameras).
+# trained on the hybrid objective: SILog on lidar GT / pseudo-labels plus 20 × the stereo
+# photometric term (its default) and the smoothness term of the depth over the whole frame, the
+# unlabeled frames feeding the teacher's stereo terms (prepare both cameras). On the CPU world
+# this chain's student beats both of its equal-budget controls on AbsRel, 5 seeds
+# (docs/results/cpu-hybrid.md); the student levers are left at the thesis's until 5 seeds rank them.
 PRESETS["thesis-hybrid"] = {"train": {"objective": "hybrid"}}
