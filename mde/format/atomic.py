@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,42 +70,23 @@ def temp_sibling(path: str | Path) -> Path:
     return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
 
 
-def _created(path: Path, make: Any) -> Path:
-    """``make(tmp)`` on a fresh :func:`temp_sibling` of ``path``, another name if that one exists."""
-    for _ in range(100):
-        tmp = temp_sibling(path)
-        try:
-            make(tmp)
-            return tmp
-        except FileExistsError:
-            continue
-    raise FileExistsError(f"{path}: no free temp name beside it")
-
-
-def write_bytes_atomic(path: str | Path, data: bytes, *, fsync: bool = True, mode: int = 0o600) -> None:
-    """Temp file in the same directory, fsync, rename: readers see the old or the new file.
-
-    ``fsync=False`` for files that are cheap to remake and whose writer clears its temp files on
-    a rerun (the synthetic world): a power cut may then leave an empty file under the real name.
-    ``mode``: the new file's permissions before the umask (0o600 = private, as ``mkstemp``).
-    StorageError (exit 5) on a full disk or a permission failure; the temp file is removed."""
-    path = Path(path)
+def _place(path: Path, make: Callable[[Path], None], *, mkdir: bool = False) -> None:
+    """``make(tmp)`` creates a fresh :func:`temp_sibling` of ``path`` (exclusively: a name taken
+    already raises FileExistsError and another is drawn), then it is renamed over ``path``. On any
+    failure the temp is removed and a storage errno becomes a StorageError naming ``path``."""
     tmp: Path | None = None
-    fd = -1
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
-
-    def create(t: Path) -> None:
-        nonlocal fd
-        fd = os.open(t, flags, mode)
-
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = _created(path, create)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
+        if mkdir:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(100):
+            tmp = temp_sibling(path)
+            try:
+                make(tmp)
+                break
+            except FileExistsError:
+                tmp = None  # someone else's file: never ours to remove
+        else:
+            raise FileExistsError(f"{path}: no free temp name beside it")
         os.replace(tmp, path)
     except BaseException as e:
         if tmp is not None:
@@ -115,23 +97,31 @@ def write_bytes_atomic(path: str | Path, data: bytes, *, fsync: bool = True, mod
         raise
 
 
+def write_bytes_atomic(path: str | Path, data: bytes, *, fsync: bool = True, mode: int = 0o600) -> None:
+    """Temp file in the same directory, fsync, rename: readers see the old or the new file.
+
+    ``fsync=False`` for files that are cheap to remake and whose writer clears its temp files on
+    a rerun (the synthetic world): a power cut may then leave an empty file under the real name.
+    ``mode``: the new file's permissions before the umask (0o600 = private, as ``mkstemp``).
+    StorageError (exit 5) on a full disk or a permission failure; the temp file is removed."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+
+    def write(tmp: Path) -> None:
+        with os.fdopen(os.open(tmp, flags, mode), "wb") as f:
+            f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+
+    _place(Path(path), write, mkdir=True)
+
+
 def replace_symlink_atomic(link: str | Path, target: str) -> None:
     """Point ``link`` at ``target`` (kept as given, e.g. relative): a new link under a temp name,
     renamed over ``link``, so a reader or a kill sees the old link or the new one, never none.
     Replaces a symlink or nothing; a real file or directory at ``link`` is the caller's to refuse
     (``os.replace`` would overwrite a file)."""
-    link = Path(link)
-    tmp: Path | None = None
-    try:
-        tmp = _created(link, lambda t: os.symlink(target, t))
-        os.replace(tmp, link)
-    except BaseException as e:
-        if tmp is not None:
-            tmp.unlink(missing_ok=True)
-        mapped = storage_error(e, link)
-        if mapped is not None and mapped is not e:
-            raise mapped from e
-        raise
+    _place(Path(link), lambda tmp: os.symlink(target, tmp))
 
 
 def remove_stale_temps(directory: str | Path) -> list[Path]:
@@ -139,8 +129,8 @@ def remove_stale_temps(directory: str | Path) -> list[Path]:
     ``.NAME.<random>.tmp`` files and links of :func:`temp_sibling`; not recursive); returns them.
 
     A SIGKILL between creating the temp file and the rename leaves one behind (as big as the file:
-    a checkpoint), and no later write reuses its random name. Call this only while holding the directory's run
-    lock (:mod:`mde.runlock`): then no live writer can be mid-write there."""
+    a checkpoint), and no later write reuses its random name. Call this only while holding the
+    directory's run lock (:mod:`mde.runlock`): then no live writer can be mid-write there."""
     removed: list[Path] = []
     try:
         entries = list(Path(directory).iterdir())

@@ -32,7 +32,7 @@ from torch import Tensor
 
 from mde.stereo.loss import dssim, smoothness_loss, warp_left
 
-__all__ = ["DepthPhotometric", "depth_to_disparity", "depth_photometric"]
+__all__ = ["DepthPhotometric", "depth_to_disparity", "depth_photometric", "scales_fit"]
 
 DEPTH_MIN = 1e-3  # the depth head's sigmoid can reach 0 in low precision
 
@@ -58,6 +58,12 @@ def _masked_mean(value: Tensor, mask: Tensor) -> Tensor:
     return (value * m).sum() / m.sum().clamp_min(1.0)
 
 
+def scales_fit(height: int, width: int, scales: int) -> bool:
+    """Whether ``scales`` photometric scales of a ``height`` × ``width`` image leave at least the
+    3×3 SSIM window at the coarsest."""
+    return scales >= 1 and (height >> (scales - 1)) >= 3 and (width >> (scales - 1)) >= 3
+
+
 def _appearance(disp: Tensor, il: Tensor, ir: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
     """(masked appearance term, in-bounds mask) of the left view rebuilt from ``ir`` with ``disp``."""
     w = il.shape[-1]
@@ -81,7 +87,7 @@ def depth_photometric(depth: Tensor, left: Tensor, right: Tensor, fx_over_width:
         raise ValueError(f"left {tuple(left.shape)}, right {tuple(right.shape)} and depth {tuple(depth.shape)} "
                          "must share N, H and W")
     h, w = left.shape[-2:]
-    if scales < 1 or (h >> (scales - 1)) < 3 or (w >> (scales - 1)) < 3:
+    if not scales_fit(h, w, scales):
         raise ValueError(f"{scales} photometric scales of a {h}×{w} image leave less than 3×3 at the coarsest")
     with torch.autocast(device_type=left.device.type, enabled=False):
         z, il, ir = depth.float(), left.float(), right.float()

@@ -87,9 +87,11 @@ class HybridObjective:
 
     def setup(self, ctx: RunContext) -> None:
         self.device = ctx.device
+        from mde.stereo.photometric import scales_fit
+
         scales = int(self.lo.photometric_scales)
         h, w = ctx.size
-        if (h >> (scales - 1)) < 3 or (w >> (scales - 1)) < 3:
+        if not scales_fit(h, w, scales):
             raise ConfigError(f"loss.photometric_scales = {scales}: the {h}×{w} training images at 1/{2 ** (scales - 1)} "
                               "leave less than 3×3 pixels for the SSIM window; use fewer scales")
         self.depth.setup(ctx)
