@@ -41,7 +41,7 @@ class DemoPreset:
 
 # The default is laid out as the thesis's data (issue 12): 2 labeled drives (16 frames with GT),
 # 1 val drive, 10 unlabeled drives (100 frames, 1 : 6.25), 4 unseen test drives, the left camera
-# of the train drives; the thesis's budget rule (every model 10 epochs over its own set).
+# of the train drives; the thesis's budget rule (every model 8 epochs over its own set).
 DEMO_PRESETS = {
     "tiny": DemoPreset(drives=17, frames=10, image_size=(64, 128), config="demo", labeled_drives=2, sides=("l",)),
     "small": DemoPreset(drives=17, frames=10, image_size=(128, 256), config="small", labeled_drives=2, sides=("l",)),

@@ -36,12 +36,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The demo (issue 12): B0 at 64×128 on a world laid out as the thesis's data (1 : 6), every
     # model the same epochs over its own set (the thesis's budget rule: a student takes ~7× the
     # teacher's steps). The /32 feature map is 2×4, where every dilation above 1 reaches into the
-    # zero padding, so the WASP cascade uses rate 1 throughout.
+    # zero padding, so the WASP cascade uses rate 1 throughout. 8 epochs with the CPU study's
+    # schedule (10 before issue 24: the demo took 395-423 s on an idle 2-core machine, 80 % of it
+    # training). A step is compute-bound (a student epoch: 11 s at batch 4 and at batch 8), and a
+    # second torch thread saved 10-15 % idle but lost 8× to any other process on the cores.
     "demo": {
         "model": {"name": "effnet-b0-wasp", "wasp_rates": [1, 1, 1]},
         "data": {"input_size": [64, 128], "val_limit": 16, "threads": 1},
-        "optim": {"lr": 1e-3, "lr_decay_start": 6, "lr_decay_every": 2},
-        "train": {"epochs": 10, "batch_size": 4, "log_every": 8, "threads": 1},
+        "optim": {"lr": 1e-3, "lr_decay_start": 5, "lr_decay_every": 1},
+        "train": {"epochs": 8, "batch_size": 4, "log_every": 8, "threads": 1},
         "pseudo": {"batch_size": 16, "shard_rows": 64},
     },
 
