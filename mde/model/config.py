@@ -16,7 +16,7 @@ import dataclasses
 import re
 from typing import Annotated, Any
 
-from pydantic import BeforeValidator, ConfigDict, Strict, StrictBool, StrictInt, StrictStr
+from pydantic import BeforeValidator, ConfigDict, Field, Strict, StrictBool, StrictInt, StrictStr
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from mde.model.rates import resolve_rates
@@ -122,8 +122,9 @@ class ModelConfig:
     name: StrictStr = "effnet-b7-wasp"
     noise: StrictBool = False
     max_depth: Number = 80.0
-    dropout: Number | None = None
-    drop_path_rate: Number | None = None
+    # The descriptions are the notes of the docs' key tables (mde.config.keys).
+    dropout: Annotated[Number | None, Field(description="size default")] = None
+    drop_path_rate: Annotated[Number | None, Field(description=str(DEFAULT_DROP_PATH_RATE))] = None
     # Lists (JSON/YAML) become tuples, so the frozen config stays hashable.
     wasp_rates: StrictStr | tuple[StrictInt, ...] = "auto"
     activation: StrictStr = "elu"

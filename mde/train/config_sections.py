@@ -7,9 +7,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 from dataclasses import field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import StrictBool, StrictInt, StrictStr, field_validator
+from pydantic import Field, StrictBool, StrictInt, StrictStr, field_validator
 from pydantic.dataclasses import dataclass
 
 from mde.data.augment import PRESETS as AUGMENT_PRESETS
@@ -24,6 +24,9 @@ AUGMENT_CHOICES = ("auto", *AUGMENT_PRESETS)
 AutoBool = Literal["auto"] | StrictBool
 Compression = Literal["zstd", "lz4", "none"]
 
+# A key's ``Field(description=...)`` is its note in the docs' key table (docs/training.md, rendered
+# by mde.config.keys): what a reader of the table needs, in a few words; the comments say why.
+
 
 @dataclass(frozen=True, config=STRICT)
 class ModelSection(ModelConfig):
@@ -34,6 +37,10 @@ class ModelSection(ModelConfig):
     ``monodepth-effnet-bN-wasp``; ``train.objective = stereo``): the encoder and noise keys mean
     the same there, ``max_depth`` and ``dropout_at`` do not apply and must stay at their defaults.
     """
+
+    # Redeclared for its note only (a field keeps its place when a subclass redeclares it).
+    name: Annotated[StrictStr, Field(description="or, with `train.objective` stereo, `monodepth-effnet-bN[-wasp]`")] = (
+        "effnet-b7-wasp")
 
     def __post_init__(self) -> None:
         self._check_values()
@@ -76,11 +83,15 @@ class ModelSection(ModelConfig):
 
 @dataclass(frozen=True, config=STRICT)
 class DataSection:
-    input_size: list[StrictInt] | None = None  # [H, W]; None = the stored size of the training split
+    # [H, W]; None = the stored size of the training split
+    input_size: Annotated[list[StrictInt] | None, Field(description="= the stored size")] = None
     # auto = "default" when model.noise (input noise), else "none"; or a preset name, or a mapping
     # of the loader's augmentation keys (mde.data.augment), stored canonically for the hash.
-    augment: StrictStr | dict[str, Any] = "auto"
-    threads: StrictInt | None = None  # loader threads (None = available cores, at most 8)
+    augment: Annotated[StrictStr | dict[str, Any], Field(description=(
+        "default when `model.noise`, else none; monodepth with the stereo and hybrid objectives; or a preset name, "
+        "or a mapping"))] = "auto"
+    # loader threads
+    threads: Annotated[StrictInt | None, Field(description="= the available cores, at most 8")] = None
     prefetch: StrictInt = 2
     val_split: StrictStr = "val"  # "" = no validation
     val_limit: StrictInt | None = 200  # validate on the first N val rows (None = all)
@@ -93,7 +104,8 @@ class DataSection:
     # frames add only the stereo terms (a teacher's unlabeled frames). None = ["unlabeled"]
     # where it is prepared; a split that is already a source (a student's pseudo-labelled
     # unlabeled split) is not added twice.
-    stereo_splits: list[StrictStr] | None = None
+    stereo_splits: Annotated[list[StrictStr] | None, Field(description="hybrid only: = [unlabeled] where prepared")] = (
+        None)
 
     @field_validator("augment")
     @classmethod
@@ -137,7 +149,8 @@ class LossSection:
     balance: Literal["pooled", "image", "source"] = "pooled"
     # Weight of pseudo-labelled images (image) or of L_pseudo (source). "auto" = data.unlabeled_ratio
     # under balance = source with separate batches (Noisy Student: L_lab + r·L_unl), else 1.
-    pseudo_weight: Number | Literal["auto"] = "auto"
+    pseudo_weight: Annotated[Number | Literal["auto"], Field(
+        description="= `data.unlabeled_ratio` under separate batches, else 1")] = "auto"
     pseudo_coverage: Literal["full", "gt_rows", "top"] = "full"
     pseudo_top: Number = 0.0  # coverage "top": fraction of rows left out of pseudo-labels
     # What a pseudo-label's stored confidence does (issue 13 item 1; needs pseudo.confidence):
@@ -148,7 +161,7 @@ class LossSection:
     confidence_keep: Number = 0.8
     # The stereo objective's edge-aware smoothness: "xy" = Monodepth's paper (both gradients),
     # "x" = Monodepth's released code, which only ever used the x term (mde.stereo.loss).
-    smoothness_axes: Literal["xy", "x"] = "xy"
+    smoothness_axes: Annotated[Literal["xy", "x"], Field(description="stereo and hybrid objectives")] = "xy"
     # Loss-based filtering (Depth Anything V2): per pseudo-labelled image, the pseudo_drop_top
     # fraction of its valid pixels with the largest per-pixel loss is left out (GT never).
     pseudo_drop_top: Number = 0.0
@@ -162,13 +175,13 @@ class LossSection:
     # Scales of the hybrid photometric term: 1 = the full size only; n = also the images and the
     # depth's disparity area-downsampled by 2, 4, … 2^(n−1), the appearance averaged over scales
     # (a wider capture range where a pixel's disparity is a pixel or less; the head has one output).
-    photometric_scales: StrictInt = 1
+    photometric_scales: Annotated[StrictInt, Field(description="hybrid only")] = 1
 
 
 @dataclass(frozen=True, config=STRICT)
 class TrainSection:
     epochs: StrictInt = 50
-    batch_size: StrictInt = 4  # global: split over DDP ranks
+    batch_size: Annotated[StrictInt, Field(description="global")] = 4  # split over DDP ranks
     steps_per_epoch: StrictInt | None = None  # cap batches per epoch (smoke runs, demo); None = all
     seed: StrictInt = 0
     checkpoint_every: StrictInt = 0  # also checkpoint every N steps (0 = per epoch and on SIGTERM only)
@@ -177,7 +190,7 @@ class TrainSection:
     amp: Literal["auto", "bf16", "off"] = "auto"  # auto = bf16 autocast on CUDA, off on CPU
     channels_last: AutoBool = "auto"  # auto = on CUDA
     deterministic: AutoBool = "auto"  # deterministic kernels; auto = on CPU yes, on CUDA no (speed)
-    threads: StrictInt | None = None  # torch intra-op threads (None = torch default)
+    threads: Annotated[StrictInt | None, Field(description="torch's intra-op threads; null = torch's default")] = None
     sync_bn: AutoBool = "auto"  # auto = SyncBatchNorm under DDP on CUDA
     log_every: StrictInt = 10  # steps between scalars.csv rows
     progress: StrictBool = True
@@ -189,7 +202,8 @@ class TrainSection:
     # SILog loss (the thesis's pipeline); "stereo" = Monodepth's self-supervision from stereo
     # pairs (mde.stereo.stereo_loss; a monodepth-effnet-* model; no depth is read).
     # "hybrid" = a depth model on SILog plus the stereo photometric terms of its depth (issue 21).
-    objective: Literal["supervised", "stereo", "hybrid"] = "supervised"
+    objective: Annotated[Literal["supervised", "stereo", "hybrid"], Field(description="or stereo, hybrid")] = (
+        "supervised")
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -198,7 +212,8 @@ class PseudoSection:
     shard_rows: StrictInt = 512
     # The per-pixel confidence column: false (none), true or "flip" (flip consistency),
     # "mc_dropout" (agreement of mc_passes passes with the teacher's dropout on).
-    confidence: StrictBool | Literal["flip", "mc_dropout"] = False
+    confidence: Annotated[StrictBool | Literal["flip", "mc_dropout"], Field(description="true = flip, or mc_dropout")] = (
+        False)
     mc_passes: StrictInt = 8
     compression: Compression = "zstd"
 
