@@ -14,8 +14,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from mde import __version__
-from mde.argtypes import image_size
-from mde.cpus import default_workers
 from mde.errors import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -47,98 +45,12 @@ _DELEGATED: dict[str, tuple[str, str, str, str]] = {
     "convert-checkpoint": ("mde.train.convert", "add_arguments", "run",
                            "convert a pickled checkpoint of an earlier mde to safetensors + JSON"),
     "demo": ("mde.loop.cli", "add_demo_arguments", "run_demo", "synthetic world → prepare → iterate 2 generations (minutes on CPU)"),
+    "prepare-kitti": ("mde.kitti.cli", "add_arguments", "run", "KITTI raw → labeled/unlabeled/val/test Arrow shards"),
     "prepare-folder": ("mde.folder.cli", "add_arguments", "run",
                        "a generic dataset folder → the same shards as prepare-kitti (docs/datasets.md)"),
     "study": ("mde.study.cli", "add_study_arguments", "run_study_command",
               "variants × seeds of iterate: mean ± sd, paired differences with 95 % intervals"),
 }
-
-PREPARE_DESCRIPTION = """\
-Turn KITTI raw drives into Arrow shards that training, pseudo-labelling and evaluation read.
-
-Writes OUT/labeled/, OUT/unlabeled/, OUT/val/ and OUT/test/, each with part-00000.arrow, ... and
-a manifest.json (rows and sha256 per shard, options, split lists), plus OUT/lists/*.txt and
-OUT/prepare.json. The train list is partitioned by frame (both cameras of a frame on the same
-side) with a seeded RNG into labeled : unlabeled at --labeled-ratio, plus a val share the size
-of the labeled one; the defaults reproduce the thesis's 5,790 labeled / 34,736 unlabeled images
-(and 5,790 val) from the BTS Eigen train list. Train images are resized to --image-size; test
-images and GT stay at native resolution, as evaluation needs. With --annotated the test frames
-are kept with both GTs: OUT/test/ (raw lidar, all 697 Eigen frames) and OUT/test-annotated/ (the
-improved GT, the 652 that have it); `mde evaluate` and `mde iterate` score both (--test-gt).
-
-Rerunning the same command resumes: finished shards are verified against the manifest (size
-and sha256) and kept, missing or corrupt ones are rebuilt.
-
-Exit codes: 0 done, 2 bad input or options, 3 missing input files, 5 disk full or permission
-denied, 130 interrupted (rerun to resume). See the README.
-"""
-
-
-def _lines(path: str) -> list[str]:
-    p = Path(path)
-    if not p.is_file():
-        raise argparse.ArgumentTypeError(f"{path}: no such file")
-    return [line.strip() for line in p.read_text().splitlines() if line.strip() and not line.startswith("#")]
-
-
-def _add_prepare(p: argparse.ArgumentParser) -> None:
-    from mde.kitti.splits import NAMED_SPLITS
-
-    names = ", ".join(NAMED_SPLITS)
-    p.add_argument("--raw", required=True, type=Path, help="KITTI raw root (holds <date>/calib_*.txt and <date>/<drive>/)")
-    p.add_argument("--annotated", type=Path, help="annotated depth root (holds train/ and val/ with <drive>/proj_depth/...)")
-    p.add_argument("--out", required=True, type=Path, help="output dataset directory")
-    p.add_argument("--train-split", default="eigen-bts", help=f"bundled name ({names}) or a file of `<date>/<drive> <frame> <l|r>` lines (default eigen-bts)")
-    p.add_argument("--test-split", default="eigen", help="bundled name or file (default eigen: the 697 Eigen test frames)")
-    p.add_argument("--image-size", type=image_size, default=(256, 512), help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
-    p.add_argument("--labeled-ratio", default="1:6", help="labeled : unlabeled frames (default 1:6, the thesis's ratio)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the labeled/unlabeled/val partition (default 0)")
-    p.add_argument("--subset", type=float, default=None, metavar="FRACTION",
-                   help="prepare a seeded FRACTION of the train list's frames, both cameras of a frame together "
-                        "(e.g. 0.333: the thesis's third of Monodepth's split); uses --seed")
-    p.add_argument("--train-gt", choices=["auto", "raw", "annotated"], default="auto",
-                   help="labels for labeled/val: annotated PNGs or projected raw lidar (camera z); auto = annotated when --annotated is given")
-    p.add_argument("--test-gt", choices=["auto", "both", "raw", "annotated"], default="auto",
-                   help="test GT, each kept as its own split at native resolution: raw = lidar forward distance in test/ "
-                        "(every test frame: the Eigen 697 protocol), annotated = improved GT in test-annotated/ (only the "
-                        "frames that have it, 652 of the Eigen 697; the others are listed in its manifest and reported by "
-                        "evaluation), both; auto (default) = both when --annotated is given, else raw")
-    p.add_argument("--no-val", dest="val", action="store_false", help="do not write the val split")
-    p.add_argument("--labeled-drives", type=_lines, metavar="FILE", help="partition by drive: these drives (one per line) are labeled, the other train drives unlabeled")
-    p.add_argument("--val-drives", type=_lines, metavar="FILE", help="with --labeled-drives: drives held out as val")
-    p.add_argument("--cameras", choices=["both", "left"], default="both", help="cameras per frame (default both, as the thesis counts)")
-    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd", help="Arrow body compression (default zstd)")
-    p.add_argument("--compression-level", type=int, metavar="N",
-                   help="zstd level, 1-22 (default 1: camera frames are ~3%% larger than at zstd's usual 3, written ~3x faster)")
-    p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
-    p.add_argument("--workers", type=int, default=default_workers(), help="worker threads (default: available cores, at most 8)")
-    p.add_argument("--skip-missing", action="store_true", help="leave out images with missing files (listed in OUT/missing.txt) instead of failing")
-    p.add_argument("--allow-overlap", action="store_true", help="allow train and test splits to share drives")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-
-
-def _run_prepare(a: argparse.Namespace) -> int:
-    from mde.format.splitwriter import summary_line
-    from mde.kitti.prepare import PrepareConfig, prepare
-
-    cfg = PrepareConfig(
-        raw=a.raw, out=a.out, annotated=a.annotated, train_split=a.train_split, test_split=a.test_split,
-        image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed, subset=a.subset, train_gt=a.train_gt,
-        test_gt=a.test_gt, val=a.val, labeled_drives=a.labeled_drives, val_drives=a.val_drives,
-        sides=("l", "r") if a.cameras == "both" else ("l",), compression=a.compression,
-        compression_level=a.compression_level, shard_rows=a.shard_rows, workers=a.workers, skip_missing=a.skip_missing,
-        allow_overlap=a.allow_overlap, progress=a.progress,
-    )
-    s = prepare(cfg)
-    print(summary_line(s))
-    for k, v in s["missing_gt"].items():
-        print(f"  {k}: {v} test frames have no GT of this kind (left out, listed in its manifest; evaluation reports them)")
-    for k, v in s["null_depth"].items():
-        print(f"  {k}: {v} images have no GT of this kind (stored as null depth; evaluation reports and excludes them)")
-    for k, v in s["skipped"].items():
-        print(f"  {k}: skipped {v} images with missing files (see {Path(s['out']) / 'missing.txt'})")
-    return EXIT_OK
-
 
 def _add_inspect(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", type=Path, help="a shard file, a split directory (with manifest.json) or a prepared dataset")
@@ -165,7 +77,6 @@ def _run_models(a: argparse.Namespace) -> int:
 
 
 _LOCAL: dict[str, tuple[Callable, Callable, str, str]] = {
-    "prepare-kitti": (_add_prepare, _run_prepare, "KITTI raw → labeled/unlabeled/val/test Arrow shards", PREPARE_DESCRIPTION),
     "inspect": (_add_inspect, _run_inspect, "summarise and verify shards or a prepared dataset", ""),
     "models": (_add_models, _run_models, "list the model variants with parameter counts", ""),
 }

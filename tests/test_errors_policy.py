@@ -48,6 +48,9 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/format/checkpoint.py", "_split", "TypeError"): (1, f"{INTERNAL}: writing mde's own model state"),
     ("mde/format/checkpoint.py", "_join", "ValueError"): (3, f"{WRAPPED} (read_checkpoint)"),
     ("mde/format/checkpoint_meta.py", "_input_size", "ValueError"): (1, f"{PYDANTIC} (input_size of a checkpoint)"),
+    # kitti
+    ("mde/kitti/config.py", "_size", "ValueError"): (1, f"{PYDANTIC} (prepare.image_size)"),
+    ("mde/kitti/config.py", "_ratio", "ValueError"): (1, f"{PYDANTIC} (prepare.labeled_ratio)"),
     # model
     ("mde/model/config.py", "_check_rate", "ValueError"): (1, PYDANTIC),
     ("mde/model/config.py", "ModelConfig.__post_init__", "ValueError"): (1, PYDANTIC),

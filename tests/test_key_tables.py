@@ -21,7 +21,7 @@ import key_tables  # noqa: E402
 from mde.config.keys import BEGIN, END, format_default, key_table, replace_block  # noqa: E402
 
 
-@pytest.mark.parametrize("doc", sorted({path for path, _, _ in key_tables.TABLES}))
+@pytest.mark.parametrize("doc", sorted({table[0] for table in key_tables.TABLES}))
 def test_doc_tables_match_the_schema(doc):
     text = (ROOT / doc).read_text(encoding="utf-8")
     assert key_tables.rendered(doc) == text, f"{doc}: stale key table; run `python tools/key_tables.py`"
@@ -32,14 +32,14 @@ def test_check_mode_reports_a_stale_table(tmp_path, monkeypatch, capsys):
     doc.parent.mkdir()
     doc.write_text(f"intro\n{BEGIN.format(name='toy')}\n| old |\n{END.format(name='toy')}\nend\n")
     monkeypatch.setattr(key_tables, "ROOT", tmp_path)
-    monkeypatch.setattr(key_tables, "TABLES", [("docs/x.md", "toy", lambda: {"toy": Toy})])
+    monkeypatch.setattr(key_tables, "TABLES", [("docs/x.md", "toy", lambda: {"toy": Toy}, False)])
     assert key_tables.main(["--check"]) == 1
     assert "docs/x.md: key table stale" in capsys.readouterr().out
     assert key_tables.main([]) == 0
     assert key_tables.main(["--check"]) == 0
     text = doc.read_text()
     assert text.startswith("intro\n") and text.endswith(f"{END.format(name='toy')}\nend\n")
-    assert "| `toy` | `path` (required), `rate` 1e-4 (per step), `sizes` [64, 128], `mode` auto |" in text
+    assert "| `toy` | `path` required, `rate` 1e-4 (per step), `sizes` [64, 128], `mode` auto |" in text
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,10 @@ class Toy:
 def test_key_table_rows():
     assert key_table({"toy": Toy}).splitlines() == [
         "| section | keys (defaults) |", "|---|---|",
-        "| `toy` | `path` (required), `rate` 1e-4 (per step), `sizes` [64, 128], `mode` auto |"]
+        "| `toy` | `path` required, `rate` 1e-4 (per step), `sizes` [64, 128], `mode` auto |"]
+    assert key_table({"toy": Toy}, per_key=True).splitlines() == [
+        "| key | default | note |", "|---|---|---|", "| `toy.path` | required | |", "| `toy.rate` | 1e-4 | per step |",
+        "| `toy.sizes` | [64, 128] | |", "| `toy.mode` | auto | |"]
 
 
 @pytest.mark.parametrize("value, text", [

@@ -22,6 +22,7 @@ is one JSON object with the figures. ``--quick``: one round over 2 copies.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -207,7 +208,7 @@ def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int, other_rows
                                 allow_overlap=True, workers=workers, progress=False, train_gt="raw")
             assert cfg.compression == "zstd" and cfg.compression_level is None  # the defaults: zstd level 1
             if batch_rows is not None:
-                cfg.batch_rows = batch_rows
+                cfg = dataclasses.replace(cfg, batch_rows=batch_rows)  # the config is frozen
             t = time.perf_counter()
             prepare(cfg)
             return time.perf_counter() - t
@@ -271,8 +272,6 @@ def bench_end_to_end(raw: Path, workers: int, reps: int, copies: int, other_rows
 
 
 def _default_batch_rows() -> int:
-    import dataclasses
-
     from mde.kitti.prepare import PrepareConfig
 
     return next(int(f.default) for f in dataclasses.fields(PrepareConfig) if f.name == "batch_rows")  # type: ignore[arg-type]

@@ -26,9 +26,17 @@ def _train() -> Mapping[str, type]:
     return SECTIONS
 
 
-# (doc, block name, the sections it lists: imported when rendered, so --help needs no torch)
-TABLES: list[tuple[str, str, Callable[[], Mapping[str, type]]]] = [
-    ("docs/training.md", "train", _train),
+def _prepare() -> Mapping[str, type]:
+    from mde.kitti.config import SECTION, PrepareConfig
+
+    return {SECTION: PrepareConfig}
+
+
+# (doc, block name, the sections it lists: imported when rendered, so --help needs no torch,
+# one row per key?)
+TABLES: list[tuple[str, str, Callable[[], Mapping[str, type]], bool]] = [
+    ("docs/training.md", "train", _train, False),
+    ("docs/datasets.md", "prepare", _prepare, True),
 ]
 
 
@@ -37,9 +45,9 @@ def rendered(doc: str) -> str:
     from mde.config.keys import key_table, replace_block
 
     text = (ROOT / doc).read_text(encoding="utf-8")
-    for path, name, sections in TABLES:
+    for path, name, sections, per_key in TABLES:
         if path == doc:
-            text = replace_block(text, name, key_table(sections()))
+            text = replace_block(text, name, key_table(sections(), per_key=per_key))
     return text
 
 
@@ -48,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 if a doc's table is stale")
     a = ap.parse_args(argv)
     stale = []
-    for doc in dict.fromkeys(path for path, _, _ in TABLES):
+    for doc in dict.fromkeys(table[0] for table in TABLES):
         text = rendered(doc)
         if text != (ROOT / doc).read_text(encoding="utf-8"):
             stale.append(doc)

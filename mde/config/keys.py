@@ -2,9 +2,11 @@
 the code is the one the docs show (tools/key_tables.py rewrites the docs; a test fails when a
 doc and the schema disagree).
 
-A table has one row per section, its keys in schema order, each as ``key`` default (note): the
-default is the field's default (or its factory's value), the note the field's
-``Field(description=...)``, written as a table reader needs it (short; the code's comments say why).
+A table has one row per section, its keys in schema order, each as ``key`` default (note), or
+(``per_key``, for a config of one long section) one row per key: ``section.key`` | default | note.
+The default is the field's default (or its factory's value; ``required`` where it has none), the
+note the field's ``Field(description=...)``, written as a table reader needs it (short; the
+code's comments say why).
 """
 
 from __future__ import annotations
@@ -50,23 +52,30 @@ def _default(f: dataclasses.Field[Any]) -> tuple[bool, Any]:
     return False, None
 
 
-def section_keys(cls: type) -> str:
-    """One section's keys: ``key`` default (note), comma-separated; a key without a default is
-    ``key`` (required)."""
+def _keys(cls: type) -> list[tuple[str, str, str | None]]:
+    """(key, its default as written, its note) in schema order."""
     notes = {name: info.description for name, info in getattr(cls, "__pydantic_fields__", {}).items()}
     out = []
     for f in dataclasses.fields(cls):
         has_default, value = _default(f)
-        text = f"`{f.name}`" + (f" {format_default(value)}" if has_default else "")
-        note = notes.get(f.name) or (None if has_default else "required")
-        out.append(text + (f" ({note})" if note else ""))
-    return ", ".join(out)
+        out.append((f.name, format_default(value) if has_default else "required", notes.get(f.name)))
+    return out
 
 
-def key_table(sections: Mapping[str, type]) -> str:
+def section_keys(cls: type) -> str:
+    """One section's keys: ``key`` default (note), comma-separated."""
+    return ", ".join(f"`{k}` {default}" + (f" ({note})" if note else "") for k, default, note in _keys(cls))
+
+
+def key_table(sections: Mapping[str, type], *, per_key: bool = False) -> str:
     """The markdown table of every section's keys with their defaults and notes."""
-    rows = ["| section | keys (defaults) |", "|---|---|"]
-    rows += [f"| `{name}` | {section_keys(cls)} |" for name, cls in sections.items()]
+    if per_key:
+        rows = ["| key | default | note |", "|---|---|---|"]
+        rows += [f"| `{name}.{k}` | {default} | {note or ''} |".replace(" |  |", " | |")
+                 for name, cls in sections.items() for k, default, note in _keys(cls)]
+    else:
+        rows = ["| section | keys (defaults) |", "|---|---|"]
+        rows += [f"| `{name}` | {section_keys(cls)} |" for name, cls in sections.items()]
     return "\n".join(rows) + "\n"
 
 

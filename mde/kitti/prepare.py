@@ -15,62 +15,24 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
-from mde.cpus import default_workers
 from mde.errors import InputError, MissingInputError
 from mde.format import PREPARE_STATE
 from mde.format.provenance import ManifestMeta
-from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call
+from mde.format.splitwriter import PlannedSplit, check_resume, frames_per_call
+from mde.kitti.config import PrepareConfig, resolve_test_gt
 from mde.kitti.splits import SplitList, parse_ratio, partition_frames, resolve_split, subset_frames
 from mde.runlock import hold
 
 log = logging.getLogger(__name__)
 
 
+__all__ = ["PrepareConfig", "prepare", "plan", "find_missing", "resolve_test_gt", "TEST_GT_SPLITS"]
+
 DepthName = Literal["none", "camera_z", "velo_x", "annotated"]
-
-
-@dataclass
-class PrepareConfig:
-    raw: Path
-    out: Path
-    annotated: Path | None = None
-    train_split: str = "eigen-bts"
-    test_split: str = "eigen"
-    image_size: tuple[int, int] | None = (256, 512)
-    labeled_ratio: str = "1:6"
-    seed: int = 0
-    subset: float | None = None  # a seeded fraction of the train list's frames (None = all)
-    train_gt: str = "auto"  # annotated when --annotated is given, else raw
-    test_gt: str = "auto"  # both when --annotated is given, else raw; or raw, annotated
-    val: bool = True
-    labeled_drives: list[str] | None = None
-    val_drives: list[str] | None = None
-    sides: tuple[str, ...] = ("l", "r")
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
-    compression_level: int | None = None  # zstd only; None = 1 (images barely compress further)
-    image_filter: Literal["bilinear", "area"] = "bilinear"
-    depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
-    shard_rows: int = 512
-    batch_rows: int = DEFAULT_BATCH_ROWS
-    workers: int = field(default_factory=default_workers)
-    skip_missing: bool = False
-    allow_overlap: bool = False
-    progress: bool = True
-
-    def fingerprint_options(self) -> dict[str, Any]:
-        """Options that change the output bytes (workers, progress do not)."""
-        d = asdict(self)
-        for k in ("out", "workers", "progress", "skip_missing"):
-            d.pop(k)
-        if d["subset"] is None:
-            d.pop("subset")  # added later: datasets prepared before it keep their options and resume
-        d["test_gt"] = resolve_test_gt(self)
-        return json.loads(json.dumps(d, default=str))
-
 
 SplitPlan = PlannedSplit  # the shared planned-split record (mde.format.splitwriter)
 
@@ -80,17 +42,8 @@ SplitPlan = PlannedSplit  # the shared planned-split record (mde.format.splitwri
 TEST_GT_SPLITS: dict[str, tuple[str, DepthName]] = {"raw": ("test", "velo_x"), "annotated": ("test-annotated", "annotated")}
 
 
-def resolve_test_gt(cfg: PrepareConfig) -> str:
-    """``--test-gt`` with ``auto`` resolved: ``both`` when --annotated is given, else ``raw``."""
-    if cfg.test_gt == "auto":
-        return "both" if cfg.annotated else "raw"
-    return cfg.test_gt
-
-
 def _test_gt_kinds(cfg: PrepareConfig) -> list[str]:
-    test_gt = resolve_test_gt(cfg)
-    if test_gt not in ("raw", "annotated", "both"):
-        raise InputError(f"--test-gt must be auto, both, raw or annotated, got {cfg.test_gt!r}")
+    test_gt = resolve_test_gt(cfg)  # the config's type holds it to auto, both, raw or annotated
     return ["raw", "annotated"] if test_gt == "both" else [test_gt]
 
 
@@ -99,8 +52,6 @@ def _depth_names(cfg: PrepareConfig) -> tuple[DepthName, list[str]]:
     train_gt = cfg.train_gt
     if train_gt == "auto":
         train_gt = "annotated" if cfg.annotated else "raw"
-    if train_gt not in ("raw", "annotated"):
-        raise InputError(f"--train-gt must be raw or annotated, got {train_gt!r}")
     tests = _test_gt_kinds(cfg)
     if "annotated" in [train_gt, *tests] and cfg.annotated is None:
         raise InputError("annotated GT requested (--train-gt/--test-gt annotated or both) but no --annotated ROOT given")
@@ -235,16 +186,15 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
 def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
     from mde import _native
 
-    cfg.raw = Path(cfg.raw)
-    cfg.out = Path(cfg.out)
     if not cfg.raw.is_dir():
         raise MissingInputError(f"--raw {cfg.raw}: not a directory")
     if cfg.annotated is not None and not Path(cfg.annotated).is_dir():
         raise MissingInputError(f"--annotated {cfg.annotated}: not a directory")
     if cfg.shard_rows < 1 or cfg.batch_rows < 1:
-        raise InputError("--shard-rows and batch size must be positive")
+        raise InputError("--shard-rows (prepare.shard_rows) and prepare.batch_rows must be positive")
     if cfg.compression_level is not None and (cfg.compression != "zstd" or not 1 <= cfg.compression_level <= 22):
-        raise InputError(f"--compression-level {cfg.compression_level}: only zstd takes a level, from 1 to 22")
+        raise InputError(f"--compression-level (prepare.compression_level) {cfg.compression_level}: only zstd "
+                         "takes a level, from 1 to 22")
     plans, info = plan(cfg)
     _check_calibration(cfg, plans)
 
@@ -255,7 +205,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
         # Record batches group rows and change no cell: a dataset resumes with its own (16, the
         # default before 1), so all its shards keep one layout.
         log.info(f"{cfg.out}: resuming with its batch_rows {old_opts['batch_rows']} (not {cfg.batch_rows})")
-        cfg.batch_rows = old_opts["batch_rows"]
+        cfg = replace(cfg, batch_rows=old_opts["batch_rows"])
         opts = cfg.fingerprint_options()
     check_resume(cfg.out, cfg.out / PREPARE_STATE, opts, _adds_annotated_test)
 
@@ -294,7 +244,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
             compression=cfg.compression,
             compression_level=cfg.compression_level,
             metadata=metadata,
-            workers=cfg.workers,
+            workers=cfg.worker_count,
             batch_rows=cfg.batch_rows,
         )
 
@@ -305,7 +255,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
         open_shard=open_shard,
         compression=cfg.compression,
         shard_rows=cfg.shard_rows,
-        step=frames_per_call(cfg.batch_rows, cfg.workers),
+        step=frames_per_call(cfg.batch_rows, cfg.worker_count),
         progress=cfg.progress,
         desc="prepare-kitti",
         extra_lists={"missing.txt": [f"{s}\t{k}" for s, ks in skipped.items() for k in ks]},

@@ -120,7 +120,7 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
         train_split=str(out / "splits" / "train.txt"), test_split=str(info.split_files["test"]),
         image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled or None, val_drives=val or None,
         test_gt="both",
-        shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides),
+        shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides),  # type: ignore[arg-type]  # the config checks l | r
     )
     prepare(cfg)
     return out / "data"

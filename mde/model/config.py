@@ -6,8 +6,7 @@ Everything that changes what a model computes lives here, so a checkpoint that s
 ``ModelConfig`` is a pydantic dataclass so that the training config (``mde.train.config``) can
 embed it as its ``model`` section and validate it with the same typed, strict rules as every
 other section; it still behaves as a dataclass (``dataclasses.fields``/``asdict``, frozen).
-The strict scalar types below are shared with ``mde.train.config``: they live in the lowest
-layer that has a config.
+The strict scalar types (mde.config.types) are every config's.
 """
 
 from __future__ import annotations
@@ -16,30 +15,14 @@ import dataclasses
 import re
 from typing import Annotated, Any
 
-from pydantic import BeforeValidator, ConfigDict, Field, Strict, StrictBool, StrictInt, StrictStr
+from pydantic import Field, StrictBool, StrictInt, StrictStr
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
+from mde.config.types import STRICT, Number
 from mde.model.rates import resolve_rates
 
 __all__ = ["ModelConfig", "Variant", "VARIANTS", "DEFAULT_DROP_PATH_RATE", "DROPOUT_PLACEMENTS", "Number", "STRICT",
            "STEREO_NAME", "stereo_variant"]
-
-
-def _yaml_number(value: Any) -> Any:
-    # YAML 1.1 (PyYAML) reads 1e-4, without a dot, as a string.
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return value
-    return value
-
-
-# A finite float; ints are accepted (stored as floats), bools and other strings are not. Strict
-# ints/bools/strs keep `3.0`, `1` or "yes" from silently becoming an epoch count or a switch.
-Number = Annotated[float, Strict(), BeforeValidator(_yaml_number)]
-# Unknown keys are errors; lists and tuples stay interchangeable (lax containers).
-STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,16 +29,17 @@ is no epoch count, ``1`` no switch), every error with its location (``train.epoc
 keys refused, frozen sections, a JSON schema for free (``config_schema()``), and plain
 dataclasses whose ``asdict`` is the dict that is hashed. OmegaConf's strengths (interpolation,
 merging of YAML layers) are what mde does not want in a hashed config, and it coerces
-``"3"`` into an int field where mde wants an error. pydantic is not pulled in by torch or timm;
-it is declared in the ``train`` extra.
+``"3"`` into an int field where mde wants an error. pydantic (like pyyaml) is a base dependency:
+every command builds its config with it (mde.config), prepare-kitti too.
 
 What stays mde's own, in modules named for each part: the sections (mde.train.config_sections),
 canonical JSON and the hash (mde.train.config_hashing: ``OPERATIONAL`` keys left out, newer keys
-at their default omitted), the cross-field checks (mde.train.config_checks), reading files
-and ``--set`` values (mde.train.config_files) and merging overlays (mde.train.config_merge); the
-presets in mde.train.presets; the did-you-mean message for unknown keys in
-mde.train.config_errors. This module holds the whole config, the per-generation configs and
-loading, and re-exports the parts' public names.
+at their default omitted), the cross-field checks (mde.train.config_checks), the two-way
+spellings of a merge (mde.train.config_merge); the presets in mde.train.presets. What every
+command's config shares is mde.config's: reading files and ``--set`` values (mde.config.files,
+mde.config.overlay) and the did-you-mean message for unknown keys (mde.config.errors). This
+module holds the whole config, the per-generation configs and loading, and re-exports the
+parts' public names.
 """
 
 from __future__ import annotations
@@ -53,10 +54,12 @@ from typing import Any
 from pydantic import TypeAdapter, ValidationError
 from pydantic.dataclasses import dataclass
 
+from mde.config.files import CONFIG_MAX_BYTES, YAML_MAX_ALIASES, parse_value
+from mde.config.files import read_config_file as _read_config_file
+from mde.config.overlay import parse_overrides as _parse_overrides
 from mde.errors import ConfigError
 from mde.model.config import STRICT
 from mde.train.config_checks import MAX_THREADS, check_config
-from mde.train.config_files import CONFIG_MAX_BYTES, YAML_MAX_ALIASES, parse_value, read_config_file
 from mde.train.config_hashing import OMIT_AT_DEFAULT, OPERATIONAL, canonical_json, config_hash
 from mde.train.config_merge import SPELLINGS, deep_merge
 from mde.train.config_sections import (
@@ -242,30 +245,19 @@ def build(d: dict[str, Any], *, where: str = "config") -> Config:
     try:
         return _CONFIG.validate_python(d)
     except ValidationError as e:
-        from mde.train.config_errors import config_error
+        from mde.config.errors import config_error
 
         raise config_error(e, where, SECTIONS) from None
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, Any]:
     """``["train.epochs=3", "model.noise=true"]`` → a nested overlay dict."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected section.key=value, e.g. train.epochs=3")
-        path, value = item.split("=", 1)
-        parts = [p for p in path.strip().split(".") if p]
-        if len(parts) < 2:
-            raise ConfigError(
-                f"--set {item!r}: expected section.key=value; sections are: {', '.join(SECTIONS)}"
-            )
-        node = out
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {item!r}: {p} is set to a value and used as a section")
-        node[parts[-1]] = parse_value(value)
-    return out
+    return _parse_overrides(items, SECTIONS)
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """A config file as a dict (mde.config.files); a missing one's message names the presets."""
+    return _read_config_file(path, list(PRESETS))
 
 
 def load_config(

@@ -1,9 +1,11 @@
-"""Merging a partial config (an overlay: ``--set`` overrides, a student's config) over another."""
+"""Merging a partial config (an overlay: ``--set`` overrides, a student's config) over another:
+mde.config.overlay's merge with the training config's two-way spellings."""
 
 from __future__ import annotations
 
-import copy
 from typing import Any
+
+from mde.config.overlay import deep_merge as _merge
 
 __all__ = ["SPELLINGS", "deep_merge"]
 
@@ -14,16 +16,4 @@ SPELLINGS: dict[str, tuple[str, ...]] = {"cutmix": ("cutmix_p", "cutmix_area")}
 
 
 def deep_merge(base: dict[str, Any], overlay: dict[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for sugar, flat in SPELLINGS.items():
-        if sugar in (overlay or {}):
-            for k in flat:
-                out.pop(k, None)
-        elif any(k in (overlay or {}) for k in flat):
-            out.pop(sugar, None)
-    for k, v in (overlay or {}).items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+    return _merge(base, overlay, SPELLINGS)

@@ -1,13 +1,14 @@
-"""Reading a config file (YAML, TOML or JSON) and a ``--set`` value, bounded against hostile input."""
+"""Reading a config file (YAML, TOML or JSON) and a ``--set`` value, bounded against hostile input:
+the same for every command's config (train's sections, prepare-kitti's, evaluate's)."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from mde.errors import ConfigError, MissingInputError
-from mde.train.presets import PRESETS
 
 __all__ = ["CONFIG_MAX_BYTES", "YAML_MAX_ALIASES", "yaml_load", "read_config_file", "parse_value"]
 
@@ -32,13 +33,13 @@ def yaml_load(text: str, where: Path | str) -> Any:
     return yaml.safe_load(text)
 
 
-def read_config_file(path: str | Path) -> dict[str, Any]:
-    """A YAML (``.yaml``/``.yml``) or TOML (``.toml``) file, or a JSON file, as a dict."""
+def read_config_file(path: str | Path, presets: Iterable[str] = ()) -> dict[str, Any]:
+    """A YAML (``.yaml``/``.yml``) or TOML (``.toml``) file, or a JSON file, as a dict. ``presets``:
+    the names the command also takes instead of a file (named in the message for a missing one)."""
     p = Path(path)
     if not p.exists():
-        raise MissingInputError(
-            f"--config {path}: no such file (or a preset name: {', '.join(PRESETS)})"
-        )
+        named = f" (or a preset name: {', '.join(presets)})" if presets else ""
+        raise MissingInputError(f"--config {path}: no such file{named}")
     if not p.is_file():
         raise ConfigError(f"--config {path}: not a regular file")
     if p.stat().st_size > CONFIG_MAX_BYTES:

@@ -1,6 +1,7 @@
 """pydantic's validation errors as one readable config message: unknown keys first (with a
 did-you-mean), then type errors, then a section's own checks; the location as
-``section.key[index]``. Split from mde.train.config, which calls :func:`config_error`."""
+``section.key[index]``. Every command's config (mde.train.config, prepare-kitti's, evaluate's)
+reports its errors through :func:`config_error`."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pydantic import ValidationError
 
 from mde.errors import ConfigError
 
-__all__ = ["config_error", "short_repr"]
+__all__ = ["config_error", "short_repr", "unknown_message"]
 
 REPR_LIMIT = 200  # characters of an offending value shown in a message
 
@@ -36,15 +37,20 @@ _EXPECTED = {
 }
 
 
-def config_error(err: ValidationError, where: str, sections: dict[str, Any]) -> ConfigError:
+def config_error(err: ValidationError, where: str, sections: dict[str, Any],
+                 section: str | None = None) -> ConfigError:
     """One readable message for pydantic's errors: unknown keys first (with a did-you-mean),
-    then type errors, then a section's own checks; the location as ``section.key[index]``."""
-    errors = err.errors()
+    then type errors, then a section's own checks; the location as ``section.key[index]``.
+    ``sections``: name → section class; ``section``: the name of the one section validated, when
+    ``err`` is that section's own (its locations start at the key)."""
+    errors: list[Any] = list(err.errors())
+    if section is not None:
+        errors = [{**e, "loc": (section, *e["loc"])} for e in errors]
     unknown = [e for e in errors if e["type"] == "unexpected_keyword_argument"]
     if unknown:
         parent = unknown[0]["loc"][:-1]
         keys = [str(e["loc"][-1]) for e in unknown if e["loc"][:-1] == parent]
-        return ConfigError(_unknown_message(where, tuple(map(str, parent)), keys, sections))
+        return ConfigError(unknown_message(where, tuple(map(str, parent)), keys, sections))
     e = min(errors, key=lambda e: e["type"] == "value_error")
     loc = e["loc"]
     # Sections are flat: loc is (section, key, then union members' names and list indices).
@@ -54,6 +60,8 @@ def config_error(err: ValidationError, where: str, sections: dict[str, Any]) -> 
     if members:
         value = next(x["input"] for x in errors if x["loc"][:2] == loc[:2])
         return ConfigError(f"{where}: {path}: {short_repr(value)} fits none of {' | '.join(dict.fromkeys(members))}")
+    if e["type"] in ("missing", "missing_argument"):
+        return ConfigError(f"{where}: {path}: required (it has no default)")
     if e["type"] == "value_error":  # a section's own check (ModelConfig's)
         return ConfigError(f"{where}: {path}: {e['msg'].removeprefix('Value error, ')}")
     if e["type"] == "literal_error":
@@ -70,7 +78,7 @@ def _member_name(name: str) -> str:
     return re.sub(r"tuple\[(.*), \.\.\.\]", r"list[\1]", name)
 
 
-def _unknown_message(where: str, parent: tuple[str, ...], keys: list[str], sections: dict[str, Any]) -> str:
+def unknown_message(where: str, parent: tuple[str, ...], keys: list[str], sections: dict[str, Any]) -> str:
     if parent:
         what, valid = "key", [f.name for f in dataclasses.fields(sections[parent[0]])]
         where = f"{where}: {'.'.join(parent)}"
