@@ -68,13 +68,9 @@ def add_config(p: argparse.ArgumentParser, default: str | None = None) -> None:
 
 def flag_overrides(a: argparse.Namespace, flags: dict[str, str]) -> dict[str, dict[str, object]]:
     """The flags given on the command line as the config overlay they stand for."""
-    out: dict[str, dict[str, object]] = {}
-    for dest, key in flags.items():
-        value = getattr(a, dest, None)
-        if value is not None:
-            section, name = key.split(".")
-            out.setdefault(section, {})[name] = value
-    return out
+    from mde.config.overlay import flag_overlay
+
+    return flag_overlay(vars(a), flags)
 
 
 def config_overlay(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS) -> dict[str, Any]:
