@@ -86,7 +86,7 @@ def test_verbosity_flags_do_not_clash_with_evaluate_quiet():
     a = build_parser().parse_args(["-q", "evaluate", "--quiet", "--predictions", "p.npz"])
     assert a._quiet == 1 and a._verbose == 0 and a.quiet is True
     a = build_parser().parse_args(["-vv", "evaluate", "--predictions", "p.npz"])
-    assert a._verbose == 2 and a.quiet is False
+    assert a._verbose == 2 and a.quiet is None  # not given: the evaluate config's default (false)
 
 
 def test_missing_path_exit_code_through_main(tmp_path, capsys):

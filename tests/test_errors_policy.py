@@ -35,6 +35,7 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/data/synth.py", "write_split", "ValueError"): (1, f"{API}: a test and demo fixture writer"),
     ("mde/data/synth.py", "write_pseudo_split", "ValueError"): (1, f"{API}: a test and demo fixture writer"),
     # eval
+    ("mde/eval/config.py", "EvaluateConfig._stereo", "ValueError"): (2, f"{PYDANTIC} (evaluate.stereo_protocols)"),
     ("mde/eval/evaluate.py", "evaluate", "TypeError"): (1, f"{API}: the CLI passes a predictor or predictions"),
     ("mde/eval/pointcloud.py", "points", "ValueError"): (1, f"{INTERNAL}: predict resizes depth to the image"),
     ("mde/eval/stereo2015.py", "find_stereo2015_frames", "ValueError"): (1, f"{INTERNAL}: gt comes from the protocol"),

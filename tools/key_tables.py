@@ -32,11 +32,18 @@ def _prepare() -> Mapping[str, type]:
     return {SECTION: PrepareConfig}
 
 
+def _evaluate() -> Mapping[str, type]:
+    from mde.eval.config import SECTION, EvaluateConfig
+
+    return {SECTION: EvaluateConfig}
+
+
 # (doc, block name, the sections it lists: imported when rendered, so --help needs no torch,
 # one row per key?)
 TABLES: list[tuple[str, str, Callable[[], Mapping[str, type]], bool]] = [
     ("docs/training.md", "train", _train, False),
     ("docs/datasets.md", "prepare", _prepare, True),
+    ("docs/evaluation.md", "evaluate", _evaluate, True),
 ]
 
 

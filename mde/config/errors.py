@@ -34,6 +34,7 @@ _EXPECTED = {
     "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
     "float_type": "a number", "finite_number": "a number", "list_type": "a list",
     "tuple_type": "a list", "dict_type": "a mapping", "dataclass_type": "a mapping of keys",
+    "too_short": "at least one item",
 }
 
 

@@ -1,4 +1,9 @@
-"""``mde evaluate``: its flags and its run (sources → scores → tables)."""
+"""``mde evaluate``: its flags and its run (config → sources → scores → tables).
+
+Every flag is sugar for one key of the ``evaluate`` config (mde.eval.config): its default is None
+("not given"), and the config is ``--config FILE`` ⊕ ``--set evaluate.KEY=VALUE`` ⊕ the flags given
+(a flag wins over a ``--set`` of the same key), so a default is written once, in the config class,
+and the checks across flags are the config's validators."""
 
 from __future__ import annotations
 
@@ -7,11 +12,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mde.errors import EXIT_OK, InputError
+from mde.errors import EXIT_OK
 from mde.eval.cli.stereo_flags import add_stereo_calib
 from mde.scoring.crops import PROTOCOL_DESCRIPTIONS, PROTOCOLS
 
-__all__ = ["EVALUATE_DESCRIPTION", "add_evaluate_arguments", "run_evaluate"]
+__all__ = ["EVALUATE_DESCRIPTION", "FLAGS", "add_evaluate_arguments", "build_config", "run_evaluate"]
 
 EVALUATE_DESCRIPTION = """\
 Score checkpoints or precomputed predictions on a prepared test split (SPEC §3).
@@ -35,9 +40,25 @@ stereo protocols (--stereo2015, --stereo-protocol):
              every pixel with GT disparity > 0, full frame, plus D1-all
   noc, occ   disp_noc_0 / disp_occ_0 with the scoring above; needs --focal/--baseline or --stereo-calib
 
+Every option is a key of the `evaluate` config: --config FILE (YAML/TOML/JSON with an `evaluate:`
+section), --set evaluate.KEY=VALUE, and each flag sets one key (the flag wins over a --set of the
+same key); --print-config prints the resolved config. Keys and defaults: docs/evaluation.md.
+
 exit codes: 0 ok, 2 bad input (the message names the file), 3 missing input or optional dependency,
 4 data differs from its manifest.
 """
+
+
+# argparse dest → the config key it is sugar for (``sources``: --checkpoint and --predictions in
+# command-line order, recorded by _AppendSource).
+FLAGS = {dest: f"evaluate.{key}" for dest, key in {
+    "sources": "sources", "name": "names", "train_data": "train_data", "data": "data", "split": "split", "gt": "gt",
+    "protocol": "protocols", "median_scaling": "median_scaling", "flip": "flip", "max_depth": "max_depth",
+    "min_depth": "min_depth", "micro": "micro", "limit": "limit", "stereo2015": "stereo2015",
+    "stereo_protocol": "stereo_protocols", "focal": "focal", "baseline": "baseline", "stereo_calib": "stereo_calib",
+    "stereo_crop": "stereo_crops", "disparity_predictions": "disparity_predictions", "table45": "table45",
+    "json": "json", "csv": "csv", "markdown": "markdown", "per_image": "per_image", "plot_metrics": "plot_metrics",
+    "quiet": "quiet", "progress": "progress", "device": "device", "batch_size": "batch_size"}.items()}
 
 
 class _AppendSource(argparse.Action):
@@ -67,17 +88,23 @@ def _stereo_protocol(value: str) -> str:
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``mde evaluate`` flags to ``parser`` (and return it)."""
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="YAML/TOML/JSON file with an `evaluate:` section of keys (flags override it)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="set a config key, e.g. --set evaluate.protocols=[garg,eigen] (repeatable)")
+    parser.add_argument("--print-config", action="store_true", default=None,
+                        help="print the resolved config as YAML, every key with its value (defaults included), and exit")
     src = parser.add_argument_group("what to score (repeat for a side-by-side table)")
-    src.add_argument("--checkpoint", action=_AppendSource, metavar="CKPT", default=[],
+    src.add_argument("--checkpoint", action=_AppendSource, metavar="CKPT", default=None,
                      help="a training checkpoint (checkpoint.safetensors); repeatable, one table row each, in order")
-    src.add_argument("--predictions", action=_AppendSource, metavar="PATH", default=[],
+    src.add_argument("--predictions", action=_AppendSource, metavar="PATH", default=None,
                      help="precomputed depth in metres instead of a checkpoint: an .npz keyed by "
                           "test key, or a folder of 16-bit PNGs (depth*256) named by key with "
                           "'/' -> '__' and ' ' -> '_' plus '.png'; repeatable")
-    src.add_argument("--name", action="append", default=[], metavar="LABEL",
+    src.add_argument("--name", action="append", default=None, metavar="LABEL",
                      help="row label for the N-th --checkpoint/--predictions (default: the "
                           "checkpoint's name, else Teacher/Student-g, else the file stem)")
-    src.add_argument("--train-data", action="append", default=[], metavar="TEXT",
+    src.add_argument("--train-data", action="append", default=None, metavar="TEXT",
                      help="'train data' column for the N-th source (default from the checkpoint: "
                           "'GT' for generation 0, 'unl. + GT' for students)")
     data = parser.add_argument_group("test data and protocol")
@@ -85,30 +112,30 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                       help="prepared dataset directory holding <split>/manifest.json and its "
                            "Arrow shards (from `mde prepare-kitti`); the GT variant is read from "
                            "the shard metadata (depth_source)")
-    data.add_argument("--split", default="test",
+    data.add_argument("--split",
                       help="split sub-directory of --data (default: test); its improved-GT copy "
                            "<split>-annotated is scored too when it exists")
-    data.add_argument("--gt", choices=("all", "raw", "annotated"), default="all",
+    data.add_argument("--gt", choices=("all", "raw", "annotated"),
                       help="which test GT to score: all (default: every variant the dataset holds, "
                            "one table each), raw (LiDAR, <split>) or annotated (improved GT, "
                            "<split>-annotated, or <split> itself in a dataset prepared with only it)")
     data.add_argument("--protocol", action="append", choices=PROTOCOLS + ("all",), metavar="NAME",
                       help="crop protocol: garg (default; Garg box on the full frame), kb-garg "
                            "(KB crop, then Garg fractions), eigen, none, or all; repeatable")
-    data.add_argument("--median-scaling", action="store_true",
+    data.add_argument("--median-scaling", action="store_true", default=None,
                       help="scale each prediction by median(GT)/median(pred) before scoring; only "
                            "for relative-depth models (off by default, wrong for metric models)")
-    data.add_argument("--flip", action="store_true",
+    data.add_argument("--flip", action="store_true", default=None,
                       help="flip post-processing: average with the mirrored image's prediction; for a "
                            "disparity model Monodepth's post-processing (the mirrored prediction at the left "
                            "border, the plain one at the right, their mean between); not part of the "
                            "reference protocol; stated in every table caption")
-    data.add_argument("--max-depth", type=float, default=80.0, metavar="M",
+    data.add_argument("--max-depth", type=float, metavar="M",
                       help="depth cap in metres: GT must be < M, predictions clamped to M "
                            "(default: 80)")
-    data.add_argument("--min-depth", type=float, default=1e-3, metavar="M",
+    data.add_argument("--min-depth", type=float, metavar="M",
                       help="GT must be > M and predictions are clamped to at least M (default: 1e-3)")
-    data.add_argument("--micro", action="store_true",
+    data.add_argument("--micro", action="store_true", default=None,
                       help="also print tables averaged over all pixels (micro, as iDisc) besides "
                            "the mean over images (macro)")
     data.add_argument("--limit", type=int, metavar="N",
@@ -127,11 +154,11 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     stereo.add_argument("--stereo-crop", action="append", choices=PROTOCOLS + ("all",),
                         metavar="NAME", help="crop for the noc/occ protocols (default: none = full "
                                              "frame); repeatable")
-    stereo.add_argument("--disparity-predictions", action="store_true",
+    stereo.add_argument("--disparity-predictions", action="store_true", default=None,
                         help="the --predictions hold disparity as a fraction of the image width "
                              "(Monodepth's disparities), not depth; checkpoints of stereo models "
                              "say so themselves")
-    stereo.add_argument("--table45", action="store_true",
+    stereo.add_argument("--table45", action="store_true", default=None,
                         help="print the monodepth-protocol table in the layout of thesis Table "
                              "4.5: the quoted Monodepth (VGG) row, then the rows scored here")
     out = parser.add_argument_group("output")
@@ -142,97 +169,90 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                      help="write the tables as CSV (all metrics, full precision); '-' = stdout")
     out.add_argument("--markdown", type=Path, metavar="PATH",
                      help="write the markdown tables to PATH (they are printed to stdout anyway)")
-    out.add_argument("--per-image", action="store_true",
+    out.add_argument("--per-image", action="store_true", default=None,
                      help="include per-image metrics in the JSON")
     out.add_argument("--plot-metrics", type=Path, metavar="PNG",
                      help="plot the first table's metrics across its rows (generations)")
-    out.add_argument("--quiet", action="store_true", help="print nothing to stdout")
-    out.add_argument("--progress", action="store_true", help="show a progress bar")
+    out.add_argument("--quiet", action="store_true", default=None, help="print nothing to stdout")
+    out.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
     run = parser.add_argument_group("execution")
-    run.add_argument("--device", default="cpu", help="torch device for checkpoints (default: cpu)")
-    run.add_argument("--batch-size", type=int, default=4, metavar="N",
+    run.add_argument("--device", help="torch device for checkpoints (default: cpu)")
+    run.add_argument("--batch-size", type=int, metavar="N",
                      help="frames per forward pass (default: 4)")
     return parser
 
 
-def _sources(args: argparse.Namespace) -> list[tuple[str, str]]:
-    srcs = getattr(args, "sources", None)
-    if srcs:
-        return list(srcs)
-    return [("checkpoint", c) for c in args.checkpoint or []] + [
-        ("predictions", p) for p in args.predictions or []]
+def config_overlay(args: argparse.Namespace) -> dict[str, Any]:
+    """--set ⊕ the flags given, as the overlay of the config file."""
+    from mde.config.overlay import deep_merge, flag_overlay, parse_overrides
+    from mde.eval.config import SECTION
+
+    values = dict(vars(args))
+    if getattr(args, "sources", None):
+        values["sources"] = [{kind: value} for kind, value in args.sources]
+    return deep_merge(parse_overrides(getattr(args, "overrides", None), [SECTION]), flag_overlay(values, FLAGS))
 
 
-def _open_source(kind: str, value: str, args: argparse.Namespace) -> Any:
+def build_config(args: argparse.Namespace):  # -> EvaluateConfig
+    from mde.config.sections import load_section
+    from mde.eval.config import SECTION, EvaluateConfig
+
+    return load_section(EvaluateConfig, SECTION, getattr(args, "config", None), config_overlay(args))
+
+
+def _open_source(kind: str, value: str, cfg: Any) -> Any:
     if kind == "checkpoint":
         from mde.predictor import load_predictor
 
-        return load_predictor(value, flip=args.flip, device=args.device)
+        return load_predictor(value, flip=cfg.flip, device=cfg.device)
     from mde.eval.predictions import open_predictions
 
-    if args.flip:
-        raise InputError(f"{value}: --flip applies to checkpoints, not to --predictions")
-    return open_predictions(value)
+    return open_predictions(value)  # --flip with predictions: refused by the config
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
     """Run ``mde evaluate``."""
-    from mde.eval.evaluate import evaluate_gt_variants
+    from mde.config.sections import dump_sections
+    from mde.eval.config import SECTION
     from mde.eval.tables import build_tables, format_csv, format_markdown, write_outputs
-    from mde.scoring.score import expand_protocols
 
-    sources = _sources(args)
-    if not sources:
-        raise InputError("give at least one --checkpoint or --predictions")
-    if args.data is None and args.stereo2015 is None:
-        raise InputError("give --data DIR (prepared test split) and/or --stereo2015 DIR")
-    if len(args.name) > len(sources) or len(args.train_data) > len(sources):
-        raise InputError("more --name/--train-data than --checkpoint/--predictions")
-    if not args.max_depth > args.min_depth > 0:
-        raise InputError(f"need 0 < --min-depth < --max-depth, got {args.min_depth}, {args.max_depth}")
-    protocols = expand_protocols(args.protocol or ["garg"])
-    averaging = ("macro", "micro") if args.micro else ("macro",)
-    from mde.eval.stereo2015 import expand_stereo_protocols
+    cfg = build_config(args)
+    if getattr(args, "print_config", False):
+        print(dump_sections({SECTION: cfg}), end="")
+        return EXIT_OK
+    from mde.eval.evaluate import evaluate_gt_variants
 
-    stereo_protocols = expand_stereo_protocols(args.stereo_protocol)
-    stereo_calib_given = (args.focal is not None or args.baseline is not None
-                          or args.stereo_calib is not None)
-    if args.stereo2015 is not None and stereo_calib_given and not set(stereo_protocols) & {"noc", "occ"}:
-        raise InputError("--focal/--baseline/--stereo-calib apply to --stereo-protocol noc/occ; the "
-                         "monodepth protocol fixes F by image width and B = 0.54 m")
-    if args.stereo2015 is None and (args.disparity_predictions or args.table45 or args.stereo_crop):
-        raise InputError("--disparity-predictions, --table45 and --stereo-crop need --stereo2015")
-    if args.disparity_predictions and args.data is not None:
-        raise InputError("--disparity-predictions: the Eigen split (--data) scores depth only")
-    if args.table45 and "monodepth" not in stereo_protocols:
-        raise InputError("--table45 shows the monodepth protocol; add --stereo-protocol monodepth")
+    protocols = cfg.expanded_protocols()
+    averaging = cfg.averaging
+    stereo_protocols = cfg.expanded_stereo_protocols()
     results = []
     stereo_results: dict[str, list[Any]] = {p: [] for p in stereo_protocols}
-    for i, (kind, value) in enumerate(sources):
-        source = _open_source(kind, value, args)
-        name = args.name[i] if i < len(args.name) else None
-        tdata = args.train_data[i] if i < len(args.train_data) else None
-        if args.data is not None:
+    for i, entry in enumerate(cfg.sources):
+        kind = entry.kind
+        source = _open_source(kind, entry.value, cfg)
+        name = cfg.names[i] if i < len(cfg.names) else None
+        tdata = cfg.train_data[i] if i < len(cfg.train_data) else None
+        if cfg.data is not None:
             results += evaluate_gt_variants(
-                source, args.data, split=args.split, gt=args.gt, protocols=protocols,
-                median_scaling=args.median_scaling, min_depth=args.min_depth,
-                max_depth=args.max_depth, batch_size=args.batch_size,
-                keep_per_image=args.per_image, name=name, train_data=tdata,
-                progress=args.progress, limit=args.limit, baseline=args.baseline,
+                source, cfg.data, split=cfg.split, gt=cfg.gt, protocols=protocols,
+                median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
+                max_depth=cfg.max_depth, batch_size=cfg.batch_size,
+                keep_per_image=cfg.per_image, name=name, train_data=tdata,
+                progress=cfg.progress, limit=cfg.limit, baseline=cfg.baseline,
             )
-        if args.stereo2015 is not None:
+        if cfg.stereo2015 is not None:
             from mde.eval.stereo2015 import evaluate_stereo2015
 
-            pkind = "disparity" if args.disparity_predictions and kind == "predictions" else None
+            pkind = "disparity" if cfg.disparity_predictions and kind == "predictions" else None
             for sp in stereo_protocols:
                 mono = sp == "monodepth"
                 r = evaluate_stereo2015(
-                    source, args.stereo2015, protocol=sp,
-                    focal=None if mono else args.focal, baseline=None if mono else args.baseline,
-                    calib=None if mono else args.stereo_calib,
-                    protocols=("none",) if mono else expand_protocols(args.stereo_crop or ["none"]),
-                    median_scaling=args.median_scaling, min_depth=args.min_depth,
-                    max_depth=args.max_depth, keep_per_image=args.per_image, name=name,
+                    source, cfg.stereo2015, protocol=sp,
+                    focal=None if mono else cfg.focal, baseline=None if mono else cfg.baseline,
+                    calib=None if mono else cfg.stereo_calib,
+                    protocols=("none",) if mono else cfg.expanded_stereo_crops(),
+                    median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
+                    max_depth=cfg.max_depth, keep_per_image=cfg.per_image, name=name,
                     prediction_kind=pkind,
                 )
                 if tdata is not None:
@@ -240,7 +260,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
                 stereo_results[sp].append(r)
     tables = build_tables(results, averaging)
     for sp, rs in stereo_results.items():
-        if sp == "monodepth" and args.table45:
+        if sp == "monodepth" and cfg.table45:
             from mde.eval.table45 import table_4_5
 
             tables.append(table_4_5(rs))  # the quoted rows are macro figures
@@ -250,14 +270,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
             tables += build_tables(rs, averaging)  # per protocol: noc and occ never share a table
     all_results = results + [r for rs in stereo_results.values() for r in rs]
     extra = {"command": "evaluate", "argv": sys.argv[1:]}
-    csv_path = None if args.csv is None or str(args.csv) == "-" else args.csv
-    write_outputs(tables, all_results, markdown=args.markdown, csv_path=csv_path,
-                  json_path=args.json, extra=extra)
-    if args.plot_metrics is not None and tables:
+    csv_path = None if cfg.csv is None or str(cfg.csv) == "-" else cfg.csv
+    write_outputs(tables, all_results, markdown=cfg.markdown, csv_path=csv_path,
+                  json_path=cfg.json, extra=extra)
+    if cfg.plot_metrics is not None and tables:
         from mde.eval.plots import plot_metrics_per_generation
 
-        plot_metrics_per_generation(tables[0], args.plot_metrics)
-    if not args.quiet:
+        plot_metrics_per_generation(tables[0], cfg.plot_metrics)
+    if not cfg.quiet:
         print(format_markdown(tables), end="")
         notes = []
         for r in all_results:
@@ -271,6 +291,6 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                  f"crop excluded")
         if notes:
             print("\n" + "\n".join(f"- {n}" for n in notes))
-    if args.csv is not None and str(args.csv) == "-":
+    if cfg.csv is not None and str(cfg.csv) == "-":
         print(format_csv(tables), end="")
     return EXIT_OK
