@@ -79,6 +79,8 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/scoring/metrics.py", "mean_of", "ValueError"): (1, f"{INTERNAL}: called on scored rows"),
     ("mde/scoring/resize.py", "resize_bilinear", "ValueError"): (2, f"{INTERNAL}: mde's predictions and GT sizes"),
     ("mde/scoring/score.py", "expand_protocols", "ValueError"): (2, f"{GUARDED}: --protocol choices, iterate.eval_protocols"),
+    # study
+    ("mde/study/spec.py", "StudyFile._base", "ValueError"): (1, f"{PYDANTIC} (the study file's base)"),
     # stereo
     ("mde/stereo/augment.py", "apply_photometric", "ValueError"): (2, f"{INTERNAL}: the trainer's pair batches"),
     ("mde/stereo/augment.py", "photometric_pair", "ValueError"): (1, f"{INTERNAL}: the trainer's pair batches"),

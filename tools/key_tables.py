@@ -38,12 +38,20 @@ def _evaluate() -> Mapping[str, type]:
     return {SECTION: EvaluateConfig}
 
 
+def _study() -> Mapping[str, type]:
+    from mde.study.spec import ComparisonEntry, DataEntry, StudyFile, VariantEntry, WorldSpec
+
+    return {"(top level)": StudyFile, "variants.NAME": VariantEntry, "data": DataEntry, "data.world": WorldSpec,
+            "comparisons[i]": ComparisonEntry}
+
+
 # (doc, block name, the sections it lists: imported when rendered, so --help needs no torch,
 # one row per key?)
 TABLES: list[tuple[str, str, Callable[[], Mapping[str, type]], bool]] = [
     ("docs/training.md", "train", _train, False),
     ("docs/datasets.md", "prepare", _prepare, True),
     ("docs/evaluation.md", "evaluate", _evaluate, True),
+    ("docs/study.md", "study", _study, False),
 ]
 
 

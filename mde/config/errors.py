@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from mde.errors import ConfigError
 
-__all__ = ["config_error", "short_repr", "unknown_message"]
+__all__ = ["config_error", "expected", "short_repr", "unknown_message"]
 
 REPR_LIMIT = 200  # characters of an offending value shown in a message
 
@@ -65,11 +65,15 @@ def config_error(err: ValidationError, where: str, sections: dict[str, Any],
         return ConfigError(f"{where}: {path}: required (it has no default)")
     if e["type"] == "value_error":  # a section's own check (ModelConfig's)
         return ConfigError(f"{where}: {path}: {e['msg'].removeprefix('Value error, ')}")
+    return ConfigError(f"{where}: {path}: expected {expected(e)}, got {short_repr(e['input'])}")
+
+
+def expected(e: Any) -> str:
+    """What a pydantic error (one of ``ValidationError.errors()``) expected, as a config user
+    reads it: ``an integer``, ``'drive' or 'frame'``."""
     if e["type"] == "literal_error":
-        expected = e["msg"].removeprefix("Input should be ")
-    else:
-        expected = _EXPECTED.get(e["type"], e["msg"])
-    return ConfigError(f"{where}: {path}: expected {expected}, got {short_repr(e['input'])}")
+        return str(e["msg"]).removeprefix("Input should be ")
+    return _EXPECTED.get(e["type"], e["msg"])
 
 
 def _member_name(name: str) -> str:
