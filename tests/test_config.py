@@ -325,3 +325,25 @@ def test_thesis_plus_is_the_thesis_with_a_converged_teacher():
     assert b["iterate"].pop("teacher_budget") == "student"
     assert a == b
     assert load_config("thesis-plus").training_dict() == load_config("thesis").training_dict()
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["pseudo-label", "--teacher", "t.safetensors", "--data", "d", "--out", "o", "--batch-size", "3"],
+     ("pseudo", "batch_size", 3)),
+    (["iterate", "--data", "missing", "--out", "o", "--generations", "1"], ("iterate", "generations", 1)),
+    (["train", "--data", "missing", "--out", "o", "--set", "train.epochs=2"], ("train", "epochs", 2)),
+])
+def test_every_training_command_prints_its_config(argv, key, capsys):
+    """--print-config (shared by train, pseudo-label and iterate) prints the resolved config with
+    every key and runs nothing (the data directories need not exist)."""
+    import yaml
+
+    from mde.cli import main
+    from mde.train.config import SECTIONS
+
+    assert main([*argv, "--print-config"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert list(printed) == list(SECTIONS)
+    assert all(list(printed[s]) == [f.name for f in dataclasses.fields(SECTIONS[s])] for s in SECTIONS)
+    section, name, value = key
+    assert printed[section][name] == value

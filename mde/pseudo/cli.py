@@ -10,7 +10,7 @@ from pathlib import Path
 
 from mde.errors import EXIT_OK
 from mde.runlock import hold
-from mde.train.cli import RUN_FLAGS, add_config, build_config, job_callbacks, teardown
+from mde.train.cli import RUN_FLAGS, add_config, build_config, job_callbacks, printed_config, teardown
 
 __all__ = ["add_pseudo_arguments", "run_pseudo", "pseudo_job", "PSEUDO_FLAGS"]
 
@@ -53,7 +53,10 @@ def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
 def run_pseudo(a: argparse.Namespace) -> int:
     from mde.pseudo.label import pseudo_label
 
-    job = pseudo_job(a, build_config(a, PSEUDO_FLAGS))
+    cfg = build_config(a, PSEUDO_FLAGS)
+    if printed_config(a, cfg):
+        return EXIT_OK
+    job = pseudo_job(a, cfg)
     with hold(a.out, "mde pseudo-label"):
         res = pseudo_label(job)
     from mde.train import ddp

@@ -16,7 +16,7 @@ from mde.errors import EXIT_OK, MissingInputError
 from mde.runlock import hold
 
 __all__ = ["add_train_arguments", "run_train", "add_config", "build_config", "config_overlay", "flag_overrides",
-           "job_callbacks",
+           "job_callbacks", "printed_config",
            "need_dir", "teardown", "CONFIG_HELP", "RUN_FLAGS", "TRAIN_FLAGS"]
 
 CONFIG_HELP = ("YAML/TOML config file, or a preset name: thesis (default: B7, noisy teacher), "
@@ -64,6 +64,8 @@ def add_config(p: argparse.ArgumentParser, default: str | None = None) -> None:
     p.add_argument("--device", default=None, help="= --set train.device=...: auto (default), cpu, cuda, cuda:1 ...")
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None,
                    help="no progress bars (= --set train.progress=false)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved config as YAML, every key with its value (defaults included), and exit")
 
 
 def flag_overrides(a: argparse.Namespace, flags: dict[str, str]) -> dict[str, dict[str, object]]:
@@ -86,6 +88,17 @@ def build_config(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS):  # -
     from mde.train.config import load_config
 
     return load_config(a.config, config_overlay(a, flags))
+
+
+def printed_config(a: argparse.Namespace, cfg: Any) -> bool:
+    """``--print-config``: print ``cfg`` (every key, defaults included) and say so; the command
+    then exits without running."""
+    if not getattr(a, "print_config", False):
+        return False
+    from mde.train.config import dump_yaml
+
+    print(dump_yaml(cfg), end="")
+    return True
 
 
 def job_callbacks(a: argparse.Namespace):  # -> Callbacks
@@ -122,20 +135,17 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                         "(Monodepth's self-supervision from stereo pairs; needs a monodepth-effnet-bN[-wasp] model, "
                         "as in --config modified-monodepth-aspp) or hybrid (a depth model on its depth target plus "
                         "the stereo photometric terms; both cameras prepared)")
-    p.add_argument("--print-config", action="store_true",
-                   help="print the resolved config as YAML, every key with its value (defaults included), and exit")
 
 
 def run_train(a: argparse.Namespace) -> int:
     from mde.predictor import default_name
     from mde.train.budget import train_data_label, with_stereo_sources
-    from mde.train.config import dump_yaml, load_config
+    from mde.train.config import load_config
     from mde.train.data import SourceSpec
     from mde.train.loop import TrainJob, train
 
     cfg = load_config(a.config, config_overlay(a, TRAIN_FLAGS))
-    if a.print_config:
-        print(dump_yaml(cfg), end="")
+    if printed_config(a, cfg):
         return EXIT_OK
     data = need_dir(a.data, "--data")
     stereo = cfg.train.objective == "stereo"
