@@ -60,3 +60,17 @@ def test_data_replaces_an_unread_world():
     # --data (or data.path) leaves data.world unread, as before the schema
     spec = load_study({**OK, "data": {"world": {"drives": "many"}}}, data="prepared")
     assert str(spec.data_path) == "prepared" and spec.world is None
+
+
+def test_print_config_shows_the_resolved_study(tmp_path, capsys):
+    import yaml
+
+    from mde.cli import main
+
+    assert main(["study", "--config", "cpu-study", "--out", str(tmp_path / "s"), "--variants", "noisy",
+                 "--set", "train.epochs=3", "--print-config"]) == 0
+    d = yaml.safe_load(capsys.readouterr().out)
+    assert d["base"]["train"]["epochs"] == 3 and "objective" in d["base"]["train"]  # every key, defaults included
+    assert list(d["variants"]) == ["noisy"] and d["data"]["world"]["drives"] == 17
+    assert d["rows"]["noisy/gen1"] == "Student-1" and d["comparisons"][0]["a"] == "noisy/gen1"
+    assert not (tmp_path / "s").exists()  # nothing ran

@@ -80,6 +80,9 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
                         "one torch thread per run (the cpu-* presets), --jobs 2 uses 2 cores")
     p.add_argument("--device", default=None)
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None)
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved study (the base config with every key, the variants, data, rows and "
+                        "comparisons) as YAML, and exit")
 
 
 def run_study_command(a: argparse.Namespace) -> int:
@@ -93,6 +96,11 @@ def run_study_command(a: argparse.Namespace) -> int:
         if not names or len(set(names)) != len(names):
             raise InputError(f"--variants {a.variants!r}: give at least one variant name, each once")
         spec = spec.select(names)
+    if getattr(a, "print_config", False):
+        from mde.study.spec import dump_study
+
+        print(dump_study(spec), end="")
+        return EXIT_OK
     seeds = _seeds(a.seeds)
     if a.jobs < 1:
         raise InputError(f"--jobs {a.jobs}: give 1 or more")

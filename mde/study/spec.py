@@ -46,7 +46,7 @@ from mde.errors import ConfigError
 from mde.study.presets import STUDY_PRESETS
 from mde.train.config import Config, load_config, read_config_file
 
-__all__ = ["StudySpec", "StudyFile", "Variant", "Comparison", "WorldSpec", "STUDY_PRESETS", "load_study"]
+__all__ = ["StudySpec", "StudyFile", "Variant", "Comparison", "WorldSpec", "STUDY_PRESETS", "load_study", "dump_study"]
 
 
 # -- the file's schema: what a study file may hold, validated by pydantic ----------------------
@@ -301,3 +301,17 @@ def load_study(source: str | Path | dict[str, Any], *, data: Path | None = None,
                 raise ConfigError(f"{where}: comparison {c.label!r} names {m!r}, not a model of the study "
                                   f"({', '.join(spec.models())})")
     return spec
+
+
+def dump_study(spec: StudySpec) -> str:
+    """The study as resolved (``--print-config``): the base config with every key, each variant's
+    generations and overlay, the data, every model's row name and the comparisons reported."""
+    import yaml
+
+    world = None if spec.world is None else json.loads(json.dumps(dataclasses.asdict(spec.world)))
+    d = {"base": json.loads(json.dumps(dataclasses.asdict(spec.base))),
+         "variants": {v.name: {"generations": v.generations, "set": v.overlay} for v in spec.variants},
+         "data": {"path": None if spec.data_path is None else str(spec.data_path), "world": world},
+         "rows": {m: spec.row_name(m) for m in spec.models()},
+         "comparisons": [{"a": c.a, "b": c.b, "label": c.label} for c in spec.resolved_comparisons()]}
+    return yaml.safe_dump(d, sort_keys=False, allow_unicode=True)
