@@ -35,6 +35,7 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/data/synth.py", "write_split", "ValueError"): (1, f"{API}: a test and demo fixture writer"),
     ("mde/data/synth.py", "write_pseudo_split", "ValueError"): (1, f"{API}: a test and demo fixture writer"),
     # eval
+    ("mde/eval/config.py", "EvaluateConfig._stereo", "ValueError"): (2, f"{PYDANTIC} (evaluate.stereo_protocols)"),
     ("mde/eval/evaluate.py", "evaluate", "TypeError"): (1, f"{API}: the CLI passes a predictor or predictions"),
     ("mde/eval/pointcloud.py", "points", "ValueError"): (1, f"{INTERNAL}: predict resizes depth to the image"),
     ("mde/eval/stereo2015.py", "find_stereo2015_frames", "ValueError"): (1, f"{INTERNAL}: gt comes from the protocol"),
@@ -48,6 +49,9 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/format/checkpoint.py", "_split", "TypeError"): (1, f"{INTERNAL}: writing mde's own model state"),
     ("mde/format/checkpoint.py", "_join", "ValueError"): (3, f"{WRAPPED} (read_checkpoint)"),
     ("mde/format/checkpoint_meta.py", "_input_size", "ValueError"): (1, f"{PYDANTIC} (input_size of a checkpoint)"),
+    # kitti
+    ("mde/kitti/config.py", "_size", "ValueError"): (1, f"{PYDANTIC} (prepare.image_size)"),
+    ("mde/kitti/config.py", "_ratio", "ValueError"): (1, f"{PYDANTIC} (prepare.labeled_ratio)"),
     # model
     ("mde/model/config.py", "_check_rate", "ValueError"): (1, PYDANTIC),
     ("mde/model/config.py", "ModelConfig.__post_init__", "ValueError"): (1, PYDANTIC),
@@ -75,6 +79,8 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/scoring/metrics.py", "mean_of", "ValueError"): (1, f"{INTERNAL}: called on scored rows"),
     ("mde/scoring/resize.py", "resize_bilinear", "ValueError"): (2, f"{INTERNAL}: mde's predictions and GT sizes"),
     ("mde/scoring/score.py", "expand_protocols", "ValueError"): (2, f"{GUARDED}: --protocol choices, iterate.eval_protocols"),
+    # study
+    ("mde/study/spec.py", "StudyFile._base", "ValueError"): (1, f"{PYDANTIC} (the study file's base)"),
     # stereo
     ("mde/stereo/augment.py", "apply_photometric", "ValueError"): (2, f"{INTERNAL}: the trainer's pair batches"),
     ("mde/stereo/augment.py", "photometric_pair", "ValueError"): (1, f"{INTERNAL}: the trainer's pair batches"),
