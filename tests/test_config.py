@@ -269,15 +269,17 @@ def test_command_flags_are_sugar_for_set():
 
     base = ["--teacher", "t.pt", "--data", "d", "--out", "o"]
     flags = _parse("pseudo", base + ["--batch-size", "3", "--shard-rows", "6", "--confidence", "--compression",
-                                     "lz4", "--threads", "2", "--device", "cpu", "--no-progress"])
+                                     "lz4", "--threads", "2", "--device", "cpu", "--no-progress", "--bf16"])
     sets = _parse("pseudo", base + sum((["--set", s] for s in (
         "pseudo.batch_size=3", "pseudo.shard_rows=6", "pseudo.confidence=true", "pseudo.compression=lz4",
-        "train.threads=2", "train.device=cpu", "train.progress=false")), []))
+        "train.threads=2", "train.device=cpu", "train.progress=false", "pseudo.bf16=true")), []))
     a, b = build_config(flags, PSEUDO_FLAGS), build_config(sets, PSEUDO_FLAGS)
     assert a == b and a.pseudo.batch_size == 3 and a.train.device == "cpu"
     job = pseudo_job(flags, a)
     assert (job.batch_size, job.shard_rows, job.confidence, job.compression, job.threads, job.device,
-            job.progress) == (3, 6, True, "lz4", 2, "cpu", False)
+            job.progress, job.amp) == (3, 6, True, "lz4", 2, "cpu", False, True)
+    # pseudo.bf16 is hashed only when on (configs from before it keep their hashes)
+    assert "bf16" not in load_config("thesis").to_dict()["pseudo"] and a.to_dict()["pseudo"]["bf16"] is True
     # No flags: the job the command built before it had a config (and the default config).
     a0 = _parse("pseudo", base)
     job0 = pseudo_job(a0, build_config(a0, PSEUDO_FLAGS))

@@ -185,7 +185,7 @@ def _pseudo_step(r: _Run, g: int, gcfg: Config) -> Step[PseudoDone, PseudoResult
         return pseudo_label(PseudoJob(
             teacher=teacher, data=r.data, out=pdir, split="unlabeled", generation=g,
             batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, mc_passes=p.mc_passes,
-            compression=p.compression, device=cfg.train.device, threads=gcfg.train.threads,
+            compression=p.compression, amp=p.bf16, device=cfg.train.device, threads=gcfg.train.threads,
             progress=cfg.train.progress, overwrite=True, on_shard_written=r.job.callbacks.on_shard_written,
         ))
 

@@ -24,7 +24,7 @@ and OUT/manifest.json. Resumable per shard; under torchrun each rank labels ever
 
 PSEUDO_FLAGS = {**RUN_FLAGS, "threads": "train.threads", "batch_size": "pseudo.batch_size",
                 "shard_rows": "pseudo.shard_rows", "confidence": "pseudo.confidence",
-                "compression": "pseudo.compression"}
+                "compression": "pseudo.compression", "bf16": "pseudo.bf16"}
 
 
 def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,7 +46,8 @@ def add_pseudo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compression", default=None, help="zstd (default), lz4 or none (= --set pseudo.compression=...)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (= --set train.threads=N; default: torch's choice)")
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast on CUDA (coarser than the 1/256 m labels)")
+    p.add_argument("--bf16", action="store_const", const=True, default=None,
+                   help="bf16 autocast on CUDA, coarser than the 1/256 m labels (= --set pseudo.bf16=true)")
     p.add_argument("--overwrite", action="store_true", help="replace a generation of another teacher in --out")
 
 
@@ -70,8 +71,7 @@ def run_pseudo(a: argparse.Namespace) -> int:
 
 
 def pseudo_job(a: argparse.Namespace, cfg):  # (Namespace, Config) -> PseudoJob
-    """The labelling job: its options from the config, its paths (and --bf16, which no config
-    key holds) from the command line."""
+    """The labelling job: its options from the config, its paths from the command line."""
     from mde.pseudo.label import PseudoJob
 
     p, t = cfg.pseudo, cfg.train
@@ -79,6 +79,6 @@ def pseudo_job(a: argparse.Namespace, cfg):  # (Namespace, Config) -> PseudoJob
         teacher=a.teacher, data=a.data, out=a.out, split=a.split, generation=a.generation,
         batch_size=p.batch_size, shard_rows=p.shard_rows, confidence=p.confidence, mc_passes=p.mc_passes,
         compression=p.compression,
-        device=t.device, amp=a.bf16, threads=t.threads, progress=t.progress, overwrite=a.overwrite,
+        device=t.device, amp=p.bf16, threads=t.threads, progress=t.progress, overwrite=a.overwrite,
         on_shard_written=job_callbacks(a).on_shard_written,
     )

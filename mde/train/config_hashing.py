@@ -46,6 +46,7 @@ OMIT_AT_DEFAULT: dict[tuple[str, str], Any] = {
     ("loss", "photometric_scales"): 1,
     ("loss", "smoothness_weight"): 0.1,
     ("data", "stereo_splits"): None,
+    ("pseudo", "bf16"): False,
 }
 
 

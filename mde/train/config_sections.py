@@ -216,6 +216,8 @@ class PseudoSection:
         False)
     mc_passes: StrictInt = 8
     compression: Compression = "zstd"
+    # Labels are stored at 1/256 m, finer than bf16 resolves at depth: off unless asked for.
+    bf16: Annotated[StrictBool, Field(description="bf16 autocast on CUDA; labels coarser than 1/256 m")] = False
 
 
 @dataclass(frozen=True, config=STRICT)
