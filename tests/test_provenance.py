@@ -61,7 +61,8 @@ def test_no_literal_format_version():
     assert shard_format_version() == _native.shard_format_version
     repo = Path(__file__).resolve().parents[1]
     for rel in ("mde/kitti/prepare.py", "mde/folder/prepare.py", "mde/pseudo/label.py", "mde/data/synth.py",
-                "mde/format/splitwriter.py", "mde/format/provenance.py", "tools/bench_prepare_scale.py"):
+                "mde/format/splitwriter.py", "mde/format/provenance.py", "mde/format/shard_meta.py",
+                "tools/bench_prepare_scale.py"):
         assert not re.search(r"[\"'](format|schema)_version[\"']\s*:\s*\d", (repo / rel).read_text()), rel
 
 

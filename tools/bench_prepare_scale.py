@@ -20,7 +20,6 @@ pseudo-label generation, measured at KITTI's native size and extrapolated to the
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import tempfile
@@ -86,6 +85,7 @@ def bench_pseudo(split: Path, world: Path, tmp: Path, maps: int) -> dict[str, fl
 
     from mde import _native
     from mde.format.rows import SplitRows
+    from mde.format.shard_meta import ShardMeta
     from mde.model import create
 
     rows = SplitRows(split)
@@ -102,8 +102,7 @@ def bench_pseudo(split: Path, world: Path, tmp: Path, maps: int) -> dict[str, fl
     depth = np.stack([np.load(dense[i % len(dense)])[yy, xx] for i in range(n)]).astype(np.float32)
     depth[depth <= 0] = 80.0
     keys = [f"k{i:06d}" for i in range(n)]
-    meta = {"mde": json.dumps({"format_version": _native.shard_format_version, "generation": 1, "height": 256,
-                              "width": 512})}
+    meta = ShardMeta.synthetic_pseudo(height=256, width=512).to_metadata()
     p = tmp / "pseudo-00000-of-00001-00000.arrow"
     t = time.perf_counter()
     w = _native.PseudoWriter(str(p), 256, 512, compression="zstd", metadata=meta)

@@ -8,12 +8,14 @@ sparse depth that grows with the row), deterministic in ``seed``.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import TYPE_CHECKING, Literal, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from mde.format.shard_meta import ShardMeta
 
 DRIVE = "2011_09_26/2011_09_26_drive_9001_sync"
 
@@ -86,11 +88,12 @@ def write_split(
     import pyarrow as pa
 
     from mde.format import Manifest, ShardEntry, part_name, sha256_file
-    from mde.format.provenance import ManifestMeta, shard_format_version
+    from mde.format.provenance import ManifestMeta
+    from mde.format.shard_meta import ShardMeta
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"mde": json.dumps({"split": "synthetic", "format_version": shard_format_version()})}
+    meta = ShardMeta.synthetic().to_metadata()
     if cell_zstd:
         if compression is not None:
             raise ValueError("cell_zstd shards have no Arrow body compression")
@@ -146,23 +149,22 @@ def write_pseudo_split(
     shard_rows: int = 64,
     batch_rows: int = 16,
     compression: Literal["zstd", "lz4", "none"] = "zstd",
-    metadata: dict | None = None,
+    metadata: ShardMeta | None = None,
     confidence: np.ndarray | None = None,
 ) -> list[Path]:
     """Write a pseudo-label generation (``PseudoWriter`` shards + manifest.json) for ``keys``
     with ``depth`` float32 (N, H, W) metres (and ``confidence`` (N, H, W) float32 in [0, 1] or
-    uint8)."""
+    uint8); ``metadata``: the shards' ``b"mde"`` metadata (default :meth:`ShardMeta.synthetic_pseudo`)."""
     from mde import _native
     from mde.format import Manifest, ShardEntry, pseudo_name, sha256_file
-    from mde.format.provenance import shard_format_version
+    from mde.format.shard_meta import ShardMeta
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n, h, w = depth.shape
     if n != len(keys):
         raise ValueError(f"{len(keys)} keys for {n} depth maps")
-    meta = {"mde": json.dumps(metadata or {"format_version": shard_format_version(), "generation": 1,
-                                           "height": h, "width": w})}
+    meta = (ShardMeta.synthetic_pseudo(height=h, width=w) if metadata is None else metadata).to_metadata()
     entries, paths = [], []
     parts = list(range(0, n, shard_rows))
     for s, start in enumerate(parts):

@@ -4,7 +4,8 @@ The Arrow files themselves are written by the Rust core (``mde._native``); every
 writes or reads about them (``manifest.json``, checksums, names, row decoding) lives here.
 Modules: :mod:`~mde.format.atomic` (atomic writes, sha256), :mod:`~mde.format.naming` (file
 names, split lookup), :mod:`~mde.format.manifest` (``manifest.json``), :mod:`~mde.format.provenance`
-(a manifest's typed provenance, one constructor per kind), :mod:`~mde.format.rows`
+(a manifest's typed provenance, one constructor per kind), :mod:`~mde.format.shard_meta` (a
+shard's typed ``b"mde"`` schema metadata, likewise), :mod:`~mde.format.rows`
 (decoding and iterating rows), :mod:`~mde.format.pseudo` (pseudo-label cells and generations),
 :mod:`~mde.format.inspect` (``mde inspect``), :mod:`~mde.format.checkpoint` (checkpoint files:
 safetensors + JSON) and :mod:`~mde.format.ledger` (an iterate run's ``run.json`` and done

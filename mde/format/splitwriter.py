@@ -24,7 +24,8 @@ from mde.errors import InputError, ShardError
 from mde.format.atomic import remove_stale_temps, sha256_file, write_json_atomic, write_lines_atomic
 from mde.format.manifest import Manifest, ShardEntry, manifest_path
 from mde.format.naming import MANIFEST, part_name
-from mde.format.provenance import DEPTH_SCALE, ManifestMeta, Plan, shard_format_version
+from mde.format.provenance import ManifestMeta, Plan
+from mde.format.shard_meta import ShardMeta
 
 __all__ = ["PlannedSplit", "ShardSink", "keys_hash", "check_resume", "write_splits", "new_manifest"]
 
@@ -178,16 +179,8 @@ def write_splits(
         for p, i, keys in todo:
             d = out / p.name
             name = part_name(i)
-            meta = {
-                "format_version": shard_format_version(),
-                "split": p.name,
-                "depth_source": p.depth,
-                "depth_scale": DEPTH_SCALE,
-                "compression": compression,
-                "shard_index": i,
-                "mde_version": __version__,
-            }
-            w = open_shard(p, d / name, {"mde": json.dumps(meta, sort_keys=True)})
+            meta = ShardMeta.prepared(split=p.name, depth_source=p.depth, compression=compression, shard_index=i)
+            w = open_shard(p, d / name, meta.to_metadata())
             nulls: list[str] = []
             try:
                 for j in range(0, len(keys), step):

@@ -16,8 +16,9 @@ shards in ``OUT/.progress/`` and, on the rerun, keeps those whose size and sha25
 labels the rest. A manifest is written only when the generation is complete; it is the done
 marker.
 
-Provenance: every shard's schema metadata (``"mde"``) holds format_version, generation, model,
-checkpoint_sha256, config_hash, fingerprint, time, rank, world_size, depth_scale, height, width.
+Provenance: every shard's schema metadata (``"mde"``, :meth:`mde.format.shard_meta.ShardMeta.pseudo`)
+holds format_version, generation, model, checkpoint_sha256, config_hash, fingerprint, time, rank,
+world_size, depth_scale, height, width, part and the source split, compression and confidence formula.
 ``fingerprint`` = sha256 of (the teacher's training-data fingerprint, the checkpoint's sha256,
 the canonical labelling config), so generations chain like dataset fingerprints. ``time`` is
 ``$SOURCE_DATE_EPOCH`` when set (reproducible files), else the current time.
@@ -34,7 +35,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mde import __version__
 from mde.errors import InputError, MissingInputError, RunInterrupted
 from mde.format import (
     Manifest,
@@ -49,7 +49,8 @@ from mde.format import (
     write_json_atomic,
 )
 from mde.format.atomic import storage_error
-from mde.format.provenance import DEPTH_SCALE, PSEUDO_LABELS_KIND, ManifestMeta, Plan, shard_format_version
+from mde.format.provenance import DEPTH_SCALE, ManifestMeta, Plan
+from mde.format.shard_meta import ShardMeta
 from mde.pseudo.confidence import (
     CONFIDENCE_FORMULA,
     confidence_formula,
@@ -239,15 +240,13 @@ class PseudoLabeler:
         job = self.job
         model = model_from_checkpoint(ck, f"--teacher {job.teacher}")
         self.model = model.to(self.device).eval()
-        self.meta_base = {
-            "format_version": shard_format_version(), "kind": PSEUDO_LABELS_KIND, "split": "pseudo", "source_split": job.split,
-            "depth_source": "pseudo", "compression": job.compression,
-            "generation": self.generation, "model": ck_name(job.teacher, model), "teacher_generation": self.teacher_gen,
-            "checkpoint_sha256": self.ck_sha, "config_hash": str(ck.get("config_hash", "")),
-            "fingerprint": self.fingerprint, "time": _source_epoch(), "rank": self.rank, "world_size": self.world,
-            "depth_scale": DEPTH_SCALE, "height": int(self.stored[0]), "width": int(self.stored[1]),
-            "mde_version": __version__, "confidence": confidence_formula(job),
-        }
+        self.shard_meta = ShardMeta.pseudo(
+            source_split=job.split, compression=job.compression, generation=self.generation,
+            model=ck_name(job.teacher, model), teacher_generation=self.teacher_gen, checkpoint_sha256=self.ck_sha,
+            config_hash=str(ck.get("config_hash", "")), fingerprint=self.fingerprint, time=_source_epoch(),
+            rank=self.rank, world_size=self.world, height=int(self.stored[0]), width=int(self.stored[1]),
+            confidence=confidence_formula(job), part=0,
+        )
 
     # --- labelling ----------------------------------------------------------------------------
 
@@ -257,7 +256,7 @@ class PseudoLabeler:
         job, idx = self.job, self.parts[part]
         name = pseudo_name(self.rank, self.world, part)
         w = open_writer(self.out / name, int(self.stored[0]), int(self.stored[1]), compression=job.compression,
-                        metadata={"mde": json.dumps(dict(self.meta_base, part=part), sort_keys=True)})
+                        metadata=self.shard_meta.for_part(part).to_metadata())
         try:
             for i in range(0, len(idx), job.batch_size):
                 if self.stop.set:
@@ -376,7 +375,7 @@ class PseudoLabeler:
             generation=self.generation, source_split=job.split, source_dir=str(self.split_dir),
             source_manifest_sha256=sha256_file(manifest_path(self.split_dir)),
             teacher=str(job.teacher), checkpoint_sha256=self.ck_sha, teacher_generation=self.teacher_gen,
-            config_hash=str(self.meta_base["config_hash"]), fingerprint=self.fingerprint, labeling=self.label_cfg,
+            config_hash=str(self.shard_meta.config_hash), fingerprint=self.fingerprint, labeling=self.label_cfg,
             stored_size=self.stored,
             options={"compression": job.compression, "shard_rows": job.shard_rows, "world_size": world},
             confidence=confidence_formula(job),
