@@ -1,9 +1,12 @@
 """Typed shard metadata (mde.format.shard_meta): every writer's ``b"mde"`` JSON is the text it
 was before it was typed (the oracles below are the literal dicts the writers built by hand), the
-typed reader refuses a key of the wrong type naming the file and the key."""
+typed reader refuses a key of the wrong type naming the file and the key, and every key a reader
+looks up is a field some kind writes."""
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -17,10 +20,10 @@ from test_prepare_folder import cfg as folder_cfg
 from test_train import _pseudo, _train, tiny_cfg
 
 from mde import __version__
-from mde.errors import ShardError
+from mde.errors import InputError, ShardError
 from mde.format import manifest_path
 from mde.format.provenance import shard_format_version
-from mde.format.shard_meta import MAX_METADATA_BYTES, ShardMeta
+from mde.format.shard_meta import KIND_KEYS, MAX_METADATA_BYTES, ShardMeta
 
 ROOT = Path(__file__).resolve().parents[1]
 V = shard_format_version()
@@ -209,7 +212,120 @@ def test_hostile_text_is_a_short_shard_error(raw, what):
     assert str(e.value).startswith("f.arrow: ") and len(str(e.value)) < 300
 
 
+def _shard(path: Path, meta_text: str) -> Path:
+    meta = {"format_version": 1, "split": "test", "depth_source": "annotated"}
+    schema = pa.schema([("key", pa.utf8()), ("height", pa.int32()), ("width", pa.int32()), ("image", pa.binary()),
+                        ("depth", pa.binary())], metadata={b"mde": (meta_text or json.dumps(meta)).encode()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = {"key": ["2011_09_26/2011_09_26_drive_0001_sync 0000000000 l"], "height": [2], "width": [2],
+            "image": [bytes(12)], "depth": [bytes(8)]}
+    with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(sink, schema) as w:
+        w.write_table(pa.table(cols, schema=schema))
+    return path
+
+
+def test_readers_refuse_a_wrong_type(tmp_path):
+    from mde.format.inspect import describe_shard
+    from mde.format.pseudo import read_shard_metadata
+
+    good = _shard(tmp_path / "good.arrow", "")
+    assert read_shard_metadata(good) == {"format_version": 1, "split": "test", "depth_source": "annotated"}
+    lines = describe_shard(good)
+    assert "compression: unknown, split: test, depth: annotated, format v1" in lines[1]
+    bad = _shard(tmp_path / "bad.arrow", json.dumps({"format_version": 1, "split": "test", "depth_source": 3}))
+    with pytest.raises(ShardError, match=r"bad\.arrow.*'depth_source'"):
+        read_shard_metadata(bad)
+    # inspect still describes the file, and says why its metadata was not used
+    lines = describe_shard(bad)
+    assert "split: ?" in lines[1] and "metadata not read" in lines[2] and "'depth_source'" in lines[2]
+
+
+def test_evaluation_refuses_a_wrong_type(tmp_path):
+    from mde.format import Manifest, ShardEntry, sha256_file
+    from mde.scoring.testset import read_test_info
+
+    split = tmp_path / "data" / "test"
+    f = _shard(split / "part-00000.arrow", json.dumps({"format_version": "1", "split": "test",
+                                                       "depth_source": "annotated"}))
+    Manifest(shards=[ShardEntry(index=0, file=f.name, rows=1, bytes=f.stat().st_size, sha256=sha256_file(f))],
+             rows=1, complete=True).write_atomic(split)
+    with pytest.raises(ShardError, match=r"part-00000\.arrow.*'format_version'") as e:
+        read_test_info(tmp_path / "data")
+    assert isinstance(e.value, InputError) and e.value.exit_code == 2
+
+
 # --- readers and writer cannot drift ------------------------------------------------------------------
+
+_SOURCES = {"shard_metadata", "read_shard_metadata", "from_schema", "parse", "from_dict", "ShardMeta"}
+_METHODS = {n for n, v in vars(ShardMeta).items() if callable(v) or isinstance(v, (classmethod, staticmethod))}
+_FIELDS = {f.name for f in dataclasses.fields(ShardMeta)}
+
+
+def reader_lookups(source: str) -> set[str]:
+    """Every key a module looks up on shard metadata: ``m.attr``, ``m.get("k")`` and ``m["k"]`` on
+    each name bound to what a shard-metadata reader returns (a call of :data:`_SOURCES`, or of a
+    function of the module annotated to return ShardMeta)."""
+    tree = ast.parse(source)
+    sources = set(_SOURCES) | {f.name for f in ast.walk(tree) if isinstance(f, ast.FunctionDef)
+                               and f.returns is not None and "ShardMeta" in ast.unparse(f.returns)}
+
+    def called(node: ast.AST) -> bool:
+        for c in ast.walk(node):
+            if isinstance(c, ast.Call):
+                fn = c.func
+                if (isinstance(fn, ast.Name) and fn.id in sources) or (isinstance(fn, ast.Attribute)
+                                                                       and fn.attr in sources):
+                    return True
+        return False
+
+    names = {t.id for a in ast.walk(tree) if isinstance(a, ast.Assign) and called(a.value)
+             for target in a.targets for t in ast.walk(target) if isinstance(t, ast.Name)}
+    keys: set[str] = set()
+    gets = set()  # m.get("k") on a dict of read_shard_metadata: the key is "k", not "get"
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get" \
+                and isinstance(node.func.value, ast.Name) and node.func.value.id in names and node.args \
+                and isinstance(node.args[0], ast.Constant):
+            keys.add(str(node.args[0].value))
+            gets.add(id(node.func))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in names \
+                and id(node) not in gets:
+            keys.add(node.attr)
+        if isinstance(node, ast.Subscript) and isinstance(node.value, ast.Name) and node.value.id in names \
+                and isinstance(node.slice, ast.Constant):
+            keys.add(str(node.slice.value))
+    return keys - _METHODS
+
+
+def _reader_modules() -> list[Path]:
+    """Every module of mde/ and tools/ that reads shard metadata (found, not listed: a new reader is
+    covered without touching this test)."""
+    pat = re.compile(r"\b(shard_metadata|read_shard_metadata)\(|ShardMeta\.(from_schema|parse|from_dict)\(")
+    found = [p for d in ("mde", "tools") for p in sorted((ROOT / d).rglob("*.py"))
+             if p.name != "shard_meta.py" and pat.search(p.read_text())]
+    return found
+
+
+def test_every_key_a_reader_looks_up_is_a_field_a_writer_writes():
+    mods = _reader_modules()
+    rel = {str(p.relative_to(ROOT)) for p in mods}
+    assert {"mde/format/inspect.py", "mde/scoring/testset.py", "mde/format/rows.py", "mde/format/pseudo.py"} <= rel
+    written = set().union(*KIND_KEYS.values())
+    looked_up: dict[str, set[str]] = {str(p.relative_to(ROOT)): reader_lookups(p.read_text()) for p in mods}
+    every = set().union(*looked_up.values())
+    assert {"format_version", "depth_source", "split", "compression"} <= every  # the scan sees the lookups
+    for mod, keys in looked_up.items():
+        assert keys <= _FIELDS - {"extra", "order", "sort_keys"}, (mod, keys - _FIELDS)
+        assert keys <= written, (mod, keys - written)  # and some kind writes each one
+
+
+def test_the_lookup_scan_sees_a_key_no_writer_writes():
+    src = ("def f(reader, path):\n    meta = shard_metadata(reader, path)\n"
+           "    return meta.depth_sourc, meta.get('shard_idx'), meta['rankk'], meta.to_dict()\n")
+    assert reader_lookups(src) == {"depth_sourc", "shard_idx", "rankk"}
+    src2 = "def _m(r) -> ShardMeta:\n    ...\ndef g(r):\n    m = _m(r)\n    return m.width\n"
+    assert reader_lookups(src2) == {"width"}
 
 
 def test_only_shard_meta_builds_the_json():

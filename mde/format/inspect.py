@@ -14,6 +14,7 @@ from mde.errors import MissingInputError, ShardError
 from mde.format.integrity import listed_entry
 from mde.format.manifest import Manifest, ShardCheck, ShardEntry
 from mde.format.naming import MANIFEST, PREPARE_STATE
+from mde.format.shard_meta import ShardMeta
 
 __all__ = ["describe_shard", "inspect_path"]
 
@@ -24,6 +25,10 @@ def _fmt_bytes(n: float) -> str:
             return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
         n /= 1024
     return f"{n:.1f} TiB"
+
+
+def _or(value: object, absent: str) -> str:
+    return absent if value is None else str(value)
 
 
 def describe_shard(path: Path) -> list[str]:
@@ -40,16 +45,18 @@ def _describe(pa: Any, path: Path) -> list[str]:
     with pa.memory_map(str(path)) as src:
         r = pa.ipc.open_file(src)
         rows = sum(r.get_batch(i).num_rows for i in range(r.num_record_batches))
-        meta = {}
-        if r.schema.metadata and b"mde" in r.schema.metadata:
-            try:
-                meta = json.loads(r.schema.metadata[b"mde"])
-            except (ValueError, RecursionError):
-                meta = {}
-            meta = meta if isinstance(meta, dict) else {}
+        # A malformed b"mde" entry does not stop the description (the file's rows and columns
+        # are still worth showing); it is named on a line of its own instead of being guessed at.
+        problem = None
+        try:
+            meta = ShardMeta.from_schema(r.schema.metadata, path) or ShardMeta()
+        except ShardError as e:
+            meta, problem = ShardMeta(), str(e)
         lines.append(f"{path}: {rows} rows in {r.num_record_batches} record batches, {_fmt_bytes(path.stat().st_size)}")
-        lines.append(f"  compression: {meta.get('compression', 'unknown')}, split: {meta.get('split', '?')}, "
-                     f"depth: {meta.get('depth_source', '-')}, format v{meta.get('format_version', '?')}")
+        lines.append(f"  compression: {_or(meta.compression, 'unknown')}, split: {_or(meta.split, '?')}, "
+                     f"depth: {_or(meta.depth_source, '-')}, format v{_or(meta.format_version, '?')}")
+        if problem is not None:
+            lines.append(f"  metadata not read: {problem}")
         lines.append("  columns:")
         b0 = r.get_batch(0) if r.num_record_batches else None
         for f in r.schema:

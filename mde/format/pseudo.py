@@ -77,9 +77,12 @@ def quantize_confidence(conf: np.ndarray) -> np.ndarray:
 
 
 def read_shard_metadata(path: str | Path) -> dict[str, Any]:
+    """The ``b"mde"`` metadata of one shard as its JSON object (``{}`` when it has none), each
+    key held to its type by :class:`~mde.format.shard_meta.ShardMeta`."""
     from mde.format.rows import open_shard, shard_metadata
 
-    return shard_metadata(open_shard(path), path) or {}
+    meta = shard_metadata(open_shard(path), path)
+    return {} if meta is None else meta.to_dict()
 
 
 def read_pseudo(gen_dir: str | Path, *, confidence: bool = False) -> dict[str, Any]:

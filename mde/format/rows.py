@@ -3,7 +3,7 @@
 Columns and encodings are those of docs/shards.md: ``image`` is H·W·3 uint8 RGB, ``depth`` H·W
 uint16 little-endian metres·256 (0 = invalid, NULL = no GT of this kind), ``height``/``width`` the
 stored size of the row. Schema metadata ``b"mde"`` is a JSON object (format version, split,
-depth source, provenance).
+depth source, provenance) that :class:`~mde.format.shard_meta.ShardMeta` defines and reads.
 
 The split readers (:func:`iter_rows`, :class:`SplitRows`) hold every shard to its manifest entry
 before reading it (:mod:`mde.format.integrity`); the single-file helpers read what they are given.
@@ -11,7 +11,6 @@ before reading it (:mod:`mde.format.integrity`); the single-file helpers read wh
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import numpy as np
 from mde.errors import ShardError
 from mde.format.integrity import check_rows, check_shard
 from mde.format.manifest import Manifest
+from mde.format.shard_meta import ShardMeta
 
 __all__ = ["decode_image", "decode_depth", "decode_row", "open_shard", "shard_metadata", "count_rows", "shard_keys",
            "iter_shard_rows", "iter_rows", "SplitRows"]
@@ -66,18 +66,10 @@ def open_shard(path: str | Path) -> Any:
         raise ShardError(f"{path}: not an Arrow IPC file ({exc})") from exc
 
 
-def shard_metadata(reader: Any, path: str | Path) -> dict[str, Any] | None:
-    """The shard's ``b"mde"`` schema metadata, or None when it has none."""
-    raw = (reader.schema.metadata or {}).get(b"mde")
-    if raw is None:
-        return None
-    try:
-        meta = json.loads(raw)
-    except (ValueError, RecursionError) as exc:
-        raise ShardError(f"{path}: b'mde' schema metadata is not JSON ({exc})") from exc
-    if not isinstance(meta, dict):
-        raise ShardError(f"{path}: b'mde' schema metadata is not a JSON object")
-    return meta
+def shard_metadata(reader: Any, path: str | Path) -> ShardMeta | None:
+    """The shard's ``b"mde"`` schema metadata, typed (:class:`~mde.format.shard_meta.ShardMeta`),
+    or None when it has none; a malformed one is a ShardError naming ``path`` and the key."""
+    return ShardMeta.from_schema(reader.schema.metadata, path)
 
 
 def count_rows(path: str | Path) -> int:

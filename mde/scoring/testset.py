@@ -19,9 +19,9 @@ depth          binary?   H·W uint16 little-endian, metres·256, 0 = invalid;
                          without annotated GT): reported and excluded, never zero-filled
 ============== ========= ==========================================================
 
-Schema metadata ``b"mde"`` is JSON with at least ``format_version`` (1), ``split`` and
-``depth_source`` (``velo_x`` | ``camera_z`` | ``annotated``; the Rust core's long forms
-``velodyne_velo_x`` | ``velodyne_camera_z`` mean the same).
+Schema metadata ``b"mde"`` (:class:`~mde.format.shard_meta.ShardMeta`) is JSON with at least
+``format_version`` (1), ``split`` and ``depth_source`` (``velo_x`` | ``camera_z`` | ``annotated``;
+the Rust core's long forms ``velodyne_velo_x`` | ``velodyne_camera_z`` mean the same).
 
 Test GT variants: ``mde prepare-kitti --annotated`` writes the test frames twice, once per GT:
 ``DATA/test`` (raw LiDAR, every frame of the test list, 697 for Eigen) and ``DATA/test-annotated``
@@ -44,6 +44,7 @@ from mde.format import Manifest, ShardEntry, find_split_dir
 from mde.format.integrity import check_rows, check_shard
 from mde.format.paths import resolve_entry
 from mde.format.rows import decode_depth, decode_image, iter_shard_rows, open_shard, shard_metadata
+from mde.format.shard_meta import ShardMeta
 
 __all__ = [
     "SUPPORTED_FORMAT_VERSIONS",
@@ -157,7 +158,7 @@ def _listed_shards(split_dir: Path) -> tuple[list[Path], list[ShardEntry], Manif
     return shards, manifest.shards, manifest
 
 
-def _schema_meta(path: Path, reader: Any) -> dict[str, Any]:
+def _schema_meta(path: Path, reader: Any) -> ShardMeta:
     meta = shard_metadata(reader, path)
     if meta is None:
         raise InputError(f"{path}: schema metadata has no b'mde' entry")
@@ -178,23 +179,23 @@ def read_test_info(data_dir: str | Path, split: str = "test") -> TestSetInfo:
     reader = open_shard(check_shard(split_dir, entries[0]))
     _check_schema(shards[0], reader)
     meta = _schema_meta(shards[0], reader)
-    version = meta.get("format_version")
+    version = meta.format_version
     if version not in SUPPORTED_FORMAT_VERSIONS:
         raise InputError(
             f"{shards[0]}: format_version {version!r} is not supported (supported: "
             f"{SUPPORTED_FORMAT_VERSIONS})"
         )
-    depth_source = meta.get("depth_source")
-    if not isinstance(depth_source, str):
+    depth_source = meta.depth_source
+    if depth_source is None:
         raise InputError(f"{shards[0]}: schema metadata lacks depth_source")
     return TestSetInfo(
         split_dir=split_dir,
-        split=str(meta.get("split", split)),
+        split=split if meta.split is None else meta.split,
         depth_source=depth_source,
         format_version=int(version),
         shards=tuple(shards),
         shard_rows=tuple(None if e.rows is None else int(e.rows) for e in entries),
-        metadata=meta,
+        metadata=meta.to_dict(),
         missing_gt_keys=tuple(str(k) for k in manifest.meta.get("missing_gt_keys") or ()),
         entries=tuple(entries),
     )
@@ -241,9 +242,9 @@ def iter_test_rows(
         reader = open_shard(path)
         _check_schema(path, reader)
         meta = _schema_meta(path, reader)
-        if meta.get("depth_source") != info.depth_source:
+        if meta.depth_source != info.depth_source:
             raise InputError(
-                f"{path}: depth_source {meta.get('depth_source')!r} differs from "
+                f"{path}: depth_source {meta.depth_source!r} differs from "
                 f"{info.shards[0].name}'s {info.depth_source!r}"
             )
         names = reader.schema.names
