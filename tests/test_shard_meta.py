@@ -328,6 +328,18 @@ def test_the_lookup_scan_sees_a_key_no_writer_writes():
     assert reader_lookups(src2) == {"width"}
 
 
+def test_kind_keys_are_fields_and_the_docs_name_them():
+    fields = _FIELDS - {"extra", "order", "sort_keys"}
+    for kind, keys in KIND_KEYS.items():
+        assert set(keys) <= fields and len(set(keys)) == len(keys), kind
+    shards = (ROOT / "docs" / "shards.md").read_text()
+    para = shards[shards.index("Schema metadata key `mde`"):].split("\n\n")[0]
+    assert set(KIND_KEYS["prepared"]) <= set(re.findall(r"`(\w+)`", para)) and "ShardMeta" in para
+    training = (ROOT / "docs" / "training.md").read_text()
+    para = training[training.index('**Schema metadata** `"mde"`'):].split("\n- ")[0]
+    assert set(KIND_KEYS["pseudo"]) <= set(re.findall(r"`(\w+)`", para)) and "ShardMeta" in para
+
+
 def test_only_shard_meta_builds_the_json():
     """No writer in mde/ or tools/ builds a ``{"mde": json.dumps(...)}`` mapping by hand any more."""
     pat = re.compile(r"[\"']mde[\"']\s*:\s*json\.dumps")
