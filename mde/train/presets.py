@@ -77,7 +77,10 @@ PRESETS["cpu-study"] = {
 # Issue 21: the thesis (B7, noisy teacher, 2 noisy students, its schedule) with every generation
 # trained on the hybrid objective: SILog on lidar GT / pseudo-labels plus 20 × the stereo
 # photometric term (its default) and the smoothness term of the depth over the whole frame, the
-# unlabeled frames feeding the teacher's stereo terms (prepare both cameras). On the CPU world
-# this chain's student beats both of its equal-budget controls on AbsRel, 5 seeds
-# (docs/results/cpu-hybrid.md); the student levers are left at the thesis's until 5 seeds rank them.
-PRESETS["thesis-hybrid"] = {"train": {"objective": "hybrid"}}
+# unlabeled frames feeding the teacher's stereo terms (prepare both cameras). The students leave
+# out each pseudo-labelled image's 10 % largest-loss pixels: on the CPU world (5 seeds,
+# docs/results/cpu-hybrid.md) that student is the one lever that beats its teacher on AbsRel and
+# RMSE on both GTs, at no cost per step. Separate batches (r = 3) gave a lower AbsRel but 4× the
+# samples per step, unmeasured at B7 on a GPU; CutMix did nothing measurable.
+PRESETS["thesis-hybrid"] = {"train": {"objective": "hybrid"},
+                            "iterate": {"student": {"loss": {"pseudo_drop_top": 0.1}}}}
