@@ -12,14 +12,20 @@ the parent's exception goes on. A worker that dies on its own (killed, out of me
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterable, Iterator
+from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
+from typing import TypeVar
 
 from mde.errors import RunInterrupted
 
-__all__ = ["process_pool"]
+__all__ = ["process_pool", "results"]
+
+T = TypeVar("T")
+
+# How often a parent waiting on its workers wakes up (seconds): see results().
+_POLL_S = 0.5
 
 
 @contextmanager
@@ -37,6 +43,23 @@ def process_pool(workers: int, what: str) -> Iterator[ProcessPoolExecutor]:
         _stop(pool)
         raise
     pool.shutdown(wait=True)
+
+
+def results(futures: Iterable[Future[T]]) -> list[T]:
+    """The futures' results in their order, the first failure raised as soon as it happens.
+
+    Waits in short slices rather than in ``Future.result()``: Python runs a signal handler in the
+    main thread only, and a SIGTERM the kernel hands to one of the pool's own threads leaves a
+    main thread blocked in ``result()`` asleep until that task ends (a study's seed: many
+    minutes). Waking every half second lets mde's handler raise, so process_pool stops the workers."""
+    futs = list(futures)
+    pending = set(futs)
+    while pending:
+        done, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_EXCEPTION)
+        for f in done:
+            if f.exception() is not None:
+                f.result()  # raises it
+    return [f.result() for f in futs]
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:

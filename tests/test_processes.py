@@ -10,12 +10,16 @@ import time
 import pytest
 
 from mde.errors import RunInterrupted
-from mde.processes import process_pool
+from mde.processes import process_pool, results
 
 
 def _sleep(seconds: float) -> int:
     time.sleep(seconds)
     return os.getpid()
+
+
+def _fail() -> None:
+    raise ValueError("bad seed")
 
 
 def _die() -> None:
@@ -33,6 +37,41 @@ def test_an_interrupt_stops_the_running_workers_instead_of_waiting_for_them():
     # A plain ProcessPoolExecutor would wait the 2 × 120 s of its tasks here.
     assert time.perf_counter() - t0 < 60
     assert not any(f.done() and not f.cancelled() and f.exception() is None for f in futs)
+
+
+def test_a_sigterm_that_lands_on_another_thread_still_stops_the_wait():
+    """The kernel may hand a process's SIGTERM to any of its threads; Python runs the handler in the
+    main thread only, so a parent asleep in Future.result() slept on until its task ended (a
+    study ignored SIGTERM for its seed's whole run). results() wakes often enough to raise."""
+    import threading
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt  # mde.cli's SIGTERM handler
+
+    old = signal.signal(signal.SIGTERM, stop)
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with process_pool(1, "test") as pool:
+                futs = [pool.submit(_sleep, 120.0)]
+                while not futs[0].running():
+                    time.sleep(0.05)
+                # a second from now, delivered to another thread (as the kernel may), while the main
+                # thread waits; Future.result() here waited out the task (20.6 s for a 15 s one)
+                threading.Timer(1.0, lambda: signal.pthread_kill(threading.get_ident(), signal.SIGTERM)).start()
+                results(futs)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert time.perf_counter() - t0 < 60  # not the task's 120 s
+
+
+def test_results_raise_the_first_failure_at_once():
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="bad seed"):
+        with process_pool(2, "test") as pool:
+            # in order, the slow one would be awaited before the failure is seen
+            results([pool.submit(_sleep, 120.0), pool.submit(_fail)])
+    assert time.perf_counter() - t0 < 60
 
 
 def test_a_worker_that_dies_is_a_run_interrupted_naming_the_job():

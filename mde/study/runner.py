@@ -180,7 +180,7 @@ def run_study(job: StudyJob) -> dict[str, Any]:
         for s in job.seeds:
             by_seed[s] = _run_seed(job, data, s, firsts[s], n_runs)
     else:
-        from mde.processes import process_pool
+        from mde.processes import process_pool, results
 
         # Progress bars of parallel children would interleave; each logs its runs instead.
         child = StudyJob(spec=spec, seeds=job.seeds, out=out, device=job.device, progress=False,
@@ -188,9 +188,8 @@ def run_study(job: StudyJob) -> dict[str, Any]:
         level = logging.getLogger("mde").getEffectiveLevel()
         # Ctrl-C or SIGTERM stops every seed's run at its step (mde.processes), not after it.
         with process_pool(jobs, "mde study") as ex:
-            futs = {s: ex.submit(_run_seed_in_child, child, data, s, firsts[s], n_runs, level) for s in job.seeds}
-            for s, f in futs.items():
-                by_seed[s] = f.result()
+            futs = [ex.submit(_run_seed_in_child, child, data, s, firsts[s], n_runs, level) for s in job.seeds]
+            by_seed.update(zip(job.seeds, results(futs)))
     runs = [r for s in job.seeds for r in by_seed[s]]
     seconds = time.perf_counter() - t0
     trained_now = sum(sum(r.trained) for r in runs)
