@@ -81,6 +81,8 @@ PRESETS["cpu-study"] = {
 # out each pseudo-labelled image's 10 % largest-loss pixels: on the CPU world (5 seeds,
 # docs/results/cpu-hybrid.md) that student is the one lever that beats its teacher on AbsRel and
 # RMSE on both GTs, at no cost per step. Separate batches (r = 3) gave a lower AbsRel but 4× the
-# samples per step, unmeasured at B7 on a GPU; CutMix did nothing measurable.
+# samples per step, unmeasured at B7 on a GPU; CutMix did nothing measurable. On the thesis's
+# frame partition (prepare-kitti's default) a lidar teacher of the hybrid student's steps was
+# better on the lidar rows (+0.017 AbsRel) and far worse over the full frame (same doc).
 PRESETS["thesis-hybrid"] = {"train": {"objective": "hybrid"},
                             "iterate": {"student": {"loss": {"pseudo_drop_top": 0.1}}}}
