@@ -108,18 +108,23 @@ def test_synthetic_writers_write_the_old_text(tmp_path):
         assert _schema_text(f) == json.dumps({"format_version": V, "generation": 1, "height": 4, "width": 8})
 
 
+def _prepared_shards_with_the_old_text(out, compression: str) -> int:
+    """Every shard of the prepared dataset ``out`` against the writers' old literal metadata."""
+    seen = 0
+    for d in sorted(p.parent for p in out.glob("*/manifest.json")):
+        man = json.loads(manifest_path(d).read_text())
+        for e in man["shards"]:
+            assert _schema_text(d / e["file"]) == _old_prepared(d.name, man["depth_source"], compression, e["index"])
+            seen += 1
+    return seen
+
+
 def test_prepare_kitti_shards_write_the_old_text(synthetic_world, tmp_path):
     from mde.kitti.prepare import prepare
 
     out = tmp_path / "out"
     prepare(cfg_for(synthetic_world, out, workers=1, compression="lz4"))
-    seen = 0
-    for d in sorted(p.parent for p in out.glob("*/manifest.json")):
-        man = json.loads(manifest_path(d).read_text())
-        for e in man["shards"]:
-            assert _schema_text(d / e["file"]) == _old_prepared(d.name, man["depth_source"], "lz4", e["index"])
-            seen += 1
-    assert seen >= 4
+    assert _prepared_shards_with_the_old_text(out, "lz4") >= 4
 
 
 def test_prepare_folder_shards_write_the_old_text(tmp_path):
@@ -128,13 +133,7 @@ def test_prepare_folder_shards_write_the_old_text(tmp_path):
     root = make_world(tmp_path / "root")
     out = tmp_path / "out"
     prepare_folder(folder_cfg(root, out, test_sequences=["seq_c"], labeled_ratio="1:1"))
-    seen = 0
-    for d in sorted(p.parent for p in out.glob("*/manifest.json")):
-        man = json.loads(manifest_path(d).read_text())
-        for e in man["shards"]:
-            assert _schema_text(d / e["file"]) == _old_prepared(d.name, man["depth_source"], "zstd", e["index"])
-            seen += 1
-    assert seen >= 3
+    assert _prepared_shards_with_the_old_text(out, "zstd") >= 3
 
 
 @pytest.fixture(scope="module")
