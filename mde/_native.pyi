@@ -2,7 +2,7 @@
 
 from os import PathLike
 from pathlib import Path
-from typing import Any, Literal, TypedDict, final
+from typing import Any, Literal, TypedDict, final, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -33,6 +33,7 @@ __all__ = [
     "load_stereo_calib",
     "max_image_pixels",
     "parse_key",
+    "prepared_schema_ipc",
     "project_points",
     "project_velodyne",
     "read_calib",
@@ -197,6 +198,8 @@ def read_shard(path: _Path) -> list[dict[str, Any]]:
     """Every row of a shard as a dict of column values."""
 def check_shard(path: _Path, *, bytes: int | None = None, sha256: str | None = None) -> None:
     """Hold a shard to its manifest entry: size, and sha256 once per file and process."""
+def prepared_schema_ipc(*, depth: bool) -> bytes:
+    """The prepared-shard schema (no metadata) as an Arrow IPC stream of no batches."""
 def shard_hashes_computed() -> int:
     """How many shard sha256s this process has computed (the verify-once check)."""
 
@@ -374,5 +377,11 @@ class PseudoWriter:
     def rows(self) -> int: ...
     @property
     def path(self) -> Path: ...
-def read_pseudo(path: _Path) -> list[tuple[str, npt.NDArray[np.uint16]]]:
+@overload
+def read_pseudo(path: _Path, *, confidence: Literal[False] = False) -> list[tuple[str, npt.NDArray[np.uint16]]]:
     """A pseudo-label shard as (key, H×W uint16 metres·256) pairs."""
+@overload
+def read_pseudo(
+    path: _Path, *, confidence: Literal[True]
+) -> list[tuple[str, npt.NDArray[np.uint16], npt.NDArray[np.uint8] | None]]:
+    """(key, depth, H×W uint8 round(c·255), or None when the shard holds no confidences)."""

@@ -76,9 +76,7 @@ def test_roundtrip_with_pyarrow(tmp_path, compression):
     # The Rust reader and the numpy helpers agree.
     back = _native.read_pseudo(str(p))
     assert [k for k, _ in back] == keys and all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(back))
-    from pseudo_reference import encode_depth
-
-    from mde.format.pseudo import decode_depth, quantize_depth
+    from pseudo_reference import decode_depth, encode_depth, quantize_depth
 
     enc = schema.metadata[b"depth_encoding"].decode()
     assert all(np.array_equal(decode_depth(c, H, W, enc), q[i]) for i, c in enumerate(raw))
@@ -130,6 +128,15 @@ def test_confidence_column(tmp_path):
     c = np.stack([np.frombuffer(zc.decompress(b, decompressed_size=H * W, asbytes=True), np.uint8).reshape(H, W)
                   for b in t.column("confidence").to_pylist()])
     assert np.array_equal(c[:3], np.round(conf * 255).astype(np.uint8)) and (c[3] == 200).all()
+    # The Rust reader gives the same confidences, and the metres/[0, 1] reader divides them.
+    back = _native.read_pseudo(str(p), confidence=True)
+    assert [k for k, _, _ in back] == list("abcd") and all(np.array_equal(b[2], c[i]) for i, b in enumerate(back))
+    from mde.format.pseudo import read_pseudo
+
+    (tmp_path / "manifest.json").write_text(json.dumps({"shards": [{"file": p.name}]}))
+    got = read_pseudo(tmp_path, confidence=True)
+    assert all(np.array_equal(got[k][1], c[i].astype(np.float32) / np.float32(255)) for i, k in enumerate("abcd"))
+    assert got["a"][1].dtype == np.float32 and got["a"][0].dtype == np.float32
 
 
 def test_abort_and_drop_leave_no_file(tmp_path):
@@ -149,7 +156,7 @@ def test_abort_and_drop_leave_no_file(tmp_path):
 
 def test_uint16_input_equals_metres(tmp_path):
     """Maps already in KITTI units (uint16) give the same shard content as metres."""
-    from mde.format.pseudo import quantize_depth
+    from pseudo_reference import quantize_depth
 
     d = depth_maps(3)
     for name, arr in (("f", d), ("q", quantize_depth(d)), ("strided", quantize_depth(d)[:, :, ::-1].copy()[:, :, ::-1])):
@@ -201,7 +208,7 @@ def test_bad_arguments(tmp_path):
         _native.PseudoWriter(str(tmp_path / "no" / "dir.arrow"), H, W)
     # Non-contiguous input is fine (quantised as a view): it stores what its contiguous copy does,
     # the maps in the view's order and layout, not the buffer's.
-    from mde.format.pseudo import quantize_depth
+    from pseudo_reference import quantize_depth
 
     d = depth_maps(4, seed=1)
     views = {"reversed": d[::-1], "every_other_row": np.repeat(d, 2, axis=1)[:, ::2],
@@ -226,3 +233,34 @@ def test_bad_arguments(tmp_path):
     assert e.finish() == 0
     schema, t, _ = read_arrow(tmp_path / "empty.arrow")
     assert t.num_rows == 0 and schema.metadata[b"mde"] == b"{}"
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_rust_reader_matches_numpy_oracle_on_real_frames(tmp_path, kitti_annotated, kitti_raw, compression):
+    """The real annotated depth maps (sparse, with KITTI's 0 = no value) as labels and a real
+    camera image's green channel as confidences: the Rust reader gives, bit for bit, what the
+    tests' numpy decoder of the documented layout reads from the same file, and both are the maps
+    written."""
+    from PIL import Image
+    from pseudo_reference import read_pseudo_file
+
+    pngs = sorted(kitti_annotated.rglob("groundtruth/image_0[23]/*.png"))
+    cams = sorted(kitti_raw.rglob("image_02/data/*.png"))
+    assert pngs and cams
+    maps = [np.asarray(Image.open(p), np.uint16) for p in pngs]
+    h, w = maps[0].shape
+    maps = [m for m in maps if m.shape == (h, w)]
+    conf = np.asarray(Image.open(cams[0]).convert("RGB"))[:h, :w, 1]
+    assert conf.shape == (h, w) and (maps[0] == 0).any() and maps[0].max() > 256 * 20
+    p = tmp_path / "real.arrow"
+    wr = _native.PseudoWriter(str(p), h, w, compression=compression, metadata={"mde": "{}"})
+    keys = [f"real {i}" for i in range(len(maps))]
+    wr.write(keys, np.stack(maps), np.stack([conf] * len(maps)))
+    assert wr.finish() == len(maps)
+    rust = _native.read_pseudo(str(p), confidence=True)
+    oracle = read_pseudo_file(p)
+    assert [r[0] for r in rust] == [o[0] for o in oracle] == keys
+    for (_, d, c), (_, od, oc), m in zip(rust, oracle, maps):
+        assert d.dtype == np.uint16 and c.dtype == np.uint8
+        assert np.array_equal(d, od) and np.array_equal(d, m)
+        assert np.array_equal(c, oc) and np.array_equal(c, conf)

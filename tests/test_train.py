@@ -357,9 +357,9 @@ def test_pseudo_resumes_per_shard(teacher, tiny_data, tmp_path, monkeypatch):
 
 def test_pseudo_writer_matches_rust_quantisation(tmp_path):
     from mde import _native
-    from pseudo_reference import PyPseudoWriter
+    from pseudo_reference import PyPseudoWriter, quantize_depth
 
-    from mde.format.pseudo import quantize_depth, read_pseudo
+    from mde.format.pseudo import read_pseudo
 
     d = np.array([[0.0, -1.0, np.nan, np.inf, 1e-6, 1 / 512, 3 / 512, 80.0, 300.0]], np.float32)
     assert quantize_depth(d).tolist() == [[0, 0, 0, 0, 1, 1, 2, 20480, 65535]]

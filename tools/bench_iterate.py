@@ -185,16 +185,29 @@ def depth_maps(tmp: Path, n_frames: int) -> np.ndarray:
     return np.stack(maps[:n_frames]).astype(np.float32)
 
 
+def quantized(tmp: Path, maps: np.ndarray) -> np.ndarray:
+    """The maps in KITTI units as the Rust writer quantises them (mde has one codec, in Rust)."""
+    from mde import _native
+
+    path = tmp / "quantize.arrow"
+    w = _native.PseudoWriter(str(path), maps.shape[1], maps.shape[2], compression="none")
+    w.write([str(i) for i in range(len(maps))], maps)
+    w.finish()
+    q = np.stack([a for _, a in _native.read_pseudo(str(path))])
+    path.unlink()
+    return q
+
+
 def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> dict:
     from PIL import Image
 
     from mde import _native
     from mde.format import Manifest, ShardEntry
-    from mde.format.pseudo import quantize_depth, read_pseudo
+    from mde.format.pseudo import read_pseudo
 
     n = len(maps)
     keys = [f"2011_09_26/2011_09_26_drive_9001_sync {i:010d} l" for i in range(n)]
-    q = quantize_depth(maps)
+    q = quantized(tmp, maps)
     out: dict = {"maps": n, "raw_bytes_per_map": 256 * 512 * 2}
 
     def best(fn):
@@ -223,11 +236,11 @@ def bench_storage(tmp: Path, maps: np.ndarray, label: str, repeats: int = 3) -> 
         tw, cw = best(lambda: write(q))
         Manifest(shards=[ShardEntry(file=path.name)]).write_atomic(d)  # the one manifest writer
         # Like for like with PIL's uint16 arrays: the native reader returns the uint16 maps.
-        # `read_pseudo` (a dict of float32 metres, pyarrow + numpy decode) is reported beside it.
+        # `read_pseudo` (a dict of float32 metres: manifest check, Rust decode, numpy division) beside it.
         tr, cr = best(lambda: _native.read_pseudo(str(path)))
         trp, _ = best(lambda: read_pseudo(d))
         back = read_pseudo(d)
-        assert all(np.array_equal(quantize_depth(back[k]), q[i]) for i, k in enumerate(keys))
+        assert all(np.array_equal(back[k], q[i].astype(np.float32) / np.float32(256)) for i, k in enumerate(keys))
         assert all(np.array_equal(a, q[i]) for i, (_, a) in enumerate(_native.read_pseudo(str(path))))
         out[f"arrow_{comp}"] = {"write_ms": 1e3 * tw / n, "write_cpu_ms": 1e3 * cw / n, "write_metres_ms": 1e3 * tm / n,
                                 "read_ms": 1e3 * tr / n, "read_cpu_ms": 1e3 * cr / n,

@@ -1,7 +1,7 @@
 """Small synthetic shard datasets in the prepared-split schema (for tests and benchmarks).
 
 ``write_split`` writes ``part-00000.arrow`` … and ``manifest.json`` with plain pyarrow, in the
-column layout of docs/shards.md, so the loader can be exercised without KITTI or the prepare
+schema the Rust core defines (mde.format.schema; docs/shards.md), so the loader can be exercised without KITTI or the prepare
 pipeline. Frames are structured (gradients, a texture, an asymmetric bright block on the left,
 sparse depth that grows with the row), deterministic in ``seed``.
 """
@@ -40,27 +40,6 @@ def key_of(i: int, side: str = "l", drive: str = DRIVE) -> str:
     return f"{drive} {i:010d} {side}"
 
 
-def _schema(pa, with_depth: bool, meta: dict[str, str]):
-    fields = [
-        pa.field("key", pa.utf8(), False),
-        pa.field("drive", pa.utf8(), False),
-        pa.field("frame", pa.int32(), False),
-        pa.field("side", pa.utf8(), False),
-        pa.field("height", pa.int32(), False),
-        pa.field("width", pa.int32(), False),
-        pa.field("native_height", pa.int32(), False),
-        pa.field("native_width", pa.int32(), False),
-        pa.field("fx", pa.float32(), False),
-        pa.field("fy", pa.float32(), False),
-        pa.field("cx", pa.float32(), False),
-        pa.field("cy", pa.float32(), False),
-        pa.field("image", pa.binary(), False),
-    ]
-    if with_depth:
-        fields.append(pa.field("depth", pa.binary(), True))
-    return pa.schema(fields, metadata={k.encode(): v.encode() for k, v in meta.items()})
-
-
 def write_split(
     out: str | os.PathLike[str],
     n: int,
@@ -89,6 +68,7 @@ def write_split(
 
     from mde.format import Manifest, ShardEntry, part_name, sha256_file
     from mde.format.provenance import ManifestMeta
+    from mde.format.schema import prepared_schema
     from mde.format.shard_meta import ShardMeta
 
     out = Path(out)
@@ -103,7 +83,7 @@ def write_split(
     def cell(b: bytes) -> bytes:
         return b if codec is None else codec.compress(b, asbytes=True)
 
-    schema = _schema(pa, depth, meta)
+    schema = prepared_schema(with_depth=depth, metadata=meta)
     opts = pa.ipc.IpcWriteOptions(compression=compression)
     keys = [key_of(first + i, side) for i in range(n)]
     entries = []

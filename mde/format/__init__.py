@@ -6,7 +6,8 @@ Modules: :mod:`~mde.format.atomic` (atomic writes, sha256), :mod:`~mde.format.na
 names, split lookup), :mod:`~mde.format.manifest` (``manifest.json``), :mod:`~mde.format.provenance`
 (a manifest's typed provenance, one constructor per kind), :mod:`~mde.format.shard_meta` (a
 shard's typed ``b"mde"`` schema metadata, likewise), :mod:`~mde.format.rows`
-(decoding and iterating rows), :mod:`~mde.format.pseudo` (pseudo-label cells and generations),
+(decoding and iterating rows), :mod:`~mde.format.schema` (the prepared-shard schema, from Rust),
+:mod:`~mde.format.pseudo` (reading pseudo-label generations),
 :mod:`~mde.format.inspect` (``mde inspect``), :mod:`~mde.format.checkpoint` (checkpoint files:
 safetensors + JSON) and :mod:`~mde.format.ledger` (an iterate run's ``run.json`` and done
 markers), each imported on its own, not re-exported here.

@@ -310,7 +310,17 @@ fn read_pseudo_rows(path: &Path) -> Result<Vec<PseudoRow>> {
                         .map_err(|e| CoreError::shard(path, format!("row {i}: confidence: {e}")))?;
                     Some(v)
                 }
-                Some(c) => Some(c.value(i).to_vec()),
+                Some(c) if c.value(i).len() == hh * ww => Some(c.value(i).to_vec()),
+                Some(c) => {
+                    return Err(CoreError::shard(
+                        path,
+                        format!(
+                            "row {i}: confidence has {} bytes, expected {}",
+                            c.value(i).len(),
+                            hh * ww
+                        ),
+                    ));
+                }
             };
             Ok(PseudoRow {
                 key: key.value(i).to_string(),

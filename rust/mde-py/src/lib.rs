@@ -40,7 +40,7 @@ mod _native {
     #[pymodule_export]
     use super::resize::{resize_depth, resize_image};
     #[pymodule_export]
-    use super::shard::{check_shard, read_shard, shard_hashes_computed, verify_shard};
+    use super::shard::{check_shard, prepared_schema_ipc, read_shard, shard_hashes_computed, verify_shard};
 
     #[pymodule_init]
     fn init(m: &pyo3::Bound<'_, pyo3::types::PyModule>) -> pyo3::PyResult<()> {

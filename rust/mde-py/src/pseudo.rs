@@ -176,16 +176,29 @@ enum Either2<'a, A, B> {
     B(ArrayView3<'a, B>),
 }
 
-/// Read a pseudo-label shard: a list of (key, depth uint16 (H, W)).
+/// Read a pseudo-label shard: a list of (key, depth uint16 (H, W)), or with `confidence` of
+/// (key, depth, confidence uint8 (H, W) or None when the shard holds none).
 #[pyfunction]
-pub fn read_pseudo<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyList>> {
+#[pyo3(signature = (path, *, confidence = false))]
+pub fn read_pseudo<'py>(py: Python<'py>, path: PathBuf, confidence: bool) -> PyResult<Bound<'py, PyList>> {
     let rows = py.detach(|| pseudo::read_pseudo(&path)).map_err(err)?;
     let out = PyList::empty(py);
     for r in rows {
-        let a = Array2::from_shape_vec((r.height, r.width), r.depth)
-            .unwrap()
-            .into_pyarray(py);
-        out.append((r.key, a))?;
+        let shape = (r.height, r.width);
+        let d = Array2::from_shape_vec(shape, r.depth).unwrap().into_pyarray(py);
+        if confidence {
+            let c = match r.confidence {
+                // The reader checked every cell's size against its row's height and width.
+                Some(c) => Array2::from_shape_vec(shape, c)
+                    .unwrap()
+                    .into_pyarray(py)
+                    .into_any(),
+                None => py.None().into_bound(py),
+            };
+            out.append((r.key, d, c))?;
+        } else {
+            out.append((r.key, d))?;
+        }
     }
     Ok(out)
 }

@@ -7,7 +7,7 @@ use mde_core::shard::integrity::{self, Expected};
 use numpy::IntoPyArray;
 use numpy::ndarray::{Array2, Array3};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList};
+use pyo3::types::{PyBytes, PyDict, PyList};
 
 use crate::errors::err;
 
@@ -69,4 +69,15 @@ pub fn read_shard<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, Py
         out.append(d)?;
     }
     Ok(out)
+}
+
+/// The prepared-shard schema (`depth`: with the depth column of labelled splits), without
+/// metadata, as an Arrow IPC stream of no batches: `pyarrow.ipc.open_stream(b).schema`. Python
+/// writers of that layout (the synthetic datasets of tests and benchmarks) take it from here.
+#[pyfunction]
+#[pyo3(signature = (*, depth))]
+pub fn prepared_schema_ipc<'py>(py: Python<'py>, depth: bool) -> PyResult<Bound<'py, PyBytes>> {
+    let schema = shard::sample_schema(depth, Default::default());
+    let bytes = shard::schema_ipc_bytes(&schema).map_err(err)?;
+    Ok(PyBytes::new(py, &bytes))
 }

@@ -24,7 +24,7 @@ pub mod writer;
 pub use background::{BackgroundWriter, SampleBatcher, Sink};
 pub use manifest::Manifest;
 pub use reader::{batch_to_samples, read_metadata, read_samples, verify};
-pub use schema::{FORMAT_VERSION, Sample, pseudo_schema, sample_schema};
+pub use schema::{FORMAT_VERSION, Sample, pseudo_schema, sample_schema, schema_ipc_bytes};
 pub use writer::{Compression, ShardWriter, samples_to_batch};
 
 #[cfg(test)]

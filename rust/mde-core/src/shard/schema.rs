@@ -113,3 +113,32 @@ pub fn pseudo_schema(with_confidence: bool, metadata: HashMap<String, String>) -
     }
     Schema::new_with_metadata(fields, metadata)
 }
+
+/// `schema` as an Arrow IPC stream with no record batches: the one form in which another Arrow
+/// implementation (pyarrow's `ipc.open_stream(..).schema`) takes a schema from this crate, so a
+/// Python writer of mde's layout cannot drift from [`sample_schema`] and [`pseudo_schema`].
+pub fn schema_ipc_bytes(schema: &Schema) -> crate::error::Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let mut w = arrow_ipc::writer::StreamWriter::try_new(&mut out, schema)
+        .map_err(|e| crate::error::CoreError::Internal(format!("schema to IPC: {e}")))?;
+    w.finish()
+        .map_err(|e| crate::error::CoreError::Internal(format!("schema to IPC: {e}")))?;
+    drop(w);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schema_bytes_read_back_as_the_schema() {
+        for with_depth in [false, true] {
+            let s = sample_schema(with_depth, HashMap::from([("mde".into(), "{}".into())]));
+            let bytes = schema_ipc_bytes(&s).unwrap();
+            let r = arrow_ipc::reader::StreamReader::try_new(std::io::Cursor::new(bytes), None).unwrap();
+            assert_eq!(r.schema().as_ref(), &s);
+            assert_eq!(r.count(), 0, "no record batches");
+        }
+    }
+}
