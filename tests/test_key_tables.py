@@ -19,6 +19,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 import key_tables  # noqa: E402
 
 from mde.config.keys import BEGIN, END, format_default, key_table, replace_block  # noqa: E402
+from mde.config.types import Workers  # noqa: E402
+from mde.cpus import default_workers  # noqa: E402
 
 
 @pytest.mark.parametrize("doc", sorted({table[0] for table in key_tables.TABLES}))
@@ -71,3 +73,14 @@ def test_format_default(value, text):
 def test_replace_block_needs_its_markers():
     with pytest.raises(LookupError, match="no generated block 'toy'"):
         replace_block("no markers here\n", "toy", "| x |\n")
+
+
+@dataclass(frozen=True)
+class Resolved:
+    # a default resolved at construction (mde.config.types.Workers): the table shows the null it starts from
+    workers: Workers = Field(default=None, validate_default=True, description="null = the cores")
+
+
+def test_a_validated_default_renders_as_given():
+    assert Resolved().workers == default_workers()
+    assert key_table({"r": Resolved}, per_key=True).splitlines()[2] == "| `r.workers` | null | null = the cores |"

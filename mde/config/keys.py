@@ -44,7 +44,11 @@ def format_default(value: Any) -> str:
     return str(value)
 
 
-def _default(f: dataclasses.Field[Any]) -> tuple[bool, Any]:
+def _default(f: dataclasses.Field[Any], info: Any = None) -> tuple[bool, Any]:
+    if info is not None:  # pydantic's field: a ``= Field(default=...)`` is its default, not the FieldInfo
+        if info.is_required():
+            return False, None
+        return True, info.get_default(call_default_factory=True)
     if f.default is not dataclasses.MISSING:
         return True, f.default
     if f.default_factory is not dataclasses.MISSING:
@@ -54,11 +58,12 @@ def _default(f: dataclasses.Field[Any]) -> tuple[bool, Any]:
 
 def _keys(cls: type) -> list[tuple[str, str, str | None]]:
     """(key, its default as written, its note) in schema order."""
-    notes = {name: info.description for name, info in getattr(cls, "__pydantic_fields__", {}).items()}
+    infos = getattr(cls, "__pydantic_fields__", {})
     out = []
     for f in dataclasses.fields(cls):
-        has_default, value = _default(f)
-        out.append((f.name, format_default(value) if has_default else "required", notes.get(f.name)))
+        info = infos.get(f.name)
+        has_default, value = _default(f, info)
+        out.append((f.name, format_default(value) if has_default else "required", info and info.description))
     return out
 
 

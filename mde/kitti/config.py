@@ -10,42 +10,20 @@ is), or every dataset prepared before it stops resuming.
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BeforeValidator, Field, StrictBool, StrictInt, StrictStr
+from pydantic import Field, StrictBool, StrictInt, StrictStr
 from pydantic.dataclasses import dataclass
 
-from mde.argtypes import image_size
-from mde.config.types import STRICT, Number
-from mde.cpus import default_workers
+from mde.config.types import STRICT, ImageSize, Number, Ratio, Workers
 from mde.format.splitwriter import DEFAULT_BATCH_ROWS
 
 __all__ = ["PrepareConfig", "SECTION", "resolve_test_gt"]
 
 SECTION = "prepare"
-
-
-def _size(value: Any) -> Any:
-    """``HxW`` or ``native`` (the flag's and a ``--set``'s spelling) as the stored value."""
-    if isinstance(value, str):
-        try:
-            size = image_size(value)
-        except argparse.ArgumentTypeError as e:
-            raise ValueError(str(e)) from None
-        return None if size is None else list(size)
-    return value
-
-
-def _ratio(value: Any) -> Any:
-    # YAML reads an unquoted 1:6 as a base-60 integer (66): say so rather than "expected a string".
-    if isinstance(value, int) and not isinstance(value, bool):
-        raise ValueError(f"expected a ratio like '1:6', got {value} (quote it: YAML reads an unquoted a:b "
-                         "as a base-60 number)")
-    return value
 
 
 @dataclass(frozen=True, config=STRICT)
@@ -57,9 +35,9 @@ class PrepareConfig:
     train_split: Annotated[StrictStr, Field(description="`--train-split`: a bundled split name or a file of frame lines")] = (
         "eigen-bts")
     test_split: Annotated[StrictStr, Field(description="`--test-split`: eigen = the 697 Eigen test frames")] = "eigen"
-    image_size: Annotated[tuple[StrictInt, StrictInt] | None, BeforeValidator(_size), Field(
+    image_size: Annotated[ImageSize, Field(
         description="`--image-size`: the train splits' stored size, [H, W] or HxW; null or native = the source's")] = (256, 512)
-    labeled_ratio: Annotated[StrictStr, BeforeValidator(_ratio), Field(
+    labeled_ratio: Annotated[Ratio, Field(
         description="`--labeled-ratio`: labeled : unlabeled frames; quote it in YAML")] = "1:6"
     seed: Annotated[StrictInt, Field(description="`--seed`: of the partition and the subset")] = 0
     # A seeded fraction of the train list's frames (None = all)
@@ -84,21 +62,12 @@ class PrepareConfig:
     shard_rows: Annotated[StrictInt, Field(description="`--shard-rows`")] = 512
     batch_rows: Annotated[StrictInt, Field(description="rows per record batch; a dataset resumes with its own")] = (
         DEFAULT_BATCH_ROWS)
-    workers: Annotated[StrictInt | None, Field(
-        description="`--workers`: null = the available cores, at most 8")] = None
+    # Resolved at construction (null → the count), so --print-config shows the count a run uses.
+    workers: Workers = Field(default=None, validate_default=True,
+                             description="`--workers`: null = the available cores, at most 8")
     skip_missing: Annotated[StrictBool, Field(description="`--skip-missing`")] = False
     allow_overlap: Annotated[StrictBool, Field(description="`--allow-overlap`")] = False
     progress: Annotated[StrictBool, Field(description="`--no-progress` = false")] = True
-
-    def __post_init__(self) -> None:
-        # Resolved once, so --print-config shows the count a run uses (it is no fingerprint key).
-        if self.workers is None:
-            object.__setattr__(self, "workers", default_workers())
-
-    @property
-    def worker_count(self) -> int:
-        """``workers`` as resolved at construction."""
-        return self.workers if self.workers is not None else default_workers()
 
     def fingerprint_options(self) -> dict[str, Any]:
         """Options that change the output bytes (workers, progress do not)."""

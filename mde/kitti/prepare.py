@@ -244,7 +244,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
             compression=cfg.compression,
             compression_level=cfg.compression_level,
             metadata=metadata,
-            workers=cfg.worker_count,
+            workers=cfg.workers,
             batch_rows=cfg.batch_rows,
         )
 
@@ -255,7 +255,7 @@ def _prepare(cfg: PrepareConfig) -> dict[str, Any]:
         open_shard=open_shard,
         compression=cfg.compression,
         shard_rows=cfg.shard_rows,
-        step=frames_per_call(cfg.batch_rows, cfg.worker_count),
+        step=frames_per_call(cfg.batch_rows, cfg.workers),
         progress=cfg.progress,
         desc="prepare-kitti",
         extra_lists={"missing.txt": [f"{s}\t{k}" for s, ks in skipped.items() for k in ks]},
