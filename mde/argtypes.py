@@ -17,3 +17,10 @@ def image_size(s: str) -> tuple[int, int] | None:
     if h < 1 or w < 1:
         raise argparse.ArgumentTypeError(f"size must be positive, got {s!r}")
     return h, w
+
+
+def image_size_value(s: str) -> str | list[int]:
+    """``--image-size`` checked as :func:`image_size` does, as a config value: ``[H, W]``, or
+    ``native`` kept as a word (a flag's None means "not given")."""
+    size = image_size(s)
+    return "native" if size is None else list(size)

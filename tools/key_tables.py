@@ -32,6 +32,12 @@ def _prepare() -> Mapping[str, type]:
     return {SECTION: PrepareConfig}
 
 
+def _prepare_folder() -> Mapping[str, type]:
+    from mde.folder.config import SECTION, FolderPrepareConfig
+
+    return {SECTION: FolderPrepareConfig}
+
+
 def _evaluate() -> Mapping[str, type]:
     from mde.eval.config import SECTION, EvaluateConfig
 
@@ -50,6 +56,7 @@ def _study() -> Mapping[str, type]:
 TABLES: list[tuple[str, str, Callable[[], Mapping[str, type]], bool]] = [
     ("docs/training.md", "train", _train, False),
     ("docs/datasets.md", "prepare", _prepare, True),
+    ("docs/datasets.md", "prepare_folder", _prepare_folder, True),
     ("docs/evaluation.md", "evaluate", _evaluate, True),
     ("docs/study.md", "study", _study, False),
 ]

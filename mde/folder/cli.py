@@ -1,13 +1,18 @@
-"""``mde prepare-folder``: argument wiring (mounted by mde.cli)."""
+"""``mde prepare-folder``: argument wiring (mounted by mde.cli). Every flag is sugar for one key of
+the ``prepare_folder`` config (mde.folder.config): its default is None ("not given"), and the
+config is ``--config FILE`` ⊕ ``--set prepare_folder.KEY=VALUE`` ⊕ the flags given (a flag wins
+over a ``--set`` of the same key), so a default is written once, in the config class."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
-from mde.argtypes import image_size
-from mde.cpus import default_workers
-from mde.errors import EXIT_OK
+from mde.argtypes import image_size_value
+from mde.errors import EXIT_OK, ConfigError
+
+__all__ = ["DESCRIPTION", "FLAGS", "add_arguments", "build_config", "run"]
 
 DESCRIPTION = """\
 Turn a generic dataset folder into the Arrow shards that training, pseudo-labelling and
@@ -28,6 +33,11 @@ A sequence plays the role of a KITTI drive: the test set is whole sequences, nev
 are stored at --image-size; test images and GT at native size. Keys are `<sequence> <id> <l|r>`
 with id the frame's number (or its sorted position when names are not numbers; OUT/lists/frames.tsv).
 
+Every option is a key of the `prepare_folder` config: --config FILE (YAML/TOML/JSON with a
+`prepare_folder:` section), --set prepare_folder.KEY=VALUE, and each flag below sets one key (the
+flag wins over a --set of the same key); --print-config prints the resolved config, every key
+with its value. The keys and their defaults: docs/datasets.md, "prepare-folder's config".
+
 Rerunning the same command resumes: finished shards are verified (size, sha256) and kept.
 
 Exit codes: 0 done, 2 bad input or options (the message names the file), 3 missing input,
@@ -35,29 +45,44 @@ Exit codes: 0 done, 2 bad input or options (the message names the file), 3 missi
 """
 
 
+# argparse dest → the config key it is sugar for.
+FLAGS = {name: f"prepare_folder.{name}" for name in (
+    "root", "out", "image_size", "labeled_ratio", "seed", "partition", "labeled_sequences", "val_sequences",
+    "test_sequences", "test_fraction", "gt", "val", "sides", "compression", "compression_level", "shard_rows",
+    "workers", "allow_overlap", "progress")}
+# --cameras is spelled by what it keeps; the key holds the cameras' sides.
+CAMERAS = {"both": ["l", "r"], "left": ["l"]}
+
+
 def _entries(s: str) -> list[str]:
     """``a,b/0003`` or ``@FILE`` (one entry per line, # comments)."""
-    if s.startswith("@"):
-        p = Path(s[1:])
-        if not p.is_file():
-            raise argparse.ArgumentTypeError(f"{p}: no such file")
-        return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    return [e.strip() for e in s.split(",") if e.strip()]
+    from mde.folder.config import parse_entries_text
+
+    try:
+        return parse_entries_text(s)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = DESCRIPTION
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     lists = "comma-separated SEQ or SEQ/FRAME entries, or @FILE with one per line"
-    p.add_argument("--root", required=True, type=Path, help="the dataset folder (holds <sequence>/calib.json, image/, ...)")
-    p.add_argument("--out", required=True, type=Path, help="output dataset directory")
-    p.add_argument("--image-size", type=image_size, default=(256, 512),
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="YAML/TOML/JSON file with a `prepare_folder:` section of keys (flags override it)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="set a config key, e.g. --set prepare_folder.shard_rows=256 (repeatable)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved config as YAML, every key with its value (defaults included), and exit")
+    p.add_argument("--root", type=Path, help="the dataset folder (holds <sequence>/calib.json, image/, ...); required")
+    p.add_argument("--out", type=Path, help="output dataset directory; required")
+    p.add_argument("--image-size", type=image_size_value,
                    help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
-    p.add_argument("--labeled-ratio", default="1:6",
+    p.add_argument("--labeled-ratio",
                    help="labeled : unlabeled frames of the seeded partition (default 1:6, the thesis's); a val "
                         "share the size of one labeled part comes on top")
-    p.add_argument("--seed", type=int, default=0, help="seed of the test choice and the partition (default 0)")
-    p.add_argument("--partition", choices=["frame", "sequence"], default="frame",
+    p.add_argument("--seed", type=int, help="seed of the test choice and the partition (default 0)")
+    p.add_argument("--partition", choices=["frame", "sequence"],
                    help="seeded partition by frame (default, the thesis's) or by whole sequences")
     p.add_argument("--labeled-sequences", type=_entries, metavar="LIST",
                    help=f"labeled frames instead of a seeded partition ({lists}); the other training frames are unlabeled")
@@ -65,37 +90,56 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-sequences", type=_entries, metavar="LIST",
                    help=f"test frames ({lists}); their sequences are kept out of training. Default: a seeded "
                         "--test-fraction of the sequences with GT")
-    p.add_argument("--test-fraction", type=float, default=0.2,
+    p.add_argument("--test-fraction", type=float,
                    help="share of the sequences with GT held out as test when --test-sequences is not given "
                         "(default 0.2, at least one when there are two or more; 0 = no test split)")
-    p.add_argument("--gt", choices=["auto", "depth", "lidar"], default="auto",
+    p.add_argument("--gt", choices=["auto", "depth", "lidar"],
                    help="labels: auto (default) = depth/ PNGs where they exist, else projected lidar/; depth or "
                         "lidar use that source only")
-    p.add_argument("--no-val", dest="val", action="store_false", help="do not write the val split")
-    p.add_argument("--cameras", choices=["both", "left"], default="both",
+    p.add_argument("--no-val", dest="val", action="store_false", default=None, help="do not write the val split")
+    p.add_argument("--cameras", choices=list(CAMERAS),
                    help="cameras per frame (default both: the right one wherever image_right/ has the frame)")
-    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd", help="Arrow body compression (default zstd)")
+    p.add_argument("--compression", choices=["zstd", "lz4", "none"], help="Arrow body compression (default zstd)")
     p.add_argument("--compression-level", type=int, metavar="N", help="zstd level, 1-22 (default 1)")
-    p.add_argument("--shard-rows", type=int, default=512, help="rows per shard file (default 512)")
-    p.add_argument("--workers", type=int, default=default_workers(),
-                   help="worker threads (default: available cores, at most 8)")
-    p.add_argument("--allow-overlap", action="store_true",
+    p.add_argument("--shard-rows", type=int, help="rows per shard file (default 512)")
+    p.add_argument("--workers", type=int, help="worker threads (default: available cores, at most 8)")
+    p.add_argument("--allow-overlap", action="store_true", default=None,
                    help="let training use the test sequences' frames too (test frames may then leak into training)")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bar")
+
+
+def config_overlay(a: argparse.Namespace) -> dict[str, Any]:
+    """--set ⊕ the flags given, as the overlay of the config file."""
+    from mde.config.overlay import deep_merge, flag_overlay, parse_overrides
+    from mde.folder.config import SECTION
+
+    values = {**vars(a), "sides": CAMERAS[a.cameras] if a.cameras else None}
+    return deep_merge(parse_overrides(a.overrides, [SECTION]), flag_overlay(values, FLAGS))
+
+
+def build_config(a: argparse.Namespace):  # -> FolderPrepareConfig
+    from mde.config.sections import load_section
+    from mde.folder.config import SECTION, FolderPrepareConfig
+
+    overlay = config_overlay(a)
+    if a.config is None:
+        # Without a file, say which flags are missing as argparse did when they were required.
+        missing = [f"--{k} ({SECTION}.{k})" for k in ("root", "out") if k not in overlay.get(SECTION, {})]
+        if missing:
+            raise ConfigError(f"required: {', '.join(missing)}")
+    return load_section(FolderPrepareConfig, SECTION, a.config, overlay)
 
 
 def run(a: argparse.Namespace) -> int:
-    from mde.folder.prepare import FolderPrepareConfig, prepare_folder
+    from mde.config.sections import dump_sections
+    from mde.folder.config import SECTION
+    from mde.folder.prepare import prepare_folder
     from mde.format.splitwriter import summary_line
 
-    cfg = FolderPrepareConfig(
-        root=a.root, out=a.out, image_size=a.image_size, labeled_ratio=a.labeled_ratio, seed=a.seed,
-        partition=a.partition, labeled_sequences=a.labeled_sequences, val_sequences=a.val_sequences,
-        test_sequences=a.test_sequences, test_fraction=a.test_fraction, gt=a.gt, val=a.val,
-        sides=("l", "r") if a.cameras == "both" else ("l",), compression=a.compression,
-        compression_level=a.compression_level, shard_rows=a.shard_rows, workers=a.workers,
-        allow_overlap=a.allow_overlap, progress=a.progress,
-    )
+    cfg = build_config(a)
+    if a.print_config:
+        print(dump_sections({SECTION: cfg}), end="")
+        return EXIT_OK
     s = prepare_folder(cfg)
     print(summary_line(s))
     for k, v in s["missing_gt"].items():

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
 from mde.errors import InputError
+from mde.folder.config import GtChoice
 from mde.folder.layout import FolderFrame, Sequence
 from mde.format.splitwriter import PlannedSplit
 from mde.kitti.splits import parse_ratio, partition_frames
@@ -30,7 +30,6 @@ __all__ = ["RowSource", "FolderPlan", "plan_folder", "parse_entries", "label_of"
 
 DEPTH_PNG = "depth_png"
 LIDAR = "lidar"
-GtChoice = Literal["auto", "depth", "lidar"]
 
 
 @dataclass(frozen=True)

@@ -16,58 +16,26 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from mde.cpus import default_workers
 from mde.errors import InputError, MissingInputError
 from mde.folder import checks
+from mde.folder.config import SECTION, FolderPrepareConfig
 from mde.folder.layout import Sequence, scan_root
-from mde.folder.plan import DEPTH_PNG, LIDAR, FolderPlan, GtChoice, RowSource, plan_folder
+from mde.folder.plan import DEPTH_PNG, LIDAR, FolderPlan, RowSource, plan_folder
 from mde.format import PREPARE_STATE
 from mde.format.provenance import ManifestMeta
-from mde.format.splitwriter import DEFAULT_BATCH_ROWS, PlannedSplit, check_resume, frames_per_call, write_splits
+from mde.format.splitwriter import PlannedSplit, check_resume, frames_per_call, write_splits
 from mde.runlock import hold
 
+# FolderPrepareConfig lives in mde.folder.config (the CLI's --print-config needs no more); it is
+# re-exported here, where callers of prepare_folder import it.
 __all__ = ["FolderPrepareConfig", "prepare_folder", "LAYOUT"]
 
 log = logging.getLogger(__name__)
 
 LAYOUT = "folder-v1"
-
-
-@dataclass
-class FolderPrepareConfig:
-    root: Path
-    out: Path
-    image_size: tuple[int, int] | None = (256, 512)
-    labeled_ratio: str = "1:6"
-    seed: int = 0
-    partition: Literal["frame", "sequence"] = "frame"
-    labeled_sequences: list[str] | None = None
-    val_sequences: list[str] | None = None
-    test_sequences: list[str] | None = None
-    test_fraction: float = 0.2
-    gt: GtChoice = "auto"
-    val: bool = True
-    sides: tuple[str, ...] = ("l", "r")
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
-    compression_level: int | None = None
-    image_filter: Literal["bilinear", "area"] = "bilinear"
-    depth_resize: Literal["nearest", "min", "min-pool", "closest"] = "nearest"
-    shard_rows: int = 512
-    batch_rows: int = DEFAULT_BATCH_ROWS
-    workers: int = field(default_factory=default_workers)
-    allow_overlap: bool = False
-    progress: bool = True
-
-    def fingerprint_options(self) -> dict[str, Any]:
-        """Options that change the output bytes (workers, progress do not)."""
-        d = asdict(self)
-        for k in ("out", "workers", "progress"):
-            d.pop(k)
-        return json.loads(json.dumps(d, default=str))
 
 
 def prepare_folder(cfg: FolderPrepareConfig) -> dict[str, Any]:
@@ -77,14 +45,15 @@ def prepare_folder(cfg: FolderPrepareConfig) -> dict[str, Any]:
 
 
 def _check_options(cfg: FolderPrepareConfig) -> None:
+    # What the types leave open (gt, compression and each side's letter are checked by the config).
     if cfg.shard_rows < 1 or cfg.batch_rows < 1:
-        raise InputError("--shard-rows and batch size must be positive")
+        raise InputError(f"--shard-rows ({SECTION}.shard_rows) and {SECTION}.batch_rows must be positive, got "
+                         f"{cfg.shard_rows} and {cfg.batch_rows}")
     if cfg.compression_level is not None and (cfg.compression != "zstd" or not 1 <= cfg.compression_level <= 22):
-        raise InputError(f"--compression-level {cfg.compression_level}: only zstd takes a level, from 1 to 22")
-    if cfg.gt not in ("auto", "depth", "lidar"):
-        raise InputError(f"--gt must be auto, depth or lidar, got {cfg.gt!r}")
-    if not cfg.sides or any(s not in ("l", "r") for s in cfg.sides) or "l" not in cfg.sides:
-        raise InputError(f"cameras must be l or l and r, got {cfg.sides}")
+        raise InputError(f"--compression-level ({SECTION}.compression_level) {cfg.compression_level}: only zstd "
+                         "takes a level, from 1 to 22")
+    if "l" not in cfg.sides:
+        raise InputError(f"{SECTION}.sides (--cameras) must be [l] or [l, r], got {list(cfg.sides)}")
 
 
 def _check_files(plan: FolderPlan, seqs: dict[str, Sequence]) -> None:
@@ -141,7 +110,6 @@ def _sequence_info(seqs: list[Sequence]) -> dict[str, Any]:
 def _prepare(cfg: FolderPrepareConfig) -> dict[str, Any]:
     from mde import _native
 
-    cfg.root, cfg.out = Path(cfg.root), Path(cfg.out)
     if not cfg.root.is_dir():  # a file there is bad input (2), nothing there missing input (3)
         cls = InputError if cfg.root.exists() else MissingInputError
         raise cls(f"{cfg.root}: not a directory (the dataset folder, docs/datasets.md)")

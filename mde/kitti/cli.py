@@ -9,7 +9,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from mde.argtypes import image_size
+from mde.argtypes import image_size_value
 from mde.errors import EXIT_OK, ConfigError
 
 __all__ = ["DESCRIPTION", "FLAGS", "add_arguments", "build_config", "run"]
@@ -55,12 +55,6 @@ def _lines(path: str) -> list[str]:
     return [line.strip() for line in p.read_text().splitlines() if line.strip() and not line.startswith("#")]
 
 
-def _size(text: str) -> str | list[int]:
-    """``--image-size`` checked as before; ``native`` stays a word, since None means "not given"."""
-    size = image_size(text)
-    return "native" if size is None else list(size)
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from mde.kitti.splits import NAMED_SPLITS
 
@@ -78,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="output dataset directory; required")
     p.add_argument("--train-split", help=f"bundled name ({names}) or a file of `<date>/<drive> <frame> <l|r>` lines (default eigen-bts)")
     p.add_argument("--test-split", help="bundled name or file (default eigen: the 697 Eigen test frames)")
-    p.add_argument("--image-size", type=_size, help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
+    p.add_argument("--image-size", type=image_size_value, help="stored train image size HxW (default 256x512, the thesis input), or 'native'")
     p.add_argument("--labeled-ratio", help="labeled : unlabeled frames (default 1:6, the thesis's ratio)")
     p.add_argument("--seed", type=int, help="seed of the labeled/unlabeled/val partition (default 0)")
     p.add_argument("--subset", type=float, metavar="FRACTION",

@@ -20,7 +20,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from mde.format import write_lines_atomic
 
@@ -36,7 +36,7 @@ class DemoPreset:
     image_size: tuple[int, int]
     config: str  # a mde.train.config preset name
     labeled_drives: int | None = None  # None = the synthetic world's own choice (~1/3 of train)
-    sides: tuple[str, ...] = ("l", "r")  # cameras of the train splits (the test split keeps its list's)
+    sides: tuple[Literal["l", "r"], ...] = ("l", "r")  # cameras of the train splits (the test split keeps its list's)
 
 
 # The default is laid out as the thesis's data (issue 12): 2 labeled drives (16 frames with GT),
@@ -60,7 +60,7 @@ DEMO_NOTE = (
 
 def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, int], seed: int = 0,
                  progress: bool = False, shard_rows: int = 64, labeled_drives: int | None = None,
-                 val_drives: int = 1, sides: tuple[str, ...] = ("l", "r"), partition: str = "drive",
+                 val_drives: int = 1, sides: tuple[Literal["l", "r"], ...] = ("l", "r"), partition: str = "drive",
                  layout: str = "kitti", workers: int | None = None) -> Path:
     """Synthetic world + prepared dataset under ``out`` (resumable); returns the data dir.
 
@@ -120,7 +120,7 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
         train_split=str(out / "splits" / "train.txt"), test_split=str(info.split_files["test"]),
         image_size=(int(image_size[0]), int(image_size[1])), labeled_drives=labeled or None, val_drives=val or None,
         test_gt="both",
-        shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides),  # type: ignore[arg-type]  # the config checks l | r
+        shard_rows=shard_rows, progress=progress, workers=2, sides=tuple(sides),
     )
     prepare(cfg)
     return out / "data"
@@ -128,7 +128,7 @@ def make_dataset(out: Path, *, drives: int, frames: int, image_size: tuple[int, 
 
 def _prepare_folder_world(out: Path, info: Any, *, n_lab: int, val_drives: int, partition: str,
                           image_size: tuple[int, int], shard_rows: int, progress: bool,
-                          sides: tuple[str, ...]) -> Path:
+                          sides: tuple[Literal["l", "r"], ...]) -> Path:
     """:func:`make_dataset`'s split of a folder-layout world, by ``mde prepare-folder``: the same
     labeled / val / test drives (drive partition) or the seeded frame partition of the train drives."""
     from mde.folder.prepare import FolderPrepareConfig, prepare_folder
