@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -47,8 +46,7 @@ def section_data(s: dict[str, Any], work: Path) -> dict[str, Any]:
         raw=world, out=work / "data", annotated=world / "data_depth_annotated",
         train_split=str(world / "splits" / "train_files.txt"), test_split=str(world / "splits" / "test_files.txt"),
         image_size=size, labeled_ratio="1:2", train_gt="raw", test_gt="both", shard_rows=64, progress=False,
-        workers=min(8, len(os.sched_getaffinity(0))),
-    ))
+    ))  # workers: the config's default, mde.cpus.default_workers()
     rows = {d.name: Manifest.read(d).rows for d in sorted((work / "data").iterdir()) if (d / "manifest.json").is_file()}
     return {"data": str(work / "data"), "world": str(world), "rows": rows, "world_s": t1 - t0,
             "prepare_s": time.perf_counter() - t1, "prepare_images_s": summary.get("images_per_s")}

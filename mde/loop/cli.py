@@ -11,7 +11,7 @@ from pathlib import Path
 
 from mde.errors import EXIT_OK
 from mde.runlock import hold
-from mde.train.cli import RUN_FLAGS, add_config, config_overlay, job_callbacks, need_dir, printed_config, teardown
+from mde.train.cli import RUN_FLAGS, add_config, config_overlay, job_callbacks, need_dir, print_config, teardown
 
 __all__ = ["add_iterate_arguments", "run_iterate", "add_demo_arguments", "run_demo", "ITERATE_FLAGS"]
 
@@ -50,7 +50,8 @@ def run_iterate(a: argparse.Namespace) -> int:
     from mde.train.config import load_config
 
     cfg = load_config(a.config, config_overlay(a, ITERATE_FLAGS))
-    if printed_config(a, cfg):
+    if a.print_config:
+        print_config(cfg)
         return EXIT_OK
     need_dir(a.data, "--data")
     with hold(a.out, "mde iterate"):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from mde.errors import EXIT_OK
 from mde.runlock import hold
-from mde.train.cli import RUN_FLAGS, add_config, build_config, job_callbacks, printed_config, teardown
+from mde.train.cli import RUN_FLAGS, add_config, build_config, job_callbacks, print_config, teardown
 
 __all__ = ["add_pseudo_arguments", "run_pseudo", "pseudo_job", "PSEUDO_FLAGS"]
 
@@ -55,7 +55,8 @@ def run_pseudo(a: argparse.Namespace) -> int:
     from mde.pseudo.label import pseudo_label
 
     cfg = build_config(a, PSEUDO_FLAGS)
-    if printed_config(a, cfg):
+    if a.print_config:
+        print_config(cfg)
         return EXIT_OK
     job = pseudo_job(a, cfg)
     with hold(a.out, "mde pseudo-label"):

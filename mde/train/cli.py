@@ -16,7 +16,7 @@ from mde.errors import EXIT_OK, MissingInputError
 from mde.runlock import hold
 
 __all__ = ["add_train_arguments", "run_train", "add_config", "build_config", "config_overlay", "flag_overrides",
-           "job_callbacks", "printed_config",
+           "job_callbacks", "print_config",
            "need_dir", "teardown", "CONFIG_HELP", "RUN_FLAGS", "TRAIN_FLAGS"]
 
 CONFIG_HELP = ("YAML/TOML config file, or a preset name: thesis (default: B7, noisy teacher), "
@@ -90,15 +90,12 @@ def build_config(a: argparse.Namespace, flags: dict[str, str] = RUN_FLAGS):  # -
     return load_config(a.config, config_overlay(a, flags))
 
 
-def printed_config(a: argparse.Namespace, cfg: Any) -> bool:
-    """``--print-config``: print ``cfg`` (every key, defaults included) and say so; the command
-    then exits without running."""
-    if not getattr(a, "print_config", False):
-        return False
+def print_config(cfg: Any) -> None:
+    """``--print-config``: ``cfg`` as YAML, every key (defaults included). The commands test the
+    flag first, so a run that does not print hands its config nowhere on the way."""
     from mde.train.config import dump_yaml
 
     print(dump_yaml(cfg), end="")
-    return True
 
 
 def job_callbacks(a: argparse.Namespace):  # -> Callbacks
@@ -145,7 +142,8 @@ def run_train(a: argparse.Namespace) -> int:
     from mde.train.loop import TrainJob, train
 
     cfg = load_config(a.config, config_overlay(a, TRAIN_FLAGS))
-    if printed_config(a, cfg):
+    if a.print_config:
+        print_config(cfg)
         return EXIT_OK
     data = need_dir(a.data, "--data")
     stereo = cfg.train.objective == "stereo"
