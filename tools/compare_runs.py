@@ -12,7 +12,8 @@ allows, so a difference can be told apart from a clock reading:
   listed;
 - ``.safetensors``: every tensor's dtype, shape and bytes, and the JSON metadata as above;
 - ``.arrow``: the columns' values and the schema metadata as above;
-- ``.md``/``.txt``/``.tsv``/``.yaml``: the lines, with numbers followed by ``s`` (durations) masked;
+- ``.md``/``.txt``/``.yaml``: the lines, with numbers followed by ``s`` (durations) masked; ``.csv``/``.tsv``
+  the same without the columns whose header names a clock reading (``elapsed_s``);
 - anything else (plots): bytes only (a PNG embeds no clock, but matplotlib's text may vary).
 
 Prints one line per file that is not byte-identical and a summary; the last line is JSON with the
@@ -111,12 +112,27 @@ def _arrow(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[list[str], set[
     return out, skipped
 
 
-def _text(a: Path, b: Path) -> tuple[list[str], set[str]]:
+def _table(lines: list[str], sep: str, volatile: re.Pattern[str]) -> tuple[list[str], set[str]]:
+    """A CSV/TSV's lines without the columns whose header names a clock reading."""
+    if not lines:
+        return lines, set()
+    head = lines[0].split(sep)
+    keep = [i for i, h in enumerate(head) if not volatile.search(h.strip())]
+    dropped = {h.strip() for i, h in enumerate(head) if i not in keep}
+    return [sep.join(c for i, c in enumerate(x.split(sep)) if i in keep) for x in lines], dropped
+
+
+def _text(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[list[str], set[str]]:
     la = [DURATION.sub("<t>", x) for x in a.read_text(errors="replace").splitlines()]
     lb = [DURATION.sub("<t>", x) for x in b.read_text(errors="replace").splitlines()]
+    skipped = {"durations"}
+    if a.suffix.lower() in (".csv", ".tsv"):
+        sep = "," if a.suffix.lower() == ".csv" else "\t"
+        (la, da), (lb, db) = _table(la, sep, volatile), _table(lb, sep, volatile)
+        skipped |= da | db
     if len(la) != len(lb):
         return [f"{len(la)} lines vs {len(lb)}"], set()
-    return [f"line {i + 1}: {x[:70]!r} vs {y[:70]!r}" for i, (x, y) in enumerate(zip(la, lb)) if x != y], {"durations"}
+    return [f"line {i + 1}: {x[:70]!r} vs {y[:70]!r}" for i, (x, y) in enumerate(zip(la, lb)) if x != y], skipped
 
 
 def compare(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[str, list[str], set[str]]:
@@ -134,7 +150,7 @@ def compare(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[str, list[str]
         elif suffix == ".arrow":
             out, skipped = _arrow(a, b, volatile)
         elif suffix in (".md", ".txt", ".tsv", ".yaml", ".yml", ".csv", ".log"):
-            out, skipped = _text(a, b)
+            out, skipped = _text(a, b, volatile)
         else:
             return "different", ["bytes differ"], set()
     except Exception as e:  # a file one side cannot parse is a difference, named
