@@ -49,9 +49,12 @@ ALLOWED: dict[tuple[str, str, str], tuple[int, str]] = {
     ("mde/format/checkpoint.py", "_split", "TypeError"): (1, f"{INTERNAL}: writing mde's own model state"),
     ("mde/format/checkpoint.py", "_join", "ValueError"): (3, f"{WRAPPED} (read_checkpoint)"),
     ("mde/format/checkpoint_meta.py", "_input_size", "ValueError"): (1, f"{PYDANTIC} (input_size of a checkpoint)"),
-    # kitti
-    ("mde/kitti/config.py", "_size", "ValueError"): (1, f"{PYDANTIC} (prepare.image_size)"),
-    ("mde/kitti/config.py", "_ratio", "ValueError"): (1, f"{PYDANTIC} (prepare.labeled_ratio)"),
+    # config types and the prepare commands
+    ("mde/config/types.py", "_size", "ValueError"): (1, f"{PYDANTIC} (prepare.image_size, prepare_folder.image_size)"),
+    ("mde/config/types.py", "_ratio", "ValueError"): (1, f"{PYDANTIC} (prepare.labeled_ratio, prepare_folder.labeled_ratio)"),
+    # Called by the prepare_folder.*_sequences validator (a ConfigError naming the key) and by the
+    # --*-sequences argparse type, which re-raises it as ArgumentTypeError (exit 2, names the flag).
+    ("mde/folder/config.py", "parse_entries_text", "ValueError"): (2, f"{PYDANTIC} (prepare_folder.*_sequences)"),
     # model
     ("mde/model/config.py", "_check_rate", "ValueError"): (1, PYDANTIC),
     ("mde/model/config.py", "ModelConfig.__post_init__", "ValueError"): (1, PYDANTIC),
