@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import argparse
 
+# --cameras of the prepare commands is spelled by what it keeps; their configs hold the sides.
+CAMERAS = {"both": ["l", "r"], "left": ["l"]}
+
 
 def image_size(s: str) -> tuple[int, int] | None:
     """``HxW`` (positive integers), or ``native``/``none`` for the source's own size (None)."""

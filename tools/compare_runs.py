@@ -28,6 +28,7 @@ import hashlib
 import json
 import re
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,21 @@ def _json_diff(a: Any, b: Any, where: str, out: list[str], skipped: set[str], vo
         out.append(f"{where}: {str(a)[:60]!r} vs {str(b)[:60]!r}")
 
 
+def _metadata_diff(ma: Mapping[Any, Any], mb: Mapping[Any, Any], out: list[str], skipped: set[str],
+                   volatile: re.Pattern[str]) -> None:
+    """A file's key → text metadata (safetensors' header: str; an Arrow schema's: bytes): each
+    value compared as JSON where it is JSON, else as it is."""
+    for k in sorted(set(ma) | set(mb)):
+        va, vb = ma.get(k), mb.get(k)
+        name = k.decode() if isinstance(k, bytes) else k
+        try:
+            _json_diff(json.loads(va) if va else va, json.loads(vb) if vb else vb, f"metadata.{name}", out, skipped,
+                       volatile)
+        except ValueError:
+            if va != vb:
+                out.append(f"metadata.{name} differs")
+
+
 def _safetensors(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[list[str], set[str]]:
     from safetensors import safe_open
 
@@ -76,13 +92,7 @@ def _safetensors(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[list[str]
             if x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
                 out.append(f"tensor {k} differs")
         ma, mb = fa.metadata() or {}, fb.metadata() or {}
-    for k in sorted(set(ma) | set(mb)):
-        va, vb = ma.get(k), mb.get(k)
-        try:
-            _json_diff(json.loads(va) if va else va, json.loads(vb) if vb else vb, f"metadata.{k}", out, skipped, volatile)
-        except ValueError:
-            if va != vb:
-                out.append(f"metadata.{k} differs")
+    _metadata_diff(ma, mb, out, skipped, volatile)
     return out, skipped
 
 
@@ -100,15 +110,7 @@ def _arrow(a: Path, b: Path, volatile: re.Pattern[str]) -> tuple[list[str], set[
         out.append("schema differs")
     elif not ta.equals(tb):
         out += [f"column {n} differs" for n in ta.column_names if not ta.column(n).equals(tb.column(n))]
-    ma, mb = ta.schema.metadata or {}, tb.schema.metadata or {}
-    for k in sorted(set(ma) | set(mb)):
-        va, vb = ma.get(k), mb.get(k)
-        try:
-            _json_diff(json.loads(va) if va else va, json.loads(vb) if vb else vb, f"metadata.{k.decode()}", out, skipped,
-                       volatile)
-        except ValueError:
-            if va != vb:
-                out.append(f"metadata.{k.decode()} differs")
+    _metadata_diff(ta.schema.metadata or {}, tb.schema.metadata or {}, out, skipped, volatile)
     return out, skipped
 
 

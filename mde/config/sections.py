@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -15,7 +16,7 @@ from mde.config.files import read_config_file
 from mde.config.overlay import deep_merge
 from mde.errors import ConfigError
 
-__all__ = ["build_section", "load_section", "dump_sections"]
+__all__ = ["build_section", "load_section", "load_cli_section", "dump_sections"]
 
 T = TypeVar("T")
 
@@ -47,6 +48,25 @@ def load_section(cls: type[T], name: str, source: str | Path | None, overlay: di
     if other:
         raise ConfigError(unknown_message(where, (), other, {name: cls}))
     return build_section(cls, name, merged.get(name), where)
+
+
+def load_cli_section(cls: type[T], name: str, args: Any, flags: Mapping[str, str], *,
+                     values: Mapping[str, Any] | None = None, required: Sequence[str] = ()) -> T:
+    """A one-section command's config from its parsed arguments: ``--config FILE`` ⊕ ``--set
+    NAME.KEY=VALUE`` ⊕ the flags given (``flags``: argparse dest → key; ``values``: the
+    namespace's values where a flag is spelled otherwise than its key, default ``vars(args)``).
+    Without a file, the ``required`` keys no flag or ``--set`` gave are named as argparse named
+    required flags."""
+    from mde.config.overlay import flag_overlay, parse_overrides
+
+    given = vars(args) if values is None else values
+    overlay = deep_merge(parse_overrides(getattr(args, "overrides", None), [name]), flag_overlay(given, flags))
+    source = getattr(args, "config", None)
+    if source is None:
+        missing = [f"--{k} ({name}.{k})" for k in required if k not in overlay.get(name, {})]
+        if missing:
+            raise ConfigError(f"required: {', '.join(missing)}")
+    return load_section(cls, name, source, overlay)
 
 
 def dump_sections(sections: dict[str, Any]) -> str:

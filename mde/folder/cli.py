@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
-from mde.argtypes import image_size_value
-from mde.errors import EXIT_OK, ConfigError
+from mde.argtypes import CAMERAS, image_size_value
+from mde.errors import EXIT_OK
 
 __all__ = ["DESCRIPTION", "FLAGS", "add_arguments", "build_config", "run"]
 
@@ -50,8 +49,6 @@ FLAGS = {name: f"prepare_folder.{name}" for name in (
     "root", "out", "image_size", "labeled_ratio", "seed", "partition", "labeled_sequences", "val_sequences",
     "test_sequences", "test_fraction", "gt", "val", "sides", "compression", "compression_level", "shard_rows",
     "workers", "allow_overlap", "progress")}
-# --cameras is spelled by what it keeps; the key holds the cameras' sides.
-CAMERAS = {"both": ["l", "r"], "left": ["l"]}
 
 
 def _entries(s: str) -> list[str]:
@@ -108,26 +105,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bar")
 
 
-def config_overlay(a: argparse.Namespace) -> dict[str, Any]:
-    """--set ⊕ the flags given, as the overlay of the config file."""
-    from mde.config.overlay import deep_merge, flag_overlay, parse_overrides
-    from mde.folder.config import SECTION
-
-    values = {**vars(a), "sides": CAMERAS[a.cameras] if a.cameras else None}
-    return deep_merge(parse_overrides(a.overrides, [SECTION]), flag_overlay(values, FLAGS))
-
-
 def build_config(a: argparse.Namespace):  # -> FolderPrepareConfig
-    from mde.config.sections import load_section
+    from mde.config.sections import load_cli_section
     from mde.folder.config import SECTION, FolderPrepareConfig
 
-    overlay = config_overlay(a)
-    if a.config is None:
-        # Without a file, say which flags are missing as argparse did when they were required.
-        missing = [f"--{k} ({SECTION}.{k})" for k in ("root", "out") if k not in overlay.get(SECTION, {})]
-        if missing:
-            raise ConfigError(f"required: {', '.join(missing)}")
-    return load_section(FolderPrepareConfig, SECTION, a.config, overlay)
+    values = {**vars(a), "sides": CAMERAS[a.cameras] if a.cameras else None}
+    return load_cli_section(FolderPrepareConfig, SECTION, a, FLAGS, values=values, required=("root", "out"))
 
 
 def run(a: argparse.Namespace) -> int:

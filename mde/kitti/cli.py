@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
-from mde.argtypes import image_size_value
-from mde.errors import EXIT_OK, ConfigError
+from mde.argtypes import CAMERAS, image_size_value
+from mde.errors import EXIT_OK
 
 __all__ = ["DESCRIPTION", "FLAGS", "add_arguments", "build_config", "run"]
 
@@ -44,8 +43,6 @@ FLAGS = {name: f"prepare.{name}" for name in (
     "raw", "annotated", "out", "train_split", "test_split", "image_size", "labeled_ratio", "seed", "subset",
     "train_gt", "test_gt", "val", "labeled_drives", "val_drives", "sides", "compression", "compression_level",
     "shard_rows", "workers", "skip_missing", "allow_overlap", "progress")}
-# --cameras is spelled by what it keeps; the key holds the cameras' sides.
-CAMERAS = {"both": ["l", "r"], "left": ["l"]}
 
 
 def _lines(path: str) -> list[str]:
@@ -100,26 +97,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bar")
 
 
-def config_overlay(a: argparse.Namespace) -> dict[str, Any]:
-    """--set ⊕ the flags given, as the overlay of the config file."""
-    from mde.config.overlay import deep_merge, flag_overlay, parse_overrides
-    from mde.kitti.config import SECTION
-
-    values = {**vars(a), "sides": CAMERAS[a.cameras] if a.cameras else None}
-    return deep_merge(parse_overrides(a.overrides, [SECTION]), flag_overlay(values, FLAGS))
-
-
 def build_config(a: argparse.Namespace):  # -> PrepareConfig
-    from mde.config.sections import load_section
+    from mde.config.sections import load_cli_section
     from mde.kitti.config import SECTION, PrepareConfig
 
-    overlay = config_overlay(a)
-    if a.config is None:
-        # Without a file, say which flags are missing as argparse did when they were required.
-        missing = [f"--{k} (prepare.{k})" for k in ("raw", "out") if k not in overlay.get(SECTION, {})]
-        if missing:
-            raise ConfigError(f"required: {', '.join(missing)}")
-    return load_section(PrepareConfig, SECTION, a.config, overlay)
+    values = {**vars(a), "sides": CAMERAS[a.cameras] if a.cameras else None}
+    return load_cli_section(PrepareConfig, SECTION, a, FLAGS, values=values, required=("raw", "out"))
 
 
 def run(a: argparse.Namespace) -> int:

@@ -182,22 +182,15 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     return parser
 
 
-def config_overlay(args: argparse.Namespace) -> dict[str, Any]:
-    """--set ⊕ the flags given, as the overlay of the config file."""
-    from mde.config.overlay import deep_merge, flag_overlay, parse_overrides
-    from mde.eval.config import SECTION
+def build_config(args: argparse.Namespace):  # -> EvaluateConfig
+    from mde.config.sections import load_cli_section
+    from mde.eval.config import SECTION, EvaluateConfig
 
     values = dict(vars(args))
     if getattr(args, "sources", None):
         values["sources"] = [{kind: value} for kind, value in args.sources]
-    return deep_merge(parse_overrides(getattr(args, "overrides", None), [SECTION]), flag_overlay(values, FLAGS))
+    return load_cli_section(EvaluateConfig, SECTION, args, FLAGS, values=values)
 
-
-def build_config(args: argparse.Namespace):  # -> EvaluateConfig
-    from mde.config.sections import load_section
-    from mde.eval.config import SECTION, EvaluateConfig
-
-    return load_section(EvaluateConfig, SECTION, getattr(args, "config", None), config_overlay(args))
 
 
 def _open_source(kind: str, value: str, cfg: Any) -> Any:
